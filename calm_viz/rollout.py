@@ -1,0 +1,164 @@
+"""The one batched simulation core: N episodes of T steps under any scheduler and estimator.
+
+Step order (paper, Algorithm 1; NOTES "Step order"). At each t:
+
+1. the estimator's prior ``xhat_t`` is known; the scheduler sees ``e_t = x_t - xhat_t``;
+2. it decides ``delta_t``; on a transmission ``xhat_t <- x_t`` and ``t_last <- t``;
+3. the cost of step t is ``||x_t - xhat_t||^2 + lam * delta_t`` with the updated ``xhat_t``;
+4. ``x_{t+1} = f(x_t, w_t)`` and ``xhat_{t+1} = estimator(xhat_t, t - t_last)``.
+
+``x0 ~ U[-1, 1]^n``, ``xhat_0 = E[x0] = 0``, ``t_last = 0``. All randomness (x0, the noise and its
+modes, the uniforms for sampled decisions) is drawn up front by :func:`draw` from one seeded
+generator, so every method run on the same :class:`Draws` sees the same episodes (paired comparison).
+Training, evaluation, the landscape, the Pareto sweeps and the dashboard all call :func:`simulate`.
+"""
+
+from __future__ import annotations
+
+import contextlib
+from dataclasses import dataclass, fields
+
+import torch
+
+from .scenarios import X0_RANGE, Scenario
+from .systems import STATE_LIMIT
+
+
+@dataclass(frozen=True)
+class Draws:
+    """Pre-drawn randomness for N episodes of T steps.
+
+    x0 (N, n); w (T, N, n) noise; mode (T, N) the mixture component of each w; u (T, N) uniforms
+    used by sampled scheduling decisions.
+    """
+
+    x0: torch.Tensor
+    w: torch.Tensor
+    mode: torch.Tensor
+    u: torch.Tensor
+    seed: int | None = None
+
+    @property
+    def episodes(self) -> int:
+        return self.x0.shape[0]
+
+    @property
+    def horizon(self) -> int:
+        return self.w.shape[0]
+
+    def repeat(self, k: int) -> "Draws":
+        """Tile the episodes k times along N (for parameter sweeps on common random numbers)."""
+        return Draws(self.x0.repeat(k, 1), self.w.repeat(1, k, 1), self.mode.repeat(1, k),
+                     self.u.repeat(1, k), self.seed)
+
+
+def make_generator(seed: int) -> torch.Generator:
+    if not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
+    return torch.Generator().manual_seed(seed)
+
+
+def draw(scenario: Scenario, episodes: int, horizon: int, seed: int | None = None,
+         generator: torch.Generator | None = None) -> Draws:
+    """Draw x0, noise, modes and uniforms in a fixed order from ``seed`` (or ``generator``)."""
+    if not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
+    if not isinstance(horizon, int) or horizon < 1:
+        raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
+    if generator is None:
+        generator = make_generator(0 if seed is None else seed)
+    n = scenario.system.dim
+    x0 = (torch.rand(episodes, n, generator=generator) * 2 - 1) * X0_RANGE
+    w, mode = scenario.noise.sample((horizon, episodes), generator)
+    u = torch.rand(horizon, episodes, generator=generator)
+    return Draws(x0, w, mode, u, seed)
+
+
+@dataclass
+class Record:
+    """Everything an episode batch did; time-major tensors.
+
+    x (T, N, n) true states; xhat_prior (T, N, n) the estimator's prior; xhat (T, N, n) the
+    posterior after the decision; e (T, N, n) lookahead error x - xhat_prior; delta (T, N) float
+    transmissions; prob (T, N) the scheduler's probability; aoi (T, N) age after the decision;
+    cost (T, N) per-step cost; mode (T, N) the mode of w_t (which moves x_t to x_{t+1});
+    e_next (N, n) the lookahead error at T (for bootstrapping); diverged (N,) clamped episodes.
+    """
+
+    x: torch.Tensor
+    xhat_prior: torch.Tensor
+    xhat: torch.Tensor
+    e: torch.Tensor
+    delta: torch.Tensor
+    prob: torch.Tensor
+    aoi: torch.Tensor
+    cost: torch.Tensor
+    mode: torch.Tensor
+    e_next: torch.Tensor
+    diverged: torch.Tensor
+    lam: float
+
+    @property
+    def horizon(self) -> int:
+        return self.x.shape[0]
+
+    @property
+    def episodes(self) -> int:
+        return self.x.shape[1]
+
+    def episode(self, i: int) -> "Record":
+        """One episode as a record with N = 1."""
+        out = {}
+        for f in fields(self):
+            v = getattr(self, f.name)
+            if isinstance(v, torch.Tensor):
+                v = v[i:i + 1] if f.name in ("e_next", "diverged") else v[:, i:i + 1]
+            out[f.name] = v
+        return Record(**out)
+
+    def detach(self) -> "Record":
+        return Record(**{f.name: (getattr(self, f.name).detach() if isinstance(getattr(self, f.name), torch.Tensor)
+                                  else getattr(self, f.name)) for f in fields(self)})
+
+
+def simulate(scenario: Scenario, scheduler, estimator, draws: Draws, *, sample: bool = False,
+             grad: bool = False) -> Record:
+    """Run the batch of episodes in ``draws``; see the module docstring for the step order.
+
+    ``sample``: transmit on ``u < p`` (the stochastic policy, used in training) instead of ``p > 0.5``.
+    ``grad``: keep the autograd graph through the estimator (for training it by gradient descent).
+    """
+    system = scenario.system
+    lam = scenario.lam
+    T, N = draws.horizon, draws.episodes
+    if draws.x0.shape[1] != system.dim:
+        raise ValueError(f"draws have state dimension {draws.x0.shape[1]}, system {system.name!r} has {system.dim}")
+    clamp = system.may_diverge
+    ctx = contextlib.nullcontext() if grad else torch.no_grad()
+    xs, priors, posts, es, deltas, probs, aois = ([] for _ in range(7))
+    with ctx:
+        x = draws.x0
+        xhat = torch.zeros_like(x)
+        aoi = torch.zeros(N, dtype=torch.long)  # t - t_last before the decision (t_last = 0 at start)
+        for t in range(T):
+            e = x - xhat
+            p = scheduler.transmit_prob(e.detach(), t, aoi)
+            d = (draws.u[t] < p) if sample else (p > 0.5)
+            d_col = d.unsqueeze(-1)
+            post = torch.where(d_col, x, xhat)
+            aoi = torch.where(d, 0, aoi)
+            xs.append(x); priors.append(xhat); posts.append(post); es.append(e)
+            deltas.append(d); probs.append(p); aois.append(aoi)
+            x = system.step(x, draws.w[t])
+            xhat = estimator(post, aoi)
+            if clamp:
+                x = torch.nan_to_num(x, nan=STATE_LIMIT, posinf=STATE_LIMIT, neginf=-STATE_LIMIT).clamp(-STATE_LIMIT, STATE_LIMIT)
+                xhat = torch.nan_to_num(xhat, nan=STATE_LIMIT, posinf=STATE_LIMIT, neginf=-STATE_LIMIT).clamp(-STATE_LIMIT, STATE_LIMIT)
+            aoi = aoi + 1
+        x_all, post_all, delta_all = torch.stack(xs), torch.stack(posts), torch.stack(deltas).float()
+        err = x_all - post_all
+        cost = (err * err).sum(-1) + lam * delta_all  # step 3, for all t at once
+        diverged = (x_all.abs() >= STATE_LIMIT).any(dim=0).any(dim=-1) if clamp else torch.zeros(N, dtype=torch.bool)
+        return Record(
+            x=x_all, xhat_prior=torch.stack(priors), xhat=post_all, e=torch.stack(es),
+            delta=delta_all, prob=torch.stack(probs), aoi=torch.stack(aois), cost=cost, mode=draws.mode, e_next=(x - xhat), diverged=diverged, lam=lam)

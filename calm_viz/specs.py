@@ -1,0 +1,54 @@
+"""Scheduler and estimator specs as used on the command line and in scripts.
+
+Scheduler SPEC: ``always``, ``never``, ``periodic:K`` (K >= 1), ``threshold:TAU`` (TAU >= 0),
+``checkpoint:PATH`` (the scheduler half of a saved pair).
+Estimator SPEC: ``linear``, ``zero-mean``, ``checkpoint:PATH`` (the estimator half of a saved pair).
+"""
+
+from __future__ import annotations
+
+from .policies import (AlwaysScheduler, LinearEstimator, NeverScheduler, PeriodicScheduler,
+                       ThresholdScheduler, ZeroMeanEstimator)
+from .scenarios import Scenario
+
+SCHEDULER_FORMS = "always, never, periodic:K (integer K >= 1), threshold:TAU (number TAU >= 0), checkpoint:PATH"
+ESTIMATOR_FORMS = "linear, zero-mean, checkpoint:PATH"
+
+
+class SpecError(ValueError):
+    """A malformed scheduler or estimator spec."""
+
+
+def parse_scheduler(spec: str, scenario: Scenario):
+    kind, _, arg = spec.partition(":")
+    try:
+        if kind == "always" and not arg:
+            return AlwaysScheduler()
+        if kind == "never" and not arg:
+            return NeverScheduler()
+        if kind == "periodic" and arg:
+            k = int(arg)
+            return PeriodicScheduler(k)
+        if kind == "threshold" and arg:
+            return ThresholdScheduler(float(arg))
+        if kind == "checkpoint" and arg:
+            from .checkpoint import load_pair
+            return load_pair(arg, scenario=scenario).scheduler
+    except (ValueError, OSError) as exc:
+        raise SpecError(f"bad scheduler spec {spec!r}: {exc}. Valid forms: {SCHEDULER_FORMS}") from None
+    raise SpecError(f"bad scheduler spec {spec!r}. Valid forms: {SCHEDULER_FORMS}")
+
+
+def parse_estimator(spec: str, scenario: Scenario):
+    kind, _, arg = spec.partition(":")
+    try:
+        if kind == "linear" and not arg:
+            return LinearEstimator(scenario.system, scenario.noise)
+        if kind == "zero-mean" and not arg:
+            return ZeroMeanEstimator(scenario.system)
+        if kind == "checkpoint" and arg:
+            from .checkpoint import load_pair
+            return load_pair(arg, scenario=scenario).estimator
+    except (ValueError, OSError) as exc:
+        raise SpecError(f"bad estimator spec {spec!r}: {exc}. Valid forms: {ESTIMATOR_FORMS}") from None
+    raise SpecError(f"bad estimator spec {spec!r}. Valid forms: {ESTIMATOR_FORMS}")

@@ -1,0 +1,48 @@
+import json
+import subprocess
+import sys
+
+import pytest
+
+from calm_viz.cli import main
+
+REQUIRED = {"scenario", "scheduler", "estimator", "episodes", "seed", "horizon", "discount", "cost_mean",
+            "cost_ci95", "transmissions_mean", "transmissions_ci95"}
+
+
+def test_evaluate_json_contract(capsys):
+    rc = main(["evaluate", "--scenario", "pendulum-2mode", "--scheduler", "threshold:15", "--estimator", "linear",
+               "--episodes", "20", "--seed", "3", "--horizon", "100", "--json"])
+    assert rc == 0
+    out = json.loads(capsys.readouterr().out)
+    assert REQUIRED <= out.keys()
+    assert out["episodes"] == 20 and out["seed"] == 3 and out["horizon"] == 100 and out["discount"] == 0.9999
+    assert 0 < out["transmissions_mean"] < 100 and out["cost_mean"] > 0
+
+
+def test_evaluate_table_and_overrides(capsys):
+    assert main(["evaluate", "--scenario", "vdp-2mode", "--lam", "2", "--weights", "1", "1",
+                 "--scheduler", "periodic:2", "--estimator", "zero-mean", "--episodes", "5"]) == 0
+    text = capsys.readouterr().out
+    assert "lambda 2" in text and "J_500" in text and "transmissions 249.00" in text
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--scenario", "nope", "--scheduler", "always", "--estimator", "linear"], "valid: pendulum-2mode"),
+    (["--scenario", "pendulum-2mode", "--scheduler", "periodic:x", "--estimator", "linear"], "Valid forms: always, never"),
+    (["--scenario", "pendulum-2mode", "--scheduler", "threshold:-2", "--estimator", "linear"], "tau must be"),
+    (["--scenario", "pendulum-2mode", "--scheduler", "always", "--estimator", "kalman"], "Valid forms: linear, zero-mean"),
+    (["--scenario", "pendulum-2mode", "--scheduler", "always", "--estimator", "linear", "--lam", "-1"], "--lam must be"),
+    (["--scenario", "pendulum-2mode", "--scheduler", "always", "--estimator", "linear", "--episodes", "0"], "--episodes must be"),
+    (["--scenario", "pendulum-2mode", "--scheduler", "always", "--estimator", "linear", "--weights", "1"], "has 2 modes"),
+])
+def test_bad_arguments_exit_nonzero_with_valid_forms(argv, message):
+    proc = subprocess.run([sys.executable, "-m", "calm_viz.cli", "evaluate", *argv], capture_output=True, text=True)
+    assert proc.returncode != 0
+    assert message in proc.stderr
+
+
+def test_scenarios_lists_every_preset(capsys):
+    assert main(["scenarios"]) == 0
+    lines = capsys.readouterr().out.strip().splitlines()
+    assert len(lines) == 9 and lines[0].startswith("pendulum-2mode") and "lambda 45" in lines[0]

@@ -1,0 +1,129 @@
+import numpy as np
+import pytest
+import torch
+
+from calm_viz.metrics import (EVAL_DISCOUNT, best_of, discounted_cost, evaluate, landscape, periodic_front,
+                              summarize, threshold_front, visited_errors)
+from calm_viz.policies import (AlwaysScheduler, LearnedScheduler, LinearEstimator, NeverScheduler,
+                               PeriodicScheduler, ResidualEstimator, ThresholdScheduler, ZeroMeanEstimator)
+from calm_viz.rollout import draw, simulate
+from calm_viz.scenarios import get_scenario
+
+
+@pytest.fixture(scope="module")
+def pend():
+    return get_scenario("pendulum-2mode")
+
+
+def test_record_shapes_and_step_order(pend):
+    d = draw(pend, 5, 20, seed=1)
+    r = simulate(pend, PeriodicScheduler(3), LinearEstimator(pend.system, pend.noise), d)
+    assert r.x.shape == (20, 5, 2) and r.delta.shape == (20, 5) and r.e_next.shape == (5, 2)
+    assert torch.equal(r.x[0], d.x0)
+    assert torch.equal(r.xhat_prior[0], torch.zeros(5, 2))  # xhat_0 = E[x0]
+    sent = r.delta.bool()
+    assert sent[3].all() and not sent[0].any() and not sent[1].any()
+    # on a transmission the posterior is the state, the age resets, and the cost is lambda alone
+    assert torch.equal(r.xhat[3], r.x[3]) and (r.aoi[3] == 0).all() and (r.aoi[4] == 1).all()
+    assert torch.allclose(r.cost[3], torch.full((5,), pend.lam))
+    # silent steps: posterior = prior, cost = squared lookahead error
+    assert torch.equal(r.xhat[4], r.xhat_prior[4])
+    assert torch.allclose(r.cost[4], (r.e[4] ** 2).sum(-1))
+    # dynamics and prediction, by hand
+    Acl = pend.system.closed_loop
+    assert torch.allclose(r.x[5], r.x[4] @ Acl.T + d.w[4], atol=1e-5)
+    assert torch.allclose(r.xhat_prior[5], r.xhat[4] @ Acl.T + pend.noise.mean().float(), atol=1e-5)
+    assert torch.allclose(r.e, r.x - r.xhat_prior)
+
+
+def test_common_random_numbers_pair_methods(pend):
+    d = draw(pend, 8, 30, seed=7)
+    a = simulate(pend, AlwaysScheduler(), LinearEstimator(pend.system, pend.noise), d)
+    b = simulate(pend, NeverScheduler(), ZeroMeanEstimator(pend.system), d)
+    assert torch.equal(a.x[0], b.x[0]) and torch.equal(a.mode, b.mode)
+    # the same seed redraws the same episodes; another seed does not
+    assert torch.equal(draw(pend, 8, 30, seed=7).w, d.w)
+    assert not torch.equal(draw(pend, 8, 30, seed=8).w, d.w)
+
+
+def test_always_transmitting_costs_lambda_per_step(pend):
+    res = evaluate(pend, AlwaysScheduler(), LinearEstimator(pend.system, pend.noise), episodes=10, horizon=500)
+    expected = pend.lam * sum(EVAL_DISCOUNT ** t for t in range(500))
+    assert res["cost_mean"] == pytest.approx(expected, rel=1e-6)
+    assert res["transmissions_mean"] == 500 and res["transmission_rate"] == 1.0
+
+
+def test_linear_beats_zero_mean_when_silent(pend):
+    d = draw(pend, 50, 100, seed=0)
+    lin = summarize(simulate(pend, NeverScheduler(), LinearEstimator(pend.system, pend.noise), d))
+    zero = summarize(simulate(pend, NeverScheduler(), ZeroMeanEstimator(pend.system), d))
+    assert lin["cost_mean"] < 0.5 * zero["cost_mean"]
+
+
+def test_untrained_residual_estimator_equals_linear(pend):
+    d = draw(pend, 16, 50, seed=2)
+    sched = ThresholdScheduler(10.0)
+    a = simulate(pend, sched, LinearEstimator(pend.system, pend.noise), d)
+    b = simulate(pend, sched, ResidualEstimator(pend.system, pend.noise, x_scale=[3.0, 5.0]), d)
+    assert torch.allclose(a.cost, b.cost, atol=1e-3)
+
+
+def test_paper_linear_baseline_is_reproduced(pend):
+    """Sweeping tau with the linear estimator passes within 5% of the paper's (256, 13386.55)."""
+    front = threshold_front(pend, LinearEstimator(pend.system, pend.noise), taus=np.geomspace(8, 30, 24),
+                            episodes=200, seed=0)
+    close = [(tx, c) for tx, c in zip(front["transmissions"], front["cost"])
+             if abs(tx / 256 - 1) < 0.05 and abs(c / 13386.55 - 1) < 0.05]
+    assert close, list(zip(front["transmissions"], front["cost"]))
+
+
+def test_fronts_trade_cost_against_transmissions(pend):
+    lin = LinearEstimator(pend.system, pend.noise)
+    thr = threshold_front(pend, lin, taus=[1.0, 10.0, 100.0], episodes=50)
+    assert np.all(np.diff(thr["transmissions"]) < 0)
+    per = periodic_front(pend, lin, episodes=20)
+    assert per["transmissions"].tolist() == [499 // k for k in range(1, 11)]
+    # the sweep gives the same numbers as evaluating one point alone (common random numbers)
+    one = evaluate(pend, ThresholdScheduler(10.0), lin, episodes=50, seed=0)
+    assert one["cost_mean"] == pytest.approx(thr["cost"][1], rel=1e-6)
+    assert best_of(thr)["cost"] == thr["cost"].min()
+
+
+def test_landscape_of_threshold_is_a_disc():
+    L = landscape(ThresholdScheduler(4.0), extent=5.0, resolution=51)
+    assert L["prob"].shape == (51, 51)
+    e1, e2 = np.meshgrid(L["e1"], L["e2"])
+    assert np.array_equal(L["prob"] > 0.5, e1 ** 2 + e2 ** 2 >= 4.0)
+    with pytest.raises(ValueError, match="dims"):
+        landscape(ThresholdScheduler(1.0), dims=(0, 0))
+
+
+def test_landscape_slice_for_four_dimensions():
+    sched = LearnedScheduler(4)
+    L = landscape(sched, extent=3.0, resolution=11, dims=(1, 3), dim=4, fixed=[1, 0, 2, 0])
+    e = torch.zeros(1, 4)
+    e[0] = torch.tensor([1.0, float(L["e1"][0]), 2.0, float(L["e2"][0])])
+    assert L["prob"][0, 0] == pytest.approx(sched.transmit_prob(e).item(), abs=1e-6)
+
+
+def test_visited_errors_pair_with_the_mode_that_made_them(pend):
+    d = draw(pend, 20, 40, seed=3)
+    r = simulate(pend, ThresholdScheduler(20.0), ResidualEstimator(pend.system, pend.noise), d)
+    v = visited_errors(r)
+    assert v["e"].shape[0] == v["mode"].shape[0] == v["delta"].shape[0] == 39 * 20
+    # e_{t} right after a transmission at t-1 is w_{t-1} minus the mean, so its sign follows the mode
+    after = v["aoi"] == 1
+    signs = np.sign(v["e"][after, 0])
+    assert np.mean(signs == np.where(v["mode"][after] == 1, 1, -1)) > 0.95
+
+
+def test_literal_vdp_overflow_is_clamped_and_flagged():
+    s = get_scenario("vdp-2mode-flipped", system="vdp-literal")
+    res = evaluate(s, NeverScheduler(), LinearEstimator(s.system, s.noise), episodes=10)
+    assert res["diverged_episodes"] > 0 and np.isfinite(res["cost_mean"])
+
+
+def test_discounted_cost_by_hand(pend):
+    d = draw(pend, 2, 3, seed=0)
+    r = simulate(pend, AlwaysScheduler(), LinearEstimator(pend.system, pend.noise), d)
+    assert torch.allclose(discounted_cost(r, 0.5), torch.full((2,), 45 * (1 + 0.5 + 0.25), dtype=torch.float64))

@@ -1,0 +1,76 @@
+import numpy as np
+import pytest
+import torch
+
+from calm_viz.systems import (BOEING_A, BOEING_B, LQR_DISCOUNT, discounted_lqr, get_system, inverted_pendulum,
+                              linear_system, nonlinear_system, trajectory_tracking, van_der_pol)
+
+CONTROLLED = {
+    "pendulum": ([[1.0, 0.05], [9.81 / 0.5 * 0.05, 1.0 - 0.1 / (0.15 * 0.25) * 0.05]], [[0.0], [0.05 / (0.15 * 0.25)]]),
+    "tracking": ([[1.0, 2.0], [0.0, 1.0 - 0.04 * 0.05]], [[0.0], [0.05]]),
+    "boeing747": (BOEING_A, BOEING_B),
+}
+
+
+@pytest.mark.parametrize("name", CONTROLLED)
+def test_lqr_solves_discounted_riccati_and_stabilises(name):
+    A, B = (np.array(m, dtype=float) for m in CONTROLLED[name])
+    K, P = discounted_lqr(A, B)
+    g = LQR_DISCOUNT
+    Q, R = np.eye(A.shape[0]), np.eye(B.shape[1])
+    rhs = Q + g * A.T @ P @ A - g * g * A.T @ P @ B @ np.linalg.solve(R + g * B.T @ P @ B, B.T @ P @ A)
+    assert np.abs(P - rhs).max() < 1e-8 * max(1.0, np.abs(P).max())
+    assert np.allclose(P, P.T) and np.linalg.eigvalsh(P).min() > 0
+    assert np.allclose(K, -g * np.linalg.solve(R + g * B.T @ P @ B, B.T @ P @ A))
+    system = get_system(name)
+    assert max(abs(np.linalg.eigvals(A + B @ K))) < 1.0
+    assert np.allclose(system.closed_loop.numpy(), A + B @ K, atol=1e-6)
+    assert system.dim == A.shape[0]
+
+
+def test_pendulum_step_by_hand():
+    s = inverted_pendulum()
+    K = np.array(s.params["K"])
+    x = np.array([0.2, -0.1])
+    w = np.array([0.5, -0.3])
+    A = np.array([[1.0, 0.05], [0.981, 1.0 - 0.1 * 0.05 / 0.0375]])
+    B = np.array([0.0, 0.05 / 0.0375])
+    u = (K @ x).item()
+    expected = A @ x + B * u + w
+    got = s.step(torch.tensor(x[None], dtype=torch.float32), torch.tensor(w[None], dtype=torch.float32))
+    assert got.shape == (1, 2)
+    assert np.allclose(got.numpy()[0], expected, atol=1e-6)
+
+
+def test_vdp_standard_and_literal_step_by_hand():
+    x = torch.tensor([[0.5, -1.0]])
+    w = torch.tensor([[2.0, 3.0]])
+    mu, eps = 0.025, 0.05
+    std = van_der_pol().step(x, w)[0]
+    assert torch.allclose(std, torch.tensor([0.5 + eps * (-1.0 + 2.0),
+                                            -1.0 + eps * (mu * (1 - 0.25) * -1.0 - 0.5 + 3.0)]))
+    lit = van_der_pol(literal=True).step(x, w)[0]
+    assert torch.allclose(lit, torch.tensor([0.5 + eps * (-1.0 + 2.0),
+                                            -1.0 + eps * (mu * (1 - 0.25) * -1.0 + 1.0 + 3.0)]))
+    assert torch.allclose(van_der_pol().noise_gain, eps * torch.eye(2))
+
+
+def test_tracking_batched_shapes():
+    s = trajectory_tracking()
+    x = torch.randn(7, 2)
+    w = torch.randn(7, 2)
+    out = s.step(x, w)
+    assert out.shape == (7, 2)
+    assert torch.allclose(out, x @ s.closed_loop.T + w, atol=1e-6)
+    assert torch.allclose(s.predict(x), x @ s.closed_loop.T, atol=1e-6)
+
+
+def test_user_systems():
+    lin = linear_system("mine", [[0.5, 0.1], [0.0, 0.9]])
+    assert torch.allclose(lin.step(torch.ones(1, 2), torch.zeros(1, 2)), torch.tensor([[0.6, 0.9]]))
+    with pytest.raises(ValueError, match="not stable"):
+        linear_system("bad", [[1.5]])
+    nl = nonlinear_system("sq", 1, lambda x, w: 0.5 * x ** 2 + w)
+    assert nl.step(torch.tensor([[2.0]]), torch.tensor([[1.0]])).item() == 3.0
+    with pytest.raises(ValueError, match="unknown system"):
+        get_system("nope")

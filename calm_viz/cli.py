@@ -106,6 +106,85 @@ def cmd_evaluate(args) -> int:
     return 0
 
 
+def _check_writable(path: str) -> None:
+    """Fail early if ``path`` cannot be written (before any training starts)."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    p = Path(path)
+    if p.is_dir():
+        raise CliError(f"--out {path!r} is a directory; give a file path such as {path.rstrip('/')}/pair.safetensors")
+    parent = p.parent if str(p.parent) else Path(".")
+    try:
+        parent.mkdir(parents=True, exist_ok=True)
+        fd, tmp = tempfile.mkstemp(dir=parent, prefix=".calm-viz-write-test-")
+        os.close(fd)
+        os.unlink(tmp)
+    except OSError as exc:
+        raise CliError(f"--out {path!r} is not writable ({exc.strerror or exc})") from None
+
+
+def _train_config(args):
+    from dataclasses import fields
+
+    from .train import TrainConfig, get_budget
+
+    overrides = {f.name: getattr(args, f.name) for f in fields(TrainConfig)
+                 if f.name != "budget" and getattr(args, f.name, None) is not None}
+    try:
+        return get_budget(args.budget, **overrides)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+
+def cmd_train(args) -> int:
+    if args.all:
+        from .pretrained import rebuild_all
+        return rebuild_all(jobs=args.jobs, only=args.only)
+    if not args.scenario or not args.out:
+        raise CliError("train needs --scenario NAME and --out PATH (or --all)")
+    scenario = scenario_from_args(args)
+    config = _train_config(args)
+    _check_writable(args.out)
+    init = None
+    if args.init:
+        from .checkpoint import CheckpointError, load_pair
+        try:
+            init = load_pair(args.init, scenario=scenario)
+        except CheckpointError as exc:
+            raise CliError(str(exc)) from None
+
+    import torch
+    from tqdm import tqdm
+
+    from .checkpoint import save_pair
+    from .metrics import evaluate
+    from .train import train
+
+    torch.set_num_threads(args.threads)
+    bar = tqdm(total=config.total_iterations, desc=scenario.name, unit="it", disable=args.quiet)
+
+    def progress(p):
+        bar.n = p["done_iterations"]
+        if p["J"] is not None:
+            bar.set_postfix_str(f"{p['phase']} J={p['J']:.1f} tx={p['transmission_rate']:.3f}", refresh=False)
+        bar.refresh()
+
+    result = train(scenario, config, seed=args.seed, init=init, callback=progress)
+    bar.close()
+    metrics = evaluate(scenario, result.pair.scheduler, result.pair.estimator, episodes=args.eval_episodes, seed=0)
+    result.pair.meta["metrics"] = metrics
+    result.pair.meta["scenario_name"] = scenario.name
+    save_pair(result.pair, args.out)
+    if result.status != "finished":
+        print(f"calm-viz train: {result.message}", file=sys.stderr)
+    print(f"{scenario.name}: J_500 {metrics['cost_mean']:.1f} +- {metrics['cost_ci95']:.1f}, "
+          f"transmissions {metrics['transmissions_mean']:.1f} ({metrics['episodes']} episodes, seed 0); "
+          f"trained in {result.pair.meta['train_seconds']:.1f} s; saved {args.out}")
+    return 0 if result.status != "failed" else 1
+
+
 def build_parser() -> argparse.ArgumentParser:
     parser = argparse.ArgumentParser(prog="calm-viz", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -126,22 +205,42 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print exactly one JSON object")
     p.set_defaults(func=cmd_evaluate)
 
-    for register in _extra_commands():
-        register(sub)
-    return parser
-
-
-def _extra_commands():
-    """Sub-commands that live with their subsystems (training, reproduction, the dashboard)."""
-    regs = []
-    for module in ("train", "reproduce", "app"):
-        try:
-            mod = __import__(f"calm_viz.{module}", fromlist=["register_cli"])
-        except ImportError:
+    from .train import BUDGETS, TrainConfig, field_docs
+    p = sub.add_parser("train", help="train a CALM pair (or rebuild every pretrained pair with --all)")
+    add_scenario_args(p, required=False)
+    p.add_argument("--seed", type=_nonneg_int("--seed"), default=0)
+    p.add_argument("--budget", choices=list(BUDGETS), default="fast", help="named budget (paper = Algorithm 1's schedule)")
+    p.add_argument("--out", metavar="PATH", help="checkpoint to write (.safetensors)")
+    p.add_argument("--init", metavar="PATH", help="warm-start from this checkpoint")
+    p.add_argument("--eval-episodes", type=_positive_int("--eval-episodes"), default=200)
+    p.add_argument("--threads", type=_positive_int("--threads"), default=1, help="torch threads (default 1)")
+    p.add_argument("--quiet", action="store_true", help="no progress bar")
+    p.add_argument("--all", action="store_true", help="retrain every pretrained pair into pretrained/")
+    p.add_argument("--jobs", type=_positive_int("--jobs"), default=2, help="processes for --all")
+    p.add_argument("--only", nargs="+", metavar="NAME", help="with --all: only these pretrained entries")
+    docs = field_docs()
+    hp = p.add_argument_group("hyperparameters (override the budget)")
+    from dataclasses import fields
+    for f in fields(TrainConfig):
+        if f.name == "budget":
             continue
-        if hasattr(mod, "register_cli"):
-            regs.append(mod.register_cli)
-    return regs
+        kind = {"int": int, "float": float, "bool": lambda t: t.lower() in ("1", "true", "yes")}[f.type]
+        hp.add_argument(f"--{f.name.replace('_', '-')}", dest=f.name, type=kind, default=None, help=docs.get(f.name, ""))
+    p.set_defaults(func=cmd_train)
+
+    try:
+        from .reproduce import register_cli as register_reproduce
+    except ModuleNotFoundError:  # not built yet
+        register_reproduce = None
+    if register_reproduce:
+        register_reproduce(sub)
+    try:
+        from .app import register_cli as register_serve
+    except ModuleNotFoundError:
+        register_serve = None
+    if register_serve:
+        register_serve(sub)
+    return parser
 
 
 def main(argv=None) -> int:

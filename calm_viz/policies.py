@@ -141,8 +141,8 @@ class LinearEstimator:
 
 
 def aoi_features(aoi: torch.Tensor) -> torch.Tensor:
-    """(N,) integer ages -> (N, AOI_ONEHOT + 1) features, bounded for any age."""
-    onehot = nn.functional.one_hot(aoi.clamp(max=AOI_ONEHOT).long(), AOI_ONEHOT + 1)[:, :AOI_ONEHOT].float()
+    """(...) integer ages -> (..., AOI_ONEHOT + 1) features, bounded for any age."""
+    onehot = nn.functional.one_hot(aoi.clamp(max=AOI_ONEHOT).long(), AOI_ONEHOT + 1)[..., :AOI_ONEHOT].float()
     ramp = (aoi.clamp(max=AOI_CAP).float() / AOI_CAP).unsqueeze(-1)
     return torch.cat((onehot, ramp), dim=-1)
 

@@ -142,7 +142,8 @@ def simulate(scenario: Scenario, scheduler, estimator, draws: Draws, *, sample: 
         aoi = torch.zeros(N, dtype=torch.long)  # t - t_last before the decision (t_last = 0 at start)
         for t in range(T):
             e = x - xhat
-            p = scheduler.transmit_prob(e.detach(), t, aoi)
+            with torch.no_grad():  # decisions are never differentiated (the estimator is trained alone)
+                p = scheduler.transmit_prob(e, t, aoi)
             d = (draws.u[t] < p) if sample else (p > 0.5)
             d_col = d.unsqueeze(-1)
             post = torch.where(d_col, x, xhat)

@@ -1,0 +1,421 @@
+"""CALM training (paper, Algorithm 1): PPO for the scheduler, gradient descent through rollouts for
+the residual estimator, in alternation.
+
+1. *Pre-training*: the scheduler is trained by PPO against the fixed (initially linear) estimator.
+2. *Outer iterations*: PPO on the scheduler with the estimator fixed, then the estimator by
+   back-propagation through batched rollouts with the scheduler fixed.
+
+Every rollout is :func:`calm_viz.rollout.simulate`. The training horizon (80) is a truncation, not a
+termination: GAE bootstraps the value at the cut. A held-out validation batch (seed + VALIDATION_SEED)
+is evaluated after each phase (greedy decisions, 500 steps); the best pair on it is what training
+returns, so a stop, a NaN or a late regression never loses the best model.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import threading
+import time
+from dataclasses import asdict, dataclass, fields, replace  # noqa: F401
+from typing import Callable
+
+import torch
+from torch import nn
+
+from .checkpoint import Pair, new_pair
+from .metrics import discounted_cost, evaluate
+from .policies import AOI_ONEHOT, aoi_features, mlp
+from .rollout import Record, draw, make_generator, simulate
+from .scenarios import Scenario
+
+VALIDATION_SEED = 1_000_003
+"""Validation episodes use seed + VALIDATION_SEED, never the evaluation seeds."""
+
+
+@dataclass
+class TrainConfig:
+    """Every hyperparameter of a CALM run; recorded in each checkpoint."""
+
+    budget: str = "fast"
+    """Name of the budget these numbers came from (informational)."""
+    pretrain_iters: int = 20
+    """PPO iterations of scheduler pre-training against the fixed initial estimator (paper: 1000)."""
+    outer_iters: int = 3
+    """Outer iterations of the alternation (paper: 10)."""
+    ppo_iters: int = 10
+    """PPO iterations (rollout + update) per outer iteration (paper: 80)."""
+    est_iters: int = 40
+    """Estimator gradient steps per outer iteration, one batched rollout each (paper: 150)."""
+    horizon: int = 80
+    """Training rollout length; a truncation, bootstrapped (paper: 80)."""
+    n_envs: int = 128
+    """Episodes per PPO rollout."""
+    est_batch: int = 256
+    """Episodes per estimator gradient step."""
+    ppo_epochs: int = 4
+    """Passes over each PPO rollout."""
+    minibatches: int = 4
+    """Minibatches per PPO pass."""
+    gamma: float = 0.97
+    """Discount of the PPO returns (the paper does not give one)."""
+    gae_lambda: float = 0.9
+    """GAE lambda (paper: 0.9)."""
+    clip: float = 0.2
+    """PPO clipping epsilon (paper: 0.2)."""
+    ent_coef: float = 0.003
+    """Entropy bonus weight."""
+    vf_coef: float = 0.5
+    """Value-loss weight."""
+    max_grad_norm: float = 1.0
+    """Gradient-norm clip, applied before every optimizer step."""
+    lr: float = 1e-3
+    """Adam learning rate of the scheduler and value networks (paper: 1e-3)."""
+    est_lr: float = 3e-3
+    """Adam learning rate of the estimator (paper: 1e-3; ``paper`` budget uses it)."""
+    est_weight_decay: float = 1e-5
+    """Weight decay of the estimator's AdamW (paper: Adam with weight decay)."""
+    est_discount: float = 0.9999
+    """Discount of the estimator's rollout loss (the paper's metric discount)."""
+    est_sample: bool = False
+    """Estimator rollouts use sampled (True) or greedy (False) scheduler decisions."""
+    hidden: int = 64
+    """Width of every network."""
+    layers: int = 2
+    """Hidden layers of every network."""
+    val_episodes: int = 128
+    """Validation episodes (greedy, val_horizon steps) after each phase."""
+    val_horizon: int = 500
+    """Validation horizon."""
+    val_every: int = 10
+    """Also validate every this many iterations inside a phase (for the live curve)."""
+
+    def validate(self) -> None:
+        ints = ("pretrain_iters", "outer_iters", "ppo_iters", "est_iters")
+        for name in ints:
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 0:
+                raise ValueError(f"TrainConfig.{name} must be an integer >= 0, got {v!r}")
+        for name in ("horizon", "n_envs", "est_batch", "ppo_epochs", "minibatches", "hidden", "layers",
+                     "val_episodes", "val_horizon", "val_every"):
+            v = getattr(self, name)
+            if not isinstance(v, int) or v < 1:
+                raise ValueError(f"TrainConfig.{name} must be an integer >= 1, got {v!r}")
+        for name in ("gamma", "gae_lambda", "est_discount"):
+            v = getattr(self, name)
+            if not 0.0 < v <= 1.0:
+                raise ValueError(f"TrainConfig.{name} must be in (0, 1], got {v!r}")
+        for name in ("clip", "lr", "est_lr", "max_grad_norm"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
+                raise ValueError(f"TrainConfig.{name} must be a finite number > 0, got {v!r}")
+        for name in ("ent_coef", "vf_coef", "est_weight_decay"):
+            v = getattr(self, name)
+            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
+                raise ValueError(f"TrainConfig.{name} must be a finite number >= 0, got {v!r}")
+        if self.n_envs * self.horizon < self.minibatches:
+            raise ValueError("TrainConfig.minibatches must not exceed n_envs * horizon")
+
+    @property
+    def total_iterations(self) -> int:
+        return self.pretrain_iters + self.outer_iters * (self.ppo_iters + self.est_iters)
+
+
+BUDGETS = {
+    "tiny": TrainConfig(budget="tiny", pretrain_iters=6, outer_iters=1, ppo_iters=4, est_iters=6, n_envs=64,
+                        est_batch=64, val_episodes=64, val_horizon=200, hidden=32),
+    "fast": TrainConfig(),
+    "paper": TrainConfig(budget="paper", pretrain_iters=1000, outer_iters=10, ppo_iters=80, est_iters=150,
+                          n_envs=256, est_lr=1e-3),
+}
+"""Named budgets: ``paper`` is Algorithm 1's schedule; ``fast`` our default; ``tiny`` for tests."""
+
+
+def get_budget(name: str, **overrides) -> TrainConfig:
+    if name not in BUDGETS:
+        raise ValueError(f"unknown budget {name!r}; valid: {', '.join(BUDGETS)}")
+    cfg = replace(BUDGETS[name], **overrides)
+    cfg.validate()
+    return cfg
+
+
+@dataclass
+class TrainResult:
+    pair: Pair
+    history: list
+    status: str
+    message: str = ""
+
+
+class TrainingDiverged(RuntimeError):
+    pass
+
+
+class ValueNet(nn.Module):
+    """Critic on (e, aoi): the scheduler's MDP state includes the estimator's age of information."""
+
+    def __init__(self, dim: int, hidden: int, layers: int, e_scale: torch.Tensor):
+        super().__init__()
+        self.net = mlp(dim + AOI_ONEHOT + 1, 1, hidden, layers)
+        self.register_buffer("e_scale", e_scale.clone())
+
+    def forward(self, e, aoi):
+        return self.net(torch.cat((e / self.e_scale, aoi_features(aoi)), dim=-1)).squeeze(-1)
+
+
+def _aoi_before(rec: Record) -> tuple[torch.Tensor, torch.Tensor]:
+    """Age of information the scheduler saw before each decision, and after the last step."""
+    before = torch.cat((torch.zeros_like(rec.aoi[:1]), rec.aoi[:-1] + 1))
+    return before, rec.aoi[-1] + 1
+
+
+def gae(rewards, values, v_last, gamma, lam):
+    """Generalised advantage estimation over a truncated horizon (bootstrapped with ``v_last``)."""
+    T = rewards.shape[0]
+    adv = torch.zeros_like(rewards)
+    last = torch.zeros_like(v_last)
+    for t in reversed(range(T)):
+        v_next = v_last if t == T - 1 else values[t + 1]
+        delta = rewards[t] + gamma * v_next - values[t]
+        last = delta + gamma * lam * last
+        adv[t] = last
+    return adv, adv + values
+
+
+def _bernoulli_logp(logits, d):
+    return -nn.functional.binary_cross_entropy_with_logits(logits, d, reduction="none")
+
+
+def _bernoulli_entropy(logits):
+    p = torch.sigmoid(logits)
+    return nn.functional.binary_cross_entropy_with_logits(logits, p, reduction="none")
+
+
+def _finite(module: nn.Module) -> bool:
+    return all(torch.isfinite(p).all() for p in module.parameters())
+
+
+class Trainer:
+    """Holds the networks, optimizers and generator of one run; ``run()`` executes the budget."""
+
+    def __init__(self, scenario: Scenario, config: TrainConfig, seed: int = 0, init: Pair | None = None):
+        config.validate()
+        self.scenario, self.config, self.seed = scenario, config, seed
+        self.gen = make_generator(seed)
+        sys = scenario.system
+        if init is not None and init.scenario.system.dim != sys.dim:
+            raise ValueError(f"init pair is for a {init.scenario.system.dim}-D system, scenario is {sys.dim}-D")
+        e_scale = torch.sqrt(torch.diagonal(scenario.noise.covariance()) + scenario.noise.mean() ** 2).float()
+        e_scale = e_scale * sys.noise_gain.diagonal().abs()
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            x_probe = simulate(scenario, _Always, _Identity, draw(scenario, 64, 200, generator=self.gen)).x
+            x_scale = x_probe.reshape(-1, sys.dim).std(0).clamp(min=1e-3)
+            self.pair = new_pair(scenario, config.hidden, config.layers, e_scale, x_scale)
+            if init is not None:
+                self.pair = Pair(copy.deepcopy(init.scheduler), copy.deepcopy(init.estimator), scenario, {})
+                self.pair.estimator.system = sys
+            self.value = ValueNet(sys.dim, config.hidden, config.layers, self.pair.scheduler.e_scale)
+        self.pair.scheduler.train()
+        self.pair.estimator.train()
+        self.opt_ppo = torch.optim.Adam(list(self.pair.scheduler.parameters()) + list(self.value.parameters()), lr=config.lr)
+        self.opt_est = torch.optim.AdamW(self.pair.estimator.parameters(), lr=config.est_lr,
+                                         weight_decay=config.est_weight_decay)
+        self.val_draws = draw(scenario, config.val_episodes, config.val_horizon, seed=seed + VALIDATION_SEED)
+        self.r_scale = max(scenario.lam, 1e-3)
+        self.ret_scale: float | None = None
+        self.best_J = math.inf
+        self.best_state = None
+        self.last_J = None
+        self.last_tx = None
+        self.steps = 0
+        self.warm = init is not None
+
+    # ------------------------------------------------------------------------------------- phases
+    def ppo_iteration(self) -> dict:
+        cfg, sched = self.config, self.pair.scheduler
+        draws = draw(self.scenario, cfg.n_envs, cfg.horizon, generator=self.gen)
+        rec = simulate(self.scenario, sched, self.pair.estimator, draws, sample=True)
+        self.steps += cfg.n_envs * cfg.horizon
+        aoi_b, aoi_last = _aoi_before(rec)
+        rewards = -rec.cost / self.r_scale
+        with torch.no_grad():
+            logp_old = _bernoulli_logp(sched.logits(rec.e), rec.delta)
+            if self.ret_scale is None:  # fixed once: the critic predicts returns / ret_scale
+                _, ret0 = gae(rewards, torch.zeros_like(rewards), torch.zeros(cfg.n_envs), cfg.gamma, 1.0)
+                self.ret_scale = max(ret0.std().item(), 1e-3)
+            values = self.value(rec.e, aoi_b) * self.ret_scale
+            v_last = self.value(rec.e_next, aoi_last) * self.ret_scale
+            adv, ret = gae(rewards, values, v_last, cfg.gamma, cfg.gae_lambda)
+        n = sched.dim
+        flat = dict(e=rec.e.reshape(-1, n), aoi=aoi_b.reshape(-1), d=rec.delta.reshape(-1),
+                    logp=logp_old.reshape(-1), adv=adv.reshape(-1), ret=ret.reshape(-1) / self.ret_scale)
+        M = flat["d"].shape[0]
+        mb = M // cfg.minibatches
+        kls, clips, ents, losses = [], [], [], []
+        for _ in range(cfg.ppo_epochs):
+            perm = torch.randperm(M, generator=self.gen)
+            for k in range(cfg.minibatches):
+                idx = perm[k * mb:(k + 1) * mb]
+                e, d, a = flat["e"][idx], flat["d"][idx], flat["adv"][idx]
+                a = (a - a.mean()) / (a.std() + 1e-8)
+                logits = sched.logits(e)
+                logp = _bernoulli_logp(logits, d)
+                log_ratio = logp - flat["logp"][idx]
+                ratio = log_ratio.exp()
+                pg = -torch.min(ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a).mean()
+                v = self.value(e, flat["aoi"][idx])
+                v_loss = 0.5 * ((v - flat["ret"][idx]) ** 2).mean()
+                ent = _bernoulli_entropy(logits).mean()
+                loss = pg + cfg.vf_coef * v_loss - cfg.ent_coef * ent
+                if not torch.isfinite(loss):
+                    raise TrainingDiverged("PPO loss is NaN or inf")
+                self.opt_ppo.zero_grad()
+                loss.backward()
+                nn.utils.clip_grad_norm_(list(sched.parameters()) + list(self.value.parameters()), cfg.max_grad_norm)
+                self.opt_ppo.step()
+                with torch.no_grad():
+                    kls.append(((ratio - 1) - log_ratio).mean().item())
+                    clips.append(((ratio - 1).abs() > cfg.clip).float().mean().item())
+                ents.append(ent.item())
+                losses.append(loss.item())
+        if not (_finite(sched) and _finite(self.value)):
+            raise TrainingDiverged("scheduler parameters became NaN or inf")
+        with torch.no_grad():
+            resid = ret - values
+            explained = 1.0 - (resid.var() / ret.var().clamp(min=1e-12)).item()
+        return {"approx_kl": sum(kls) / len(kls), "clip_frac": sum(clips) / len(clips),
+                "entropy": sum(ents) / len(ents), "explained_var": explained, "loss": sum(losses) / len(losses),
+                "train_transmission_rate": rec.delta.mean().item()}
+
+    def estimator_iteration(self) -> dict:
+        cfg = self.config
+        draws = draw(self.scenario, cfg.est_batch, cfg.horizon, generator=self.gen)
+        rec = simulate(self.scenario, self.pair.scheduler, self.pair.estimator, draws, sample=cfg.est_sample, grad=True)
+        self.steps += cfg.est_batch * cfg.horizon
+        loss = discounted_cost(rec, cfg.est_discount).mean() / (cfg.horizon * self.r_scale)
+        if not torch.isfinite(loss):
+            raise TrainingDiverged("estimator loss is NaN or inf")
+        self.opt_est.zero_grad()
+        loss.backward()
+        nn.utils.clip_grad_norm_(self.pair.estimator.parameters(), cfg.max_grad_norm)
+        self.opt_est.step()
+        if not _finite(self.pair.estimator):
+            raise TrainingDiverged("estimator parameters became NaN or inf")
+        return {"loss": loss.item(), "train_transmission_rate": rec.delta.mean().item()}
+
+    def validate(self) -> float:
+        res = evaluate(self.scenario, self.pair.scheduler, self.pair.estimator, draws=self.val_draws)
+        J, tx = res["cost_mean"], res["transmission_rate"]
+        if not math.isfinite(J):
+            raise TrainingDiverged("validation cost is NaN or inf")
+        self.last_J, self.last_tx = J, tx
+        if J < self.best_J:
+            self.best_J = J
+            self.best_state = self.snapshot()
+        return J
+
+    def snapshot(self):
+        return (copy.deepcopy(self.pair.scheduler.state_dict()), copy.deepcopy(self.pair.estimator.state_dict()))
+
+    def restore(self, state) -> None:
+        self.pair.scheduler.load_state_dict(state[0])
+        self.pair.estimator.load_state_dict(state[1])
+
+    # ---------------------------------------------------------------------------------------- run
+    def plan(self) -> list[tuple[int, str, int]]:
+        """(outer, phase, iterations) in order; no pre-training on a warm start."""
+        cfg = self.config
+        steps = [] if self.warm or cfg.pretrain_iters == 0 else [(0, "pretrain", cfg.pretrain_iters)]
+        for i in range(1, cfg.outer_iters + 1):
+            steps += [(i, "scheduler", cfg.ppo_iters), (i, "estimator", cfg.est_iters)]
+        return [s for s in steps if s[2] > 0]
+
+    def run(self, callback: Callable[[dict], None] | None = None, stop: threading.Event | None = None) -> TrainResult:
+        plan = self.plan()
+        total = sum(s[2] for s in plan)
+        done = 0
+        history: list[dict] = []
+        t0 = time.perf_counter()
+        status, message = "finished", ""
+        diag = {"approx_kl": None, "clip_frac": None, "entropy": None, "explained_var": None}
+
+        def report(outer, phase, it, extra):
+            elapsed = time.perf_counter() - t0
+            frac = done / total if total else 1.0
+            prog = {"outer": outer, "phase": phase, "iteration": it, "total_iterations": total, "done_iterations": done,
+                    "fraction": frac, "eta_s": (elapsed / frac - elapsed) if frac > 0 else None,
+                    "J": self.last_J, "best_J": self.best_J if math.isfinite(self.best_J) else None,
+                    "transmission_rate": self.last_tx, **diag, **extra,
+                    "steps_per_s": self.steps / elapsed if elapsed > 0 else 0.0, "elapsed_s": elapsed}
+            history.append(prog)
+            if callback is not None:
+                callback(prog)
+
+        try:
+            self.validate()
+            report(0, "start", 0, {})
+            for outer, phase, iters in plan:
+                for it in range(1, iters + 1):
+                    if stop is not None and stop.is_set():
+                        raise _Stopped()
+                    if phase == "estimator":
+                        extra = self.estimator_iteration()
+                    else:
+                        extra = self.ppo_iteration()
+                        diag = {k: extra[k] for k in diag}
+                    done += 1
+                    if it == iters or it % self.config.val_every == 0:
+                        self.validate()
+                    report(outer, phase, it, extra)
+        except _Stopped:
+            status, message = "stopped", f"stopped after {done} of {total} iterations; kept the best pair so far"
+        except TrainingDiverged as exc:
+            status = "failed"
+            message = f"training stopped: {exc} (after {done} of {total} iterations); kept the last good pair"
+        if self.best_state is not None:
+            self.restore(self.best_state)
+        self.pair.scheduler.eval()
+        self.pair.estimator.eval()
+        self.pair.meta = {"config": asdict(self.config), "seed": self.seed, "source": "trained",
+                          "status": status, "validation_J": self.best_J, "validation_seed": self.seed + VALIDATION_SEED,
+                          "train_seconds": time.perf_counter() - t0, "warm_start": self.warm}
+        report(self.config.outer_iters, "done", 0, {"status": status, "message": message})
+        return TrainResult(self.pair, history, status, message)
+
+
+class _Stopped(Exception):
+    pass
+
+
+class _AlwaysT:
+    def transmit_prob(self, e, t, aoi):
+        return torch.ones(e.shape[0])
+
+
+_Always = _AlwaysT()
+
+
+def _Identity(xhat, aoi):
+    return xhat
+
+
+def train(scenario: Scenario, config: TrainConfig | None = None, *, seed: int = 0, init: Pair | None = None,
+          callback: Callable[[dict], None] | None = None, stop: threading.Event | None = None) -> TrainResult:
+    """Train a CALM pair; see the module docstring. Deterministic for a given config and seed."""
+    return Trainer(scenario, config or get_budget("fast"), seed, init).run(callback, stop)
+
+
+def field_docs() -> dict[str, str]:
+    """The docstring under each TrainConfig field (for CLI help and the README)."""
+    import ast
+    import inspect
+    import textwrap
+
+    tree = ast.parse(textwrap.dedent(inspect.getsource(TrainConfig)))
+    body = tree.body[0].body
+    docs = {}
+    for node, nxt in zip(body, body[1:]):
+        if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant):
+            docs[node.target.id] = " ".join(str(nxt.value.value).split())
+    return docs

@@ -1,0 +1,129 @@
+"""Training with tiny budgets: it must still learn, be deterministic, stop, and survive NaNs."""
+
+import threading
+
+import numpy as np
+import pytest
+import torch
+
+from calm_viz.checkpoint import load_pair, new_pair, save_pair
+from calm_viz.metrics import evaluate, threshold_front, best_of, visited_errors
+from calm_viz.policies import LinearEstimator
+from calm_viz.rollout import draw, simulate
+from calm_viz.scenarios import get_scenario
+from calm_viz.train import VALIDATION_SEED, Trainer, gae, get_budget, train
+
+SMALL = dict(pretrain_iters=10, outer_iters=2, ppo_iters=5, est_iters=25, n_envs=64, est_batch=128,
+             val_episodes=64, val_horizon=300, hidden=32)
+
+
+@pytest.fixture(scope="module")
+def pend():
+    return get_scenario("pendulum-2mode")
+
+
+@pytest.fixture(scope="module")
+def trained(pend):
+    return train(pend, get_budget("fast", **SMALL), seed=0)
+
+
+def test_trained_pair_beats_untrained_and_best_threshold_baseline(pend, trained):
+    assert trained.status == "finished"
+    pair = trained.pair
+    ours = evaluate(pend, pair.scheduler, pair.estimator, episodes=100, seed=0)
+    untrained = new_pair(pend, hidden=32)
+    base = evaluate(pend, untrained.scheduler, untrained.estimator, episodes=100, seed=0)
+    lin = LinearEstimator(pend.system, pend.noise)
+    best_thr = best_of(threshold_front(pend, lin, taus=np.geomspace(10, 80, 16), episodes=100, seed=0))
+    assert ours["cost_mean"] < 0.5 * base["cost_mean"]
+    assert ours["cost_mean"] < 0.85 * best_thr["cost"], (ours, best_thr)
+
+
+def test_silence_that_speaks(pend, trained):
+    """Errors produced by the likely mode (3, 3) meet silence; the unlikely (-3, -3) gets a transmission."""
+    pair = trained.pair
+    _, rec = evaluate(pend, pair.scheduler, pair.estimator, episodes=100, seed=1, return_record=True)
+    v = visited_errors(rec, max_points=10 ** 9)
+    fresh = v["aoi"] == 1  # one step after a transmission: the error is one noise draw
+    likely, unlikely = fresh & (v["mode"] == 1), fresh & (v["mode"] == 0)
+    assert likely.sum() > 100 and unlikely.sum() > 50
+    assert v["delta"][likely].mean() < 0.1
+    assert v["delta"][unlikely].mean() > 0.9
+    # the learned estimator adds (about) the likely mode's mean right after a transmission
+    xi = pair.estimator.residual(torch.zeros(1, 2), torch.zeros(1, dtype=torch.long))[0]
+    assert xi.min() > 2.0
+
+
+def test_same_seed_same_weights_bit_for_bit(pend):
+    cfg = get_budget("tiny")
+    a = train(pend, cfg, seed=5).pair
+    b = train(pend, cfg, seed=5).pair
+    c = train(pend, cfg, seed=6).pair
+    for m1, m2 in ((a.scheduler, b.scheduler), (a.estimator, b.estimator)):
+        for (k, v1), v2 in zip(m1.state_dict().items(), m2.state_dict().values()):
+            assert torch.equal(v1, v2), k
+    assert not torch.equal(a.scheduler.net[0].weight, c.scheduler.net[0].weight)
+    assert a.meta["seed"] == 5 and a.meta["config"]["budget"] == "tiny"
+
+
+def test_progress_reports_and_stop_within_an_iteration(pend):
+    stop = threading.Event()
+    seen = []
+
+    def cb(p):
+        seen.append(p)
+        if p["phase"] == "pretrain" and p["iteration"] == 2:
+            stop.set()
+
+    res = train(pend, get_budget("fast", n_envs=32, est_batch=32, val_episodes=16, val_horizon=50), callback=cb, stop=stop)
+    assert res.status == "stopped" and "kept the best pair" in res.message
+    assert seen[-1]["phase"] == "done" and seen[-2]["iteration"] == 2
+    keys = {"outer", "phase", "J", "transmission_rate", "approx_kl", "clip_frac", "entropy", "explained_var",
+            "steps_per_s", "eta_s", "fraction"}
+    assert keys <= seen[1].keys() and seen[1]["approx_kl"] is not None and seen[1]["steps_per_s"] > 0
+
+
+def test_nan_stops_training_and_keeps_last_good_pair(pend):
+    def poison(p):
+        if p["phase"] == "pretrain" and p["iteration"] == 2:
+            with torch.no_grad():
+                trainer.pair.estimator.net[0].weight.fill_(float("nan"))
+
+    trainer = Trainer(pend, get_budget("tiny"), seed=0)
+    res = trainer.run(callback=poison)
+    assert res.status == "failed" and "NaN" in res.message
+    assert all(torch.isfinite(p).all() for p in res.pair.estimator.parameters())
+    out = evaluate(pend, res.pair.scheduler, res.pair.estimator, episodes=8, horizon=100)
+    assert np.isfinite(out["cost_mean"])
+
+
+def test_warm_start_begins_where_the_init_pair_is(pend, trained):
+    target = pend.with_lam(60.0)
+    cfg = get_budget("tiny")
+    res = train(target, cfg, seed=0, init=trained.pair)
+    assert res.pair.meta["warm_start"] is True
+    start = res.history[0]
+    assert start["phase"] == "start"
+    val = draw(target, cfg.val_episodes, cfg.val_horizon, seed=VALIDATION_SEED)
+    expected = evaluate(target, trained.pair.scheduler, trained.pair.estimator, draws=val)["cost_mean"]
+    assert start["J"] == pytest.approx(expected, rel=1e-9)
+    # no pre-training on a warm start, and the init pair itself is left untouched
+    assert all(h["phase"] != "pretrain" for h in res.history)
+    assert res.pair.scheduler is not trained.pair.scheduler
+    assert evaluate(target, trained.pair.scheduler, trained.pair.estimator, draws=val)["cost_mean"] == expected
+
+
+def test_gae_bootstraps_at_the_truncation():
+    r = torch.tensor([[1.0], [1.0]])
+    v = torch.tensor([[0.0], [0.0]])
+    adv, ret = gae(r, v, torch.tensor([10.0]), gamma=0.5, lam=1.0)
+    # returns = 1 + 0.5 * (1 + 0.5 * 10)
+    assert ret[0, 0].item() == pytest.approx(1 + 0.5 * (1 + 0.5 * 10))
+    assert ret[1, 0].item() == pytest.approx(1 + 0.5 * 10)
+
+
+@pytest.mark.parametrize("bad, field", [(dict(horizon=0), "horizon"), (dict(gamma=1.5), "gamma"),
+                                        (dict(lr=float("nan")), "lr"), (dict(pretrain_iters=-1), "pretrain_iters")])
+def test_bad_config_names_the_field(bad, field):
+    with pytest.raises(ValueError, match=f"TrainConfig.{field}"):
+        get_budget("tiny", **bad)

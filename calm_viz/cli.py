@@ -228,18 +228,16 @@ def build_parser() -> argparse.ArgumentParser:
         hp.add_argument(f"--{f.name.replace('_', '-')}", dest=f.name, type=kind, default=None, help=docs.get(f.name, ""))
     p.set_defaults(func=cmd_train)
 
-    try:
-        from .reproduce import register_cli as register_reproduce
-    except ModuleNotFoundError:  # not built yet
-        register_reproduce = None
-    if register_reproduce:
-        register_reproduce(sub)
-    try:
-        from .app import register_cli as register_serve
-    except ModuleNotFoundError:
-        register_serve = None
-    if register_serve:
-        register_serve(sub)
+    import importlib
+    for module in ("calm_viz.reproduce", "calm_viz.app"):  # sub-commands that live with their subsystems
+        try:
+            mod = importlib.import_module(module)
+        except ModuleNotFoundError as exc:
+            if exc.name != module:
+                raise
+            continue
+        if hasattr(mod, "register_cli"):
+            mod.register_cli(sub)
     return parser
 
 

@@ -1,0 +1,248 @@
+"""``calm-viz reproduce``: every paper scenario, CALM against the baselines, on the same episodes.
+
+For each paper scenario, on one set of seeded episodes (common random numbers):
+
+* the pretrained CALM pair;
+* the best event-triggered scheduler (tau swept) with the linear estimator;
+* the best periodic scheduler (k = 1..10) with the linear estimator;
+* the PPO scheduler trained against the fixed linear estimator (the paper's stage-one baseline);
+* the threshold and periodic families with the CALM estimator held fixed (the paper's baseline comparison).
+
+It prints one table with the paper's numbers beside ours, writes JSON and Markdown, and can export
+the paper's figures (landscapes, trajectories, Pareto fronts) as standalone plotly HTML files.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import time
+from pathlib import Path
+
+import numpy as np
+
+from .metrics import EVAL_HORIZON, best_of, evaluate, landscape, periodic_front, threshold_front, visited_errors
+from .policies import LinearEstimator
+from .pretrained import find_pretrained, load_entry, load_index, sweep_entries
+from .scenarios import PAPER_RESULTS, PRESET_NAMES, get_scenario
+
+TAU_POINTS = 60
+"""Thresholds in each tau sweep (log grid, see metrics.default_taus)."""
+
+
+def _point(m: dict) -> dict:
+    return {k: m[k] for k in ("transmissions_mean", "transmissions_ci95", "cost_mean", "cost_ci95")}
+
+
+def _front_best(front: dict, label: str) -> dict:
+    b = best_of(front)
+    return {"transmissions_mean": b["transmissions"], "transmissions_ci95": b["transmissions_ci95"],
+            "cost_mean": b["cost"], "cost_ci95": b["cost_ci95"], "param": f"{label}={b['value']:.4g}"}
+
+
+def reproduce_scenario(name: str, episodes: int = 200, seed: int = 0, entries=None) -> dict:
+    s = get_scenario(name)
+    entries = load_index() if entries is None else entries
+    entry = find_pretrained(s, entries=entries)
+    if entry is None:
+        raise ValueError(f"no pretrained CALM pair for {name}; run `calm-viz train --all`")
+    pair = load_entry(entry)
+    lin = LinearEstimator(s.system, s.noise)
+    kw = dict(episodes=episodes, seed=seed, horizon=EVAL_HORIZON)
+    from .metrics import default_taus
+    taus = default_taus(s, TAU_POINTS)
+    fronts = {
+        "threshold_linear": threshold_front(s, lin, taus, **kw),
+        "periodic_linear": periodic_front(s, lin, **kw),
+        "threshold_calm_estimator": threshold_front(s, pair.estimator, taus, **kw),
+        "periodic_calm_estimator": periodic_front(s, pair.estimator, **kw),
+    }
+    rows = {"calm": _point(evaluate(s, pair.scheduler, pair.estimator, **kw))}
+    rows["threshold_linear"] = _front_best(fronts["threshold_linear"], "tau")
+    rows["periodic_linear"] = _front_best(fronts["periodic_linear"], "k")
+    ppo = find_pretrained(s, kind="ppo-linear", entries=entries)
+    if ppo is not None:
+        ppo_pair = load_entry(ppo)
+        rows["ppo_linear"] = _point(evaluate(s, ppo_pair.scheduler, lin, **kw))
+    rows["threshold_calm_estimator"] = _front_best(fronts["threshold_calm_estimator"], "tau")
+    rows["periodic_calm_estimator"] = _front_best(fronts["periodic_calm_estimator"], "k")
+    paper = PAPER_RESULTS.get(name, {})
+    calm_J = rows["calm"]["cost_mean"]
+    out = {"scenario": name, "lam": s.lam, "system": s.system_name, "episodes": episodes, "seed": seed,
+           "horizon": EVAL_HORIZON, "pretrained": entry["name"], "rows": rows,
+           "paper": {k: {"transmissions": v[0], "cost": v[1]} for k, v in paper.items()},
+           "calm_over_best_threshold_linear": calm_J / rows["threshold_linear"]["cost_mean"],
+           "fronts": {k: {kk: (vv.tolist() if isinstance(vv, np.ndarray) else vv) for kk, vv in f.items()}
+                      for k, f in fronts.items()}}
+    if "calm" in paper:
+        out["calm_over_paper"] = calm_J / paper["calm"][1]
+    return out
+
+
+ROW_LABELS = {
+    "calm": "CALM (pretrained pair)",
+    "threshold_linear": "threshold + linear (best tau)",
+    "periodic_linear": "periodic + linear (best k)",
+    "ppo_linear": "PPO scheduler + linear (stage one)",
+    "threshold_calm_estimator": "threshold + CALM estimator (best tau)",
+    "periodic_calm_estimator": "periodic + CALM estimator (best k)",
+}
+
+
+def _fmt(r: dict) -> tuple[str, str]:
+    return (f"{r['transmissions_mean']:.1f} ± {r['transmissions_ci95']:.1f}", f"{r['cost_mean']:.1f} ± {r['cost_ci95']:.1f}")
+
+
+def markdown(results: list[dict], meta: dict) -> str:
+    lines = [f"Episodes: {meta['episodes']} per method (seed {meta['seed']}, {EVAL_HORIZON} steps, the same "
+             f"episodes for every method); ± is the 95% interval. Paper numbers are single trajectories.", "",
+             "| scenario | λ | method | transmissions | J_500 | paper tx | paper J_500 |",
+             "|---|---|---|---|---|---|---|"]
+    for res in results:
+        for key, label in ROW_LABELS.items():
+            if key not in res["rows"]:
+                continue
+            tx, J = _fmt(res["rows"][key])
+            param = res["rows"][key].get("param", "")
+            paper_key = {"calm": "calm", "threshold_linear": "linear"}.get(key)
+            p = res["paper"].get(paper_key) if paper_key else None
+            ptx, pJ = (f"{p['transmissions']}", f"{p['cost']:.2f}") if p else ("", "")
+            name = f"**{label}**" if key == "calm" else label
+            lines.append(f"| {res['scenario']} | {res['lam']:g} | {name}{' (' + param + ')' if param else ''} "
+                         f"| {tx} | {J} | {ptx} | {pJ} |")
+    lines += ["", "| scenario | CALM / paper CALM | CALM / best threshold+linear | paper CALM / best threshold+linear |",
+              "|---|---|---|---|"]
+    for res in results:
+        ratio = f"{res['calm_over_paper']:.3f}" if "calm_over_paper" in res else "(no paper number)"
+        thr = res["rows"]["threshold_linear"]["cost_mean"]
+        paper_vs = f"{res['paper']['calm']['cost'] / thr:.3f}" if "calm" in res["paper"] else ""
+        lines.append(f"| {res['scenario']} | {ratio} | {res['calm_over_best_threshold_linear']:.3f} | {paper_vs} |")
+    return "\n".join(lines) + "\n"
+
+
+def export_figures(results: list[dict], outdir: Path, seed: int = 0) -> list[Path]:
+    """Standalone HTML per scenario: landscape with visited errors, one trajectory, Pareto fronts."""
+    from . import figures
+
+    outdir.mkdir(parents=True, exist_ok=True)
+    written = []
+    entries = load_index()
+    for res in results:
+        s = get_scenario(res["scenario"])
+        pair = load_entry(find_pretrained(s, entries=entries))
+        _, rec = evaluate(s, pair.scheduler, pair.estimator, episodes=64, seed=seed, return_record=True)
+        dims = (0, 1)
+        extent = _extent(rec, dims)
+        land = landscape(pair.scheduler, extent=extent, resolution=121, dims=dims, dim=s.system.dim)
+        fig = figures.landscape_figure(land, visited_errors(rec, 3000), labels=s.system.state_labels,
+                                       mode_weights=s.noise.weights.tolist(),
+                                       title=f"{s.name}: scheduling landscape (red transmit, cyan silent)")
+        written.append(_write(fig, outdir / f"{s.name}-landscape.html"))
+        ep = rec.episode(0)
+        fig = figures.trajectory_figure(ep.x[:, 0], ep.xhat[:, 0], ep.delta[:, 0], labels=s.system.state_labels,
+                                        title=f"{s.name}: one episode, {int(ep.delta.sum())} transmissions")
+        written.append(_write(fig, outdir / f"{s.name}-trajectory.html"))
+        curves = [dict(name=f"{k.replace('_', ' ')}", transmissions=f["transmissions"], cost=f["cost"],
+                       dash="dot" if "periodic" in k else "solid") for k, f in res["fronts"].items()]
+        family = "tracking-4mode-lam15" if s.name.startswith("tracking") else s.name
+        sweep = sweep_entries(family, entries)
+        if len(sweep) > 1:
+            curves.append(dict(name="CALM (λ sweep)", transmissions=[e["metrics"]["transmissions_mean"] for e in sweep],
+                               cost=[e["metrics"]["cost_mean"] - (e["lam"] - s.lam) * e["metrics"]["transmissions_mean"]
+                                     * _discount_factor(e) for e in sweep],
+                               labels=[f"λ={e['lam']:g}" for e in sweep], color="black"))
+        points = [dict(name="CALM pair", transmissions=res["rows"]["calm"]["transmissions_mean"],
+                       cost=res["rows"]["calm"]["cost_mean"])]
+        if "calm" in res["paper"]:
+            points.append(dict(name="paper CALM", transmissions=res["paper"]["calm"]["transmissions"],
+                               cost=res["paper"]["calm"]["cost"], symbol="x"))
+        fig = figures.pareto_figure(curves, points, title=f"{s.name}: J_500 (λ = {s.lam:g}) against transmissions")
+        written.append(_write(fig, outdir / f"{s.name}-pareto.html"))
+    return written
+
+
+def _discount_factor(entry: dict) -> float:
+    """Average discount weight of a transmission: turns a pair's J at its own lambda into J at another.
+
+    J(lam') = J(lam) + (lam' - lam) * sum_t g^t delta_t; we use sum_t g^t delta_t ~ tx * mean(g^t).
+    """
+    g = 0.9999
+    return (1 - g ** EVAL_HORIZON) / (1 - g) / EVAL_HORIZON
+
+
+def _extent(rec, dims) -> tuple[float, float, float, float]:
+    e = rec.e[1:].reshape(-1, rec.e.shape[-1]).numpy()
+    lo = np.percentile(e[:, list(dims)], 1, axis=0)
+    hi = np.percentile(e[:, list(dims)], 99, axis=0)
+    pad = 0.15 * (hi - lo) + 1e-3
+    return (float(lo[0] - pad[0]), float(hi[0] + pad[0]), float(lo[1] - pad[1]), float(hi[1] + pad[1]))
+
+
+def _write(fig, path: Path) -> Path:
+    fig.write_html(str(path), include_plotlyjs=True, full_html=True)
+    return path
+
+
+def run(scenarios=PRESET_NAMES, episodes: int = 200, seed: int = 0, out: Path | None = None,
+        figures_dir: Path | None = None, quiet: bool = False) -> list[dict]:
+    t0 = time.perf_counter()
+    entries = load_index()
+    results = []
+    for name in scenarios:
+        res = reproduce_scenario(name, episodes, seed, entries)
+        results.append(res)
+        if not quiet:
+            print(_console_block(res), flush=True)
+    meta = {"episodes": episodes, "seed": seed, "seconds": round(time.perf_counter() - t0, 1)}
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        with open(out / "reproduce.json", "w") as f:
+            json.dump({"meta": meta, "results": results}, f, indent=1)
+        (out / "reproduce.md").write_text(markdown(results, meta))
+        if not quiet:
+            print(f"wrote {out / 'reproduce.json'} and {out / 'reproduce.md'}")
+    if figures_dir is not None:
+        paths = export_figures(results, figures_dir, seed)
+        if not quiet:
+            print(f"wrote {len(paths)} figures to {figures_dir}")
+    return results
+
+
+def _console_block(res: dict) -> str:
+    lines = [f"== {res['scenario']} (lambda {res['lam']:g}, {res['episodes']} episodes, seed {res['seed']})"]
+    for key, label in ROW_LABELS.items():
+        if key in res["rows"]:
+            r = res["rows"][key]
+            tx, J = _fmt(r)
+            lines.append(f"   {label:<40} tx {tx:>14}   J_500 {J:>18}  {r.get('param', '')}")
+    for k, v in res["paper"].items():
+        lines.append(f"   {'paper ' + k:<40} tx {v['transmissions']:>14}   J_500 {v['cost']:>18.2f}")
+    if "calm_over_paper" in res:
+        lines.append(f"   CALM / paper CALM = {res['calm_over_paper']:.3f}")
+    lines.append(f"   CALM / best threshold+linear = {res['calm_over_best_threshold_linear']:.3f}")
+    return "\n".join(lines)
+
+
+def register_cli(sub) -> None:
+    p = sub.add_parser("reproduce", help="evaluate the pretrained pairs against every baseline, beside the paper")
+    p.add_argument("--scenario", nargs="+", default=list(PRESET_NAMES), choices=list(PRESET_NAMES), metavar="NAME")
+    p.add_argument("--episodes", type=int, default=200)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--out", type=Path, default=Path("artifacts"), help="folder for reproduce.json and reproduce.md")
+    p.add_argument("--figures", type=Path, default=None, metavar="DIR", help="also export figures as HTML here")
+    p.set_defaults(func=_cmd)
+
+
+def _cmd(args) -> int:
+    if args.episodes < 2 or args.seed < 0:
+        from .cli import CliError
+        raise CliError("--episodes must be >= 2 and --seed >= 0")
+    try:
+        run(args.scenario, args.episodes, args.seed, args.out, args.figures)
+    except ValueError as exc:
+        from .cli import CliError
+        raise CliError(str(exc)) from None
+    return 0
+
+
+_ = math  # noqa

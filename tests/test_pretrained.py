@@ -1,0 +1,62 @@
+"""The shipped pretrained pairs: complete, consistent with their presets, and as good as they claim."""
+
+import math
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from calm_viz.metrics import evaluate, landscape, visited_errors
+from calm_viz.pretrained import PRETRAINED_DIR, ROOT, checkpoint_path, find_pretrained, load_entry, load_index, specs
+from calm_viz.scenarios import PAPER_RESULTS, PRESET_NAMES, get_scenario
+
+INDEX = load_index()
+REQUIRED = {"name", "scenario", "lam", "checkpoint", "metrics"}
+
+
+def test_index_lists_every_pair_and_the_folder_is_small():
+    names = {e["name"] for e in INDEX}
+    assert names == {s.name for s in specs()}
+    for name in PRESET_NAMES:
+        assert find_pretrained(get_scenario(name), entries=INDEX)["name"] == name
+    for family in ("pendulum-2mode", "tracking-4mode"):
+        lams = sorted(e["lam"] for e in INDEX if e["name"].startswith(family) and e["kind"] == "calm")
+        assert len(lams) >= 8 and lams[0] <= 5 and lams[-1] >= 150
+    total = sum(p.stat().st_size for p in Path(PRETRAINED_DIR).iterdir())
+    assert total < 5 * 2 ** 20
+
+
+@pytest.mark.parametrize("entry", INDEX, ids=lambda e: e["name"])
+def test_entry_matches_its_preset_and_its_recorded_metrics(entry):
+    assert REQUIRED <= entry.keys()
+    assert (ROOT / entry["checkpoint"]).is_file() and not Path(entry["checkpoint"]).is_absolute()
+    preset = get_scenario(entry["scenario"], lam=entry["lam"])
+    pair = load_entry(entry)
+    assert pair.scenario.matches(preset), entry["name"]
+    assert pair.meta["seed"] == entry["seed"] and pair.meta["metrics"] == entry["metrics"]
+    assert pair.meta["config"]["budget"] == entry["budget"]
+    # re-evaluate fresh episodes: the recorded mean must hold within sampling error
+    rec = entry["metrics"]
+    fresh = evaluate(preset, pair.scheduler, pair.estimator, episodes=40, seed=11)
+    sd = math.hypot(rec["cost_ci95"], fresh["cost_ci95"]) / 1.96
+    assert abs(fresh["cost_mean"] - rec["cost_mean"]) < 4 * sd + 1e-6, (fresh, rec)
+
+
+@pytest.mark.parametrize("name, unlikely", [("vdp-2mode", 0), ("vdp-2mode-flipped", 1)])
+def test_flipping_the_vdp_weights_inverts_the_landscape(name, unlikely):
+    s = get_scenario(name)
+    pair = load_entry(find_pretrained(s, entries=INDEX))
+    _, rec = evaluate(s, pair.scheduler, pair.estimator, episodes=100, seed=0, return_record=True)
+    # P(transmit at t+1 | mode of w_t): far higher after the unlikely mode's draws
+    sent_next = rec.delta[1:]
+    mode = rec.mode[:-1]
+    rate_unlikely = sent_next[mode == unlikely].mean().item()
+    rate_likely = sent_next[mode != unlikely].mean().item()
+    assert rate_unlikely > 2.0 * rate_likely, (rate_unlikely, rate_likely)
+    # the visited errors at which it transmits lie on the unlikely mode's side
+    v = visited_errors(rec, max_points=10 ** 9)
+    toward = s.noise.means[unlikely].numpy()
+    sent = v["delta"] > 0.5
+    assert (v["e"][sent] @ toward).mean() > 0
+    assert (v["e"][~sent] @ toward).mean() < (v["e"][sent] @ toward).mean()

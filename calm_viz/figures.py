@@ -1,0 +1,267 @@
+"""Plotly figures for the dashboard: pure functions, data in, ``plotly.graph_objects.Figure`` out.
+
+Every builder takes plain data (numpy arrays, dicts as returned by :mod:`calm_viz.metrics`, or
+tensors, converted on the way in) and computes nothing scientific: no rollouts, no costs. Large
+series use ``Scattergl`` and ``Heatmap`` with numpy arrays, which serialise and draw fast (see
+``shared/TESTING.md``). Titles name what changed (scenario, lambda, iteration), so a client can tell
+that a figure was redrawn by reading its title.
+
+Speed: plotly's property validation costs 20-50 ms per figure, more than the dashboard's whole
+redraw budget, so the figures are assembled as plain trace and layout dicts (subplot grids laid out
+by :func:`grid`) and wrapped without validation (``FAST``). The tests re-validate every figure.
+
+* :func:`trajectory_figure`: each state coordinate and its estimate over time, transmissions, error norm.
+* :func:`landscape_figure`: P(transmit) over the error plane, visited errors coloured by noise mode.
+* :func:`pareto_figure`: cost against transmissions for scheduler families and single pairs.
+* :func:`training_figure`: validation J, transmission rate and PPO diagnostics over iterations.
+* :func:`message_figure`: an empty figure that says why there is nothing to show.
+"""
+
+from __future__ import annotations
+
+from typing import Mapping, Sequence
+
+import numpy as np
+import plotly.graph_objects as go
+
+MODE_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#8c564b", "#e377c2")
+"""One colour per noise mode (visited errors, weight labels)."""
+TRUE_COLOR = "#222222"
+ESTIMATE_COLOR = "#ff7f0e"
+TRANSMIT_COLOR = "#d62728"
+SILENT_RGB, TRANSMIT_RGB = "rgb(222, 235, 247)", "rgb(253, 174, 107)"
+LANDSCAPE_COLORSCALE = [[0.0, SILENT_RGB], [0.5, "rgb(250, 250, 250)"], [1.0, TRANSMIT_RGB]]
+"""P(transmit): silent (blue) below 0.5, transmit (orange) above."""
+TRAINING_PANELS = (("J", "validation J_500"), ("transmission_rate", "transmission rate"),
+                   ("approx_kl", "approx KL"), ("clip_frac", "clip fraction"),
+                   ("entropy", "entropy"), ("explained_var", "explained variance"))
+"""(history key, panel title) of the training figure."""
+GRID_COLOR = "#e5e5e5"
+LAYOUT = dict(paper_bgcolor="white", plot_bgcolor="white", font=dict(size=11),
+              margin=dict(l=55, r=20, t=85, b=45),
+              legend=dict(orientation="h", yanchor="bottom", y=1.03, x=0, font=dict(size=10)))
+TITLE = dict(x=0.01, xanchor="left", y=0.99, yanchor="top", font=dict(size=13))
+LEGEND_BELOW = dict(orientation="h", yanchor="top", y=-0.14, x=0, font=dict(size=10))
+"""For figures with many legend entries: below the x axis title."""
+AXIS = dict(gridcolor=GRID_COLOR, zerolinecolor="#cccccc", linecolor="#999999", showline=True)
+FAST = True
+"""Skip plotly's property validation when wrapping the dicts (see the module docstring)."""
+
+
+def figure(data: list[dict], layout: dict) -> go.Figure:
+    """Wrap trace and layout dicts in a Figure (unvalidated if ``FAST``)."""
+    layout = {**LAYOUT, **layout}
+    layout["title"] = {**TITLE, **layout.get("title", {})}
+    return go.Figure(data=data, layout=layout, _validate=not FAST)
+
+
+def _axis_id(k: int) -> str:
+    return "" if k == 1 else str(k)
+
+
+def grid(rows: int, cols: int, *, titles: Sequence[str] = (), vspace: float = 0.08, hspace: float = 0.08,
+         shared_x: bool = False) -> tuple[dict, list[tuple[str, str]]]:
+    """Layout entries for a rows x cols grid of subplots (row 1 at the top), and each cell's
+    ``(xaxis, yaxis)`` trace references, in row-major order."""
+    layout: dict = {}
+    refs: list[tuple[str, str]] = []
+    notes = []
+    for r in range(rows):
+        for c in range(cols):
+            k = r * cols + c + 1
+            a = _axis_id(k)
+            x0, x1 = c / cols + hspace / 2, (c + 1) / cols - hspace / 2
+            y0, y1 = 1 - (r + 1) / rows + vspace / 2, 1 - r / rows - vspace / 2
+            xa = dict(AXIS, domain=[max(0.0, x0), min(1.0, x1)], anchor=f"y{a}")
+            if shared_x and k > 1:
+                xa["matches"] = "x"
+            if shared_x and r < rows - 1:
+                xa["showticklabels"] = False
+            layout[f"xaxis{a}"] = xa
+            layout[f"yaxis{a}"] = dict(AXIS, domain=[max(0.0, y0), min(1.0, y1)], anchor=f"x{a}")
+            refs.append((f"x{a}", f"y{a}"))
+            if k - 1 < len(titles):
+                notes.append(dict(text=titles[k - 1], x=(x0 + x1) / 2, y=min(1.0, y1), xref="paper", yref="paper",
+                                  xanchor="center", yanchor="bottom", showarrow=False, font=dict(size=11)))
+    layout["annotations"] = notes
+    return layout, refs
+
+
+def as_numpy(value) -> np.ndarray:
+    """A tensor, list or array as a numpy array (tensors are detached and moved to the CPU)."""
+    if hasattr(value, "detach"):
+        value = value.detach().cpu().numpy()
+    return np.asarray(value)
+
+
+def message_figure(text: str, *, title: str = "") -> go.Figure:
+    """A figure with no data and ``text`` in the middle."""
+    return figure([], dict(title=dict(text=title), xaxis=dict(visible=False), yaxis=dict(visible=False),
+                           annotations=[dict(text=text, x=0.5, y=0.5, xref="paper", yref="paper", showarrow=False,
+                                             font=dict(size=14, color="#666"))]))
+
+
+# ------------------------------------------------------------------------------------ trajectories
+def trajectory_figure(x, xhat, delta, *, labels: Sequence[str] | None = None, title: str = "",
+                      dt: float = 1.0) -> go.Figure:
+    """One episode: each coordinate of the true state ``x`` (T, n) and the estimate ``xhat`` (T, n),
+    markers at the transmissions (``delta`` (T,) in {0, 1}), and the error norm ``||x - xhat||``.
+
+    ``xhat`` is the estimate after each decision (it equals ``x`` where ``delta`` is 1).
+    """
+    x, xhat, delta = as_numpy(x).astype(np.float32), as_numpy(xhat).astype(np.float32), as_numpy(delta)
+    if x.ndim != 2 or xhat.shape != x.shape or delta.shape != x.shape[:1]:
+        raise ValueError(f"trajectory_figure: x and xhat must be (T, n) and delta (T,), got {x.shape}, "
+                         f"{xhat.shape}, {delta.shape}")
+    T, n = x.shape
+    labels = list(labels) if labels else [f"x{i + 1}" for i in range(n)]
+    t = np.arange(T, dtype=np.float32) * np.float32(dt)
+    sent = delta > 0.5
+    with np.errstate(all="ignore"):  # a diverged episode is drawn as far as it is finite
+        err = np.linalg.norm(x - xhat, axis=1).astype(np.float32)
+    layout, refs = grid(n + 1, 1, titles=[*labels, "error norm ||x - xhat||"], vspace=0.06, shared_x=True)
+    data = []
+    for i in range(n):
+        xa, ya = refs[i]
+        first = i == 0
+        data += [
+            dict(type="scattergl", x=t, y=x[:, i], mode="lines", name="true state", legendgroup="true",
+                 showlegend=first, line=dict(color=TRUE_COLOR, width=1.2), xaxis=xa, yaxis=ya),
+            dict(type="scattergl", x=t, y=xhat[:, i], mode="lines", name="estimate", legendgroup="est",
+                 showlegend=first, line=dict(color=ESTIMATE_COLOR, width=1.2, dash="dot"), xaxis=xa, yaxis=ya),
+            dict(type="scattergl", x=t[sent], y=x[sent, i], mode="markers", name="transmission", legendgroup="tx",
+                 showlegend=first, marker=dict(color=TRANSMIT_COLOR, size=4, symbol="triangle-up"), xaxis=xa, yaxis=ya),
+        ]
+    xa, ya = refs[n]
+    data.append(dict(type="scattergl", x=t, y=err, mode="lines", name="error norm", showlegend=False,
+                     line=dict(color="#555555", width=1), xaxis=xa, yaxis=ya))
+    layout[f"xaxis{_axis_id(n + 1)}"]["title"] = dict(text="step t")
+    layout["title"] = dict(text=title or f"Trajectory: {int(sent.sum())} transmissions in {T} steps")
+    return figure(data, layout)
+
+
+# --------------------------------------------------------------------------------------- landscape
+def landscape_figure(land: Mapping, visited: Mapping | None = None, *, labels: Sequence[str] | None = None,
+                     mode_weights: Sequence[float] | None = None, title: str = "") -> go.Figure:
+    """The scheduling landscape and the errors actually met.
+
+    ``land``: ``{"e1" (R1,), "e2" (R2,), "prob" (R2, R1), "dims"}`` as from
+    :func:`calm_viz.metrics.landscape`; ``visited``: ``{"e" (M, n), "mode" (M,), "delta" (M,)}`` as from
+    :func:`calm_viz.metrics.visited_errors` (points outside the plotted range are dropped).
+    """
+    e1, e2 = as_numpy(land["e1"]).astype(np.float32), as_numpy(land["e2"]).astype(np.float32)
+    prob = as_numpy(land["prob"]).astype(np.float32)
+    if prob.shape != (e2.size, e1.size):
+        raise ValueError(f"landscape_figure: prob must be ({e2.size}, {e1.size}), got {prob.shape}")
+    i, j = land.get("dims", (0, 1))
+    labels = list(labels) if labels else None
+    name_i = f"e[{labels[i]}]" if labels else f"e{i + 1}"
+    name_j = f"e[{labels[j]}]" if labels else f"e{j + 1}"
+    data = [dict(type="heatmap", x=e1, y=e2, z=prob, zmin=0.0, zmax=1.0, colorscale=LANDSCAPE_COLORSCALE,
+                 name="P(transmit)", colorbar=dict(title=dict(text="P(transmit)"), len=0.8, thickness=12),
+                 hovertemplate=f"{name_i}=%{{x:.2f}}<br>{name_j}=%{{y:.2f}}<br>P=%{{z:.2f}}<extra></extra>")]
+    if visited is not None and len(as_numpy(visited["e"])):
+        e = as_numpy(visited["e"]).astype(np.float32)
+        mode = as_numpy(visited["mode"]).astype(int)
+        inside = (e[:, i] >= e1[0]) & (e[:, i] <= e1[-1]) & (e[:, j] >= e2[0]) & (e[:, j] <= e2[-1])
+        for k in np.unique(mode):
+            sel = inside & (mode == k)
+            weight = f" (w={mode_weights[k]:.2f})" if mode_weights is not None and k < len(mode_weights) else ""
+            data.append(dict(type="scattergl", x=e[sel, i], y=e[sel, j], mode="markers", name=f"mode {k + 1}{weight}",
+                             marker=dict(size=3, opacity=0.5, color=MODE_COLORS[k % len(MODE_COLORS)])))
+    layout = dict(title=dict(text=title or "Scheduling landscape"), legend=LEGEND_BELOW,
+                  margin=dict(l=60, r=20, t=40, b=110),
+                  xaxis=dict(AXIS, title=dict(text=name_i), range=[float(e1[0]), float(e1[-1])]),
+                  yaxis=dict(AXIS, title=dict(text=name_j), range=[float(e2[0]), float(e2[-1])]))
+    return figure(data, layout)
+
+
+def transmit_share_by_mode(visited: Mapping) -> dict[int, float]:
+    """Fraction of the visited errors of each noise mode on which the scheduler transmitted."""
+    mode, delta = as_numpy(visited["mode"]).astype(int), as_numpy(visited["delta"]).astype(np.float64)
+    return {int(k): float(delta[mode == k].mean()) for k in np.unique(mode)}
+
+
+def landscape_at(land: Mapping, points) -> np.ndarray:
+    """P(transmit) of the landscape grid cell nearest to each of ``points`` (M, 2) (in its dims)."""
+    e1, e2, prob = as_numpy(land["e1"]), as_numpy(land["e2"]), as_numpy(land["prob"])
+    pts = as_numpy(points).reshape(-1, 2)
+    i = np.clip(np.searchsorted(e1, pts[:, 0]), 1, len(e1) - 1)
+    i -= (pts[:, 0] - e1[i - 1]) < (e1[i] - pts[:, 0])
+    j = np.clip(np.searchsorted(e2, pts[:, 1]), 1, len(e2) - 1)
+    j -= (pts[:, 1] - e2[j - 1]) < (e2[j] - pts[:, 1])
+    return prob[j, i]
+
+
+# ------------------------------------------------------------------------------------------ Pareto
+def pareto_figure(curves: Sequence[Mapping] = (), points: Sequence[Mapping] = (), *, title: str = "",
+                  xaxis_title: str = "transmissions in 500 steps", yaxis_title: str = "J_500",
+                  log_y: bool = True) -> go.Figure:
+    """Cost against transmissions.
+
+    ``curves``: families swept over a parameter, each ``{"name", "transmissions" (K,), "cost" (K,)}``
+    with optional ``"cost_ci95"`` (K,), ``"labels"`` (K,) hover text, ``"dash"``, ``"color"``.
+    ``points``: single pairs, each ``{"name", "transmissions", "cost"}`` with optional
+    ``"cost_ci95"``, ``"transmissions_ci95"``, ``"symbol"``, ``"color"``, ``"size"``.
+    ``log_y``: the costs span orders of magnitude (rare transmissions cost a lot), so log by default.
+    """
+    data = []
+    for c in curves:
+        tx, cost = as_numpy(c["transmissions"]).astype(np.float64), as_numpy(c["cost"]).astype(np.float64)
+        order = np.argsort(tx, kind="stable")
+        trace = dict(type="scatter", x=tx[order], y=cost[order], mode="lines+markers", name=c["name"],
+                     line=dict(dash=c.get("dash", "solid"), width=1.5), marker=dict(size=5))
+        if c.get("color"):
+            trace["line"]["color"] = trace["marker"]["color"] = c["color"]
+        if c.get("cost_ci95") is not None:
+            trace["error_y"] = dict(type="data", array=as_numpy(c["cost_ci95"]).astype(np.float64)[order],
+                                    thickness=0.8, width=2)
+        if c.get("labels") is not None:
+            trace["text"] = [str(c["labels"][k]) for k in order]
+            trace["hovertemplate"] = "%{text}<br>tx=%{x:.1f}, J=%{y:.1f}<extra>" + c["name"] + "</extra>"
+        data.append(trace)
+    for p in points:
+        trace = dict(type="scatter", x=[float(p["transmissions"])], y=[float(p["cost"])], mode="markers",
+                     name=p["name"], marker=dict(symbol=p.get("symbol", "star"), size=p.get("size", 14),
+                                                 line=dict(width=1, color="#333333")))
+        if p.get("color"):
+            trace["marker"]["color"] = p["color"]
+        for key, axis in (("cost_ci95", "error_y"), ("transmissions_ci95", "error_x")):
+            v = p.get(key)
+            if v is not None and np.isfinite(v):
+                trace[axis] = dict(type="data", array=[float(v)])
+        data.append(trace)
+    layout = dict(title=dict(text=title or "Pareto"), xaxis=dict(AXIS, title=dict(text=xaxis_title)),
+                  yaxis=dict(AXIS, title=dict(text=yaxis_title + (" (log)" if log_y else "")),
+                             type="log" if log_y else "linear"), legend=LEGEND_BELOW,
+                  margin=dict(l=60, r=20, t=40, b=150))
+    return figure(data, layout)
+
+
+# ---------------------------------------------------------------------------------------- training
+def training_figure(history: Sequence[Mapping], *, title: str = "") -> go.Figure:
+    """Validation J, transmission rate and PPO diagnostics over the iterations of a run.
+
+    ``history``: progress dicts (keys of :data:`TRAINING_PANELS`, ``phase``, ``done_iterations``);
+    missing or None values are left out. The x axis is the count of finished iterations.
+    """
+    layout, refs = grid(2, 3, titles=[t for _, t in TRAINING_PANELS], vspace=0.16, hspace=0.1)
+    steps = np.array([h.get("done_iterations", k) for k, h in enumerate(history)], dtype=np.float64)
+    phases = [str(h.get("phase", "")) for h in history]
+    data = []
+    for idx, (key, _) in enumerate(TRAINING_PANELS):
+        vals = np.array([np.nan if h.get(key) is None else float(h[key]) for h in history], dtype=np.float64)
+        keep = np.isfinite(vals)
+        xa, ya = refs[idx]
+        data.append(dict(type="scatter", x=steps[keep], y=vals[keep], mode="lines+markers", name=key,
+                         showlegend=False, text=[p for p, k in zip(phases, keep) if k],
+                         marker=dict(size=3), line=dict(width=1.2), xaxis=xa, yaxis=ya))
+    for idx in range(3, 6):
+        layout[f"xaxis{_axis_id(idx + 1)}"]["title"] = dict(text="iteration")
+    if not title:
+        last = history[-1] if history else {}
+        title = (f"Training: {last.get('done_iterations', 0)}/{last.get('total_iterations', 0)} iterations, "
+                 f"phase {last.get('phase', '-')}") if history else "Training: no run yet"
+    layout["title"] = dict(text=title)
+    layout["showlegend"] = False
+    return figure(data, layout)

@@ -1,0 +1,165 @@
+"""The dashboard's figure builders: pure functions, asserted on the data they put in the figure."""
+
+import time
+
+import numpy as np
+import plotly.graph_objects as go
+import pytest
+import torch
+
+from calm_viz import figures
+
+
+def valid(fig: go.Figure) -> go.Figure:
+    """Re-validate a figure built without validation (raises on any invalid property); return it."""
+    go.Figure(fig.to_dict())
+    return fig
+
+
+def traces(fig, type_=None, name=None):
+    return [t for t in fig.data if (type_ is None or t.type == type_) and (name is None or t.name == name)]
+
+
+@pytest.fixture
+def episode():
+    rng = np.random.default_rng(0)
+    T, n = 50, 2
+    x = rng.normal(size=(T, n)).astype(np.float32)
+    delta = (rng.random(T) < 0.3).astype(np.float32)
+    xhat = np.where(delta[:, None] > 0, x, x + 0.5).astype(np.float32)
+    return x, xhat, delta
+
+
+def test_trajectory_figure_plots_each_coordinate_the_transmissions_and_the_error_norm(episode):
+    x, xhat, delta = episode
+    fig = valid(figures.trajectory_figure(x, xhat, delta, labels=("theta", "theta_dot"), title="ep"))
+    assert fig.layout.title.text == "ep"
+    true = traces(fig, name="true state")
+    est = traces(fig, name="estimate")
+    tx = traces(fig, name="transmission")
+    assert len(true) == len(est) == len(tx) == 2
+    for i in range(2):
+        np.testing.assert_allclose(true[i].y, x[:, i])
+        np.testing.assert_allclose(est[i].y, xhat[:, i])
+        np.testing.assert_array_equal(tx[i].x, np.flatnonzero(delta > 0.5))
+        np.testing.assert_allclose(tx[i].y, x[delta > 0.5, i])
+    (err,) = traces(fig, name="error norm")
+    np.testing.assert_allclose(err.y, np.linalg.norm(x - xhat, axis=1), rtol=1e-6)
+    # every large series is WebGL; the error panel is its own subplot below the coordinates
+    assert {t.type for t in fig.data} == {"scattergl"}
+    assert err.yaxis == "y3" and true[0].yaxis == "y" and true[1].yaxis == "y2"
+    titles = [a.text for a in fig.layout.annotations]
+    assert titles[:2] == ["theta", "theta_dot"] and "error norm" in titles[2]
+
+
+def test_trajectory_figure_accepts_tensors_and_rejects_bad_shapes(episode):
+    x, xhat, delta = episode
+    fig = figures.trajectory_figure(torch.tensor(x), torch.tensor(xhat), torch.tensor(delta))
+    assert f"{int(delta.sum())} transmissions in 50 steps" in fig.layout.title.text
+    with pytest.raises(ValueError, match="trajectory_figure"):
+        figures.trajectory_figure(x, xhat[:-1], delta)
+    with pytest.raises(ValueError, match="trajectory_figure"):
+        figures.trajectory_figure(x, xhat, delta[:-1])
+
+
+@pytest.fixture
+def land_and_visited():
+    e1 = np.linspace(-2, 2, 41)
+    e2 = np.linspace(-1, 1, 21)
+    g1, g2 = np.meshgrid(e1, e2)
+    prob = (g1 < -0.5).astype(np.float32)  # transmit on the left only
+    visited = {"e": np.array([[-1.5, 0.0], [-1.0, 0.5], [1.0, 0.2], [1.5, -0.5], [5.0, 0.0]]),
+               "mode": np.array([0, 0, 1, 1, 1]), "delta": np.array([1.0, 1.0, 0.0, 1.0, 1.0])}
+    return {"e1": e1, "e2": e2, "prob": prob, "dims": (0, 1)}, visited
+
+
+def test_landscape_figure_has_the_probability_grid_and_visited_errors_by_mode(land_and_visited):
+    land, visited = land_and_visited
+    fig = valid(figures.landscape_figure(land, visited, labels=("x1", "x2"), mode_weights=(0.3, 0.7)))
+    (heat,) = traces(fig, "heatmap")
+    np.testing.assert_allclose(heat.z, land["prob"])
+    np.testing.assert_allclose(heat.x, land["e1"], rtol=1e-6)
+    np.testing.assert_allclose(heat.y, land["e2"], rtol=1e-6)
+    assert (heat.zmin, heat.zmax) == (0.0, 1.0)
+    m1, m2 = traces(fig, "scattergl")
+    assert m1.name == "mode 1 (w=0.30)" and m2.name == "mode 2 (w=0.70)"
+    np.testing.assert_allclose(m1.x, [-1.5, -1.0])
+    np.testing.assert_allclose(m2.x, [1.0, 1.5])  # the point at e1 = 5 lies outside the grid: dropped
+    assert fig.layout.xaxis.title.text == "e[x1]" and tuple(fig.layout.xaxis.range) == (-2.0, 2.0)
+
+
+def test_landscape_figure_slices_use_their_dims():
+    land = {"e1": np.linspace(-1, 1, 5), "e2": np.linspace(-1, 1, 5), "prob": np.zeros((5, 5)), "dims": (1, 3)}
+    visited = {"e": np.array([[9.0, 0.5, 9.0, -0.5]]), "mode": np.array([1]), "delta": np.array([0.0])}
+    fig = figures.landscape_figure(land, visited, labels=("u", "w", "q", "theta"))
+    assert fig.layout.xaxis.title.text == "e[w]" and fig.layout.yaxis.title.text == "e[theta]"
+    (pts,) = traces(fig, "scattergl")
+    assert list(pts.x) == [0.5] and list(pts.y) == [-0.5] and pts.name == "mode 2"
+    with pytest.raises(ValueError, match="prob must be"):
+        figures.landscape_figure({**land, "prob": np.zeros((4, 5))})
+
+
+def test_landscape_lookup_and_transmit_share(land_and_visited):
+    land, visited = land_and_visited
+    np.testing.assert_array_equal(figures.landscape_at(land, visited["e"][:4]), [1, 1, 0, 0])
+    assert figures.transmit_share_by_mode(visited) == {0: 1.0, 1: pytest.approx(2 / 3)}
+
+
+def test_pareto_figure_sorts_families_and_marks_points():
+    curves = [{"name": "threshold", "transmissions": np.array([300.0, 10.0, 100.0]), "cost": np.array([3.0, 1.0, 2.0]),
+               "cost_ci95": np.array([0.3, 0.1, 0.2]), "labels": ["a", "b", "c"], "dash": "dash", "color": "#123456"}]
+    points = [{"name": "CALM", "transmissions": 150.0, "cost": 1.5, "cost_ci95": 0.05, "transmissions_ci95": 2.0},
+              {"name": "no ci", "transmissions": 1, "cost": 2, "cost_ci95": float("nan")}]
+    fig = valid(figures.pareto_figure(curves, points, title="Pareto at lambda = 45"))
+    fam, calm, plain = fig.data
+    np.testing.assert_allclose(fam.x, [10, 100, 300])
+    np.testing.assert_allclose(fam.y, [1, 2, 3])
+    np.testing.assert_allclose(fam.error_y.array, [0.1, 0.2, 0.3])
+    assert list(fam.text) == ["b", "c", "a"] and fam.line.dash == "dash"
+    assert list(calm.x) == [150.0] and list(calm.error_x.array) == [2.0] and list(calm.error_y.array) == [0.05]
+    assert plain.error_y.array is None  # a NaN interval is left out
+    assert fig.layout.title.text == "Pareto at lambda = 45" and fig.layout.yaxis.type == "log"
+    assert figures.pareto_figure(curves, log_y=False).layout.yaxis.type == "linear"
+
+
+def test_training_figure_skips_missing_values():
+    history = [{"phase": "start", "done_iterations": 0, "J": None},
+               {"phase": "pretrain", "done_iterations": 1, "J": 100.0, "transmission_rate": 0.5, "approx_kl": 0.01,
+                "clip_frac": 0.1, "entropy": 0.6, "explained_var": 0.2, "total_iterations": 4},
+               {"phase": "estimator", "done_iterations": 2, "J": 90.0, "transmission_rate": 0.4,
+                "total_iterations": 4}]
+    fig = valid(figures.training_figure(history))
+    by_name = {t.name: t for t in fig.data}
+    assert set(by_name) == {key for key, _ in figures.TRAINING_PANELS}
+    np.testing.assert_allclose(by_name["J"].x, [1, 2])
+    np.testing.assert_allclose(by_name["J"].y, [100, 90])
+    np.testing.assert_allclose(by_name["approx_kl"].y, [0.01])
+    assert list(by_name["J"].text) == ["pretrain", "estimator"]
+    assert fig.layout.title.text == "Training: 2/4 iterations, phase estimator"
+    assert figures.training_figure([]).layout.title.text == "Training: no run yet"
+
+
+def test_message_figure_and_grid():
+    fig = valid(figures.message_figure("nothing yet", title="t"))
+    assert fig.layout.annotations[0].text == "nothing yet" and not fig.data
+    layout, refs = figures.grid(2, 3, titles=["a", "b"])
+    assert refs[0] == ("x", "y") and refs[5] == ("x6", "y6")
+    for k in ("", "2", "6"):
+        for axis in ("xaxis", "yaxis"):
+            lo, hi = layout[f"{axis}{k}"]["domain"]
+            assert 0.0 <= lo < hi <= 1.0
+    assert layout["xaxis6"]["anchor"] == "y6" and [a["text"] for a in layout["annotations"]] == ["a", "b"]
+
+
+def test_figures_are_fast_to_build_and_serialise(episode):
+    """The dashboard's redraw budget is half a second; the figures must take a few ms of it."""
+    rng = np.random.default_rng(1)
+    x = rng.normal(size=(500, 4))
+    land = {"e1": np.linspace(-1, 1, 81), "e2": np.linspace(-1, 1, 81), "prob": rng.random((81, 81)), "dims": (0, 1)}
+    visited = {"e": rng.normal(size=(2000, 4)), "mode": rng.integers(0, 2, 2000), "delta": np.zeros(2000)}
+    figures.trajectory_figure(x, x, np.zeros(500)).to_json()  # warm up plotly's imports
+    t0 = time.perf_counter()
+    figures.trajectory_figure(x, x + 0.1, (rng.random(500) < 0.3)).to_json()
+    figures.landscape_figure(land, visited).to_json()
+    figures.pareto_figure([{"name": "a", "transmissions": np.arange(14.0), "cost": np.arange(14.0)}]).to_json()
+    assert time.perf_counter() - t0 < 0.25

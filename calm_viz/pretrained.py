@@ -25,8 +25,10 @@ SEED = 0
 EVAL_EPISODES = 200
 """Episodes (seed 0, 500 steps) behind each entry's recorded metrics."""
 
-PENDULUM_LAMS = (5.0, 10.0, 20.0, 30.0, 45.0, 70.0, 100.0, 150.0)
-TRACKING_LAMS = (5.0, 10.0, 15.0, 30.0, 40.0, 70.0, 100.0, 150.0)
+PENDULUM_LAMS = (0.5, 2.0, 5.0, 10.0, 20.0, 45.0, 70.0, 150.0, 300.0)
+"""lambda sweep of pendulum-2mode: below ~1 silence never pays (always transmit), at 300 it rarely transmits."""
+TRACKING_LAMS = (5.0, 10.0, 15.0, 30.0, 40.0, 70.0, 150.0, 300.0)
+"""lambda sweep of the tracking mixture (15, 30, 40 and 70 are the paper's presets)."""
 
 
 @dataclass(frozen=True)
@@ -103,20 +105,6 @@ def load_entry(entry: dict):
     return pair
 
 
-def sweep_entries(preset_family: str, entries: list[dict] | None = None) -> list[dict]:
-    """CALM entries of one system+mixture (e.g. every lambda of pendulum-2mode), sorted by lambda."""
-    entries = load_index() if entries is None else entries
-    ref = get_scenario(preset_family)
-    out = []
-    for e in entries:
-        if e.get("kind", "calm") != "calm":
-            continue
-        s = Scenario.from_dict(e["scenario_record"])
-        if s.matches(ref.with_lam(s.lam)):
-            out.append(e)
-    return sorted(out, key=lambda e: e["lam"])
-
-
 # ------------------------------------------------------------------------------------------ rebuild
 def build_one(spec: Spec) -> dict:
     """Train, evaluate and save one pair; returns its index entry (runs in a worker process)."""
@@ -168,7 +156,12 @@ def rebuild_all(jobs: int = 2, only: list[str] | None = None) -> int:
             bar.set_postfix_str(f"{entry['name']} J={entry['metrics']['cost_mean']:.1f}")
             bar.update()
     order = [s.name for s in specs()]
-    entries = sorted(keep.values(), key=lambda e: order.index(e["name"]) if e["name"] in order else len(order))
+    for name in set(keep) - set(order):  # entries that are no longer specified
+        stale = PRETRAINED_DIR / f"{name}.safetensors"
+        if stale.exists():
+            stale.unlink()
+        del keep[name]
+    entries = sorted(keep.values(), key=lambda e: order.index(e["name"]))
     with open(index_path(), "w") as f:
         json.dump(entries, f, indent=1)
         f.write("\n")

@@ -23,7 +23,7 @@ import numpy as np
 
 from .metrics import EVAL_HORIZON, best_of, evaluate, landscape, periodic_front, threshold_front, visited_errors
 from .policies import LinearEstimator
-from .pretrained import find_pretrained, load_entry, load_index, sweep_entries
+from .pretrained import find_pretrained, load_entry, load_index
 from .scenarios import PAPER_RESULTS, PRESET_NAMES, get_scenario
 
 TAU_POINTS = 60
@@ -144,13 +144,10 @@ def export_figures(results: list[dict], outdir: Path, seed: int = 0) -> list[Pat
         written.append(_write(fig, outdir / f"{s.name}-trajectory.html"))
         curves = [dict(name=f"{k.replace('_', ' ')}", transmissions=f["transmissions"], cost=f["cost"],
                        dash="dot" if "periodic" in k else "solid") for k, f in res["fronts"].items()]
-        family = "tracking-4mode-lam15" if s.name.startswith("tracking") else s.name
-        sweep = sweep_entries(family, entries)
-        if len(sweep) > 1:
-            curves.append(dict(name="CALM (λ sweep)", transmissions=[e["metrics"]["transmissions_mean"] for e in sweep],
-                               cost=[e["metrics"]["cost_mean"] - (e["lam"] - s.lam) * e["metrics"]["transmissions_mean"]
-                                     * _discount_factor(e) for e in sweep],
-                               labels=[f"λ={e['lam']:g}" for e in sweep], color="black"))
+        sweep = calm_front(s, entries, episodes=64, seed=seed)
+        if sweep is not None:
+            curves.append(dict(name="CALM (λ sweep)", transmissions=sweep["transmissions"], cost=sweep["cost"],
+                               labels=[f"trained at λ={v:g}" for v in sweep["value"]], color="black"))
         points = [dict(name="CALM pair", transmissions=res["rows"]["calm"]["transmissions_mean"],
                        cost=res["rows"]["calm"]["cost_mean"])]
         if "calm" in res["paper"]:
@@ -161,13 +158,25 @@ def export_figures(results: list[dict], outdir: Path, seed: int = 0) -> list[Pat
     return written
 
 
-def _discount_factor(entry: dict) -> float:
-    """Average discount weight of a transmission: turns a pair's J at its own lambda into J at another.
-
-    J(lam') = J(lam) + (lam' - lam) * sum_t g^t delta_t; we use sum_t g^t delta_t ~ tx * mean(g^t).
+def calm_front(scenario, entries=None, episodes: int = 100, seed: int = 0) -> dict | None:
+    """CALM's own Pareto front: every pretrained pair of this system and mixture (trained at its own
+    lambda), evaluated at ``scenario``'s lambda on common episodes. None when fewer than two exist.
     """
-    g = 0.9999
-    return (1 - g ** EVAL_HORIZON) / (1 - g) / EVAL_HORIZON
+    from .rollout import draw
+    entries = load_index() if entries is None else entries
+    sweep = [e for e in entries if e.get("kind", "calm") == "calm"
+             and get_scenario(e["scenario"], lam=scenario.lam).matches(scenario)]
+    if len(sweep) < 2:
+        return None
+    sweep.sort(key=lambda e: e["lam"])
+    draws = draw(scenario, episodes, EVAL_HORIZON, seed)
+    rows = []
+    for e in sweep:
+        pair = load_entry(e)
+        m = evaluate(scenario, pair.scheduler, pair.estimator, draws=draws)
+        rows.append((e["lam"], m["transmissions_mean"], m["cost_mean"], m["cost_ci95"]))
+    value, tx, cost, ci = (np.array(c) for c in zip(*rows))
+    return {"value": value, "transmissions": tx, "cost": cost, "cost_ci95": ci, "episodes": episodes, "seed": seed}
 
 
 def _extent(rec, dims) -> tuple[float, float, float, float]:

@@ -16,7 +16,7 @@ from calm_viz.app.worker import (Catalog, Request, Session, Settings, Task, Work
 from calm_viz.checkpoint import new_pair, save_pair
 from calm_viz.scenarios import get_scenario
 
-FAST = dict(quick_episodes=8, full_episodes=16, quick_front_episodes=4, full_front_episodes=4)
+FAST = dict(quick_episodes=8, full_episodes=16, quick_front_episodes=4, full_front_episodes=4, full_delay=0.0)
 """Small evaluations: these tests check plumbing, not numbers."""
 
 
@@ -196,6 +196,32 @@ def test_worker_survives_a_failing_request():
     assert w.handled == ["evaluate", "episode"]
 
 
+# ------------------------------------------------------------------------------- lambda re-pricing
+def test_repriced_rollouts_equal_a_fresh_evaluation_at_any_lambda():
+    from calm_viz import metrics
+    from calm_viz.app.worker import simulate_families, simulate_pair
+    from calm_viz.policies import LinearEstimator, PeriodicScheduler, ThresholdScheduler
+    s = get_scenario("pendulum-2mode")
+    pair = new_pair(s, hidden=16, layers=1)
+    priced = simulate_pair(s, pair.scheduler, pair.estimator, 12, seed=3)
+    linear = LinearEstimator(s.system, s.noise)
+    taus = np.array([0.5, 5.0, 50.0], dtype=np.float32)
+    thr, per = simulate_families(s, [(ThresholdScheduler, taus), (PeriodicScheduler, (1, 3))], linear, 6, seed=3)
+    for lam in (0.0, 45.0, 300.0):
+        sl = s.with_lam(lam)
+        ref = metrics.evaluate(sl, pair.scheduler, pair.estimator, episodes=12, seed=3)
+        got = priced.summary(lam)
+        for key in ("cost_mean", "cost_ci95", "transmissions_mean", "transmissions_ci95", "error_per_step",
+                    "transmission_rate", "diverged_episodes"):
+            assert got[key] == pytest.approx(ref[key], rel=1e-6, abs=1e-9), (lam, key)
+        for fam, front in ((metrics.threshold_front(sl, linear, taus=taus, episodes=6, seed=3), thr),
+                           (metrics.periodic_front(sl, linear, ks=(1, 3), episodes=6, seed=3), per)):
+            mine = front.front(lam)
+            for key in ("transmissions", "transmissions_ci95", "cost", "cost_ci95"):
+                np.testing.assert_allclose(mine[key], fam[key], rtol=1e-6, err_msg=f"{lam} {key}")
+            np.testing.assert_allclose(mine["value"], fam["value"])
+
+
 # --------------------------------------------------------------------------------------- matching
 def test_catalog_matches_exactly_system_lambda_and_weights(vdp_index):
     cat = Catalog(vdp_index)
@@ -263,7 +289,9 @@ def test_session_loads_the_exact_match_and_marks_other_settings_not_trained(vdp_
     assert "CALM lambda sweep (pretrained)" in [c["name"] for c in view.evaluations[-1].curves]
     assert "threshold + CALM estimator" in [c["name"] for c in view.evaluations[-1].curves]
 
+    misses = session.cache.misses
     run(session, "evaluate", Settings("vdp-2mode", "vdp", 1.5, (0.3, 0.7)))  # no pair for lambda 1.5
+    assert session.cache.misses == misses  # a lambda move re-prices, it does not simulate
     st = view.evaluations[-1].status
     assert (st["name"], st["trained_for_settings"]) == ("vdp-2mode", False)
     assert st["trained_for"] == describe_scenario(get_scenario("vdp-2mode"))

@@ -93,15 +93,17 @@ class Dashboard:
         self.messages: list[tuple[str, str]] = []
         """(level, text) of every message shown, newest last."""
         self.last_evaluation: Evaluation | None = None
+        self._sent: dict[int, str] = {}
+        self._scene_key = None
         self.session = Session(self, **(session_kw or {}))
         self.worker = Worker(self.session.handle, on_error=self.session.on_error)
-        self._build_gui(scenario_name)
+        self._build_gui(scenario_name, autoplay)
         self.scene = SystemScene(server, autoplay=autoplay, on_frame=self._on_scene_frame)
         self.scene.set_system(get_scenario(scenario_name).system_name)
         self.post("evaluate")
 
     # ------------------------------------------------------------------------------------ layout
-    def _build_gui(self, scenario_name: str) -> None:
+    def _build_gui(self, scenario_name: str, autoplay: bool) -> None:
         gui = self.server.gui
         gui.configure_theme(show_share_button=False, brand_color=(214, 96, 77))
         preset = get_scenario(scenario_name)
@@ -133,7 +135,7 @@ class Dashboard:
             labels = list(preset.system.state_labels)
             self.gui_dim_x = gui.add_dropdown("Landscape x", labels, initial_value=labels[0], visible=len(labels) > 2)
             self.gui_dim_y = gui.add_dropdown("Landscape y", labels, initial_value=labels[1], visible=len(labels) > 2)
-            self.gui_play = gui.add_checkbox("Replay", True)
+            self.gui_play = gui.add_checkbox("Replay", autoplay)
             self.gui_frame = gui.add_slider("Frame", 0, 499, 1, 0)
 
         gui.main_panel.dock_left()
@@ -275,11 +277,11 @@ class Dashboard:
         scenario = ev.scenario
         fig_pareto = figures.pareto_figure(
             ev.curves, ev.points,
-            title=f"Pareto at lambda = {scenario.lam:g} ({scenario.system_name}; {ev.stage}: pair on "
+            title=f"Pareto at lambda = {scenario.lam:g}, weights {weights_label(scenario)} ({ev.stage}: pair on "
                   f"{ev.status['episodes']} episodes, fronts on {ev.status.get('front_episodes', '?')})")
         if ev.stage == "full":
             with self.server.atomic():
-                self.plot_pareto.figure = fig_pareto
+                self._draw(self.plot_pareto, fig_pareto)
                 self._write_status(ev.status)
             self.last_evaluation = ev
             return
@@ -291,30 +293,45 @@ class Dashboard:
                                             mode_weights=scenario.noise.weights.tolist(), title=land_title)
         fig_traj = self._trajectory_figure(ev.episode)
         with self.server.atomic():
-            self.plot_landscape.figure = fig_land
-            self.plot_pareto.figure = fig_pareto
-            self.plot_trajectories.figure = fig_traj
+            self._draw(self.plot_landscape, fig_land)
+            self._draw(self.plot_pareto, fig_pareto)
+            self._draw(self.plot_trajectories, fig_traj)
             self._write_status(ev.status)
-        self.scene.set_episode(ev.episode)
-        self._sync(lambda: setattr(self.gui_frame, "max", max(1, len(ev.episode["delta"]) - 1)))
+        self._show_scene(ev.episode)
         self.last_evaluation = ev
 
+    def _draw(self, handle, fig) -> None:
+        """Send ``fig`` unless the browser already has exactly this figure (a hidden tab would
+        redraw it for nothing)."""
+        if self._sent.get(id(handle)) != (json := fig.to_json()):
+            handle.figure = fig
+            self._sent[id(handle)] = json
+
+    def _show_scene(self, episode: dict) -> None:
+        if episode.get("key") is not None and episode.get("key") == self._scene_key:
+            return
+        self._scene_key = episode.get("key")
+        self.scene.set_episode(episode)
+        self._sync(lambda: setattr(self.gui_frame, "max", max(1, len(episode["delta"]) - 1)))
+
     def _trajectory_figure(self, ep: dict):
-        title = (f"Trajectory: episode {ep['index']} of seed {ep['seed']}, {int(np.sum(ep['delta']))} transmissions, "
-                 f"J_500 {ep['cost']:.0f} at lambda {ep['lam']:g}")
+        # nothing here depends on lambda, so a lambda move does not resend (and redraw) this figure
+        title = (f"Trajectory: episode {ep['index']} of seed {ep['seed']}, {int(np.sum(ep['delta']))} transmissions "
+                 f"in {len(ep['delta'])} steps")
         return figures.trajectory_figure(ep["x"], ep["xhat"], ep["delta"], labels=ep["labels"], title=title)
 
     def show_episode(self, episode: dict) -> None:
-        self.plot_trajectories.figure = self._trajectory_figure(episode)
-        self.scene.set_episode(episode)
+        self._draw(self.plot_trajectories, self._trajectory_figure(episode))
+        self._show_scene(episode)
 
     def show_landscape(self, ev: Evaluation) -> None:
         scenario = ev.scenario
         dims = ", ".join(scenario.system.state_labels[d] for d in ev.landscape["dims"])
-        self.plot_landscape.figure = figures.landscape_figure(
+        fig = figures.landscape_figure(
             ev.landscape, ev.visited, labels=scenario.system.state_labels,
             mode_weights=scenario.noise.weights.tolist(),
             title=landscape_title(f"slice ({dims})", scenario, ev.visited))
+        self._draw(self.plot_landscape, fig)
 
     def show_progress(self, progress: dict, history: list[dict]) -> None:
         frac = float(progress.get("fraction") or 0.0)
@@ -361,6 +378,10 @@ class Dashboard:
     def close(self) -> None:
         self.worker.close()
         self.scene.close()
+
+
+def weights_label(scenario) -> str:
+    return "(" + ", ".join(f"{w:.2f}" for w in scenario.noise.weights.tolist()) + ")"
 
 
 def landscape_title(what: str, scenario, visited: dict) -> str:

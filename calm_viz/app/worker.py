@@ -25,6 +25,7 @@ import math
 import threading
 import time
 import traceback
+from collections import OrderedDict
 from dataclasses import dataclass, field, replace
 from typing import Any, Callable, Protocol
 
@@ -32,8 +33,8 @@ import numpy as np
 import torch
 
 from .. import metrics
-from ..rollout import draw
-from ..policies import LinearEstimator, ThresholdScheduler
+from ..rollout import draw, simulate
+from ..policies import LinearEstimator, PeriodicScheduler, ThresholdScheduler
 from ..noise import GaussianMixture
 from ..scenarios import Scenario, get_scenario
 from ..systems import get_system
@@ -56,6 +57,8 @@ LANDSCAPE_MARGIN = 1.3
 """The landscape spans +-LANDSCAPE_MARGIN times the 99th percentile of the visited |e_i|."""
 VISITED_POINTS = 2000
 """Visited errors drawn on the landscape (subsampled)."""
+FULL_DELAY_S = 0.4
+"""The full stage starts after this long without a newer request (so a drag does not start it)."""
 PROGRESS_HZ = 4.0
 """Training progress reaches the view at most this often."""
 LIGHT_KINDS = ("episode", "landscape")
@@ -369,6 +372,126 @@ def weights_match(a: Scenario, b: Scenario, tol: float = 1e-6) -> bool:
     return a.system_name == b.system_name and a.with_lam(b.lam).matches(b, tol)
 
 
+# --------------------------------------------------------------------------- lambda-free evaluation
+@dataclass
+class Priced:
+    """The parts of J_500 that do not depend on lambda, per episode, for K policies on common draws.
+
+    The cost of step t is ``||x_t - xhat_t||^2 + lam * delta_t`` (rollout step 3) and, for a fixed
+    scheduler and estimator, neither the states nor the decisions depend on lambda. So
+    ``J_500(lam) = error + lam * sent`` with ``error`` the discounted squared-error sum and ``sent``
+    the discounted transmission count of each episode: moving the lambda slider re-prices cached
+    rollouts instead of simulating again (:meth:`summary` equals :func:`metrics.evaluate` at any lambda).
+    """
+
+    error: np.ndarray
+    """(K, N) discounted squared-error sums."""
+    sent: np.ndarray
+    """(K, N) discounted transmission counts."""
+    transmissions: np.ndarray
+    """(K, N) transmissions per episode."""
+    fixed: list[dict]
+    """Per policy, the lambda-free summary entries (error per step, transmission rate, diverged)."""
+    values: np.ndarray | None = None
+    """(K,) the family's parameter (tau or k), or None for a single pair."""
+    record: Any = None
+    """The record (single policies only), for episodes and the landscape."""
+
+    @classmethod
+    def from_record(cls, record, k: int = 1, values=None, keep: bool = False) -> "Priced":
+        n = record.episodes // k
+        sent = metrics.discounted_cost(replace(record, cost=record.delta)).numpy().reshape(k, n)
+        total = metrics.discounted_cost(record).numpy().reshape(k, n)
+        tx = record.delta.sum(0).double().numpy().reshape(k, n)
+        err = ((record.x - record.xhat) ** 2).sum(-1).reshape(record.horizon, k, n)
+        rate = record.delta.reshape(record.horizon, k, n)
+        div = record.diverged.reshape(k, n)
+        fixed = [{"error_per_step": err[:, i].mean().item(), "transmission_rate": rate[:, i].mean().item(),
+                  "diverged_episodes": int(div[i].sum().item())} for i in range(k)]
+        return cls(total - record.lam * sent, sent, tx, fixed, None if values is None else np.asarray(values),
+                   record if keep else None)
+
+    def costs(self, lam: float) -> np.ndarray:
+        """(K, N) J_500 of each episode at ``lam``."""
+        return self.error + lam * self.sent
+
+    def summary(self, lam: float, i: int = 0) -> dict:
+        """As :func:`metrics.summarize` for policy ``i`` at ``lam``."""
+        cost_mean, cost_ci = metrics.mean_ci(torch.from_numpy(self.costs(lam)[i]))
+        tx_mean, tx_ci = metrics.mean_ci(torch.from_numpy(self.transmissions[i]))
+        return {"cost_mean": cost_mean, "cost_ci95": cost_ci, "transmissions_mean": tx_mean,
+                "transmissions_ci95": tx_ci, **self.fixed[i], "episodes": self.error.shape[1]}
+
+    def front(self, lam: float) -> dict:
+        """As :func:`metrics.sweep` at ``lam``: arrays over the K parameter values."""
+        rows = [self.summary(lam, i) for i in range(len(self.fixed))]
+        col = lambda key: np.array([r[key] for r in rows])  # noqa: E731
+        return {"value": self.values, "transmissions": col("transmissions_mean"),
+                "transmissions_ci95": col("transmissions_ci95"), "cost": col("cost_mean"),
+                "cost_ci95": col("cost_ci95")}
+
+
+class _Blocks:
+    """Several schedulers side by side on consecutive slices of one batch (one rollout for all)."""
+
+    def __init__(self, parts: list[tuple[Any, int]]):
+        self.parts = parts
+
+    def transmit_prob(self, e, t, aoi):
+        out, a = [], 0
+        for scheduler, n in self.parts:
+            out.append(scheduler.transmit_prob(e[a:a + n], t, aoi[a:a + n]))
+            a += n
+        return torch.cat(out)
+
+
+def simulate_families(scenario: Scenario, families: list[tuple[Any, Any]], estimator, episodes: int,
+                      seed: int) -> list[Priced]:
+    """Scheduler families ``[(make_scheduler, values), ...]`` with one estimator on common random
+    numbers, all in one batched rollout (as :func:`metrics.sweep` does for one family), kept per
+    episode so that they can be re-priced at any lambda."""
+    sizes = [len(values) for _, values in families]
+    draws = draw(scenario, episodes, metrics.EVAL_HORIZON, seed).repeat(sum(sizes))
+    parts = [(make(torch.as_tensor(np.asarray(values)).repeat_interleave(episodes)), len(values) * episodes)
+             for make, values in families]
+    with torch.inference_mode():
+        whole = Priced.from_record(simulate(scenario, _Blocks(parts), estimator, draws), sum(sizes))
+    out, a = [], 0
+    for (_, values), k in zip(families, sizes):
+        out.append(Priced(whole.error[a:a + k], whole.sent[a:a + k], whole.transmissions[a:a + k],
+                          whole.fixed[a:a + k], np.asarray(values)))
+        a += k
+    return out
+
+
+def simulate_pair(scenario: Scenario, scheduler, estimator, episodes: int, seed: int, keep: bool = False) -> Priced:
+    draws = draw(scenario, episodes, metrics.EVAL_HORIZON, seed)
+    with torch.inference_mode():
+        return Priced.from_record(simulate(scenario, scheduler, estimator, draws), keep=keep)
+
+
+class RolloutCache:
+    """Least-recently-used :class:`Priced` results, keyed by what the rollouts depend on (the
+    policies, the mixture, the seed, the episode count) and never by lambda."""
+
+    def __init__(self, size: int = 96):
+        self.size = size
+        self._items: OrderedDict = OrderedDict()
+        self.hits = self.misses = 0
+
+    def get(self, key, compute: Callable[[], Priced]) -> Priced:
+        if key in self._items:
+            self.hits += 1
+            self._items.move_to_end(key)
+            return self._items[key][0]
+        self.misses += 1
+        value = compute()
+        self._items[key] = (value, key)
+        while len(self._items) > self.size:
+            self._items.popitem(last=False)
+        return value
+
+
 class Session:
     """The dashboard's state and the tasks the worker runs; see the module docstring.
 
@@ -379,12 +502,14 @@ class Session:
 
     def __init__(self, view: View, *, pretrained=None, train_fn=None, get_budget=None,
                  quick_episodes: int = QUICK_EPISODES, full_episodes: int = FULL_EPISODES,
-                 quick_front_episodes: int = QUICK_FRONT_EPISODES, full_front_episodes: int = FULL_FRONT_EPISODES):
+                 quick_front_episodes: int = QUICK_FRONT_EPISODES, full_front_episodes: int = FULL_FRONT_EPISODES,
+                 full_delay: float = FULL_DELAY_S):
         self.view = view
         self.catalog = Catalog(pretrained)
         self._train_fn, self._get_budget = train_fn, get_budget
         self.quick_episodes, self.full_episodes = quick_episodes, full_episodes
         self.quick_front_episodes, self.full_front_episodes = quick_front_episodes, full_front_episodes
+        self.full_delay = full_delay
         self.settings: Settings | None = None
         """The last valid settings."""
         self.scenario: Scenario | None = None
@@ -394,6 +519,8 @@ class Session:
         self.history: list[dict] = []
         self.record = None
         """The current pair's quick-stage record (episodes shown on demand)."""
+        self.rollout: Priced | None = None
+        self.cache = RolloutCache()
         self.episode_index = 0
         self.last_evaluation: Evaluation | None = None
         self._baseline_scheduler = None
@@ -577,7 +704,8 @@ class Session:
         return {"x": ep.x[:, 0].numpy(), "xhat": ep.xhat[:, 0].numpy(), "delta": ep.delta[:, 0].numpy(),
                 "labels": scenario.system.state_labels, "system": scenario.system_name,
                 "index": self.episode_index, "seed": self.settings.seed, "lam": scenario.lam,
-                "cost": float(metrics.discounted_cost(ep)[0])}
+                "cost": float(self.rollout.costs(scenario.lam)[0, self.episode_index]),
+                "key": (id(self.record), self.episode_index)}
 
     def _landscape(self, scheduler, scenario: Scenario) -> tuple[dict, dict]:
         visited = metrics.visited_errors(self.record, max_points=VISITED_POINTS)
@@ -607,26 +735,51 @@ class Session:
             "episodes": episodes,
         }
 
+    # ------------------------------------------------------------------- cached, lambda-free rollouts
+    def _key(self, scenario: Scenario, *parts) -> tuple:
+        return (scenario.system_name, tuple(round(w, 12) for w in scenario.noise.weights.tolist()),
+                self.settings.seed, *parts)
+
+    def _pair_rollout(self, scenario: Scenario, scheduler, estimator, skey, ekey, episodes: int, keep=False) -> Priced:
+        key = self._key(scenario, "pair", skey, ekey, episodes, keep)
+        return self.cache.get(key, lambda: simulate_pair(scenario, scheduler, estimator, episodes, self.settings.seed,
+                                                         keep))
+
+    def _families(self, scenario: Scenario, taus, estimator, ekey, episodes: int) -> tuple[Priced, Priced]:
+        """The threshold family over ``taus`` and the periodic family over ``PERIODS``, in one rollout."""
+        key = self._key(scenario, "families", tuple(np.asarray(taus).tolist()), PERIODS, ekey, episodes)
+        return self.cache.get(key, lambda: tuple(simulate_families(
+            scenario, [(ThresholdScheduler, taus), (PeriodicScheduler, PERIODS)], estimator, episodes,
+            self.settings.seed)))
+
+    def _taus(self, scenario: Scenario) -> np.ndarray:
+        """The thresholds swept: fixed per preset (not per lambda), so a lambda move re-uses them."""
+        preset = _base_scenario(self.settings.scenario_name, self.settings.system)
+        return metrics.default_taus(preset, QUICK_TAUS).astype(np.float32)
+
     def _evaluate(self, task: Task, scenario: Scenario, *, allow_cancel: bool = True) -> None:
-        """Quick stage, sent at once; then the full stage unless a newer request is waiting."""
+        """Quick stage, sent at once; then, after ``FULL_DELAY_S`` without a newer request, the full stage.
+
+        Rollouts are cached without lambda (:class:`Priced`), so a lambda move only re-prices them.
+        """
         t0 = time.perf_counter()
-        settings = self.settings
-        seed, q = settings.seed, self.quick_episodes
+        settings, lam = self.settings, scenario.lam
+        q, qf = self.quick_episodes, self.quick_front_episodes
         linear = LinearEstimator(scenario.system, scenario.noise)
         pair = self.current.pair
-        taus = metrics.default_taus(scenario, QUICK_TAUS)
-        draws = draw(scenario, q, metrics.EVAL_HORIZON, seed)
-        qf = self.quick_front_episodes
-        thr_lin = metrics.threshold_front(scenario, linear, taus=taus, episodes=qf, seed=seed)
-        per_lin = metrics.periodic_front(scenario, linear, ks=PERIODS, episodes=qf, seed=seed)
+        taus = self._taus(scenario)
+        thr, per = self._families(scenario, taus, linear, "linear", qf)
+        thr_lin, per_lin = thr.front(lam), per.front(lam)
         best = metrics.best_of(thr_lin)
         self._baseline_scheduler = ThresholdScheduler(float(best["value"]))
         if pair is not None:
-            summary, self.record = metrics.evaluate(scenario, pair.scheduler, pair.estimator, draws=draws,
-                                                    return_record=True)
+            rollout = self._pair_rollout(scenario, pair.scheduler, pair.estimator, pair.scheduler, pair.estimator, q,
+                                         keep=True)
         else:
-            summary, self.record = metrics.evaluate(scenario, self._baseline_scheduler, linear, draws=draws,
-                                                    return_record=True)
+            rollout = self._pair_rollout(scenario, self._baseline_scheduler, linear, ("tau", float(best["value"])),
+                                         "linear", q, keep=True)
+        self.rollout, self.record = rollout, rollout.record
+        summary = rollout.summary(lam)
         self.episode_index = min(self.episode_index, q - 1)
         land, visited = self._landscape(self._scheduler_for_landscape(), scenario)
         curves = [_curve("threshold + linear", thr_lin, "tau", color="#1f77b4"),
@@ -641,19 +794,21 @@ class Session:
         self.view.show_evaluation(ev)
         self.last_evaluation = ev
         t1 = time.perf_counter()
-        ev.timings = {"stage": "quick", "queued_s": t0 - task.request.posted_at, "compute_s": t_compute,
-                      "send_s": t1 - t0 - t_compute, "total_s": t1 - task.request.posted_at}
+        ev.timings = {"stage": "quick", "lam": lam, "queued_s": t0 - task.request.posted_at,
+                      "compute_s": t_compute, "send_s": t1 - t0 - t_compute, "total_s": t1 - task.request.posted_at,
+                      "posted_at": task.request.posted_at, "sent_at": t1}
         self.timings.append(ev.timings)
 
         def stale() -> bool:
             return allow_cancel and (task.cancel.is_set() or task.superseded())
 
-        if stale():
+        # ---- full stage, after a pause (a slider being dragged sends a request every ~50 ms)
+        if (allow_cancel and self.full_delay > 0 and task.cancel.wait(self.full_delay)) or stale():
             return
-        # ---- full stage
+        t2 = time.perf_counter()
         ff = self.full_front_episodes
-        thr_lin = metrics.threshold_front(scenario, linear, taus=taus, episodes=ff, seed=seed)
-        per_lin = metrics.periodic_front(scenario, linear, ks=PERIODS, episodes=ff, seed=seed)
+        thr, per = self._families(scenario, taus, linear, "linear", ff)
+        thr_lin, per_lin = thr.front(lam), per.front(lam)
         best = metrics.best_of(thr_lin)
         full_curves = [_curve("threshold + linear", thr_lin, "tau", color="#1f77b4"),
                        _curve("periodic + linear", per_lin, "k", color="#2ca02c")]
@@ -661,21 +816,21 @@ class Session:
         if stale():
             return
         if pair is None:
-            summary = metrics.evaluate(scenario, self._baseline_scheduler, linear, episodes=self.full_episodes, seed=seed)
+            summary = self._pair_rollout(scenario, self._baseline_scheduler, linear,
+                                         ("tau", float(self._baseline_scheduler.tau)), "linear",
+                                         self.full_episodes).summary(lam)
         else:
-            summary = metrics.evaluate(scenario, pair.scheduler, pair.estimator, episodes=self.full_episodes, seed=seed)
+            summary = self._pair_rollout(scenario, pair.scheduler, pair.estimator, pair.scheduler, pair.estimator,
+                                         self.full_episodes).summary(lam)
             full_points.append(_point(self._pair_label(), summary, symbol="star", color="#d62728"))
             if stale():
                 return
-            for name, fam, key in (("threshold + CALM estimator", metrics.threshold_front, "tau"),
-                                   ("periodic + CALM estimator", metrics.periodic_front, "k")):
-                kw = {"taus": taus} if key == "tau" else {"ks": PERIODS}
-                front = fam(scenario, pair.estimator, episodes=q, seed=seed, **kw)
-                full_curves.append(_curve(name, front, key, dash="dash",
-                                          color="#1f77b4" if key == "tau" else "#2ca02c"))
-                if stale():
-                    return
-        sweep = self._sweep(scenario, seed, stale)
+            thr, per = self._families(scenario, taus, pair.estimator, pair.estimator, q)
+            full_curves += [_curve("threshold + CALM estimator", thr.front(lam), "tau", dash="dash", color="#1f77b4"),
+                            _curve("periodic + CALM estimator", per.front(lam), "k", dash="dash", color="#2ca02c")]
+            if stale():
+                return
+        sweep = self._sweep(scenario, stale)
         if sweep is None:
             return
         if sweep["transmissions"]:
@@ -686,25 +841,26 @@ class Session:
         if baseline is not None:
             try:
                 _, p = self._load_entry(baseline)
-                s = metrics.evaluate(scenario, p.scheduler, linear, episodes=q, seed=seed)
+                s = self._pair_rollout(scenario, p.scheduler, linear, p.scheduler, "linear", q).summary(lam)
                 full_points.append(_point("PPO + linear", s, symbol="square", color="#9467bd", size=11))
             except (ValueError, OSError) as exc:
                 self.view.show_message(f"baseline {baseline.get('name', '?')!r} could not be loaded: {exc}", "error")
         status = self._status(scenario, summary, state="idle", episodes=self.full_episodes)
         status["front_episodes"] = ff
         full = Evaluation(settings, scenario, "full", status, ev.episode, land, visited, full_curves, full_points)
-        t2 = time.perf_counter()
+        t3 = time.perf_counter()
         self.view.show_evaluation(full)
         self.last_evaluation = full
-        t3 = time.perf_counter()
-        full.timings = {"stage": "full", "compute_s": t2 - t1, "send_s": t3 - t2, "total_s": t3 - task.request.posted_at}
+        t4 = time.perf_counter()
+        full.timings = {"stage": "full", "lam": lam, "compute_s": t3 - t2, "send_s": t4 - t3,
+                        "total_s": t4 - task.request.posted_at, "posted_at": task.request.posted_at, "sent_at": t4}
         self.timings.append(full.timings)
 
     def _pair_label(self) -> str:
         cur = self.current
         return f"CALM ({cur.name})" if cur.source == SOURCE_PRETRAINED else f"CALM ({cur.source})"
 
-    def _sweep(self, scenario: Scenario, seed: int, stale) -> dict | None:
+    def _sweep(self, scenario: Scenario, stale) -> dict | None:
         """Every pretrained CALM pair on this system and mixture, evaluated at the current lambda."""
         out = {"transmissions": [], "cost": [], "labels": []}
         try:
@@ -716,7 +872,8 @@ class Session:
                 _, pair = self._load_entry(entry)
             except (ValueError, OSError):
                 continue
-            s = metrics.evaluate(scenario, pair.scheduler, pair.estimator, episodes=self.quick_episodes, seed=seed)
+            s = self._pair_rollout(scenario, pair.scheduler, pair.estimator, pair.scheduler, pair.estimator,
+                                   self.quick_episodes).summary(scenario.lam)
             out["transmissions"].append(s["transmissions_mean"])
             out["cost"].append(s["cost_mean"])
             out["labels"].append(f"trained at lambda {ref.lam:g}")

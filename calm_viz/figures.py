@@ -24,14 +24,14 @@ from typing import Mapping, Sequence
 import numpy as np
 import plotly.graph_objects as go
 
-MODE_COLORS = ("#1f77b4", "#d62728", "#2ca02c", "#9467bd", "#8c564b", "#e377c2")
-"""One colour per noise mode (visited errors, weight labels)."""
+MODE_COLORS = ("#08306b", "#7f2704", "#00602b", "#54278f", "#8c564b", "#e377c2")
+"""One colour per noise mode (visited errors), dark so they read on both landscape colours."""
 TRUE_COLOR = "#222222"
 ESTIMATE_COLOR = "#ff7f0e"
 TRANSMIT_COLOR = "#d62728"
-SILENT_RGB, TRANSMIT_RGB = "rgb(222, 235, 247)", "rgb(253, 174, 107)"
+SILENT_RGB, TRANSMIT_RGB = "rgb(178, 235, 242)", "rgb(244, 150, 140)"
 LANDSCAPE_COLORSCALE = [[0.0, SILENT_RGB], [0.5, "rgb(250, 250, 250)"], [1.0, TRANSMIT_RGB]]
-"""P(transmit): silent (blue) below 0.5, transmit (orange) above."""
+"""P(transmit): silent (cyan) below 0.5, transmit (red) above, as in the paper's landscapes."""
 TRAINING_PANELS = (("J", "validation J_500"), ("transmission_rate", "transmission rate"),
                    ("approx_kl", "approx KL"), ("clip_frac", "clip fraction"),
                    ("entropy", "entropy"), ("explained_var", "explained variance"))

@@ -369,8 +369,9 @@ def test_session_next_episode_and_landscape_redraw(vdp_index):
 class FakeTrain:
     """Stands in for calm_viz.train.train: records its arguments, reports progress, honours stop."""
 
-    def __init__(self, status="finished", run_until_stopped=False, iterations=5):
+    def __init__(self, status="finished", run_until_stopped=False, iterations=5, pause=0.02):
         self.calls, self.status, self.until_stopped, self.iterations = [], status, run_until_stopped, iterations
+        self.pause = pause
 
     def __call__(self, scenario, config, *, seed=0, init=None, callback=None, stop=None):
         self.calls.append(SimpleNamespace(scenario=scenario, config=config, seed=seed, init=init))
@@ -389,7 +390,7 @@ class FakeTrain:
             callback(p)
             if not self.until_stopped and i >= self.iterations:
                 break
-            time.sleep(0.02)
+            time.sleep(self.pause)
         self.ended_at = time.monotonic()
         from calm_viz.checkpoint import Pair
         out = Pair(pair.scheduler, pair.estimator, scenario, {"source": "trained"})
@@ -445,12 +446,9 @@ def test_stop_and_system_switch_end_training_within_a_second(vdp_index):
         t0 = time.monotonic()
         worker.stop()
         assert worker.wait_idle(30)
-        assert fake.ended_at - t0 < 1.0
+        assert fake.ended_at - t0 < 1.0 and session.stop_latency_s < 1.0
         assert "training stopped" in view.texts("warning")[-1]
         assert session.current.source == "trained now" and view.evaluations[-1].status["trained_for_settings"]
-        # the progress reaches the view at a bounded rate
-        assert len(view.progress) < len(fake.calls) * 100
-
         n = len(view.progress)
         worker.post(Request("train", Settings.preset("vdp-2mode")))
         while len(view.progress) == n:
@@ -462,6 +460,20 @@ def test_stop_and_system_switch_end_training_within_a_second(vdp_index):
         assert session.by_system["vdp"].source == "trained now"
     finally:
         worker.close()
+
+
+def test_training_progress_reaches_the_view_at_a_bounded_rate(vdp_index):
+    from calm_viz.app.worker import PROGRESS_HZ
+    view = RecordingView()
+    fake = FakeTrain(iterations=400, pause=0.002)
+    session = Session(view, pretrained=vdp_index, train_fn=fake, get_budget=lambda name: SimpleNamespace(budget=name),
+                      **FAST)
+    t0 = time.monotonic()
+    run(session, "train", Settings.preset("vdp-2mode"))
+    elapsed = time.monotonic() - t0
+    assert len(session.history) == 400  # every iteration is kept for the Training plot ...
+    assert len(view.progress) <= elapsed * PROGRESS_HZ + 3  # ... but the GUI hears of them a few times a second
+    assert view.progress[-1][0]["phase"] == "done" and len(view.progress[-1][1]) == 400
 
 
 def test_real_tiny_training_warm_start_through_the_session():
@@ -555,6 +567,44 @@ def test_dashboard_scenario_switch_resets_the_controls(dashboard):
     d.gui_dim_y.value = "theta"
     settle(d)
     assert "slice (u, theta)" in d.plot_landscape.figure.layout.title.text
+
+
+def test_dashboard_system_variant(dashboard):
+    d = dashboard
+    assert d.gui_system.options == ("vdp", "vdp-literal")
+    d.gui_system.value = "vdp-literal"
+    settle(d)
+    assert "settings: vdp-literal, lambda 0.7" in d.gui_status.content
+    assert "not trained for these settings" in d.gui_status.content
+
+
+def test_scene_draws_every_system_and_replays():
+    viser = pytest.importorskip("viser")
+    from calm_viz.app.scene import MAX_SWING, SystemScene, poses
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    scene = SystemScene(server, autoplay=False)
+    try:
+        rng = np.random.default_rng(0)
+        for system, n in (("pendulum", 2), ("tracking", 2), ("boeing747", 4), ("vdp", 2), ("vdp-literal", 2)):
+            x = rng.normal(size=(30, n)) * 10
+            delta = np.zeros(30)
+            delta[5] = 1
+            scene.set_episode({"x": x, "xhat": x + 1, "delta": delta, "system": system})
+            assert scene.system == system and scene.frames == 30
+            scene.show_frame(5)
+            assert scene._flash.visible and scene._link.visible
+            scene.show_frame(6)
+            assert not scene._flash.visible
+        pos, wxyz = poses("pendulum", np.array([[10.0, 0.0], [-10.0, 0.0]]), np.array([10.0, 1.0]))
+        angles = 2 * np.arccos(np.clip(wxyz[:, 0], -1, 1))
+        np.testing.assert_allclose(angles, [MAX_SWING, MAX_SWING], rtol=1e-6)
+        scene.play(True)
+        frame = scene.frame
+        time.sleep(0.3)
+        assert scene.frame != frame  # the replay advances
+    finally:
+        scene.close()
+        server.stop()
 
 
 # ---------------------------------------------------------------------------------------------- CLI

@@ -282,6 +282,8 @@ def test_train_shows_progress_and_stop_stops_it(browser, pendulum):
     page = Page(browser, pendulum)
     try:
         page.tab("Training")
+        pendulum.gui_budget.value = "paper"  # long enough to join and stop it; Stop keeps the best pair so far
+        time.sleep(0.15)
         page.page.get_by_role("button", name="Train", exact=True).click()
         page.wait_text("iterations, ETA", timeout=30000)
         page.page.wait_for_function(
@@ -290,12 +292,23 @@ def test_train_shows_progress_and_stop_stops_it(browser, pendulum):
         page.wait_title("Training", contains="iterations, phase", timeout=30000)
         assert page.page.get_by_role("button", name="Stop", exact=True).is_enabled()
         page.shot("training")
+        # a tab that joins mid-training sees the current state
+        late = Page(browser, pendulum)
+        try:
+            late.wait_text("iterations, ETA", timeout=15000)
+            late.tab("Training")
+            late.wait_title("Training", contains="iterations, phase", timeout=15000)
+            assert late.page.get_by_role("button", name="Stop", exact=True).is_enabled()
+            assert not late.page.get_by_role("button", name="Train", exact=True).is_enabled()
+        finally:
+            late.close()
+        assert pendulum.worker.running == "train"
         time.sleep(0.2)
-        t0 = time.monotonic()
         page.page.get_by_role("button", name="Stop", exact=True).click()
-        page.wait_text("training stopped", timeout=10000)
-        assert time.monotonic() - t0 < 3.0  # Stop ends training within a second; the rest is the round trip
+        page.wait_text("training stopped", timeout=15000)
+        assert pendulum.session.stop_latency_s < 1.0  # from the Stop reaching the server to training returning
         page.wait_text("trained now", timeout=30000)
+        pendulum.gui_budget.value = "fast"
         page.page.wait_for_function(
             "() => { const b = Array.from(document.querySelectorAll('button')).find(b => b.innerText.trim() == 'Train');"
             " return b && !b.disabled }", timeout=30000)

@@ -25,7 +25,7 @@ import viser
 
 from .. import figures
 from ..scenarios import PRESET_NAMES, get_scenario
-from ..systems import SYSTEMS, get_system
+from ..systems import SYSTEMS
 from .scene import SystemScene
 from .worker import (SOURCE_PRETRAINED, Evaluation, Request, Session, Settings, Worker,
                      set_torch_threads)
@@ -38,6 +38,9 @@ LAMBDA_RANGE = 10.0
 BUDGETS = ("tiny", "fast", "paper")
 PLOT_ASPECT = 1.0
 """Height/width of the plots in the docked panel."""
+TRAINING_PLOT_HZ = 1.0
+"""The Training plot redraws at most this often (the progress bar and ETA at the worker's rate):
+six SVG subplots cost a browser tens of milliseconds each time, in every open tab."""
 PANEL_WIDTH = 640
 CONTROL_WIDTH = 330
 
@@ -69,14 +72,9 @@ def rebalance(weights: list[float], k: int, value: float) -> list[float] | None:
 
 
 def compatible_systems(scenario_name: str) -> list[str]:
-    """Systems of the same state dimension as the preset's noise (its own first)."""
-    own = get_scenario(scenario_name)
-    out = [own.system_name]
-    for name in SYSTEMS:
-        if name != own.system_name and get_system(name).dim == own.system.dim and \
-                (name.startswith("vdp") == own.system_name.startswith("vdp")):
-            out.append(name)
-    return out
+    """The preset's system and its variants (``vdp`` and the paper's literal ``vdp-literal``)."""
+    own = get_scenario(scenario_name).system_name
+    return [own] + [name for name in SYSTEMS if name != own and name.startswith(own + "-")]
 
 
 class Dashboard:
@@ -89,7 +87,7 @@ class Dashboard:
         self.server = server
         self._lock = threading.RLock()
         self._syncing = False
-        self._last_progress = 0.0
+        self._last_training_plot = 0.0
         self.messages: list[tuple[str, str]] = []
         """(level, text) of every message shown, newest last."""
         self.last_evaluation: Evaluation | None = None
@@ -343,11 +341,15 @@ class Dashboard:
                 f"ETA {'-' if eta is None else f'{eta:.0f} s'}, "
                 f"validation J {'-' if J is None else f'{J:.0f}'}, "
                 f"{progress.get('steps_per_s', 0.0):.0f} steps/s")
+        now = time.monotonic()
+        redraw = phase in ("start", "done") or now - self._last_training_plot >= 1.0 / TRAINING_PLOT_HZ
         with self.server.atomic():
             self.gui_progress.value = max(0.0, min(100.0, 100.0 * frac))
             self.gui_progress.animated = phase != "done"
             self.gui_eta.content = text
-            self.plot_training.figure = figures.training_figure(history)
+            if redraw:
+                self._last_training_plot = now
+                self.plot_training.figure = figures.training_figure(history)
 
     def show_status(self, status: dict) -> None:
         self._write_status(status)

@@ -118,6 +118,8 @@ class Task:
     def __init__(self, worker: "Worker", request: Request):
         self.worker, self.request = worker, request
         self.cancel = threading.Event()
+        self.cancelled_at: float | None = None
+        """When :meth:`Worker.stop` asked this task to end."""
 
     def superseded(self) -> bool:
         """A newer request is waiting."""
@@ -170,6 +172,7 @@ class Worker:
             if self._task is None:
                 return False
             self._task.cancel.set()
+            self._task.cancelled_at = time.perf_counter()
             return True
 
     def has_pending(self) -> bool:
@@ -524,6 +527,8 @@ class Session:
         self.episode_index = 0
         self.last_evaluation: Evaluation | None = None
         self._baseline_scheduler = None
+        self.stop_latency_s: float | None = None
+        """Seconds from the last Stop to training returning."""
         self.timings: list[dict] = []
         """Server-side timings of each evaluation stage (request posted -> figures sent)."""
 
@@ -656,6 +661,8 @@ class Session:
         self.view.show_message(f"training on {describe_scenario(scenario)} ({config.budget} budget, {start})", "info")
         result = self._train_fn(scenario, config, seed=task.request.settings.seed, init=init,
                                 callback=callback, stop=task.cancel)
+        if task.cancelled_at is not None:
+            self.stop_latency_s = time.perf_counter() - task.cancelled_at
         if result.history:
             self.history = list(result.history)
         last = self.history[-1] if self.history else {"phase": "done", "fraction": 1.0}

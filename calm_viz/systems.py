@@ -17,6 +17,7 @@ Readings of the paper used here (see ``shared/paper/NOTES.md``):
 
 from __future__ import annotations
 
+import functools
 import math
 from dataclasses import dataclass, field
 from typing import Callable
@@ -219,7 +220,9 @@ SYSTEMS: dict[str, Callable[[], System]] = {
 """Builders of the named systems."""
 
 
+@functools.lru_cache(maxsize=None)
 def get_system(name: str) -> System:
+    """The named system, built once (building solves the LQR); systems are immutable, so it is shared."""
     if name not in SYSTEMS:
         raise ValueError(f"unknown system {name!r}; valid: {', '.join(SYSTEMS)}")
     return SYSTEMS[name]()

@@ -80,6 +80,22 @@ class ThresholdScheduler:
         return ((e * e).sum(-1) >= self.tau).float()
 
 
+def forward_linears(net: nn.Sequential, h: torch.Tensor, start: int = 0) -> torch.Tensor:
+    """``net(h)`` for an :func:`mlp`, from its Linear number ``start`` on, without per-module call
+    overhead (the rollout calls the networks 500 times per episode batch; this is ~2x faster at
+    small batches and gives the same numbers: ``nn.Linear`` is this same addmm)."""
+    linears = net[::2] if not hasattr(net, "linears") else net.linears
+    lead = h.shape[:-1]
+    h = h.reshape(-1, h.shape[-1])
+    last = len(linears) - 1
+    for i in range(start, last + 1):
+        lin = linears[i]
+        h = torch.addmm(lin.bias, h, lin.weight.t())
+        if i < last:
+            h = h.relu_()
+    return h.reshape(*lead, h.shape[-1])
+
+
 def mlp(n_in: int, n_out: int, hidden: int, layers: int) -> nn.Sequential:
     mods: list[nn.Module] = []
     width = n_in
@@ -87,7 +103,9 @@ def mlp(n_in: int, n_out: int, hidden: int, layers: int) -> nn.Sequential:
         mods += [nn.Linear(width, hidden), nn.ReLU()]
         width = hidden
     mods.append(nn.Linear(width, n_out))
-    return nn.Sequential(*mods)
+    net = nn.Sequential(*mods)
+    object.__setattr__(net, "linears", tuple(m for m in mods if isinstance(m, nn.Linear)))  # not registered twice
+    return net
 
 
 class LearnedScheduler(nn.Module):
@@ -105,7 +123,7 @@ class LearnedScheduler(nn.Module):
         self.register_buffer("e_scale", torch.ones(dim) if e_scale is None else torch.as_tensor(e_scale, dtype=torch.float32))
 
     def logits(self, e: torch.Tensor) -> torch.Tensor:
-        return self.net(e / self.e_scale).squeeze(-1)
+        return forward_linears(self.net, e / self.e_scale).squeeze(-1)
 
     def transmit_prob(self, e, t=None, aoi=None):
         return torch.sigmoid(self.logits(e))
@@ -174,9 +192,7 @@ class ResidualEstimator(nn.Module):
         n = self.dim
         table = torch.addmm(first.bias, self.aoi_basis, first.weight[:, n:].T)
         h = torch.addmm(table.index_select(0, aoi.clamp(max=AOI_CAP)), xhat, (first.weight[:, :n] / self.x_scale).T)
-        for layer in self.net[1:]:
-            h = layer(h)
-        return self.offset + h
+        return self.offset + forward_linears(self.net, h.relu_(), start=1)
 
     def forward(self, xhat, aoi):
         return self.system.predict(xhat, plus=self.residual(xhat, aoi))

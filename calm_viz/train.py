@@ -25,7 +25,7 @@ from torch import nn
 
 from .checkpoint import Pair, new_pair
 from .metrics import discounted_cost, evaluate
-from .policies import AOI_ONEHOT, aoi_features, mlp
+from .policies import AOI_ONEHOT, aoi_features, forward_linears, mlp
 from .rollout import Record, draw, make_generator, simulate
 from .scenarios import Scenario
 
@@ -160,7 +160,7 @@ class ValueNet(nn.Module):
         self.register_buffer("e_scale", e_scale.clone())
 
     def forward(self, e, aoi):
-        return self.net(torch.cat((e / self.e_scale, aoi_features(aoi)), dim=-1)).squeeze(-1)
+        return forward_linears(self.net, torch.cat((e / self.e_scale, aoi_features(aoi)), dim=-1)).squeeze(-1)
 
 
 def _aoi_before(rec: Record) -> tuple[torch.Tensor, torch.Tensor]:

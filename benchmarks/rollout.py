@@ -48,7 +48,6 @@ def main():
             print(f"{n:>6} {name:<34} {rates[name]:>14,.0f}")
         a, b = rates.values()
         print(f"{n:>6} {'ratio b/a':<34} {b / a:>14.2f}")
-    b1024 = None
     print(f"goal for (b) at N=1024: {GOAL_B_1024:,.0f} env-steps/s")
 
 

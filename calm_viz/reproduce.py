@@ -15,13 +15,12 @@ the paper's figures (landscapes, trajectories, Pareto fronts) as standalone plot
 from __future__ import annotations
 
 import json
-import math
 import time
 from pathlib import Path
 
 import numpy as np
 
-from .metrics import EVAL_HORIZON, best_of, evaluate, landscape, periodic_front, threshold_front, visited_errors
+from .metrics import EVAL_HORIZON, best_of, default_taus, evaluate, landscape, periodic_front, threshold_front, visited_errors
 from .policies import LinearEstimator
 from .pretrained import find_pretrained, load_entry, load_index
 from .scenarios import PAPER_RESULTS, PRESET_NAMES, get_scenario
@@ -49,7 +48,6 @@ def reproduce_scenario(name: str, episodes: int = 200, seed: int = 0, entries=No
     pair = load_entry(entry)
     lin = LinearEstimator(s.system, s.noise)
     kw = dict(episodes=episodes, seed=seed, horizon=EVAL_HORIZON)
-    from .metrics import default_taus
     taus = default_taus(s, TAU_POINTS)
     fronts = {
         "threshold_linear": threshold_front(s, lin, taus, **kw),
@@ -243,15 +241,13 @@ def register_cli(sub) -> None:
 
 
 def _cmd(args) -> int:
+    from .cli import CliError
+
     if args.episodes < 2 or args.seed < 0:
-        from .cli import CliError
         raise CliError("--episodes must be >= 2 and --seed >= 0")
     try:
         run(args.scenario, args.episodes, args.seed, args.out, args.figures)
     except ValueError as exc:
-        from .cli import CliError
         raise CliError(str(exc)) from None
     return 0
 
-
-_ = math  # noqa

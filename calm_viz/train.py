@@ -17,7 +17,7 @@ import copy
 import math
 import threading
 import time
-from dataclasses import asdict, dataclass, fields, replace  # noqa: F401
+from dataclasses import asdict, dataclass, replace
 from typing import Callable
 
 import torch

@@ -3,13 +3,11 @@
 import math
 from pathlib import Path
 
-import numpy as np
 import pytest
-import torch
 
-from calm_viz.metrics import evaluate, landscape, visited_errors
-from calm_viz.pretrained import PRETRAINED_DIR, ROOT, checkpoint_path, find_pretrained, load_entry, load_index, specs
-from calm_viz.scenarios import PAPER_RESULTS, PRESET_NAMES, get_scenario
+from calm_viz.metrics import evaluate, visited_errors
+from calm_viz.pretrained import PRETRAINED_DIR, ROOT, find_pretrained, load_entry, load_index, specs
+from calm_viz.scenarios import PRESET_NAMES, get_scenario
 
 INDEX = load_index()
 REQUIRED = {"name", "scenario", "lam", "checkpoint", "metrics"}

@@ -7,7 +7,7 @@ import pytest
 from calm_viz.metrics import best_of, default_taus, evaluate, threshold_front
 from calm_viz.policies import LinearEstimator
 from calm_viz.pretrained import find_pretrained, load_entry, load_index
-from calm_viz.reproduce import markdown, reproduce_scenario, run
+from calm_viz.reproduce import markdown, run
 from calm_viz.scenarios import PAPER_RESULTS, PRESET_NAMES, get_scenario
 
 INDEX = load_index()

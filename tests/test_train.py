@@ -8,7 +8,7 @@ import torch
 
 from calm_viz.metrics import evaluate, threshold_front, best_of, visited_errors
 from calm_viz.policies import LinearEstimator
-from calm_viz.rollout import draw, simulate
+from calm_viz.rollout import draw
 from calm_viz.scenarios import get_scenario
 from calm_viz.train import VALIDATION_SEED, Trainer, gae, get_budget, train
 

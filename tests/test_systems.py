@@ -55,6 +55,20 @@ def test_vdp_standard_and_literal_step_by_hand():
     assert torch.allclose(van_der_pol().noise_gain, eps * torch.eye(2))
 
 
+@pytest.mark.parametrize("name", CONTROLLED)
+def test_controlled_step_equals_the_printed_matrices_with_u_equal_Kx(name):
+    """x+ = A x + B u + w with u = K x, A and B typed from the paper's appendix (above)."""
+    A, B = (np.array(m, dtype=float) for m in CONTROLLED[name])
+    K, _ = discounted_lqr(A, B)
+    n = A.shape[0]
+    x = np.linspace(-0.7, 0.9, n)
+    w = np.linspace(0.3, -0.2, n)
+    expected = A @ x + B @ (K @ x) + w
+    got = get_system(name).step(torch.tensor(x[None], dtype=torch.float32), torch.tensor(w[None], dtype=torch.float32))
+    assert got.shape == (1, n)
+    assert np.allclose(got.numpy()[0], expected, atol=1e-5)
+
+
 def test_tracking_batched_shapes():
     s = trajectory_tracking()
     x = torch.randn(7, 2)

@@ -56,13 +56,27 @@ def add_scenario_args(p: argparse.ArgumentParser, required: bool = True) -> None
     p.add_argument("--weights", type=_nonneg_float("--weights"), nargs="+", default=None, metavar="W",
                    help="override the mixture weights (one per mode, normalised)")
     p.add_argument("--system", default=None, help="override the system (e.g. vdp-literal for the paper's printed VdP)")
+    p.add_argument("--noise", default=None, metavar="JSON",
+                   help='override the whole mixture: {"weights": [...], "means": [[...]], "covs": [[[...]]]}')
 
 
 def scenario_from_args(args):
     if args.scenario not in PRESET_NAMES:
         raise CliError(f"unknown scenario {args.scenario!r}; valid: {', '.join(PRESET_NAMES)}")
     try:
-        return get_scenario(args.scenario, lam=args.lam, weights=args.weights, system=args.system)
+        scenario = get_scenario(args.scenario, lam=args.lam, system=args.system)
+        if args.noise is not None:
+            from dataclasses import replace
+
+            from .noise import GaussianMixture
+            try:
+                doc = json.loads(args.noise)
+            except json.JSONDecodeError as exc:
+                raise ValueError(f"--noise is not valid JSON ({exc})") from None
+            if not isinstance(doc, dict):
+                raise ValueError('--noise must be a JSON object {"weights", "means", "covs"}')
+            scenario = replace(scenario, noise=GaussianMixture.from_dict(doc))
+        return scenario if args.weights is None else scenario.with_weights(args.weights)
     except ValueError as exc:
         raise CliError(str(exc)) from None
 

@@ -42,6 +42,25 @@ def test_bad_arguments_exit_nonzero_with_valid_forms(argv, message):
     assert message in proc.stderr
 
 
+def test_noise_override_replaces_the_mixture(capsys):
+    noise = '{"weights": [1.0], "means": [[0, 0]], "covs": [[[0.5, 0], [0, 0.5]]]}'
+    assert main(["evaluate", "--scenario", "pendulum-2mode", "--noise", noise, "--scheduler", "never",
+                 "--estimator", "linear", "--episodes", "5", "--horizon", "50", "--json"]) == 0
+    out = json.loads(capsys.readouterr().out)
+    assert out["noise"]["means"] == [[0.0, 0.0]] and out["noise"]["weights"] == [1.0]
+    bad = '{"weights": [1.0], "means": [[0, 0]], "covs": [[[0.5, 0.9], [0.1, 0.5]]]}'
+    assert main(["evaluate", "--scenario", "pendulum-2mode", "--noise", bad, "--scheduler", "never",
+                 "--estimator", "linear"]) == 2
+    assert "covs[0] must be symmetric" in capsys.readouterr().err
+    assert main(["evaluate", "--scenario", "pendulum-2mode", "--noise", "{oops", "--scheduler", "never",
+                 "--estimator", "linear"]) == 2
+    assert "--noise is not valid JSON" in capsys.readouterr().err
+    three = '{"weights": [1.0], "means": [[0, 0, 0]], "covs": [[[1, 0, 0], [0, 1, 0], [0, 0, 1]]]}'
+    assert main(["evaluate", "--scenario", "pendulum-2mode", "--noise", three, "--scheduler", "never",
+                 "--estimator", "linear"]) == 2
+    assert "noise dimension 3 does not match" in capsys.readouterr().err
+
+
 def test_scenarios_lists_every_preset(capsys):
     assert main(["scenarios"]) == 0
     lines = capsys.readouterr().out.strip().splitlines()

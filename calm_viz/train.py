@@ -25,7 +25,7 @@ from torch import nn
 
 from .checkpoint import Pair, new_pair
 from .metrics import discounted_cost, evaluate
-from .policies import AOI_ONEHOT, aoi_features, forward_linears, mlp
+from .policies import AOI_ONEHOT, AlwaysScheduler, ZeroMeanEstimator, aoi_features, forward_linears, mlp
 from .rollout import Record, draw, make_generator, simulate
 from .scenarios import Scenario
 
@@ -209,7 +209,9 @@ class Trainer:
         e_scale = e_scale * sys.noise_gain.diagonal().abs()
         with torch.random.fork_rng(devices=[]):
             torch.manual_seed(seed)
-            x_probe = simulate(scenario, _Always, _Identity, draw(scenario, 64, 200, generator=self.gen)).x
+            # x does not depend on the scheduler or the estimator (the controller sits with the sensor)
+            probe = draw(scenario, 64, 200, generator=self.gen)
+            x_probe = simulate(scenario, AlwaysScheduler(), ZeroMeanEstimator(sys), probe).x
             x_scale = x_probe.reshape(-1, sys.dim).std(0).clamp(min=1e-3)
             self.pair = new_pair(scenario, config.hidden, config.layers, e_scale, x_scale)
             if init is not None:
@@ -386,18 +388,6 @@ class Trainer:
 
 class _Stopped(Exception):
     pass
-
-
-class _AlwaysT:
-    def transmit_prob(self, e, t, aoi):
-        return torch.ones(e.shape[0])
-
-
-_Always = _AlwaysT()
-
-
-def _Identity(xhat, aoi):
-    return xhat
 
 
 def train(scenario: Scenario, config: TrainConfig | None = None, *, seed: int = 0, init: Pair | None = None,

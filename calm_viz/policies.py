@@ -84,7 +84,7 @@ def forward_linears(net: nn.Sequential, h: torch.Tensor, start: int = 0) -> torc
     """``net(h)`` for an :func:`mlp`, from its Linear number ``start`` on, without per-module call
     overhead (the rollout calls the networks 500 times per episode batch; this is ~2x faster at
     small batches and gives the same numbers: ``nn.Linear`` is this same addmm)."""
-    linears = net[::2] if not hasattr(net, "linears") else net.linears
+    linears = net.linears
     lead = h.shape[:-1]
     h = h.reshape(-1, h.shape[-1])
     last = len(linears) - 1

@@ -172,9 +172,7 @@ def cmd_train(args) -> int:
     import torch
     from tqdm import tqdm
 
-    from .checkpoint import save_pair
-    from .metrics import evaluate
-    from .train import train
+    from .train import train_and_save
 
     torch.set_num_threads(args.threads)
     bar = tqdm(total=config.total_iterations, desc=scenario.name, unit="it", disable=args.quiet)
@@ -185,12 +183,9 @@ def cmd_train(args) -> int:
             bar.set_postfix_str(f"{p['phase']} J={p['J']:.1f} tx={p['transmission_rate']:.3f}", refresh=False)
         bar.refresh()
 
-    result = train(scenario, config, seed=args.seed, init=init, callback=progress)
+    result, metrics = train_and_save(scenario, config, args.out, seed=args.seed, eval_episodes=args.eval_episodes,
+                                     init=init, callback=progress)
     bar.close()
-    metrics = evaluate(scenario, result.pair.scheduler, result.pair.estimator, episodes=args.eval_episodes, seed=0)
-    result.pair.meta["metrics"] = metrics
-    result.pair.meta["scenario_name"] = scenario.name
-    save_pair(result.pair, args.out)
     if result.status != "finished":
         print(f"calm-viz train: {result.message}", file=sys.stderr)
     print(f"{scenario.name}: J_500 {metrics['cost_mean']:.1f} +- {metrics['cost_ci95']:.1f}, "

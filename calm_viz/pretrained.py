@@ -110,20 +110,16 @@ def build_one(spec: Spec) -> dict:
     """Train, evaluate and save one pair; returns its index entry (runs in a worker process)."""
     import torch
 
-    from .checkpoint import save_pair
-    from .metrics import evaluate
-    from .train import get_budget, train
+    from .train import get_budget, train_and_save
 
     torch.set_num_threads(1)
     scenario = spec.scenario()
     cfg = get_budget(spec.budget, **spec.overrides)
     t0 = time.perf_counter()
-    result = train(scenario, cfg, seed=SEED)
-    metrics = evaluate(scenario, result.pair.scheduler, result.pair.estimator, episodes=EVAL_EPISODES, seed=0)
-    pair = result.pair
-    pair.meta.update(metrics=metrics, scenario_name=spec.preset, kind=spec.kind, source="pretrained")
+    result, metrics = train_and_save(scenario, cfg, PRETRAINED_DIR / f"{spec.name}.safetensors", seed=SEED,
+                                     eval_episodes=EVAL_EPISODES,
+                                     meta={"scenario_name": spec.preset, "kind": spec.kind, "source": "pretrained"})
     rel = Path("pretrained") / f"{spec.name}.safetensors"
-    save_pair(pair, PRETRAINED_DIR / f"{spec.name}.safetensors")
     return {"name": spec.name, "scenario": spec.preset, "kind": spec.kind, "lam": scenario.lam,
             "weights": scenario.noise.weights.tolist(), "system": scenario.system_name,
             "checkpoint": rel.as_posix(), "metrics": metrics, "seed": SEED, "budget": spec.budget,

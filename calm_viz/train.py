@@ -409,3 +409,16 @@ def field_docs() -> dict[str, str]:
         if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant):
             docs[node.target.id] = " ".join(str(nxt.value.value).split())
     return docs
+
+
+def train_and_save(scenario: Scenario, config: TrainConfig, out, *, seed: int = 0, eval_episodes: int = 200,
+                   meta: dict | None = None, **kw) -> tuple[TrainResult, dict]:
+    """Train, evaluate the returned pair on ``eval_episodes`` seeded episodes (seed 0), record the
+    metrics (and ``meta``) in the pair and save it to ``out``. Returns the result and the metrics."""
+    from .checkpoint import save_pair
+
+    result = train(scenario, config, seed=seed, **kw)
+    metrics = evaluate(scenario, result.pair.scheduler, result.pair.estimator, episodes=eval_episodes, seed=0)
+    result.pair.meta.update({"metrics": metrics, "scenario_name": scenario.name, **(meta or {})})
+    save_pair(result.pair, out)
+    return result, metrics

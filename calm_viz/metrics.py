@@ -1,17 +1,24 @@
 """Metrics computed from rollout records: J_500, transmissions, landscapes, Pareto fronts.
 
-The paper's reported cost (NOTES, "The metric the paper reports") is the discounted sum over one
+The paper's reported cost (docs/paper-notes.md, "The metric") is the discounted sum over one
 500-step trajectory ``J_500 = sum_{t=0}^{499} 0.9999^t (||x_t - xhat_t||^2 + lam delta_t)`` with
-Gamma = I. We report its mean and a 95% confidence interval (normal approximation, 1.96 standard
-errors) over seeded episodes, together with the mean number of transmissions.
+Gamma = I. Lambda is a *price*: for fixed policies neither the states nor the decisions depend on it,
+so ``J_500(lam) = error + lam * sent`` per episode, with ``error`` the discounted squared-error sum and
+``sent`` the discounted transmission count. :class:`Costs` keeps those two per episode (for K policies
+on common episodes) and prices them at any lambda: :meth:`Costs.summary` (one policy) and
+:meth:`Costs.front` (a family). Intervals are 95% Student-t intervals over episodes; since every
+method sees the same episodes, comparisons use :meth:`Costs.paired` (the interval of the per-episode
+difference).
 """
 
 from __future__ import annotations
 
 import math
+from dataclasses import dataclass
 
 import numpy as np
 import torch
+from scipy import stats
 
 from .policies import PeriodicScheduler, ThresholdScheduler
 from .rollout import Draws, Record, draw, simulate
@@ -21,44 +28,148 @@ EVAL_DISCOUNT = 0.9999
 """Discount of the reported metric J_500."""
 EVAL_HORIZON = 500
 """Horizon of the reported metric J_500."""
-Z95 = 1.96
+CONFIDENCE = 0.95
+"""Level of every reported interval (Student t over episodes)."""
 
 
-def discounted_cost(record: Record, discount: float = EVAL_DISCOUNT) -> torch.Tensor:
-    """Per-episode ``sum_t discount^t cost_t``: shape (N,)."""
-    weights = discount ** torch.arange(record.horizon, dtype=torch.float64)
-    return (weights[:, None] * record.cost.double()).sum(0)
+def discounted(values: torch.Tensor, discount: float = EVAL_DISCOUNT) -> torch.Tensor:
+    """Per-episode ``sum_t discount^t values_t`` of a (T, N) tensor: shape (N,), float64."""
+    weights = discount ** torch.arange(values.shape[0], dtype=torch.float64)
+    return (weights[:, None] * values.double()).sum(0)
 
 
-def mean_ci(values: torch.Tensor) -> tuple[float, float]:
-    """Mean and 95% half-width (1.96 standard errors) of a 1-D sample."""
-    v = values.double()
-    n = v.numel()
-    half = Z95 * v.std().item() / math.sqrt(n) if n > 1 else float("nan")
-    return v.mean().item(), half
+def discounted_cost(record: Record, lam: float, discount: float = EVAL_DISCOUNT) -> torch.Tensor:
+    """Per-episode J at price ``lam``: shape (N,)."""
+    return discounted(record.cost(lam), discount)
 
 
-def summarize(record: Record, discount: float = EVAL_DISCOUNT) -> dict:
-    """The headline numbers of a record (floats, JSON-ready)."""
-    cost_mean, cost_ci = mean_ci(discounted_cost(record, discount))
-    tx_mean, tx_ci = mean_ci(record.delta.sum(0))
-    err = ((record.x - record.xhat) ** 2).sum(-1)
-    return {
-        "cost_mean": cost_mean, "cost_ci95": cost_ci,
-        "transmissions_mean": tx_mean, "transmissions_ci95": tx_ci,
-        "error_per_step": err.mean().item(), "transmission_rate": record.delta.mean().item(),
-        "diverged_episodes": int(record.diverged.sum().item()),
-    }
+def t_half_width(values: np.ndarray, axis: int = -1) -> np.ndarray | float:
+    """Half-width of the CONFIDENCE Student-t interval of the mean along ``axis`` (NaN for n < 2)."""
+    v = np.asarray(values, dtype=np.float64)
+    n = v.shape[axis]
+    if n < 2:
+        return np.full(np.delete(v.shape, axis), np.nan) if v.ndim > 1 else float("nan")
+    q = stats.t.ppf(0.5 + CONFIDENCE / 2, n - 1)
+    out = q * v.std(axis=axis, ddof=1) / math.sqrt(n)
+    return out if np.ndim(out) else float(out)
+
+
+def mean_ci(values) -> tuple[float, float]:
+    """Mean and CONFIDENCE half-width of a 1-D sample."""
+    v = np.asarray(values.double() if hasattr(values, "double") else values, dtype=np.float64)
+    return float(v.mean()), t_half_width(v)
+
+
+@dataclass(frozen=True)
+class Costs:
+    """The lambda-free parts of J for K policies on the same N episodes (see the module docstring).
+
+    error, sent, transmissions: (K, N); error_per_step, transmission_rate, diverged: (K,);
+    values: (K,) the family's parameter (tau, k) or None.
+    """
+
+    error: np.ndarray
+    sent: np.ndarray
+    transmissions: np.ndarray
+    error_per_step: np.ndarray
+    transmission_rate: np.ndarray
+    diverged: np.ndarray
+    values: np.ndarray | None = None
+    seed: int | None = None
+    horizon: int = EVAL_HORIZON
+    discount: float = EVAL_DISCOUNT
+
+    @classmethod
+    def of(cls, record: Record, k: int = 1, values=None, discount: float = EVAL_DISCOUNT,
+           seed: int | None = None) -> "Costs":
+        """Split a record of K blocks of consecutive episodes (K policies on tiled draws)."""
+        n = record.episodes // k
+        per = lambda v: v.numpy().reshape(k, n)  # noqa: E731
+        err_t = record.error.reshape(record.horizon, k, n)
+        rate_t = record.delta.reshape(record.horizon, k, n)
+        return cls(per(discounted(record.error, discount)), per(discounted(record.delta, discount)),
+                   per(record.delta.sum(0).double()), err_t.double().mean((0, 2)).numpy(),
+                   rate_t.double().mean((0, 2)).numpy(), record.diverged.reshape(k, n).sum(1).numpy(),
+                   None if values is None else np.asarray(values), seed, record.horizon, discount)
+
+    @property
+    def episodes(self) -> int:
+        return self.error.shape[1]
+
+    def __len__(self) -> int:
+        return self.error.shape[0]
+
+    def __getitem__(self, sl) -> "Costs":
+        """Policies ``sl`` (a slice or index array) as their own Costs."""
+        sl = sl if isinstance(sl, slice) else np.atleast_1d(sl)
+        return Costs(self.error[sl], self.sent[sl], self.transmissions[sl], self.error_per_step[sl],
+                     self.transmission_rate[sl], self.diverged[sl],
+                     None if self.values is None else self.values[sl], self.seed, self.horizon, self.discount)
+
+    def costs(self, lam: float) -> np.ndarray:
+        """(K, N) J of every episode at price ``lam``."""
+        return self.error + lam * self.sent
+
+    def summary(self, lam: float, i: int = 0) -> dict:
+        """The headline numbers of policy ``i`` at ``lam`` (floats, JSON-ready)."""
+        cost_mean, cost_ci = mean_ci(self.costs(lam)[i])
+        tx_mean, tx_ci = mean_ci(self.transmissions[i])
+        return {"lam": float(lam), "cost_mean": cost_mean, "cost_ci95": cost_ci, "transmissions_mean": tx_mean,
+                "transmissions_ci95": tx_ci, "error_per_step": float(self.error_per_step[i]),
+                "transmission_rate": float(self.transmission_rate[i]), "diverged_episodes": int(self.diverged[i]),
+                "episodes": self.episodes, "seed": self.seed, "horizon": self.horizon, "discount": self.discount}
+
+    def front(self, lam: float) -> dict:
+        """Arrays over the K policies at ``lam``: value, cost_mean, cost_ci95, transmissions_mean, ..."""
+        costs = self.costs(lam)
+        return {"value": self.values, "lam": float(lam), "cost_mean": costs.mean(1), "cost_ci95": t_half_width(costs, 1),
+                "transmissions_mean": self.transmissions.mean(1),
+                "transmissions_ci95": t_half_width(self.transmissions, 1),
+                "error_per_step": self.error_per_step, "transmission_rate": self.transmission_rate,
+                "episodes": self.episodes, "seed": self.seed}
+
+    def best(self, lam: float) -> int:
+        """Index of the policy with the lowest mean J at ``lam``."""
+        return int(np.argmin(self.costs(lam).mean(1)))
+
+    def paired(self, lam: float, other: "Costs", i: int = 0, j: int = 0) -> dict:
+        """Per-episode difference J(self[i]) - J(other[j]) at ``lam`` on the same episodes: its mean,
+        CONFIDENCE half-width and the ratio of means."""
+        if other.episodes != self.episodes or other.seed != self.seed:
+            raise ValueError("paired comparison needs the same episodes (same seed and count)")
+        a, b = self.costs(lam)[i], other.costs(lam)[j]
+        mean, half = mean_ci(a - b)
+        return {"diff_mean": mean, "diff_ci95": half, "ratio": float(a.mean() / b.mean()) if b.mean() else math.nan}
+
+
+def summarize(record: Record, lam: float, discount: float = EVAL_DISCOUNT) -> dict:
+    """The headline numbers of a record at price ``lam``."""
+    return Costs.of(record, discount=discount).summary(lam)
+
+
+def _check_eval(horizon, discount) -> None:
+    if not (isinstance(discount, (int, float)) and 0.0 < discount <= 1.0):
+        raise ValueError(f"discount must be a number in (0, 1], got {discount!r}")
+
+
+def measure(scenario: Scenario, scheduler, estimator, *, episodes: int = 200, seed: int = 0,
+            horizon: int = EVAL_HORIZON, discount: float = EVAL_DISCOUNT, sample: bool = False,
+            draws: Draws | None = None) -> tuple[Costs, Record]:
+    """Simulate seeded episodes; their :class:`Costs` (price them at any lambda) and the record."""
+    _check_eval(horizon, discount)
+    draws = draws if draws is not None else draw(scenario, episodes, horizon, seed)
+    with torch.inference_mode():
+        record = simulate(scenario, scheduler, estimator, draws, sample=sample)
+    return Costs.of(record, discount=discount, seed=draws.seed), record
 
 
 def evaluate(scenario: Scenario, scheduler, estimator, *, episodes: int = 200, seed: int = 0,
              horizon: int = EVAL_HORIZON, discount: float = EVAL_DISCOUNT, sample: bool = False,
              draws: Draws | None = None, return_record: bool = False):
-    """Simulate seeded episodes and summarise them; the result records its settings."""
-    draws = draws if draws is not None else draw(scenario, episodes, horizon, seed)
-    record = simulate(scenario, scheduler, estimator, draws, sample=sample)
-    out = {"episodes": draws.episodes, "seed": draws.seed, "horizon": draws.horizon,
-           "discount": discount, "lam": scenario.lam, **summarize(record, discount)}
+    """Simulate seeded episodes and summarise them at the scenario's lambda; the result records its settings."""
+    costs, record = measure(scenario, scheduler, estimator, episodes=episodes, seed=seed, horizon=horizon,
+                            discount=discount, sample=sample, draws=draws)
+    out = costs.summary(scenario.lam)
     return (out, record) if return_record else out
 
 
@@ -89,6 +200,25 @@ def landscape(scheduler, *, extent: float | tuple[float, float, float, float] = 
     return {"e1": e1.numpy(), "e2": e2.numpy(), "prob": p.numpy(), "dims": (i, j)}
 
 
+LANDSCAPE_QUANTILE = 0.99
+"""The landscape spans the central LANDSCAPE_QUANTILE of the visited errors ..."""
+LANDSCAPE_MARGIN = 0.15
+"""... padded by this share of that range on each side."""
+
+
+def error_extent(record: Record, dims=(0, 1)) -> tuple[float, float, float, float]:
+    """A landscape range (x_lo, x_hi, y_lo, y_hi) that holds the visited lookahead errors (t >= 1)
+    of coordinates ``dims``; finite and non-empty for any record."""
+    e = record.e[1:].reshape(-1, record.e.shape[-1]).double().numpy()[:, list(dims)]
+    e = e[np.isfinite(e).all(1)]
+    if len(e) == 0:
+        return (-1.0, 1.0, -1.0, 1.0)
+    tail = (1 - LANDSCAPE_QUANTILE) / 2
+    lo, hi = np.quantile(e, tail, axis=0), np.quantile(e, 1 - tail, axis=0)
+    pad = LANDSCAPE_MARGIN * (hi - lo) + 1e-3
+    return (float(lo[0] - pad[0]), float(hi[0] + pad[0]), float(lo[1] - pad[1]), float(hi[1] + pad[1]))
+
+
 def visited_errors(record: Record, max_points: int = 4000) -> dict:
     """Lookahead errors the scheduler saw (t >= 1), its decisions, and the noise mode behind each.
 
@@ -110,37 +240,69 @@ def default_taus(scenario: Scenario, count: int = 40) -> np.ndarray:
     return np.geomspace(0.05, 50.0 * max(scenario.lam, 1.0), count)
 
 
-def sweep(scenario: Scenario, make_scheduler, values, estimator, *, episodes: int = 100, seed: int = 0,
-          horizon: int = EVAL_HORIZON, discount: float = EVAL_DISCOUNT) -> dict:
-    """Evaluate a scheduler family on common random numbers in one batched rollout.
+class Blocks:
+    """Several schedulers side by side on consecutive slices of one batch (one rollout for all)."""
 
-    ``make_scheduler`` takes a (K * episodes,) tensor of parameter values. Returns arrays over the K
-    values: ``value``, ``transmissions``, ``transmissions_ci95``, ``cost``, ``cost_ci95``.
-    """
-    values = np.asarray(values)
-    k = len(values)
-    draws = draw(scenario, episodes, horizon, seed).repeat(k)
-    param = torch.as_tensor(values).repeat_interleave(episodes)
-    record = simulate(scenario, make_scheduler(param), estimator, draws)
-    cost = discounted_cost(record, discount).reshape(k, episodes)
-    tx = record.delta.sum(0).reshape(k, episodes).double()
-    half = lambda v: Z95 * v.std(1) / math.sqrt(episodes)  # noqa: E731
-    return {"value": values, "transmissions": tx.mean(1).numpy(), "transmissions_ci95": half(tx).numpy(),
-            "cost": cost.mean(1).numpy(), "cost_ci95": half(cost).numpy(), "episodes": episodes, "seed": seed}
+    def __init__(self, parts: list[tuple[object, int]]):
+        self.parts = parts
+
+    def transmit_prob(self, e, t, aoi):
+        out, a = [], 0
+        for scheduler, n in self.parts:
+            out.append(scheduler.transmit_prob(e[a:a + n], t, aoi[a:a + n]))
+            a += n
+        return torch.cat(out)
 
 
-def threshold_front(scenario: Scenario, estimator, taus=None, **kw) -> dict:
+def sweep(scenario: Scenario, families, estimator, *, episodes: int = 100, seed: int = 0,
+          horizon: int = EVAL_HORIZON, discount: float = EVAL_DISCOUNT) -> list[Costs]:
+    """Scheduler families ``[(make_scheduler, values), ...]`` with one estimator on common random
+    numbers, all in one batched rollout. ``make_scheduler`` takes a (K * episodes,) tensor of parameter
+    values. Returns one :class:`Costs` per family (K policies each)."""
+    values = [np.asarray(v) for _, v in families]
+    sizes = [len(v) for v in values]
+    draws = draw(scenario, episodes, horizon, seed).repeat(sum(sizes))
+    parts = [(make(torch.as_tensor(v).repeat_interleave(episodes)), len(v) * episodes)
+             for (make, _), v in zip(families, values)]
+    with torch.inference_mode():
+        record = simulate(scenario, Blocks(parts), estimator, draws)
+    whole = Costs.of(record, sum(sizes), discount=discount, seed=seed)
+    out, a = [], 0
+    for v, k in zip(values, sizes):
+        part = whole[a:a + k]
+        out.append(Costs(part.error, part.sent, part.transmissions, part.error_per_step, part.transmission_rate,
+                         part.diverged, v, seed, horizon, discount))
+        a += k
+    return out
+
+
+PERIODS = tuple(range(1, 11))
+"""Periods k of the periodic family."""
+
+
+def threshold_front(scenario: Scenario, estimator, taus=None, **kw) -> Costs:
     """Event-triggered family ``||e||^2 >= tau`` over a log grid of tau."""
     taus = default_taus(scenario) if taus is None else taus
-    return sweep(scenario, ThresholdScheduler, np.asarray(taus, dtype=np.float32), estimator, **kw)
+    return sweep(scenario, [(ThresholdScheduler, np.asarray(taus, dtype=np.float32))], estimator, **kw)[0]
 
 
-def periodic_front(scenario: Scenario, estimator, ks=range(1, 11), **kw) -> dict:
+def periodic_front(scenario: Scenario, estimator, ks=PERIODS, **kw) -> Costs:
     """Periodic family k = 1..10 (open loop)."""
-    return sweep(scenario, PeriodicScheduler, np.asarray(list(ks)), estimator, **kw)
+    return sweep(scenario, [(PeriodicScheduler, np.asarray(list(ks)))], estimator, **kw)[0]
+
+
+def pairs_front(scenario: Scenario, pairs, values, *, episodes: int = 100, seed: int = 0,
+                horizon: int = EVAL_HORIZON, discount: float = EVAL_DISCOUNT) -> Costs:
+    """Several (scheduler, estimator) pairs (objects with ``.scheduler``, ``.estimator``) on the same
+    episodes, stacked as one :class:`Costs` with ``values`` (e.g. the lambda each was trained at)."""
+    draws = draw(scenario, episodes, horizon, seed)
+    parts = [measure(scenario, p.scheduler, p.estimator, draws=draws, discount=discount)[0] for p in pairs]
+    cat = lambda name: np.concatenate([getattr(c, name) for c in parts])  # noqa: E731
+    return Costs(cat("error"), cat("sent"), cat("transmissions"), cat("error_per_step"), cat("transmission_rate"),
+                 cat("diverged"), np.asarray(values), seed, horizon, discount)
 
 
 def best_of(front: dict) -> dict:
-    """The point of a front with the lowest mean cost."""
-    i = int(np.argmin(front["cost"]))
+    """The point of a front (as from :meth:`Costs.front`) with the lowest mean cost."""
+    i = int(np.argmin(front["cost_mean"]))
     return {key: (v[i].item() if isinstance(v, np.ndarray) else v) for key, v in front.items()}

@@ -96,6 +96,21 @@ def find_pretrained(scenario: Scenario, kind: str = "calm", entries: list[dict] 
     return None
 
 
+def lambda_family(scenario: Scenario, entries: list[dict] | None = None, kind: str = "calm") -> list[dict]:
+    """Entries trained on this system and mixture at any lambda, sorted by lambda."""
+    out = []
+    for entry in load_index() if entries is None else entries:
+        if entry.get("kind", "calm") != kind:
+            continue
+        try:
+            ref = Scenario.from_dict(entry["scenario_record"])
+        except (KeyError, ValueError):
+            continue
+        if ref.with_lam(scenario.lam).matches(scenario):
+            out.append(entry)
+    return sorted(out, key=lambda e: e["lam"])
+
+
 def load_entry(entry: dict):
     from .checkpoint import load_pair
 

@@ -20,23 +20,27 @@ from pathlib import Path
 
 import numpy as np
 
-from .metrics import EVAL_HORIZON, best_of, default_taus, evaluate, landscape, periodic_front, threshold_front, visited_errors
-from .policies import LinearEstimator
-from .pretrained import find_pretrained, load_entry, load_index
+from .metrics import (EVAL_HORIZON, PERIODS, Costs, default_taus, error_extent, landscape, measure, pairs_front, sweep,
+                      visited_errors)
+from .policies import LinearEstimator, PeriodicScheduler, ThresholdScheduler
+from .pretrained import find_pretrained, lambda_family, load_entry, load_index
 from .scenarios import PAPER_RESULTS, PRESET_NAMES, get_scenario
 
 TAU_POINTS = 60
 """Thresholds in each tau sweep (log grid, see metrics.default_taus)."""
 
 
-def _point(m: dict) -> dict:
-    return {k: m[k] for k in ("transmissions_mean", "transmissions_ci95", "cost_mean", "cost_ci95")}
+POINT_KEYS = ("transmissions_mean", "transmissions_ci95", "cost_mean", "cost_ci95", "error_per_step")
 
 
-def _front_best(front: dict, label: str) -> dict:
-    b = best_of(front)
-    return {"transmissions_mean": b["transmissions"], "transmissions_ci95": b["transmissions_ci95"],
-            "cost_mean": b["cost"], "cost_ci95": b["cost_ci95"], "param": f"{label}={b['value']:.4g}"}
+def _row(costs: Costs, lam: float, i: int, calm: Costs, label: str | None = None) -> dict:
+    """Policy ``i`` of ``costs`` at ``lam``, with the paired difference to the CALM pair."""
+    summary = costs.summary(lam, i)
+    row = {k: summary[k] for k in POINT_KEYS}
+    row["minus_calm"] = costs.paired(lam, calm, i)
+    if label is not None:
+        row["param"] = f"{label}={float(costs.values[i]):.4g}"
+    return row
 
 
 def reproduce_scenario(name: str, episodes: int = 200, seed: int = 0, entries=None) -> dict:
@@ -49,32 +53,36 @@ def reproduce_scenario(name: str, episodes: int = 200, seed: int = 0, entries=No
     lin = LinearEstimator(s.system, s.noise)
     kw = dict(episodes=episodes, seed=seed, horizon=EVAL_HORIZON)
     taus = default_taus(s, TAU_POINTS)
-    fronts = {
-        "threshold_linear": threshold_front(s, lin, taus, **kw),
-        "periodic_linear": periodic_front(s, lin, **kw),
-        "threshold_calm_estimator": threshold_front(s, pair.estimator, taus, **kw),
-        "periodic_calm_estimator": periodic_front(s, pair.estimator, **kw),
-    }
-    rows = {"calm": _point(evaluate(s, pair.scheduler, pair.estimator, **kw))}
-    rows["threshold_linear"] = _front_best(fronts["threshold_linear"], "tau")
-    rows["periodic_linear"] = _front_best(fronts["periodic_linear"], "k")
+    lam = s.lam
+    fronts: dict[str, Costs] = {}
+    fronts["threshold_linear"], fronts["periodic_linear"] = sweep(
+        s, [(ThresholdScheduler, taus.astype(np.float32)), (PeriodicScheduler, np.asarray(PERIODS))], lin, **kw)
+    fronts["threshold_calm_estimator"], fronts["periodic_calm_estimator"] = sweep(
+        s, [(ThresholdScheduler, taus.astype(np.float32)), (PeriodicScheduler, np.asarray(PERIODS))],
+        pair.estimator, **kw)
+    calm, _ = measure(s, pair.scheduler, pair.estimator, **kw)
+    rows = {"calm": _row(calm, lam, 0, calm)}
+    for key, label in (("threshold_linear", "tau"), ("periodic_linear", "k")):
+        rows[key] = _row(fronts[key], lam, fronts[key].best(lam), calm, label)
     ppo = find_pretrained(s, kind="ppo-linear", entries=entries)
     if ppo is not None:
-        ppo_pair = load_entry(ppo)
-        rows["ppo_linear"] = _point(evaluate(s, ppo_pair.scheduler, lin, **kw))
-    rows["threshold_calm_estimator"] = _front_best(fronts["threshold_calm_estimator"], "tau")
-    rows["periodic_calm_estimator"] = _front_best(fronts["periodic_calm_estimator"], "k")
+        rows["ppo_linear"] = _row(measure(s, load_entry(ppo).scheduler, lin, **kw)[0], lam, 0, calm)
+    for key, label in (("threshold_calm_estimator", "tau"), ("periodic_calm_estimator", "k")):
+        rows[key] = _row(fronts[key], lam, fronts[key].best(lam), calm, label)
     paper = PAPER_RESULTS.get(name, {})
     calm_J = rows["calm"]["cost_mean"]
-    out = {"scenario": name, "lam": s.lam, "system": s.system_name, "episodes": episodes, "seed": seed,
+    out = {"scenario": name, "lam": lam, "system": s.system_name, "episodes": episodes, "seed": seed,
            "horizon": EVAL_HORIZON, "pretrained": entry["name"], "rows": rows,
            "paper": {k: {"transmissions": v[0], "cost": v[1]} for k, v in paper.items()},
            "calm_over_best_threshold_linear": calm_J / rows["threshold_linear"]["cost_mean"],
-           "fronts": {k: {kk: (vv.tolist() if isinstance(vv, np.ndarray) else vv) for kk, vv in f.items()}
-                      for k, f in fronts.items()}}
+           "fronts": {k: _jsonable(f.front(lam)) for k, f in fronts.items()}}
     if "calm" in paper:
         out["calm_over_paper"] = calm_J / paper["calm"][1]
     return out
+
+
+def _jsonable(d: dict) -> dict:
+    return {k: (v.tolist() if isinstance(v, np.ndarray) else v) for k, v in d.items()}
 
 
 ROW_LABELS = {
@@ -87,27 +95,32 @@ ROW_LABELS = {
 }
 
 
-def _fmt(r: dict) -> tuple[str, str]:
-    return (f"{r['transmissions_mean']:.1f} ± {r['transmissions_ci95']:.1f}", f"{r['cost_mean']:.1f} ± {r['cost_ci95']:.1f}")
+def _fmt(r: dict) -> tuple[str, str, str]:
+    d = r["minus_calm"]
+    diff = "" if d["diff_mean"] == 0 and d["diff_ci95"] == 0 else f"{d['diff_mean']:+.1f} ± {d['diff_ci95']:.1f}"
+    return (f"{r['transmissions_mean']:.1f} ± {r['transmissions_ci95']:.1f}", f"{r['cost_mean']:.1f} ± {r['cost_ci95']:.1f}",
+            diff)
 
 
 def markdown(results: list[dict], meta: dict) -> str:
     lines = [f"Episodes: {meta['episodes']} per method (seed {meta['seed']}, {EVAL_HORIZON} steps, the same "
-             f"episodes for every method); ± is the 95% interval. Paper numbers are single trajectories.", "",
-             "| scenario | λ | method | transmissions | J_500 | paper tx | paper J_500 |",
-             "|---|---|---|---|---|---|---|"]
+             f"episodes for every method); ± is the 95% Student-t interval; 'minus CALM' is the paired "
+             f"per-episode difference to the CALM pair with its 95% interval (positive: CALM is better). "
+             f"Paper numbers are single trajectories.", "",
+             "| scenario | λ | method | transmissions | J_500 | J_500 minus CALM | paper tx | paper J_500 |",
+             "|---|---|---|---|---|---|---|---|"]
     for res in results:
         for key, label in ROW_LABELS.items():
             if key not in res["rows"]:
                 continue
-            tx, J = _fmt(res["rows"][key])
+            tx, J, diff = _fmt(res["rows"][key])
             param = res["rows"][key].get("param", "")
             paper_key = {"calm": "calm", "threshold_linear": "linear"}.get(key)
             p = res["paper"].get(paper_key) if paper_key else None
             ptx, pJ = (f"{p['transmissions']}", f"{p['cost']:.2f}") if p else ("", "")
             name = f"**{label}**" if key == "calm" else label
             lines.append(f"| {res['scenario']} | {res['lam']:g} | {name}{' (' + param + ')' if param else ''} "
-                         f"| {tx} | {J} | {ptx} | {pJ} |")
+                         f"| {tx} | {J} | {diff} | {ptx} | {pJ} |")
     lines += ["", "| scenario | CALM / paper CALM | CALM / best threshold+linear | paper CALM / best threshold+linear |",
               "|---|---|---|---|"]
     for res in results:
@@ -128,9 +141,9 @@ def export_figures(results: list[dict], outdir: Path, seed: int = 0) -> list[Pat
     for res in results:
         s = get_scenario(res["scenario"])
         pair = load_entry(find_pretrained(s, entries=entries))
-        _, rec = evaluate(s, pair.scheduler, pair.estimator, episodes=64, seed=seed, return_record=True)
+        _, rec = measure(s, pair.scheduler, pair.estimator, episodes=64, seed=seed)
         dims = (0, 1)
-        extent = _extent(rec, dims)
+        extent = error_extent(rec, dims)
         land = landscape(pair.scheduler, extent=extent, resolution=121, dims=dims, dim=s.system.dim)
         fig = figures.landscape_figure(land, visited_errors(rec, 3000), labels=s.system.state_labels,
                                        mode_weights=s.noise.weights.tolist(),
@@ -140,7 +153,7 @@ def export_figures(results: list[dict], outdir: Path, seed: int = 0) -> list[Pat
         fig = figures.trajectory_figure(ep.x[:, 0], ep.xhat[:, 0], ep.delta[:, 0], labels=s.system.state_labels,
                                         title=f"{s.name}: one episode, {int(ep.delta.sum())} transmissions")
         written.append(_write(fig, outdir / f"{s.name}-trajectory.html"))
-        curves = [dict(name=f"{k.replace('_', ' ')}", transmissions=f["transmissions"], cost=f["cost"],
+        curves = [dict(name=f"{k.replace('_', ' ')}", transmissions=f["transmissions_mean"], cost=f["cost_mean"],
                        dash="dot" if "periodic" in k else "solid") for k, f in res["fronts"].items()]
         sweep = calm_front(s, entries, episodes=64, seed=seed)
         if sweep is not None:
@@ -160,29 +173,14 @@ def calm_front(scenario, entries=None, episodes: int = 100, seed: int = 0) -> di
     """CALM's own Pareto front: every pretrained pair of this system and mixture (trained at its own
     lambda), evaluated at ``scenario``'s lambda on common episodes. None when fewer than two exist.
     """
-    from .rollout import draw
-    entries = load_index() if entries is None else entries
-    sweep = [e for e in entries if e.get("kind", "calm") == "calm"
-             and get_scenario(e["scenario"], lam=scenario.lam).matches(scenario)]
-    if len(sweep) < 2:
+    family = lambda_family(scenario, entries)
+    if len(family) < 2:
         return None
-    sweep.sort(key=lambda e: e["lam"])
-    draws = draw(scenario, episodes, EVAL_HORIZON, seed)
-    rows = []
-    for e in sweep:
-        pair = load_entry(e)
-        m = evaluate(scenario, pair.scheduler, pair.estimator, draws=draws)
-        rows.append((e["lam"], m["transmissions_mean"], m["cost_mean"], m["cost_ci95"]))
-    value, tx, cost, ci = (np.array(c) for c in zip(*rows))
-    return {"value": value, "transmissions": tx, "cost": cost, "cost_ci95": ci, "episodes": episodes, "seed": seed}
-
-
-def _extent(rec, dims) -> tuple[float, float, float, float]:
-    e = rec.e[1:].reshape(-1, rec.e.shape[-1]).numpy()
-    lo = np.percentile(e[:, list(dims)], 1, axis=0)
-    hi = np.percentile(e[:, list(dims)], 99, axis=0)
-    pad = 0.15 * (hi - lo) + 1e-3
-    return (float(lo[0] - pad[0]), float(hi[0] + pad[0]), float(lo[1] - pad[1]), float(hi[1] + pad[1]))
+    costs = pairs_front(scenario, [load_entry(e) for e in family], [e["lam"] for e in family],
+                        episodes=episodes, seed=seed)
+    front = costs.front(scenario.lam)
+    return {"value": front["value"], "transmissions": front["transmissions_mean"], "cost": front["cost_mean"],
+            "cost_ci95": front["cost_ci95"], "episodes": episodes, "seed": seed}
 
 
 def _write(fig, path: Path) -> Path:
@@ -220,8 +218,9 @@ def _console_block(res: dict) -> str:
     for key, label in ROW_LABELS.items():
         if key in res["rows"]:
             r = res["rows"][key]
-            tx, J = _fmt(r)
-            lines.append(f"   {label:<40} tx {tx:>14}   J_500 {J:>18}  {r.get('param', '')}")
+            tx, J, diff = _fmt(r)
+            diff = f"minus CALM {diff}" if diff else ""
+            lines.append(f"   {label:<40} tx {tx:>14}   J_500 {J:>18}  {diff:<26} {r.get('param', '')}")
     for k, v in res["paper"].items():
         lines.append(f"   {'paper ' + k:<40} tx {v['transmissions']:>14}   J_500 {v['cost']:>18.2f}")
     if "calm_over_paper" in res:

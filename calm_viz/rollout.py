@@ -4,13 +4,15 @@ Step order (paper, Algorithm 1; NOTES "Step order"). At each t:
 
 1. the estimator's prior ``xhat_t`` is known; the scheduler sees ``e_t = x_t - xhat_t``;
 2. it decides ``delta_t``; on a transmission ``xhat_t <- x_t`` and ``t_last <- t``;
-3. the cost of step t is ``||x_t - xhat_t||^2 + lam * delta_t`` with the updated ``xhat_t``;
+3. the cost of step t is ``||x_t - xhat_t||^2 + lam * delta_t`` with the updated ``xhat_t``
+   (lambda is a price applied to the record afterwards: :meth:`Record.cost`);
 4. ``x_{t+1} = f(x_t, w_t)`` and ``xhat_{t+1} = estimator(xhat_t, t - t_last)``.
 
 ``x0 ~ U[-1, 1]^n``, ``xhat_0 = E[x0] = 0``, ``t_last = 0``. All randomness (x0, the noise and its
 modes, the uniforms for sampled decisions) is drawn up front by :func:`draw` from one seeded
 generator, so every method run on the same :class:`Draws` sees the same episodes (paired comparison).
-Training, evaluation, the landscape, the Pareto sweeps and the dashboard all call :func:`simulate`.
+Training, evaluation, the landscape, the Pareto sweeps and the dashboard all call :func:`simulate`;
+the Gymnasium environment steps with the same :func:`transmit` and :func:`advance`.
 """
 
 from __future__ import annotations
@@ -76,13 +78,15 @@ def draw(scenario: Scenario, episodes: int, horizon: int, seed: int | None = Non
 
 @dataclass
 class Record:
-    """Everything an episode batch did; time-major tensors.
+    """Everything an episode batch did; time-major tensors. Lambda is not an input of a rollout:
+    the cost at a price ``lam`` is :meth:`cost` (J is affine in lambda for fixed policies).
 
     x (T, N, n) true states; xhat_prior (T, N, n) the estimator's prior; xhat (T, N, n) the
     posterior after the decision; e (T, N, n) lookahead error x - xhat_prior; delta (T, N) float
     transmissions; prob (T, N) the scheduler's probability; aoi (T, N) age after the decision;
-    cost (T, N) per-step cost; mode (T, N) the mode of w_t (which moves x_t to x_{t+1});
-    e_next (N, n) the lookahead error at T (for bootstrapping); diverged (N,) clamped episodes.
+    error (T, N) squared error ||x - xhat||^2 after the decision; mode (T, N) the mode of w_t
+    (which moves x_t to x_{t+1}); e_next (N, n) the lookahead error at T (for bootstrapping);
+    diverged (N,) clamped episodes.
     """
 
     x: torch.Tensor
@@ -92,11 +96,10 @@ class Record:
     delta: torch.Tensor
     prob: torch.Tensor
     aoi: torch.Tensor
-    cost: torch.Tensor
+    error: torch.Tensor
     mode: torch.Tensor
     e_next: torch.Tensor
     diverged: torch.Tensor
-    lam: float
 
     @property
     def horizon(self) -> int:
@@ -106,34 +109,51 @@ class Record:
     def episodes(self) -> int:
         return self.x.shape[1]
 
+    def cost(self, lam: float) -> torch.Tensor:
+        """(T, N) per-step cost ``||x_t - xhat_t||^2 + lam * delta_t`` (step 3)."""
+        return self.error + lam * self.delta
+
     def episode(self, i: int) -> "Record":
         """One episode as a record with N = 1."""
         out = {}
         for f in fields(self):
             v = getattr(self, f.name)
-            if isinstance(v, torch.Tensor):
-                v = v[i:i + 1] if f.name in ("e_next", "diverged") else v[:, i:i + 1]
-            out[f.name] = v
+            out[f.name] = v[i:i + 1] if f.name in ("e_next", "diverged") else v[:, i:i + 1]
         return Record(**out)
 
-    def detach(self) -> "Record":
-        return Record(**{f.name: (getattr(self, f.name).detach() if isinstance(getattr(self, f.name), torch.Tensor)
-                                  else getattr(self, f.name)) for f in fields(self)})
+
+def transmit(x: torch.Tensor, xhat: torch.Tensor, aoi: torch.Tensor, d: torch.Tensor):
+    """Step 2: on ``d`` the posterior is the state and the age resets. Returns (posterior, aoi)."""
+    return torch.where(d.unsqueeze(-1), x, xhat), torch.where(d, 0, aoi)
+
+
+def advance(system, estimator, x: torch.Tensor, post: torch.Tensor, aoi: torch.Tensor, w: torch.Tensor):
+    """Step 4: ``x_{t+1} = f(x_t, w_t)``, ``xhat_{t+1} = estimator(xhat_t, aoi)``; clamped where the
+    system may diverge. Returns (x_next, xhat_next, aoi + 1)."""
+    x = system.step(x, w)
+    xhat = estimator(post, aoi)
+    if system.may_diverge:
+        x = _clamp(x)
+        xhat = _clamp(xhat)
+    return x, xhat, aoi + 1
+
+
+def _clamp(v: torch.Tensor) -> torch.Tensor:
+    return torch.nan_to_num(v, nan=STATE_LIMIT, posinf=STATE_LIMIT, neginf=-STATE_LIMIT).clamp(-STATE_LIMIT, STATE_LIMIT)
 
 
 def simulate(scenario: Scenario, scheduler, estimator, draws: Draws, *, sample: bool = False,
              grad: bool = False) -> Record:
     """Run the batch of episodes in ``draws``; see the module docstring for the step order.
 
+    Only ``scenario.system`` is read (lambda prices a record afterwards, :meth:`Record.cost`).
     ``sample``: transmit on ``u < p`` (the stochastic policy, used in training) instead of ``p > 0.5``.
     ``grad``: keep the autograd graph through the estimator (for training it by gradient descent).
     """
     system = scenario.system
-    lam = scenario.lam
     T, N = draws.horizon, draws.episodes
     if draws.x0.shape[1] != system.dim:
         raise ValueError(f"draws have state dimension {draws.x0.shape[1]}, system {system.name!r} has {system.dim}")
-    clamp = system.may_diverge
     ctx = contextlib.nullcontext() if grad else torch.no_grad()
     xs, priors, posts, es, deltas, probs, aois = ([] for _ in range(7))
     with ctx:
@@ -145,21 +165,15 @@ def simulate(scenario: Scenario, scheduler, estimator, draws: Draws, *, sample: 
             with torch.no_grad():  # decisions are never differentiated (the estimator is trained alone)
                 p = scheduler.transmit_prob(e, t, aoi)
             d = (draws.u[t] < p) if sample else (p > 0.5)
-            d_col = d.unsqueeze(-1)
-            post = torch.where(d_col, x, xhat)
-            aoi = torch.where(d, 0, aoi)
+            post, aoi = transmit(x, xhat, aoi, d)
             xs.append(x); priors.append(xhat); posts.append(post); es.append(e)
             deltas.append(d); probs.append(p); aois.append(aoi)
-            x = system.step(x, draws.w[t])
-            xhat = estimator(post, aoi)
-            if clamp:
-                x = torch.nan_to_num(x, nan=STATE_LIMIT, posinf=STATE_LIMIT, neginf=-STATE_LIMIT).clamp(-STATE_LIMIT, STATE_LIMIT)
-                xhat = torch.nan_to_num(xhat, nan=STATE_LIMIT, posinf=STATE_LIMIT, neginf=-STATE_LIMIT).clamp(-STATE_LIMIT, STATE_LIMIT)
-            aoi = aoi + 1
+            x, xhat, aoi = advance(system, estimator, x, post, aoi, draws.w[t])
         x_all, post_all, delta_all = torch.stack(xs), torch.stack(posts), torch.stack(deltas).float()
         err = x_all - post_all
-        cost = (err * err).sum(-1) + lam * delta_all  # step 3, for all t at once
-        diverged = (x_all.abs() >= STATE_LIMIT).any(dim=0).any(dim=-1) if clamp else torch.zeros(N, dtype=torch.bool)
+        diverged = ((x_all.abs() >= STATE_LIMIT).any(dim=0).any(dim=-1) if system.may_diverge
+                    else torch.zeros(N, dtype=torch.bool))
         return Record(
             x=x_all, xhat_prior=torch.stack(priors), xhat=post_all, e=torch.stack(es),
-            delta=delta_all, prob=torch.stack(probs), aoi=torch.stack(aois), cost=cost, mode=draws.mode, e_next=(x - xhat), diverged=diverged, lam=lam)
+            delta=delta_all, prob=torch.stack(probs), aoi=torch.stack(aois), error=(err * err).sum(-1),
+            mode=draws.mode, e_next=(x - xhat), diverged=diverged)

@@ -240,7 +240,7 @@ class Trainer:
         rec = simulate(self.scenario, sched, self.pair.estimator, draws, sample=True)
         self.steps += cfg.n_envs * cfg.horizon
         aoi_b, aoi_last = _aoi_before(rec)
-        rewards = -rec.cost / self.r_scale
+        rewards = -rec.cost(self.scenario.lam) / self.r_scale
         with torch.no_grad():
             logp_old = _bernoulli_logp(sched.logits(rec.e), rec.delta)
             if self.ret_scale is None:  # fixed once: the critic predicts returns / ret_scale
@@ -295,7 +295,7 @@ class Trainer:
         draws = draw(self.scenario, cfg.est_batch, cfg.horizon, generator=self.gen)
         rec = simulate(self.scenario, self.pair.scheduler, self.pair.estimator, draws, sample=cfg.est_sample, grad=True)
         self.steps += cfg.est_batch * cfg.horizon
-        loss = discounted_cost(rec, cfg.est_discount).mean() / (cfg.horizon * self.r_scale)
+        loss = discounted_cost(rec, self.scenario.lam, cfg.est_discount).mean() / (cfg.horizon * self.r_scale)
         if not torch.isfinite(loss):
             raise TrainingDiverged("estimator loss is NaN or inf")
         self.opt_est.zero_grad()

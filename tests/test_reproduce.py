@@ -20,8 +20,8 @@ def test_calm_beats_the_paper_and_the_best_threshold_linear_baseline(name):
     s = get_scenario(name)
     pair = load_entry(find_pretrained(s, entries=INDEX))
     calm = evaluate(s, pair.scheduler, pair.estimator, episodes=200, seed=0)
-    thr = best_of(threshold_front(s, LinearEstimator(s.system, s.noise), default_taus(s, 60), episodes=200, seed=0))
-    assert calm["cost_mean"] + calm["cost_ci95"] < thr["cost"], (calm, thr)
+    thr = best_of(threshold_front(s, LinearEstimator(s.system, s.noise), default_taus(s, 60), episodes=200, seed=0).front(s.lam))
+    assert calm["cost_mean"] + calm["cost_ci95"] < thr["cost_mean"], (calm, thr)
     if name in PAPER_RESULTS:
         paper_J = PAPER_RESULTS[name]["calm"][1]
         assert calm["cost_mean"] < paper_J

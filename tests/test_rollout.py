@@ -25,10 +25,12 @@ def test_record_shapes_and_step_order(pend):
     assert sent[3].all() and not sent[0].any() and not sent[1].any()
     # on a transmission the posterior is the state, the age resets, and the cost is lambda alone
     assert torch.equal(r.xhat[3], r.x[3]) and (r.aoi[3] == 0).all() and (r.aoi[4] == 1).all()
-    assert torch.allclose(r.cost[3], torch.full((5,), pend.lam))
+    assert torch.allclose(r.cost(pend.lam)[3], torch.full((5,), pend.lam))
     # silent steps: posterior = prior, cost = squared lookahead error
     assert torch.equal(r.xhat[4], r.xhat_prior[4])
-    assert torch.allclose(r.cost[4], (r.e[4] ** 2).sum(-1))
+    assert torch.allclose(r.cost(pend.lam)[4], (r.e[4] ** 2).sum(-1))
+    # lambda is a price: the record does not depend on it, the cost is affine in it
+    assert torch.allclose(r.cost(7.0) - r.cost(2.0), 5.0 * r.delta)
     # dynamics and prediction, by hand
     Acl = pend.system.closed_loop
     assert torch.allclose(r.x[5], r.x[4] @ Acl.T + d.w[4], atol=1e-5)
@@ -55,8 +57,8 @@ def test_always_transmitting_costs_lambda_per_step(pend):
 
 def test_linear_beats_zero_mean_when_silent(pend):
     d = draw(pend, 50, 100, seed=0)
-    lin = summarize(simulate(pend, NeverScheduler(), LinearEstimator(pend.system, pend.noise), d))
-    zero = summarize(simulate(pend, NeverScheduler(), ZeroMeanEstimator(pend.system), d))
+    lin = summarize(simulate(pend, NeverScheduler(), LinearEstimator(pend.system, pend.noise), d), pend.lam)
+    zero = summarize(simulate(pend, NeverScheduler(), ZeroMeanEstimator(pend.system), d), pend.lam)
     assert lin["cost_mean"] < 0.5 * zero["cost_mean"]
 
 
@@ -65,28 +67,46 @@ def test_untrained_residual_estimator_equals_linear(pend):
     sched = ThresholdScheduler(10.0)
     a = simulate(pend, sched, LinearEstimator(pend.system, pend.noise), d)
     b = simulate(pend, sched, ResidualEstimator(pend.system, pend.noise, x_scale=[3.0, 5.0]), d)
-    assert torch.allclose(a.cost, b.cost, atol=1e-3)
+    assert torch.allclose(a.cost(pend.lam), b.cost(pend.lam), atol=1e-3)
 
 
 def test_paper_linear_baseline_is_reproduced(pend):
     """Sweeping tau with the linear estimator passes within 5% of the paper's (256, 13386.55)."""
     front = threshold_front(pend, LinearEstimator(pend.system, pend.noise), taus=np.geomspace(8, 30, 24),
-                            episodes=200, seed=0)
-    close = [(tx, c) for tx, c in zip(front["transmissions"], front["cost"])
+                            episodes=200, seed=0).front(pend.lam)
+    close = [(tx, c) for tx, c in zip(front["transmissions_mean"], front["cost_mean"])
              if abs(tx / 256 - 1) < 0.05 and abs(c / 13386.55 - 1) < 0.05]
-    assert close, list(zip(front["transmissions"], front["cost"]))
+    assert close, list(zip(front["transmissions_mean"], front["cost_mean"]))
 
 
 def test_fronts_trade_cost_against_transmissions(pend):
     lin = LinearEstimator(pend.system, pend.noise)
-    thr = threshold_front(pend, lin, taus=[1.0, 10.0, 100.0], episodes=50)
-    assert np.all(np.diff(thr["transmissions"]) < 0)
-    per = periodic_front(pend, lin, episodes=20)
-    assert per["transmissions"].tolist() == [499 // k for k in range(1, 11)]
+    thr = threshold_front(pend, lin, taus=[1.0, 10.0, 100.0], episodes=50).front(pend.lam)
+    assert np.all(np.diff(thr["transmissions_mean"]) < 0)
+    per = periodic_front(pend, lin, episodes=20).front(pend.lam)
+    assert per["transmissions_mean"].tolist() == [499 // k for k in range(1, 11)]
     # the sweep gives the same numbers as evaluating one point alone (common random numbers)
     one = evaluate(pend, ThresholdScheduler(10.0), lin, episodes=50, seed=0)
-    assert one["cost_mean"] == pytest.approx(thr["cost"][1], rel=1e-6)
-    assert best_of(thr)["cost"] == thr["cost"].min()
+    assert one["cost_mean"] == pytest.approx(thr["cost_mean"][1], rel=1e-6)
+    assert one["cost_ci95"] == pytest.approx(thr["cost_ci95"][1], rel=1e-6)
+    assert best_of(thr)["cost_mean"] == thr["cost_mean"].min()
+
+
+def test_costs_price_lambda_and_pair_episodes(pend):
+    """Costs re-priced at another lambda equal a fresh evaluation there; the paired interval is that of
+    the per-episode difference (t distribution)."""
+    lin = LinearEstimator(pend.system, pend.noise)
+    costs = threshold_front(pend, lin, taus=[5.0, 40.0], episodes=30, seed=4)
+    for lam in (0.0, 3.0, 45.0, 300.0):
+        direct = evaluate(pend.with_lam(lam), ThresholdScheduler(40.0), lin, episodes=30, seed=4)
+        assert costs.summary(lam, 1)["cost_mean"] == pytest.approx(direct["cost_mean"], rel=1e-9)
+    d = costs.paired(45.0, costs, 1, 0)
+    per_episode = costs.costs(45.0)[1] - costs.costs(45.0)[0]
+    from scipy import stats
+    half = stats.t.ppf(0.975, 29) * per_episode.std(ddof=1) / np.sqrt(30)
+    assert d["diff_mean"] == pytest.approx(per_episode.mean()) and d["diff_ci95"] == pytest.approx(half)
+    with pytest.raises(ValueError, match="same episodes"):
+        costs.paired(45.0, threshold_front(pend, lin, taus=[5.0], episodes=30, seed=5))
 
 
 def test_landscape_of_threshold_is_a_disc():
@@ -126,4 +146,4 @@ def test_literal_vdp_overflow_is_clamped_and_flagged():
 def test_discounted_cost_by_hand(pend):
     d = draw(pend, 2, 3, seed=0)
     r = simulate(pend, AlwaysScheduler(), LinearEstimator(pend.system, pend.noise), d)
-    assert torch.allclose(discounted_cost(r, 0.5), torch.full((2,), 45 * (1 + 0.5 + 0.25), dtype=torch.float64))
+    assert torch.allclose(discounted_cost(r, 45.0, 0.5), torch.full((2,), 45 * (1 + 0.5 + 0.25), dtype=torch.float64))

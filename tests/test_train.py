@@ -33,9 +33,9 @@ def test_trained_pair_beats_untrained_and_best_threshold_baseline(pend, trained)
     untrained = Trainer(pend, get_budget("fast", **SMALL), seed=0).pair  # the same run before any update
     base = evaluate(pend, untrained.scheduler, untrained.estimator, episodes=100, seed=0)
     lin = LinearEstimator(pend.system, pend.noise)
-    best_thr = best_of(threshold_front(pend, lin, taus=np.geomspace(10, 80, 16), episodes=100, seed=0))
+    best_thr = best_of(threshold_front(pend, lin, taus=np.geomspace(10, 80, 16), episodes=100, seed=0).front(pend.lam))
     assert ours["cost_mean"] < 0.7 * base["cost_mean"], (ours, base)
-    assert ours["cost_mean"] < 0.85 * best_thr["cost"], (ours, best_thr)
+    assert ours["cost_mean"] < 0.85 * best_thr["cost_mean"], (ours, best_thr)
 
 
 def test_silence_that_speaks(pend, trained):

@@ -1,0 +1,162 @@
+"""The scheduler's MDP as Gymnasium environments (extra ``[rl]``): checker, cost equality with the
+rollout core, seeding, registration, and a short Stable-Baselines3 PPO run."""
+
+import os
+
+import numpy as np
+import pytest
+import torch
+
+gym = pytest.importorskip("gymnasium", reason="the [rl] extra (gymnasium) is not installed")
+
+from gymnasium.utils.env_checker import check_env  # noqa: E402
+
+from calm_viz import envs  # noqa: E402
+from calm_viz.metrics import discounted, evaluate  # noqa: E402
+from calm_viz.policies import AlwaysScheduler, LinearEstimator, NeverScheduler, ThresholdScheduler  # noqa: E402
+from calm_viz.rollout import draw, simulate  # noqa: E402
+from calm_viz.scenarios import get_scenario  # noqa: E402
+
+TAU = 20.0
+
+
+def _drive_threshold(venv, seed, tau=TAU):
+    """Run one batch with the threshold scheduler's decisions; per-step -reward * scale, (T, N)."""
+    obs, _ = venv.reset(seed=seed)
+    costs, obs_seen = [], []
+    while True:
+        obs_seen.append(obs)
+        e = torch.as_tensor(obs[:, :venv.scenario.system.dim])
+        action = ThresholdScheduler(tau).transmit_prob(e, 0, None).numpy().astype(np.int64)
+        obs, reward, terminated, truncated, _ = venv.step(action)
+        assert not terminated.any()
+        costs.append(-reward * venv.reward_scale)
+        if truncated.any():
+            assert truncated.all()
+            return np.stack(costs), np.stack(obs_seen), obs
+
+
+def test_single_env_passes_the_checker():
+    env = envs.SchedulingEnv("pendulum-2mode", "linear")
+    check_env(env, skip_render_check=True)
+    env_aoi = envs.SchedulingEnv("vdp-2mode", "linear", aoi=True, horizon=50)
+    check_env(env_aoi, skip_render_check=True)
+    obs, _ = env_aoi.reset(seed=0)
+    assert obs.shape == (3,) and obs[2] == 0
+    obs, *_ = env_aoi.step(0)
+    assert obs[2] == 1  # one silent step: age 1
+    obs, *_ = env_aoi.step(1)
+    assert obs[2] == 1  # transmitted, then one step: age 1 again
+
+
+@pytest.mark.parametrize("scenario,scale", [("pendulum-2mode", 1.0), ("pendulum-2mode", None), ("vdp-2mode", None)])
+def test_threshold_decisions_give_evaluates_J500(scenario, scale):
+    s = get_scenario(scenario)
+    lin = LinearEstimator(s.system, s.noise)
+    tau = TAU if scenario.startswith("pendulum") else 0.4
+    venv = envs.SchedulingVectorEnv(s, "linear", 40, reward_scale=scale)
+    assert venv.reward_scale == (1.0 if scale == 1.0 else max(s.lam, 1e-3))
+    costs, obs_seen, last = _drive_threshold(venv, seed=7, tau=tau)
+    assert costs.shape == (500, 40)
+    # the per-step costs are exactly what the rollout core charges on draw(s, 40, 500, seed=7)
+    rec = simulate(s, ThresholdScheduler(tau), lin, draw(s, 40, 500, seed=7))
+    if scale == 1.0:
+        assert np.array_equal(costs, (rec.error.double() + s.lam * rec.delta.double()).numpy())
+        assert np.array_equal(obs_seen, rec.e.numpy()) and np.array_equal(last, rec.e_next.numpy())
+    else:
+        np.testing.assert_allclose(costs, (rec.error.double() + s.lam * rec.delta.double()).numpy(), rtol=1e-12, atol=0)
+    J = discounted(torch.as_tensor(costs)).numpy().mean()
+    ref = evaluate(s, ThresholdScheduler(tau), lin, episodes=40, seed=7)["cost_mean"]
+    assert J == pytest.approx(ref, rel=1e-12)  # equal up to the order of the float64 sums
+    other = evaluate(s, ThresholdScheduler(tau), lin, episodes=40, seed=8)["cost_mean"]
+    assert abs(J - other) > 1e-6 * ref  # and the seed matters
+
+
+def test_reset_seed_is_deterministic_and_autoreset_continues():
+    venv = envs.SchedulingVectorEnv("pendulum-2mode", "linear", 8, horizon=5)
+    a, _ = venv.reset(seed=3)
+    b, _ = venv.reset(seed=3)
+    c, _ = venv.reset(seed=4)
+    assert np.array_equal(a, b) and not np.array_equal(a, c)
+    venv.reset(seed=3)
+    rewards = [venv.step(np.ones(8, dtype=np.int64))[1] for _ in range(5)]
+    obs, reward, _, truncated, _ = venv.step(np.ones(8, dtype=np.int64))  # next-step autoreset
+    assert not truncated.any() and np.all(reward == 0) and not np.array_equal(obs, a)
+    # the second batch continues the generator: it is the second draw from seed 3
+    gen = torch.Generator().manual_seed(3)
+    draw(venv.scenario, 8, 5, generator=gen)
+    assert np.array_equal(obs, draw(venv.scenario, 8, 5, generator=gen).x0.numpy())
+    assert all(np.all(r == -venv.scenario.lam / venv.reward_scale) for r in rewards[1:])  # always: error 0
+
+    single = envs.SchedulingEnv("pendulum-2mode", "linear", horizon=5)
+    x, _ = single.reset(seed=11)
+    trace = [single.step(1)[1] for _ in range(3)]
+    y, _ = single.reset(seed=11)
+    assert np.array_equal(x, y) and [single.step(1)[1] for _ in range(3)] == trace
+    assert np.array_equal(x, draw(single.scenario, 1, 5, seed=11).x0[0].numpy())
+
+
+def test_registered_ids_and_user_scenarios():
+    env = gym.make("calm_viz/pendulum-2mode-v0")
+    obs, _ = env.reset(seed=0)
+    assert obs.shape == (2,)
+    venv = gym.make_vec("calm_viz/boeing747-2mode-v0", num_envs=4, vectorization_mode="vector_entry_point")
+    assert isinstance(venv, envs.SchedulingVectorEnv) and venv.reset(seed=0)[0].shape == (4, 4)
+    s = get_scenario("vdp-2mode").with_weights([0.7, 0.3]).with_lam(2.0)
+    eid = envs.register_scenario(s, "vdp-test-flip", horizon=30)
+    assert eid == "calm_viz/vdp-test-flip-v0"
+    user = gym.make(eid).unwrapped
+    assert user.scenario.lam == 2.0 and user.batch.horizon == 30
+    assert user.scenario.noise.weights.tolist() == pytest.approx([0.7, 0.3])
+    with pytest.raises(ValueError):
+        envs.SchedulingEnv("pendulum-2mode", "no-such-estimator")
+
+
+def test_checkpoint_estimator_spec(tmp_path):
+    from calm_viz.checkpoint import load_pair, new_pair, save_pair
+
+    s = get_scenario("pendulum-2mode")
+    pair = new_pair(s, hidden=16, layers=1)
+    with torch.no_grad():  # a residual that is not zero, so the checkpoint estimator is not the linear one
+        torch.nn.init.normal_(pair.estimator.net[-1].weight, std=0.5, generator=torch.Generator().manual_seed(0))
+    path = save_pair(pair, tmp_path / "pair.safetensors")
+    venv = envs.SchedulingVectorEnv(s, f"checkpoint:{path}", 16, reward_scale=1.0)
+    costs, _, _ = _drive_threshold(venv, seed=0)
+    J = discounted(torch.as_tensor(costs)).numpy().mean()
+    ref = evaluate(s, ThresholdScheduler(TAU), load_pair(path).estimator, episodes=16, seed=0)["cost_mean"]
+    lin = evaluate(s, ThresholdScheduler(TAU), LinearEstimator(s.system, s.noise), episodes=16, seed=0)["cost_mean"]
+    assert J == pytest.approx(ref, rel=1e-12) and abs(J - lin) > 1e-3 * lin
+
+
+def test_agent_scheduler_pairs_with_evaluate():
+    s = get_scenario("pendulum-2mode")
+    lin = LinearEstimator(s.system, s.noise)
+    agent = envs.as_scheduler(lambda obs: (obs ** 2).sum(-1) >= TAU)
+    assert evaluate(s, agent, lin, episodes=20, seed=1) == evaluate(s, ThresholdScheduler(TAU), lin, episodes=20, seed=1)
+
+
+def test_sb3_ppo_learns():
+    pytest.importorskip("stable_baselines3", reason="the [rl] extra (stable-baselines3) is not installed")
+    from stable_baselines3 import PPO
+
+    s = get_scenario("pendulum-2mode")
+    lin = LinearEstimator(s.system, s.noise)
+    venv = envs.sb3_vec_env(s, "linear", 64, seed=0, horizon=80)
+    model = PPO("MlpPolicy", venv, n_steps=80, batch_size=1280, n_epochs=4, gamma=0.97, gae_lambda=0.9,
+                learning_rate=1e-3, ent_coef=0.003, seed=0, device="cpu", policy_kwargs={"net_arch": [64, 64]})
+    model.learn(2 * 64 * 80)
+    J = evaluate(s, envs.as_scheduler(model), lin, episodes=64, seed=0)["cost_mean"]
+    always = evaluate(s, AlwaysScheduler(), lin, episodes=64, seed=0)["cost_mean"]
+    never = evaluate(s, NeverScheduler(), lin, episodes=64, seed=0)["cost_mean"]
+    assert J < 0.8 * min(always, never), (J, always, never)
+
+
+def test_base_modules_do_not_import_the_extras():
+    import subprocess
+    import sys
+
+    code = ("import sys, calm_viz.cli, calm_viz.sweep, calm_viz.pretrained, calm_viz.app; calm_viz.cli.build_parser(); "
+            "bad = [m for m in ('gymnasium', 'ray', 'stable_baselines3') if m in sys.modules]; "
+            "assert not bad, bad")
+    env = dict(os.environ)
+    subprocess.run([sys.executable, "-c", code], check=True, env=env)

@@ -1,14 +1,22 @@
 """Save and load a scheduler/estimator pair: safetensors weights + JSON metadata, validated.
 
 A checkpoint ``PATH`` is a ``.safetensors`` file whose header metadata holds one JSON document
-(``calm_viz`` key): the scenario with its full mixture and lambda, the network shapes, the training
-config and seed, package versions and evaluation metrics. Loading never unpickles anything.
+(``calm_viz`` key): the scenario with its full system definition (matrices inline, or the import path
+and arguments of a nonlinear step), mixture and lambda; the network shapes and the estimator's inputs;
+the training config and seed; package versions; evaluation metrics; and a SHA-256 checksum of the
+tensors. Loading never unpickles anything, validates the metadata against :data:`LIMITS` before
+building any network, verifies the checksum, and rebuilds the system from its definition, so a pair
+loads in a fresh process without any registration. Saving writes a uniquely named temporary file,
+fsyncs it and renames it into place.
 """
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
+import stat
+import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
@@ -16,10 +24,18 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, safe_open, save_file
 
-from .policies import LearnedScheduler, ResidualEstimator
+from .policies import ESTIMATOR_INPUTS, LearnedScheduler, ResidualEstimator
 from .scenarios import Scenario
+from .systems import MAX_DIM
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""2: system definition inline, estimator inputs and a tensor checksum. 1 (read only): named systems."""
+LIMITS = {"hidden": (1, 4096), "layers": (1, 16), "dim": (1, MAX_DIM)}
+"""Allowed ranges of the network sizes in checkpoint metadata (checked before allocating)."""
+MAX_FILE_BYTES = 256 << 20
+"""Checkpoints larger than this are refused."""
+OPTIONAL_TENSORS = ("scheduler.quad", "estimator.age_offset", "estimator.x_seen")
+"""Tensors added in format 2; a format-1 file lacks them and they keep their neutral (zero) values."""
 
 
 class CheckpointError(ValueError):
@@ -36,11 +52,12 @@ class Pair:
     meta: dict = field(default_factory=dict)
 
 
-def new_pair(scenario: Scenario, hidden: int = 64, layers: int = 2, e_scale=None, x_scale=None) -> Pair:
+def new_pair(scenario: Scenario, hidden: int = 64, layers: int = 2, e_scale=None, x_scale=None,
+             inputs: str = "auto") -> Pair:
     """An untrained pair (its estimator equals the linear baseline)."""
     n = scenario.system.dim
-    return Pair(LearnedScheduler(n, hidden, layers, e_scale), ResidualEstimator(scenario.system, scenario.noise, hidden, layers, x_scale),
-                scenario, {})
+    return Pair(LearnedScheduler(n, hidden, layers, e_scale),
+                ResidualEstimator(scenario.system, scenario.noise, hidden, layers, x_scale, inputs), scenario, {})
 
 
 def _versions() -> dict:
@@ -52,87 +69,202 @@ def _versions() -> dict:
     return {"calm_viz": pkg, "torch": torch.__version__}
 
 
-def save_pair(pair: Pair, path: str | os.PathLike) -> Path:
-    """Write ``path`` (parents created). Returns the path."""
+def checksum(tensors: dict[str, torch.Tensor]) -> str:
+    """SHA-256 over the tensors' names, dtypes, shapes and bytes, in name order."""
+    h = hashlib.sha256()
+    for name in sorted(tensors):
+        t = tensors[name].detach().contiguous().cpu()
+        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
+def _tensors(pair: Pair) -> dict[str, torch.Tensor]:
+    out = {f"scheduler.{k}": v.detach().contiguous() for k, v in pair.scheduler.state_dict().items()}
+    out.update({f"estimator.{k}": v.detach().contiguous() for k, v in pair.estimator.state_dict().items()})
+    return out
+
+
+def _kind(path: Path) -> str | None:
+    """'a symlink', 'a FIFO', ... for a path that is not a regular file (None if it is one or is absent)."""
+    try:
+        mode = os.lstat(path).st_mode
+    except FileNotFoundError:
+        return None
+    if stat.S_ISLNK(mode):
+        return "a symbolic link"
+    if stat.S_ISREG(mode):
+        return None
+    return {stat.S_ISDIR(mode): "a directory", stat.S_ISFIFO(mode): "a FIFO", stat.S_ISSOCK(mode): "a socket",
+            stat.S_ISCHR(mode): "a character device", stat.S_ISBLK(mode): "a block device"}.get(True, "not a regular file")
+
+
+def save_pair(pair: Pair, path: str | os.PathLike, *, overwrite: bool = True) -> Path:
+    """Write ``path`` (parents created) atomically: a unique temporary file, fsync, rename.
+
+    ``overwrite=False`` refuses an existing file. Symlinks and other non-regular paths are refused.
+    """
     path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tensors = {f"scheduler.{k}": v.detach().contiguous() for k, v in pair.scheduler.state_dict().items()}
-    tensors.update({f"estimator.{k}": v.detach().contiguous() for k, v in pair.estimator.state_dict().items()})
+    kind = _kind(path)
+    if kind is not None:
+        raise CheckpointError(f"checkpoint {str(path)!r} is {kind}; give a regular file path")
+    if path.exists() and not overwrite:
+        raise CheckpointError(f"checkpoint {str(path)!r} exists; pass --force (overwrite=True) to replace it")
+    tensors = _tensors(pair)
+    for name, t in tensors.items():
+        if not torch.isfinite(t).all():
+            raise CheckpointError(f"refusing to save {str(path)!r}: tensor {name} contains NaN or inf")
     doc = {
         "format": FORMAT_VERSION,
         "scenario": pair.scenario.to_dict(),
         "networks": {
             "dim": pair.scenario.system.dim,
             "scheduler": {"hidden": pair.scheduler.hidden, "layers": pair.scheduler.layers},
-            "estimator": {"hidden": pair.estimator.hidden, "layers": pair.estimator.layers},
+            "estimator": {"hidden": pair.estimator.hidden, "layers": pair.estimator.layers,
+                          "inputs": pair.estimator.inputs},
         },
+        "checksum": checksum(tensors),
         "versions": _versions(),
-        **{k: v for k, v in pair.meta.items() if k not in ("scenario", "networks", "format", "versions")},
+        **{k: v for k, v in pair.meta.items() if k not in ("scenario", "networks", "format", "versions", "checksum")},
     }
-    tmp = path.with_name(path.name + ".tmp")
-    save_file(tensors, str(tmp), metadata={"calm_viz": json.dumps(doc)})
-    os.replace(tmp, path)
+    try:
+        meta = json.dumps(doc, allow_nan=False)
+    except ValueError as exc:
+        raise CheckpointError(f"refusing to save {str(path)!r}: metadata holds NaN or inf ({exc})") from None
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        save_file(tensors, tmp, metadata={"calm_viz": meta})
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
     return path
 
 
-def read_meta(path: str | os.PathLike) -> dict:
-    """The JSON metadata of a checkpoint, without loading weights."""
-    path = Path(path)
-    if not path.is_file():
+def _open_checked(path: Path) -> None:
+    if not os.path.lexists(path):
         raise CheckpointError(f"checkpoint {str(path)!r} does not exist")
+    target = Path(os.path.realpath(path))
+    kind = _kind(target)
+    if kind is not None:
+        raise CheckpointError(f"checkpoint {str(path)!r} is {kind}, not a regular file")
+    if target.stat().st_size > MAX_FILE_BYTES:
+        raise CheckpointError(f"checkpoint {str(path)!r} is larger than {MAX_FILE_BYTES >> 20} MiB")
+
+
+def read_meta(path: str | os.PathLike) -> dict:
+    """The JSON metadata of a checkpoint, without loading weights (validated, see :func:`validate_meta`)."""
+    path = Path(path)
+    _open_checked(path)
     try:
         with safe_open(str(path), framework="pt") as f:
             raw = (f.metadata() or {}).get("calm_viz")
-    except (SafetensorError, OSError, ValueError) as exc:
-        raise CheckpointError(f"checkpoint {str(path)!r} is not a readable safetensors file ({exc})") from None
+    except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"checkpoint {str(path)!r} is not a readable safetensors file ({_short(exc)})") from None
     if raw is None:
         raise CheckpointError(f"checkpoint {str(path)!r} has no calm_viz metadata")
     try:
         doc = json.loads(raw)
-    except json.JSONDecodeError as exc:
-        raise CheckpointError(f"checkpoint {str(path)!r} has corrupt metadata ({exc})") from None
-    if doc.get("format") != FORMAT_VERSION:
-        raise CheckpointError(f"checkpoint {str(path)!r} has format {doc.get('format')!r}, expected {FORMAT_VERSION}")
+    except (json.JSONDecodeError, RecursionError) as exc:
+        raise CheckpointError(f"checkpoint {str(path)!r} has corrupt metadata ({_short(exc)})") from None
+    validate_meta(doc, str(path))
     return doc
 
 
+def _short(exc: BaseException) -> str:
+    text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    return text[:200]
+
+
+def _int_in(value, name: str, where: str) -> int:
+    lo, hi = LIMITS[name.rsplit(".", 1)[-1]]
+    if not isinstance(value, int) or isinstance(value, bool) or not lo <= value <= hi:
+        raise CheckpointError(f"checkpoint {where!r}: networks.{name} must be an integer in {lo}..{hi}, got {value!r}"[:300])
+    return value
+
+
+def validate_meta(doc, where: str = "checkpoint") -> None:
+    """Check the metadata's structure and ranges before anything is built (CheckpointError names the field)."""
+    if not isinstance(doc, dict):
+        raise CheckpointError(f"checkpoint {where!r}: metadata must be a JSON object, got {type(doc).__name__}")
+    if doc.get("format") not in (1, FORMAT_VERSION):
+        raise CheckpointError(f"checkpoint {where!r} has format {str(doc.get('format'))[:40]!r}, expected {FORMAT_VERSION}")
+    net = doc.get("networks")
+    if not isinstance(net, dict):
+        raise CheckpointError(f"checkpoint {where!r}: metadata field 'networks' must be an object")
+    _int_in(net.get("dim"), "dim", where)
+    for part in ("scheduler", "estimator"):
+        sub = net.get(part)
+        if not isinstance(sub, dict):
+            raise CheckpointError(f"checkpoint {where!r}: metadata field 'networks.{part}' must be an object")
+        _int_in(sub.get("hidden"), f"{part}.hidden", where)
+        _int_in(sub.get("layers"), f"{part}.layers", where)
+    inputs = net["estimator"].get("inputs", "paper")
+    if inputs not in ESTIMATOR_INPUTS or inputs == "auto":
+        raise CheckpointError(f"checkpoint {where!r}: networks.estimator.inputs must be one of age, paper, bounded, "
+                              f"got {str(inputs)[:40]!r}")
+    if not isinstance(doc.get("scenario"), dict):
+        raise CheckpointError(f"checkpoint {where!r}: metadata field 'scenario' must be an object")
+    if doc["format"] == FORMAT_VERSION and not isinstance(doc.get("checksum"), str):
+        raise CheckpointError(f"checkpoint {where!r}: metadata field 'checksum' is missing")
+
+
 def load_pair(path: str | os.PathLike, scenario: Scenario | None = None) -> Pair:
-    """Load a pair; with ``scenario``, its system dimension must match (the weights of the
-    estimator's mixture mean then come from the checkpoint, which is what it was trained with).
-    """
+    """Load a pair; with ``scenario``, it must be for the same system (dimension and definition)."""
+    path = Path(path)
     doc = read_meta(path)
     try:
         saved = Scenario.from_dict(doc["scenario"])
-        net = doc["networks"]
-        dim = int(net["dim"])
-    except (KeyError, TypeError, ValueError) as exc:
-        raise CheckpointError(f"checkpoint {str(path)!r} has invalid metadata ({exc})") from None
+    except (ValueError, TypeError, KeyError, RecursionError) as exc:
+        raise CheckpointError(f"checkpoint {str(path)!r} has an invalid scenario record ({_short(exc)})") from None
+    net = doc["networks"]
+    dim = net["dim"]
+    if saved.system.dim != dim:
+        raise CheckpointError(f"checkpoint {str(path)!r}: networks.dim {dim} does not match its system's dimension "
+                              f"{saved.system.dim}")
     if scenario is not None and scenario.system.dim != dim:
         raise CheckpointError(f"checkpoint {str(path)!r} is for a {dim}-D system ({saved.system_name}), "
                               f"but scenario {scenario.name!r} is {scenario.system.dim}-D ({scenario.system_name})")
-    if scenario is not None and scenario.system_name != saved.system_name:
-        raise CheckpointError(f"checkpoint {str(path)!r} was trained on system {saved.system_name!r}, "
-                              f"not {scenario.system_name!r}")
+    if scenario is not None and not scenario.same_system(saved):
+        what = (f"system {saved.system_name!r}, not {scenario.system_name!r}" if saved.system_name != scenario.system_name
+                else f"another definition of system {saved.system_name!r}")
+        raise CheckpointError(f"checkpoint {str(path)!r} was trained on {what}")
     try:
         tensors = load_file(str(path))
     except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
-        raise CheckpointError(f"checkpoint {str(path)!r} has corrupt weights ({exc})") from None
-    pair = Pair(LearnedScheduler(dim, net["scheduler"]["hidden"], net["scheduler"]["layers"]),
-                ResidualEstimator(saved.system, saved.noise, net["estimator"]["hidden"], net["estimator"]["layers"]),
-                saved, {k: v for k, v in doc.items() if k not in ("format", "scenario", "networks")})
+        raise CheckpointError(f"checkpoint {str(path)!r} has corrupt weights ({_short(exc)})") from None
+    if "checksum" in doc and checksum(tensors) != doc["checksum"]:
+        raise CheckpointError(f"checkpoint {str(path)!r} fails its checksum: the weights were changed or corrupted")
+    sched_cfg, est_cfg = net["scheduler"], net["estimator"]
+    pair = Pair(LearnedScheduler(dim, sched_cfg["hidden"], sched_cfg["layers"]),
+                ResidualEstimator(saved.system, saved.noise, est_cfg["hidden"], est_cfg["layers"],
+                                  inputs=est_cfg.get("inputs", "paper")),
+                saved, {k: v for k, v in doc.items() if k not in ("format", "scenario", "networks", "checksum")})
     for prefix, module in (("scheduler.", pair.scheduler), ("estimator.", pair.estimator)):
-        part = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
-        expected = module.state_dict()
-        missing = sorted(set(expected) - set(part))
-        if missing:
-            raise CheckpointError(f"checkpoint {str(path)!r} lacks {prefix}{missing[0]}")
-        for k, v in part.items():
-            if k not in expected or expected[k].shape != v.shape:
-                want = tuple(expected[k].shape) if k in expected else "no such tensor"
-                raise CheckpointError(f"checkpoint {str(path)!r}: {prefix}{k} has shape {tuple(v.shape)}, expected {want}")
-            if not torch.isfinite(v).all():
-                raise CheckpointError(f"checkpoint {str(path)!r}: {prefix}{k} contains NaN or inf")
-        module.load_state_dict(part)
+        _load_part(path, prefix, module, tensors)
     pair.scheduler.eval()
     pair.estimator.eval()
     return pair
+
+
+def _load_part(path: Path, prefix: str, module: torch.nn.Module, tensors: dict) -> None:
+    part = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+    expected = module.state_dict()
+    missing = sorted(k for k in set(expected) - set(part) if prefix + k not in OPTIONAL_TENSORS)
+    if missing:
+        raise CheckpointError(f"checkpoint {str(path)!r} lacks {prefix}{missing[0]}")
+    for k, v in part.items():
+        if k not in expected or expected[k].shape != v.shape:
+            want = tuple(expected[k].shape) if k in expected else "no such tensor"
+            raise CheckpointError(f"checkpoint {str(path)!r}: {prefix}{k} has shape {tuple(v.shape)}, expected {want}")
+        if v.dtype != expected[k].dtype:
+            raise CheckpointError(f"checkpoint {str(path)!r}: {prefix}{k} has dtype {v.dtype}, expected {expected[k].dtype}")
+        if not torch.isfinite(v).all():
+            raise CheckpointError(f"checkpoint {str(path)!r}: {prefix}{k} contains NaN or inf")
+    if "e_scale" in part and not (part["e_scale"] > 0).all() or "x_scale" in part and not (part["x_scale"] > 0).all():
+        raise CheckpointError(f"checkpoint {str(path)!r}: {prefix}e_scale/x_scale must be positive")
+    module.load_state_dict({**expected, **part})

@@ -108,10 +108,16 @@ def mlp(n_in: int, n_out: int, hidden: int, layers: int) -> nn.Sequential:
     return net
 
 
-class LearnedScheduler(nn.Module):
-    """Bernoulli policy on the lookahead error: ``p = sigmoid(net(e / e_scale))``.
+THRESHOLD_SHARPNESS = 4.0
+"""A scheduler started from a threshold tau has logit THRESHOLD_SHARPNESS at ||e||^2 = 2 tau."""
 
-    It sees only ``e`` (what the sensor knows); ``e_scale`` (n,) is a fixed input scaling.
+
+class LearnedScheduler(nn.Module):
+    """Bernoulli policy on the lookahead error: ``p = sigmoid(net(e / e_scale) + a ||e||^2 + b)``.
+
+    It sees only ``e`` (what the sensor knows); ``e_scale`` (n,) is a fixed input scaling. The
+    quadratic head ``(a, b)`` (``quad``, zero by default) lets the class hold every threshold scheduler
+    exactly (:meth:`from_threshold`: greedy decisions ``||e||^2 > tau``), so training can start from one.
     """
 
     spec = "learned"
@@ -120,10 +126,24 @@ class LearnedScheduler(nn.Module):
         super().__init__()
         self.dim, self.hidden, self.layers = dim, hidden, layers
         self.net = mlp(dim, 1, hidden, layers)
+        self.quad = nn.Parameter(torch.zeros(2))
         self.register_buffer("e_scale", torch.ones(dim) if e_scale is None else torch.as_tensor(e_scale, dtype=torch.float32))
 
+    def set_threshold(self, tau: float) -> "LearnedScheduler":
+        """Become the threshold scheduler ``||e||^2 > tau`` (net output zeroed; tau <= 0: always)."""
+        with torch.no_grad():
+            last = self.net.linears[-1]
+            last.weight.zero_()
+            last.bias.zero_()
+            if tau <= 1e-9:
+                self.quad.copy_(torch.tensor([0.0, 2 * THRESHOLD_SHARPNESS]))
+            else:
+                self.quad.copy_(torch.tensor([THRESHOLD_SHARPNESS / tau, -THRESHOLD_SHARPNESS]))
+        return self
+
     def logits(self, e: torch.Tensor) -> torch.Tensor:
-        return forward_linears(self.net, e / self.e_scale).squeeze(-1)
+        out = forward_linears(self.net, e / self.e_scale).squeeze(-1)
+        return out + self.quad[0] * (e * e).sum(-1) + self.quad[1]
 
     def transmit_prob(self, e, t=None, aoi=None):
         return torch.sigmoid(self.logits(e))
@@ -165,34 +185,100 @@ def aoi_features(aoi: torch.Tensor) -> torch.Tensor:
     return torch.cat((onehot, ramp), dim=-1)
 
 
+ESTIMATOR_INPUTS = ("auto", "age", "paper", "bounded")
+"""What the residual network reads besides the age of information:
+
+* ``age``: the age only. For linear systems the error dynamics do not depend on xhat, so the optimal
+  residual depends on the age alone, and it extrapolates to any state (default for linear systems);
+* ``paper``: ``xhat / x_scale`` as in the paper's ``xi(xhat, aoi)`` (unbounded: a drifting state
+  leaves the range seen in training);
+* ``bounded``: ``BOUND tanh(xhat / (BOUND x_scale))``, linear near the training range and saturating
+  beyond it (default for nonlinear systems);
+* ``auto``: ``age`` for linear systems, ``bounded`` otherwise.
+"""
+BOUND = 3.0
+"""The ``bounded`` input saturates at +-BOUND training standard deviations."""
+
+
+def resolve_inputs(inputs: str, system: System) -> str:
+    if inputs not in ESTIMATOR_INPUTS:
+        raise ValueError(f"estimator inputs must be one of {', '.join(ESTIMATOR_INPUTS)}, got {inputs!r}")
+    if inputs == "auto":
+        return "age" if system.linear else "bounded"
+    return inputs
+
+
 class ResidualEstimator(nn.Module):
     """CALM's estimator on silence: ``xhat_{t+1} = f(xhat, 0) + xi(xhat, aoi)``.
 
-    ``xi = G E[w] + net([xhat / x_scale, aoi_features(aoi)])`` with the net's last layer zeroed at
-    initialisation, so the untrained estimator *is* the ``linear`` baseline.
+    ``xi = G E[w] + c[min(aoi, AOI_CAP)] + net([input(xhat), aoi_features(aoi)])``: ``c`` is a per-age
+    offset table (``age_offset``, zero at initialisation) and the net's last layer is zeroed, so the
+    untrained estimator *is* the ``linear`` baseline, and any per-age offset estimator (the offset +
+    threshold baseline) is exactly representable. ``inputs`` chooses what the net reads
+    (:data:`ESTIMATOR_INPUTS`).
     """
 
     spec = "learned"
 
-    def __init__(self, system: System, noise: GaussianMixture, hidden: int = 64, layers: int = 2, x_scale=None):
+    def __init__(self, system: System, noise: GaussianMixture, hidden: int = 64, layers: int = 2, x_scale=None,
+                 inputs: str = "auto"):
         super().__init__()
         self.system = system
+        self.inputs = resolve_inputs(inputs, system)
         self.dim, self.hidden, self.layers = system.dim, hidden, layers
-        self.net = mlp(system.dim + AOI_ONEHOT + 1, system.dim, hidden, layers)
+        n_x = 0 if self.inputs == "age" else system.dim
+        self.net = mlp(n_x + AOI_ONEHOT + 1, system.dim, hidden, layers)
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)
+        self.age_offset = nn.Parameter(torch.zeros(AOI_CAP + 1, system.dim))
         self.register_buffer("offset", (system.noise_gain.double() @ noise.mean()).float())
         self.register_buffer("x_scale", torch.ones(system.dim) if x_scale is None else torch.as_tensor(x_scale, dtype=torch.float32))
+        self.register_buffer("x_seen", torch.zeros(system.dim))
+        """Largest |xhat| per coordinate met in training (to flag extrapolation at evaluation)."""
         self.register_buffer("aoi_basis", aoi_features(torch.arange(AOI_CAP + 1)), persistent=False)
 
+    def age_table(self) -> torch.Tensor:
+        """(AOI_CAP + 1, n) residual per age, for ``inputs == 'age'``."""
+        return self.offset + self.age_offset + forward_linears(self.net, self.aoi_basis)
+
     def residual(self, xhat, aoi):
-        # Equal to net(cat(xhat / x_scale, aoi_features(aoi))), computed with the first layer split:
+        idx = aoi.clamp(max=AOI_CAP)
+        if self.inputs == "age":
+            return self.age_table().index_select(0, idx)
+        # Equal to net(cat(input(xhat), aoi_features(aoi))), computed with the first layer split:
         # the aoi part is a lookup in a (AOI_CAP + 1, hidden) table, which is much faster per step.
         first = self.net[0]
         n = self.dim
+        u = xhat / self.x_scale
+        if self.inputs == "bounded":
+            u = BOUND * torch.tanh(u / BOUND)
         table = torch.addmm(first.bias, self.aoi_basis, first.weight[:, n:].T)
-        h = torch.addmm(table.index_select(0, aoi.clamp(max=AOI_CAP)), xhat, (first.weight[:, :n] / self.x_scale).T)
-        return self.offset + forward_linears(self.net, h.relu_(), start=1)
+        h = torch.addmm(table.index_select(0, idx), u, first.weight[:, :n].T)
+        return self.offset + self.age_offset.index_select(0, idx) + forward_linears(self.net, h.relu_(), start=1)
 
     def forward(self, xhat, aoi):
         return self.system.predict(xhat, plus=self.residual(xhat, aoi))
+
+
+class OffsetEstimator:
+    """``xhat_{t+1} = f(xhat, 0) + c[min(aoi, AOI_CAP)]``: a per-age offset, the estimator of the
+    offset + threshold baseline (:mod:`calm_viz.baselines` fits ``c`` by least squares).
+
+    ``offsets``: (AOI_CAP + 1, n), or (N, AOI_CAP + 1, n) for one table per episode (batched fits).
+    """
+
+    spec = "offset"
+
+    def __init__(self, system: System, offsets):
+        self.system = system
+        self.offsets = torch.as_tensor(offsets, dtype=torch.float32)
+        if self.offsets.shape[-2:] != (AOI_CAP + 1, system.dim):
+            raise ValueError(f"offsets must have shape (..., {AOI_CAP + 1}, {system.dim}), got {tuple(self.offsets.shape)}")
+
+    def __call__(self, xhat, aoi):
+        idx = aoi.clamp(max=AOI_CAP)
+        if self.offsets.ndim == 2:
+            plus = self.offsets.index_select(0, idx)
+        else:
+            plus = self.offsets[torch.arange(xhat.shape[0]), idx]
+        return self.system.predict(xhat, plus=plus)

@@ -1,16 +1,25 @@
-"""A scenario is a system, its noise and the communication price lambda; the paper's presets.
+"""A scenario is a system, its noise and the communication price lambda; the paper's presets; user
+scenario files.
 
-The presets follow ``shared/paper/NOTES.md`` (section "Noise"). Paper numbers for comparison live in
-``PAPER_RESULTS``: (transmissions, J_500) of the paper's single reported trajectory.
+The presets follow ``docs/paper-notes.md`` (section "Noise"). Paper numbers for comparison live in
+``PAPER_RESULTS``: (transmissions, J_500) of the paper's single reported trajectory. A user's own
+system and noise come as a scenario file (JSON, or TOML on Python >= 3.11), see
+``docs/scenario-files.md`` and :func:`load_scenario_file`; ``examples/`` has one per paper system.
 """
 
 from __future__ import annotations
 
+import json
 import math
+import warnings
 from dataclasses import dataclass, replace
+from pathlib import Path
 
 from .noise import GaussianMixture, diag
-from .systems import System, get_system
+from .systems import System, SystemError_, get_system, system_from_spec
+
+LAM_MAX = 1e12
+"""Largest accepted lambda (a price beyond it overflows float32 costs)."""
 
 X0_RANGE = 1.0
 """x0 ~ U[-X0_RANGE, X0_RANGE]^n and xhat_0 = E[x0] = 0 (paper, Algorithm 1)."""
@@ -28,8 +37,9 @@ class Scenario:
     system_name: str = ""
 
     def __post_init__(self):
-        if not isinstance(self.lam, (int, float)) or not math.isfinite(self.lam) or self.lam < 0:
-            raise ValueError(f"lam must be a finite number >= 0, got {self.lam!r}")
+        if (not isinstance(self.lam, (int, float)) or isinstance(self.lam, bool) or not math.isfinite(self.lam)
+                or not 0 <= self.lam <= LAM_MAX):
+            raise ValueError(f"lam must be a number in [0, {LAM_MAX:g}], got {self.lam!r}")
         if self.noise.dim != self.system.dim:
             raise ValueError(f"noise dimension {self.noise.dim} does not match system {self.system.name!r} "
                              f"dimension {self.system.dim}")
@@ -47,47 +57,75 @@ class Scenario:
         return replace(self, noise=self.noise.with_weights(w))
 
     def to_dict(self) -> dict:
-        return {"name": self.name, "system": self.system_name, "lam": self.lam, "noise": self.noise.to_dict()}
+        """JSON-ready; ``system_spec`` is the full system definition (rebuilt by :meth:`from_dict`)."""
+        return {"name": self.name, "system": self.system_name, "system_spec": self.system.spec, "lam": self.lam,
+                "noise": self.noise.to_dict()}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Scenario":
+        """A scenario from :meth:`to_dict`'s record; records without ``system_spec`` name a built-in system."""
+        if not isinstance(d, dict):
+            raise ValueError(f"scenario record must be an object, got {type(d).__name__}")
         for key in ("name", "system", "lam", "noise"):
             if key not in d:
                 raise ValueError(f"scenario record is missing the field {key!r}")
-        return cls(d["name"], get_system(d["system"]), GaussianMixture.from_dict(d["noise"]), d["lam"],
-                   system_name=d["system"])
+        if not isinstance(d["system"], str):
+            raise ValueError("scenario record field 'system' must be a system name")
+        system = system_from_spec(d["system_spec"]) if d.get("system_spec") else get_system(d["system"])
+        if not isinstance(d["noise"], dict):
+            raise ValueError("scenario record field 'noise' must be an object")
+        return cls(str(d["name"]), system, GaussianMixture.from_dict(d["noise"]), d["lam"], system_name=d["system"])
+
+    def same_system(self, other: "Scenario") -> bool:
+        """Same system: same name and, where both carry one, the same definition."""
+        if self.system_name != other.system_name:
+            return False
+        a, b = self.system.spec, other.system.spec
+        return not (a and b) or self.system.spec_key() == other.system.spec_key()
 
     def matches(self, other: "Scenario", tol: float = 1e-6) -> bool:
         """Same system, lambda and mixture (within tol)."""
-        if self.system_name != other.system_name or abs(self.lam - other.lam) > tol:
+        if not self.same_system(other) or abs(self.lam - other.lam) > tol:
             return False
         a, b = self.noise, other.noise
-        return (a.n_modes == b.n_modes and (a.weights - b.weights).abs().max() <= tol
-                and (a.means - b.means).abs().max() <= tol and (a.covs - b.covs).abs().max() <= tol)
+        return bool(a.n_modes == b.n_modes and a.dim == b.dim and (a.weights - b.weights).abs().max() <= tol
+                    and (a.means - b.means).abs().max() <= tol and (a.covs - b.covs).abs().max() <= tol)
 
 
 C_CORR = [[1.0, 0.8], [0.8, 1.0]]
 C_ANTI = [[0.6, -0.3], [-0.3, 0.5]]
 C_SMALL = [[0.3, 0.1], [0.1, 0.4]]
 
+@dataclass(frozen=True)
+class Preset:
+    """A named paper configuration: system name, mixture and lambda."""
+
+    system: str
+    weights: tuple
+    means: tuple
+    covs: tuple
+    lam: float
+    description: str
+
+
 _PRESETS = {
-    "pendulum-2mode": ("pendulum", [0.3, 0.7], [[-3, -3], [3, 3]], [diag(0.5, 0.5)] * 2, 45.0,
-                       "inverted pendulum, 2-mode GMM (0.3, 0.7), lambda 45"),
-    "pendulum-3mode": ("pendulum", [0.6, 0.3, 0.1], [[-3, -3], [-5, 4], [4, 4]],
-                       [diag(0.5, 0.5), C_CORR, C_ANTI], 45.0,
-                       "inverted pendulum, 3-mode GMM (0.6, 0.3, 0.1), lambda 45"),
-    "vdp-2mode": ("vdp", [0.3, 0.7], [[-5, -4], [4, 5]], [diag(0.5, 0.5)] * 2, 0.7,
-                  "Van der Pol (standard form), 2-mode GMM (0.3, 0.7), lambda 0.7"),
-    "vdp-2mode-flipped": ("vdp", [0.7, 0.3], [[-5, -4], [4, 5]], [diag(0.5, 0.5)] * 2, 0.7,
-                          "Van der Pol (standard form), weights flipped (0.7, 0.3), lambda 0.7"),
-    "boeing747-2mode": ("boeing747", [0.3, 0.7], [[-5, -4, -3, -2], [4, 5, 3, 2]],
-                        [diag(0.1, 0.2, 0.3, 0.4), diag(0.4, 0.1, 0.3, 0.2)], 45.0,
-                        "Boeing 747 (4-D), 2-mode GMM (0.3, 0.7), lambda 45"),
+    "pendulum-2mode": Preset("pendulum", (0.3, 0.7), ((-3, -3), (3, 3)), (diag(0.5, 0.5),) * 2, 45.0,
+                             "inverted pendulum, 2-mode GMM (0.3, 0.7), lambda 45"),
+    "pendulum-3mode": Preset("pendulum", (0.6, 0.3, 0.1), ((-3, -3), (-5, 4), (4, 4)),
+                             (diag(0.5, 0.5), C_CORR, C_ANTI), 45.0,
+                             "inverted pendulum, 3-mode GMM (0.6, 0.3, 0.1), lambda 45"),
+    "vdp-2mode": Preset("vdp", (0.3, 0.7), ((-5, -4), (4, 5)), (diag(0.5, 0.5),) * 2, 0.7,
+                        "Van der Pol (standard form), 2-mode GMM (0.3, 0.7), lambda 0.7"),
+    "vdp-2mode-flipped": Preset("vdp", (0.7, 0.3), ((-5, -4), (4, 5)), (diag(0.5, 0.5),) * 2, 0.7,
+                                "Van der Pol (standard form), weights flipped (0.7, 0.3), lambda 0.7"),
+    "boeing747-2mode": Preset("boeing747", (0.3, 0.7), ((-5, -4, -3, -2), (4, 5, 3, 2)),
+                              (diag(0.1, 0.2, 0.3, 0.4), diag(0.4, 0.1, 0.3, 0.2)), 45.0,
+                              "Boeing 747 (4-D), 2-mode GMM (0.3, 0.7), lambda 45"),
 }
 for _lam in (15, 30, 40, 70):
-    _PRESETS[f"tracking-4mode-lam{_lam}"] = (
-        "tracking", [0.4, 0.3, 0.2, 0.1], [[-3, -3], [-5, 4], [2, -2], [4, 4]],
-        [diag(0.5, 0.5), C_CORR, C_ANTI, C_SMALL], float(_lam),
+    _PRESETS[f"tracking-4mode-lam{_lam}"] = Preset(
+        "tracking", (0.4, 0.3, 0.2, 0.1), ((-3, -3), (-5, 4), (2, -2), (4, 4)),
+        (diag(0.5, 0.5), C_CORR, C_ANTI, C_SMALL), float(_lam),
         f"robot trajectory tracking, 4-mode GMM (0.4, 0.3, 0.2, 0.1), lambda {_lam}")
 
 PRESET_NAMES = tuple(_PRESETS)
@@ -106,13 +144,79 @@ PAPER_RESULTS = {
 def get_scenario(name: str, *, lam: float | None = None, weights=None, system: str | None = None) -> Scenario:
     """A named preset, optionally with lambda, weights or system (e.g. ``vdp-literal``) overridden."""
     if name not in _PRESETS:
-        raise ValueError(f"unknown scenario {name!r}; valid: {', '.join(PRESET_NAMES)}")
-    sys_name, w, means, covs, lam0, desc = _PRESETS[name]
-    sys_name = system or sys_name
-    scenario = Scenario(name, get_system(sys_name), GaussianMixture(w, means, covs),
-                        lam0 if lam is None else lam, desc, system_name=sys_name)
+        raise ValueError(f"unknown scenario {name!r}; valid: {', '.join(PRESET_NAMES)} (or a scenario file)")
+    p = _PRESETS[name]
+    sys_name = system or p.system
+    scenario = Scenario(name, get_system(sys_name), GaussianMixture(p.weights, p.means, p.covs),
+                        p.lam if lam is None else lam, p.description, system_name=sys_name)
     return scenario if weights is None else scenario.with_weights(weights)
 
 
 def describe_scenarios() -> list[tuple[str, str]]:
-    return [(name, spec[-1]) for name, spec in _PRESETS.items()]
+    return [(name, p.description) for name, p in _PRESETS.items()]
+
+
+SCENARIO_FILE_MAX_BYTES = 1 << 20
+"""Scenario files larger than this are refused before parsing."""
+
+
+def read_scenario_doc(path) -> dict:
+    """The raw document of a scenario file (``.json``, or ``.toml`` on Python >= 3.11)."""
+    p = Path(path)
+    if not p.is_file():
+        raise ValueError(f"scenario file {str(p)!r} does not exist or is not a regular file")
+    if p.stat().st_size > SCENARIO_FILE_MAX_BYTES:
+        raise ValueError(f"scenario file {str(p)!r} is larger than {SCENARIO_FILE_MAX_BYTES} bytes")
+    text = p.read_text(encoding="utf-8", errors="replace")
+    try:
+        if p.suffix.lower() == ".toml":
+            import tomllib
+            doc = tomllib.loads(text)
+        else:
+            doc = json.loads(text)
+    except (ValueError, RecursionError) as exc:
+        raise ValueError(f"scenario file {str(p)!r} cannot be parsed ({str(exc).splitlines()[0][:200]})") from None
+    if not isinstance(doc, dict):
+        raise ValueError(f"scenario file {str(p)!r} must hold one table/object")
+    return doc
+
+
+SCENARIO_FIELDS = ("name", "lam", "description", "system", "noise")
+
+
+def scenario_from_doc(doc: dict, source: str = "scenario") -> Scenario:
+    """A scenario from a document with ``name``, ``lam``, ``system`` (a built-in name or a definition)
+    and ``noise`` (``weights``, ``means``, ``covs``); errors name the field."""
+    unknown = sorted(set(doc) - set(SCENARIO_FIELDS))
+    if unknown:
+        raise ValueError(f"{source}: unknown field(s) {', '.join(unknown)}; allowed: {', '.join(SCENARIO_FIELDS)}")
+    for key in ("name", "lam", "system", "noise"):
+        if key not in doc:
+            raise ValueError(f"{source}: missing field {key!r}")
+    name = doc["name"]
+    if not isinstance(name, str) or not 1 <= len(name) <= 64 or not all(c.isalnum() or c in "-_." for c in name):
+        raise ValueError(f"{source}: name must be 1..64 letters, digits, '-', '_' or '.', got {name!r}")
+    try:
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            if isinstance(doc["system"], str):
+                system = get_system(doc["system"])
+            else:
+                system = system_from_spec({"name": name, **doc["system"]} if isinstance(doc["system"], dict)
+                                          else doc["system"])
+    except SystemError_ as exc:
+        raise ValueError(f"{source}: {exc}") from None
+    for w in caught:
+        warnings.warn(f"{source}: {w.message}", stacklevel=2)
+    if not isinstance(doc["noise"], dict):
+        raise ValueError(f"{source}: noise must be a table/object with weights, means, covs")
+    try:
+        noise = GaussianMixture.from_dict(doc["noise"])
+        return Scenario(name, system, noise, doc["lam"], str(doc.get("description", "")), system_name=system.name)
+    except ValueError as exc:
+        raise ValueError(f"{source}: {exc}") from None
+
+
+def load_scenario_file(path) -> Scenario:
+    """Read and validate a scenario file (see docs/scenario-files.md)."""
+    return scenario_from_doc(read_scenario_doc(path), f"scenario file {str(path)!r}")

@@ -5,7 +5,12 @@ A :class:`System` is frozen: a name, the state dimension ``dim`` (n), and a batc
 discounted LQR gain computed once (:func:`discounted_lqr`); the plant applies ``u = K x`` and the
 estimator predicts with ``u = K xhat``, so for them ``f(x, w) = (A + B K) x + w``.
 
-Readings of the paper used here (see ``shared/paper/NOTES.md``):
+Every system carries its definition as data (:attr:`System.spec`, JSON-ready): the matrices of a
+linear system, or the import path ``package.module:function`` and keyword arguments of a nonlinear
+step. :func:`system_from_spec` rebuilds it in any process, so a checkpoint that stores the spec loads
+without registration (docs/scenario-files.md describes the format).
+
+Readings of the paper used here (see ``docs/paper-notes.md``):
 
 * LQR: Q = I, R = I, discount ``LQR_DISCOUNT = 0.9999``; sign convention ``u = K x`` with
   ``K = -g (R + g B'PB)^-1 B'PA`` (the paper's printed formula has mismatched dimensions).
@@ -18,7 +23,10 @@ Readings of the paper used here (see ``shared/paper/NOTES.md``):
 from __future__ import annotations
 
 import functools
+import importlib
+import json
 import math
+import warnings
 from dataclasses import dataclass, field
 from typing import Callable
 
@@ -35,7 +43,14 @@ EPS = 0.05
 STATE_LIMIT = 1e6
 """States of systems that may diverge are clamped to +-STATE_LIMIT; such episodes are flagged."""
 
+MAX_DIM = 64
+"""Largest state dimension accepted from a system definition."""
+
 StepFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
+
+
+class SystemError_(ValueError):
+    """A system definition that cannot be built (the message names the field)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -50,8 +65,10 @@ class System:
         noise_gain: ``(n, n)`` matrix G with ``f(x, w) = f(x, 0) + G w`` (f is affine in w for every
             system here), so ``E_w f(x, w) = f(x, 0) + G E[w]``.
         state_labels: names of the state coordinates, for plots.
-        may_diverge: clamp states to +-STATE_LIMIT (the literal Van der Pol form runs away).
+        may_diverge: clamp states to +-STATE_LIMIT (the literal Van der Pol form, unstable or
+            marginally stable autonomous systems).
         description: one line for listings.
+        spec: the definition as data (:func:`system_from_spec` rebuilds the system from it).
     """
 
     name: str
@@ -62,11 +79,13 @@ class System:
     state_labels: tuple[str, ...] = ()
     may_diverge: bool = False
     description: str = ""
-    params: dict = field(default_factory=dict)
+    spec: dict = field(default_factory=dict, repr=False)
+    lqr_gain: np.ndarray | None = field(default=None, repr=False)
+    """The LQR gain K (u = K x) of a controlled linear system, else None."""
 
     def __post_init__(self):
-        if self.dim < 1:
-            raise ValueError(f"System.dim must be >= 1, got {self.dim}")
+        if not isinstance(self.dim, int) or not 1 <= self.dim <= MAX_DIM:
+            raise ValueError(f"System.dim must be an integer in 1..{MAX_DIM}, got {self.dim!r}")
         if not self.state_labels:
             object.__setattr__(self, "state_labels", tuple(f"x{i + 1}" for i in range(self.dim)))
         if self.noise_gain is None:
@@ -84,8 +103,13 @@ class System:
         return out if plus is None else out + plus
 
     @property
-    def is_linear(self) -> bool:
+    def linear(self) -> bool:
+        """The error dynamics do not depend on the state (f(x, w) = A x + w)."""
         return self.closed_loop is not None
+
+    def spec_key(self) -> str:
+        """The definition as canonical JSON (two systems with equal keys are the same system)."""
+        return json.dumps(self.spec, sort_keys=True)
 
 
 def discounted_lqr(A, B, Q=None, R=None, discount: float = LQR_DISCOUNT):
@@ -110,6 +134,23 @@ def discounted_lqr(A, B, Q=None, R=None, discount: float = LQR_DISCOUNT):
     return K, P
 
 
+def _matrix(value, name: str, rows: int | None = None, cols: int | None = None) -> np.ndarray:
+    try:
+        m = np.asarray(value, dtype=np.float64)
+    except (TypeError, ValueError, OverflowError) as exc:
+        raise SystemError_(f"system.{name} must be a numeric matrix: {exc}") from None
+    if m.ndim != 2 or m.size == 0:
+        raise SystemError_(f"system.{name} must be a 2-D matrix, got shape {m.shape}")
+    if m.shape[0] > MAX_DIM or m.shape[1] > MAX_DIM:
+        raise SystemError_(f"system.{name} is larger than {MAX_DIM}x{MAX_DIM}: shape {m.shape}")
+    if (rows is not None and m.shape[0] != rows) or (cols is not None and m.shape[1] != cols):
+        raise SystemError_(f"system.{name} must have shape ({rows if rows is not None else 'any'}, "
+                           f"{cols if cols is not None else 'any'}), got {m.shape}")
+    if not np.isfinite(m).all() or np.abs(m).max() > 1e12:
+        raise SystemError_(f"system.{name} must hold finite numbers of magnitude <= 1e12")
+    return m
+
+
 def linear_system(
     name: str,
     A,
@@ -123,39 +164,171 @@ def linear_system(
 ) -> System:
     """A linear system ``x+ = A x + B u + w``, closed with discounted LQR when B is given.
 
-    Without B, A is taken as the closed-loop (or autonomous) matrix itself.
+    Without B, A is taken as the closed-loop (or autonomous) matrix itself. A closed loop that is not
+    stable (spectral radius >= 1, e.g. a random walk ``[[1.0]]``) is allowed with a warning: its states
+    are clamped to +-STATE_LIMIT and diverged episodes are counted.
     """
-    A = np.asarray(A, dtype=np.float64)
+    A = _matrix(A, "A")
+    n = A.shape[0]
+    if A.shape[1] != n:
+        raise SystemError_(f"system.A must be square, got shape {A.shape}")
+    spec = {"kind": "linear", "name": name, "A": A.tolist()}
     if B is None:
-        if A.ndim != 2 or A.shape[0] != A.shape[1]:
-            raise ValueError(f"A must be square, got shape {A.shape}")
         Acl, K = A, None
     else:
-        K, _ = discounted_lqr(A, B, Q, R, discount)
-        Acl = A + np.asarray(B, dtype=np.float64) @ K
-    rho = max(abs(np.linalg.eigvals(Acl)))
-    if rho >= 1.0:
-        raise ValueError(f"closed loop of system {name!r} is not stable (spectral radius {rho:.4f} >= 1)")
+        B = _matrix(B, "B", rows=n)
+        Qm = None if Q is None else _matrix(Q, "Q", n, n)
+        Rm = None if R is None else _matrix(R, "R", B.shape[1], B.shape[1])
+        try:
+            K, _ = discounted_lqr(A, B, Qm, Rm, discount)
+        except (np.linalg.LinAlgError, ValueError) as exc:
+            raise SystemError_(f"system {name!r}: the LQR problem (A, B, Q, R) has no stabilising solution ({exc})") from None
+        Acl = A + B @ K
+        spec.update(B=B.tolist(), lqr_discount=discount)
+        if Q is not None:
+            spec["Q"] = Qm.tolist()
+        if R is not None:
+            spec["R"] = Rm.tolist()
+    rho = float(max(abs(np.linalg.eigvals(Acl))))
+    unstable = rho >= 1.0
+    if unstable:
+        warnings.warn(f"closed loop of system {name!r} is not asymptotically stable (spectral radius {rho:.4f} "
+                      f">= 1): states are clamped to +-{STATE_LIMIT:g} and diverged episodes are counted",
+                      stacklevel=2)
+    if state_labels:
+        spec["state_labels"] = list(state_labels)
+    if description:
+        spec["description"] = description
     Acl_t = torch.tensor(Acl, dtype=torch.float32)
     AclT = Acl_t.T.contiguous()
 
     def step(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
         return torch.addmm(w, x, AclT)
 
-    params = {"A": A.tolist(), "closed_loop": Acl.tolist()}
-    if K is not None:
-        params.update(B=np.asarray(B).tolist(), K=K.tolist(), lqr_discount=discount)
-    return System(name, A.shape[0], step, closed_loop=Acl_t, state_labels=state_labels,
-                  description=description, params=params)
+    return System(name, n, step, closed_loop=Acl_t, state_labels=tuple(state_labels), may_diverge=unstable,
+                  description=description, spec=spec, lqr_gain=K)
 
 
 def nonlinear_system(name: str, dim: int, step_fn: StepFn, *, noise_gain=None,
                      state_labels: tuple[str, ...] = (), may_diverge: bool = False,
-                     description: str = "") -> System:
-    """A system from a batched function ``f(x, w)``; give ``noise_gain`` G if f is ``f(x,0) + G w``."""
+                     description: str = "", spec: dict | None = None) -> System:
+    """A system from a batched function ``f(x, w)``; give ``noise_gain`` G if f is ``f(x,0) + G w``.
+
+    Without ``spec`` (an import path, see :func:`system_from_spec`) the system works in this process
+    but a checkpoint of it cannot be loaded elsewhere.
+    """
     gain = None if noise_gain is None else torch.as_tensor(noise_gain, dtype=torch.float32)
     return System(name, dim, step_fn, noise_gain=gain, state_labels=state_labels,
-                  may_diverge=may_diverge, description=description)
+                  may_diverge=may_diverge, description=description, spec=spec or {})
+
+
+def import_function(path: str) -> Callable:
+    """``package.module:function`` -> the function (errors name the path)."""
+    if not isinstance(path, str) or path.count(":") != 1:
+        raise SystemError_(f"system.function must be 'package.module:function', got {path!r}")
+    module, _, attr = path.partition(":")
+    try:
+        fn = getattr(importlib.import_module(module), attr)
+    except (ImportError, AttributeError) as exc:
+        raise SystemError_(f"system.function {path!r} cannot be imported ({exc})") from None
+    if not callable(fn):
+        raise SystemError_(f"system.function {path!r} is not callable")
+    return fn
+
+
+def function_system(name: str, dim: int, function: str, *, args: dict | None = None, noise_gain=None,
+                    state_labels: tuple[str, ...] = (), may_diverge: bool = False,
+                    description: str = "") -> System:
+    """A nonlinear system whose batched step ``f(x, w, **args)`` is named by an import path, so it can be
+    rebuilt anywhere from its spec. The step is checked once on a small batch (shape and finiteness)."""
+    if not isinstance(dim, int) or isinstance(dim, bool) or not 1 <= dim <= MAX_DIM:
+        raise SystemError_(f"system.dim must be an integer in 1..{MAX_DIM}, got {dim!r}")
+    args = dict(args or {})
+    fn = import_function(function)
+
+    def step(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
+        return fn(x, w, **args)
+
+    gain = None if noise_gain is None else _matrix(noise_gain, "noise_gain", dim, dim)
+    try:
+        probe = step(torch.zeros(3, dim), torch.zeros(3, dim))
+    except Exception as exc:  # noqa: BLE001 - the user's function: report, do not crash
+        raise SystemError_(f"system.function {function!r} failed on a (3, {dim}) batch: {type(exc).__name__}: {exc}") from None
+    if not isinstance(probe, torch.Tensor) or tuple(probe.shape) != (3, dim):
+        got = tuple(probe.shape) if isinstance(probe, torch.Tensor) else type(probe).__name__
+        raise SystemError_(f"system.function {function!r} must return a (N, {dim}) tensor, got {got}")
+    spec = {"kind": "nonlinear", "name": name, "dim": dim, "function": function, "args": args,
+            "may_diverge": bool(may_diverge)}
+    if gain is not None:
+        spec["noise_gain"] = gain.tolist()
+    if state_labels:
+        spec["state_labels"] = list(state_labels)
+    if description:
+        spec["description"] = description
+    return nonlinear_system(name, dim, step, noise_gain=gain, state_labels=tuple(state_labels),
+                            may_diverge=may_diverge, description=description, spec=spec)
+
+
+SPEC_KINDS = ("linear", "nonlinear")
+
+
+def system_from_spec(spec: dict) -> System:
+    """Build a system from its definition (see docs/scenario-files.md); errors name the field."""
+    return _from_spec_json(json.dumps(_check_spec(spec), sort_keys=True))
+
+
+def _check_spec(spec) -> dict:
+    if not isinstance(spec, dict):
+        raise SystemError_(f"system must be a table/object with a 'kind' ({', '.join(SPEC_KINDS)}), got "
+                           f"{type(spec).__name__}")
+    kind = spec.get("kind")
+    if kind not in SPEC_KINDS:
+        raise SystemError_(f"system.kind must be one of {', '.join(SPEC_KINDS)}, got {kind!r}")
+    allowed = {"linear": {"kind", "name", "A", "B", "Q", "R", "lqr_discount", "state_labels", "description"},
+               "nonlinear": {"kind", "name", "dim", "function", "args", "noise_gain", "may_diverge",
+                             "state_labels", "description"}}[kind]
+    unknown = sorted(set(spec) - allowed)
+    if unknown:
+        raise SystemError_(f"system has unknown field(s) {', '.join(unknown)}; allowed for kind {kind!r}: "
+                           f"{', '.join(sorted(allowed))}")
+    name = spec.get("name", "custom")
+    if not isinstance(name, str) or not 1 <= len(name) <= 64:
+        raise SystemError_(f"system.name must be a string of 1..64 characters, got {name!r}")
+    labels = spec.get("state_labels", [])
+    if not isinstance(labels, list) or not all(isinstance(v, str) for v in labels):
+        raise SystemError_("system.state_labels must be a list of strings")
+    return spec
+
+
+@functools.lru_cache(maxsize=256)
+def _from_spec_json(text: str) -> System:
+    spec = json.loads(text)
+    name = spec.get("name", "custom")
+    labels = tuple(spec.get("state_labels", ()))
+    desc = spec.get("description", "")
+    if spec["kind"] == "linear":
+        if "A" not in spec:
+            raise SystemError_("system.A is required for kind 'linear'")
+        disc = spec.get("lqr_discount", LQR_DISCOUNT)
+        if not isinstance(disc, (int, float)) or isinstance(disc, bool) or not 0 < disc <= 1:
+            raise SystemError_(f"system.lqr_discount must be a number in (0, 1], got {disc!r}")
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # the loader warns once, below
+            sys = linear_system(name, spec["A"], spec.get("B"), Q=spec.get("Q"), R=spec.get("R"), discount=disc,
+                                state_labels=labels, description=desc)
+        if len(labels) not in (0, sys.dim):
+            raise SystemError_(f"system.state_labels must have {sys.dim} entries, got {len(labels)}")
+        return sys
+    for key in ("dim", "function"):
+        if key not in spec:
+            raise SystemError_(f"system.{key} is required for kind 'nonlinear'")
+    args = spec.get("args", {})
+    if not isinstance(args, dict):
+        raise SystemError_("system.args must be a table/object of keyword arguments")
+    if len(labels) not in (0, spec["dim"] if isinstance(spec["dim"], int) else 0):
+        raise SystemError_(f"system.state_labels must have {spec['dim']} entries, got {len(labels)}")
+    return function_system(name, spec["dim"], spec["function"], args=args, noise_gain=spec.get("noise_gain"),
+                           state_labels=labels, may_diverge=bool(spec.get("may_diverge", False)), description=desc)
 
 
 def inverted_pendulum(g: float = 9.81, m: float = 0.15, b: float = 0.1, l: float = 0.5,
@@ -188,26 +361,27 @@ def boeing747() -> System:
                          description="Boeing 747 longitudinal flight control (LQR closed loop)")
 
 
+def van_der_pol_step(x: torch.Tensor, w: torch.Tensor, mu: float = 0.025, eps: float = EPS,
+                     literal: bool = False) -> torch.Tensor:
+    """One Euler step of the (noisy) Van der Pol oscillator on a batch; see :func:`van_der_pol`."""
+    x1, x2 = x[:, 0], x[:, 1]
+    restoring = x2 if literal else x1
+    dx1 = x2 + w[:, 0]
+    dx2 = mu * (1.0 - x1 * x1) * x2 - restoring + w[:, 1]
+    return x + eps * torch.stack((dx1, dx2), dim=1)
+
+
 def van_der_pol(mu: float = 0.025, eps: float = EPS, literal: bool = False) -> System:
     """Euler-discretised Van der Pol oscillator; the noise enters scaled by eps.
 
     Standard form (default): ``x2+ = x2 + eps [mu (1 - x1^2) x2 - x1 + w2]``.
     ``literal=True``: the paper's printed ``- x2`` in place of ``- x1`` (diverges; clamped).
     """
-
-    def step(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
-        x1, x2 = x[:, 0], x[:, 1]
-        restoring = x2 if literal else x1
-        dx1 = x2 + w[:, 0]
-        dx2 = mu * (1.0 - x1 * x1) * x2 - restoring + w[:, 1]
-        return x + eps * torch.stack((dx1, dx2), dim=1)
-
     form = "literal (paper's -x2)" if literal else "standard (-x1)"
-    sys = nonlinear_system("vdp-literal" if literal else "vdp", 2, step, noise_gain=eps * torch.eye(2),
+    return function_system("vdp-literal" if literal else "vdp", 2, "calm_viz.systems:van_der_pol_step",
+                           args={"mu": mu, "eps": eps, "literal": literal}, noise_gain=(eps * np.eye(2)).tolist(),
                            state_labels=("x1", "x2"), may_diverge=literal,
                            description=f"Van der Pol oscillator, {form} form")
-    sys.params.update(mu=mu, eps=eps, literal=literal)
-    return sys
 
 
 SYSTEMS: dict[str, Callable[[], System]] = {

@@ -1,3 +1,4 @@
+import re
 import numpy as np
 import pytest
 import torch
@@ -30,7 +31,7 @@ def test_lqr_solves_discounted_riccati_and_stabilises(name):
 
 def test_pendulum_step_by_hand():
     s = inverted_pendulum()
-    K = np.array(s.params["K"])
+    K = s.lqr_gain
     x = np.array([0.2, -0.1])
     w = np.array([0.5, -0.3])
     A = np.array([[1.0, 0.05], [0.981, 1.0 - 0.1 * 0.05 / 0.0375]])
@@ -82,9 +83,34 @@ def test_tracking_batched_shapes():
 def test_user_systems():
     lin = linear_system("mine", [[0.5, 0.1], [0.0, 0.9]])
     assert torch.allclose(lin.step(torch.ones(1, 2), torch.zeros(1, 2)), torch.tensor([[0.6, 0.9]]))
-    with pytest.raises(ValueError, match="not stable"):
-        linear_system("bad", [[1.5]])
+    with pytest.warns(UserWarning, match="not asymptotically stable"):
+        rw = linear_system("rw", [[1.0]])  # a random walk: allowed, clamped and counted
+    assert rw.may_diverge and rw.dim == 1
     nl = nonlinear_system("sq", 1, lambda x, w: 0.5 * x ** 2 + w)
     assert nl.step(torch.tensor([[2.0]]), torch.tensor([[1.0]])).item() == 3.0
     with pytest.raises(ValueError, match="unknown system"):
         get_system("nope")
+
+
+def test_systems_rebuild_from_their_spec_in_json():
+    """Every named system, and user ones, round-trip through their JSON definition to the same dynamics."""
+    import json
+
+    from calm_viz.systems import SYSTEMS, SystemError_, system_from_spec
+    x, w = torch.randn(5, 2), torch.randn(5, 2)
+    for name in SYSTEMS:
+        s = get_system(name)
+        back = system_from_spec(json.loads(json.dumps(s.spec)))
+        xs, ws = torch.randn(5, s.dim), torch.randn(5, s.dim)
+        assert torch.equal(back.step(xs, ws), s.step(xs, ws)), name
+        assert back.may_diverge == s.may_diverge and back.state_labels == s.state_labels
+    vdp = system_from_spec({"kind": "nonlinear", "name": "v", "dim": 2, "function": "calm_viz.systems:van_der_pol_step",
+                            "args": {"mu": 1.0}, "noise_gain": [[0.05, 0], [0, 0.05]]})
+    assert not torch.equal(vdp.step(x, w), get_system("vdp").step(x, w))  # mu = 1, not 0.025
+    for bad, field in (({"kind": "linear"}, "system.A"), ({"kind": "quadratic"}, "system.kind"),
+                       ({"kind": "linear", "A": [[1, 2]]}, "square"), ({"kind": "linear", "A": [[0.5]], "Z": 1}, "unknown"),
+                       ({"kind": "nonlinear", "dim": 2, "function": "os.path:nope"}, "cannot be imported"),
+                       ({"kind": "nonlinear", "dim": 3, "function": "calm_viz.systems:van_der_pol_step"}, "(3, 3) batch"),
+                       ({"kind": "linear", "A": [[float("nan")]]}, "finite")):
+        with pytest.raises(SystemError_, match=re.escape(field)):
+            system_from_spec(bad)

@@ -18,16 +18,27 @@ def cmd_serve(args) -> int:
     import sys
 
     from ..scenarios import PRESET_NAMES
+    from .guard import check_bind_host, normalize_origin
     from .server import serve
 
-    if args.scenario not in PRESET_NAMES:
-        print(f"calm-viz serve: error: unknown scenario {args.scenario!r}; valid: {', '.join(PRESET_NAMES)}",
-              file=sys.stderr)
+    def fail(text: str) -> int:
+        print(f"calm-viz serve: error: {text}", file=sys.stderr)
         return 2
-    if args.host not in ("127.0.0.1", "localhost", "::1"):
-        print(f"warning: binding {args.host}: the dashboard has no authentication; anyone who can reach "
-              "this address can use it", flush=True)
-    serve(args.host, args.port, args.scenario)
+
+    if args.scenario not in PRESET_NAMES:
+        return fail(f"unknown scenario {args.scenario!r}; valid: {', '.join(PRESET_NAMES)}")
+    try:
+        origins = [normalize_origin(o) for o in args.allow_origin or ()]
+        bind = check_bind_host(args.host, allow_remote=args.allow_remote)
+    except ValueError as exc:
+        return fail(str(exc))
+    if bind.remote:
+        print(f"warning: binding {args.host!r} ({', '.join(bind.addresses)}): the dashboard has no "
+              "authentication; anyone who can reach this address can use it", flush=True)
+    try:
+        serve(args.host, args.port, args.scenario, allow_remote=args.allow_remote, allow_origins=origins)
+    except (ValueError, OSError) as exc:
+        return fail(str(exc))
     return 0
 
 
@@ -39,6 +50,11 @@ def register_cli(subparsers) -> None:
     p = subparsers.add_parser("serve", help="start the interactive dashboard (a viser server)")
     p.add_argument("--host", default="127.0.0.1",
                    help="address to bind (default 127.0.0.1, this machine only; the server has no authentication)")
+    p.add_argument("--allow-remote", action="store_true",
+                   help="allow a --host that other machines can reach (0.0.0.0, a LAN address): refused without it")
+    p.add_argument("--allow-origin", action="append", metavar="ORIGIN",
+                   help="also accept browser pages from this origin (http://host:port; repeatable); "
+                        "by default only the dashboard's own page may connect")
     p.add_argument("--port", type=_port, default=8080,
                    help="port (default 8080; a busy port is replaced by the next free one; 0 picks any)")
     p.add_argument("--scenario", default=DEFAULT_SCENARIO, metavar="NAME",

@@ -99,6 +99,7 @@ class Dashboard:
         self.scene = SystemScene(server, autoplay=autoplay, on_frame=self._on_scene_frame)
         self.scene.set_system(get_scenario(scenario_name).system_name)
         self.post("evaluate")
+        _harden(server, self)  # calm_viz.app.guard: Origin/Host check, every client value validated
 
     # ------------------------------------------------------------------------------------ layout
     def _build_gui(self, scenario_name: str, autoplay: bool) -> None:
@@ -424,13 +425,34 @@ def format_status(status: dict) -> str:
     return "  \n".join(lines)
 
 
+def _harden(server, dashboard):
+    """Guard ``server`` for ``dashboard`` (see :mod:`calm_viz.app.guard`)."""
+    from .guard import harden
+    return harden(server, dashboard)
+
+
 def serve(host: str = "127.0.0.1", port: int = 8080, scenario: str = DEFAULT_SCENARIO, *,
-          block: bool = True, **kw) -> tuple[viser.ViserServer, Dashboard]:
-    """Start the server and the dashboard; with ``block``, run until Ctrl-C."""
+          block: bool = True, allow_remote: bool = False, allow_origins=(), **kw) -> tuple[viser.ViserServer, Dashboard]:
+    """Start the server and the dashboard; with ``block``, run until Ctrl-C.
+
+    ``host`` is resolved first (:func:`calm_viz.app.guard.check_bind_host`): a name that does not
+    resolve, an address of another machine, or one other machines can reach without
+    ``allow_remote`` raises ValueError before anything binds. ``allow_origins`` (``http://host:port``)
+    are web origins allowed besides the dashboard's own.
+    """
+    from .guard import check_bind_host, display_url, normalize_origin, protect
+
+    check_bind_host(host, allow_remote=allow_remote)
+    allow_origins = [normalize_origin(o) for o in allow_origins]
     set_torch_threads(1)
     server = viser.ViserServer(host=host, port=port, verbose=False)
-    dash = Dashboard(server, scenario, **kw)
-    url = f"http://{host}:{server.get_port()}/"
+    protect(server, allow_origins=allow_origins)  # before the dashboard: guarded from the start
+    try:
+        dash = Dashboard(server, scenario, **kw)
+    except BaseException:
+        server.stop()
+        raise
+    url = display_url(host, server.get_port())
     print(f"calm-viz dashboard: {url}", flush=True)
     if block:
         try:
@@ -442,5 +464,3 @@ def serve(host: str = "127.0.0.1", port: int = 8080, scenario: str = DEFAULT_SCE
             dash.close()
             server.stop()
     return server, dash
-
-

@@ -1,0 +1,561 @@
+"""Dashboard security: who may connect, and what a connected client may change.
+
+viser 1.1.1 serves its web client and a websocket on one port with no authentication, no Origin
+check and no validation of what a client sends (``GuiUpdateMessage`` may set *any* property of a
+handle, to any value). This module closes that, for the servers it is told about (:func:`harden`):
+
+* **Origin and Host.** A websocket handshake must carry an ``Origin`` whose host and port equal the
+  request's ``Host`` (the page was served by this dashboard) or an origin given with
+  ``--allow-origin``; a missing ``Origin`` (a non-browser client) is accepted. Every request, page
+  loads included, must carry a ``Host`` that names this server: ``localhost``, ``127.0.0.1``,
+  ``[::1]``, the bind address, and (for a wildcard or non-loopback bind) this machine's name or any
+  IP literal. Other requests get HTTP 403. This stops any web page the user visits, and DNS
+  rebinding, from driving a dashboard bound to 127.0.0.1.
+* **Values.** Every ``GuiUpdateMessage`` is checked against its control before viser applies it:
+  only ``value`` may be set; a disabled or hidden control takes nothing; a dropdown takes one of its
+  options; a checkbox or button a boolean; a slider or number box a finite number (an integer for
+  integer controls) within the control's range or a documented bound (:data:`SEED_MAX`,
+  :data:`LAMBDA_MAX`, :data:`INT_LIMIT`); text at most :data:`TEXT_MAX` characters. A rejected
+  value never reaches the handle: the sender's control snaps back and the message is shown.
+* **Frames.** An undecodable frame is dropped (the connection stays; after
+  :data:`MAX_MALFORMED_PER_CONNECTION` it is closed with 1008) instead of ending the connection with
+  a traceback; the message types that would start viser's public share tunnel or a file upload
+  (:data:`BLOCKED_MESSAGES`) are dropped. Rejections are counted and the last
+  :data:`REJECTION_LOG` kept, each cut to :data:`MESSAGE_CHARS` characters: memory stays bounded
+  however much is sent.
+
+What upstream lacks (viser 1.1.1, ``viser/infra/_infra.py``): ``ViserServer`` calls
+``websockets.asyncio.server.serve(ws_handler, host, port, process_request=...)`` without
+``origins=`` and offers no hook to pass one, or a ``process_request`` of our own; its
+``_message_consumer`` lets one undecodable frame end the connection; ``GuiApi._handle_gui_updates``
+``setattr``s every property a client names. So :func:`harden` wraps, process-wide but only for the
+ports of hardened servers, ``websockets``' ``ServerConnection.handshake`` (adding the check in front
+of viser's ``process_request``) and viser's ``_message_consumer``, and replaces the server's
+``GuiUpdateMessage`` handler with a validating one that calls viser's own. A server is guarded from
+the moment :func:`harden` (or :func:`protect`) returns; :func:`calm_viz.app.server.serve` calls
+:func:`protect` right after the server binds.
+"""
+
+from __future__ import annotations
+
+import collections
+import http
+import ipaddress
+import math
+import socket
+import threading
+import time
+import weakref
+from concurrent.futures import ThreadPoolExecutor
+from dataclasses import dataclass, field
+from typing import Any, Callable, Iterable
+from urllib.parse import urlsplit
+
+SEED_MAX = 2 ** 32 - 1
+"""Seeds are integers in 0..SEED_MAX (numpy's and torch's common range)."""
+LAMBDA_MAX = 1e12
+"""lambda (the price of one transmission) is at most this (float32 holds J sums far beyond it)."""
+INT_LIMIT = 2 ** 53 - 1
+"""Any integer control without a tighter bound: |value| <= 2**53 - 1 (exact in JavaScript and
+encodable by msgpack; viser drops every client when it cannot encode a stored value)."""
+TEXT_MAX = 1000
+"""Longest text a client may put into a text control."""
+MAX_MALFORMED_PER_CONNECTION = 10_000
+"""Undecodable frames tolerated on one connection before it is closed (code 1008)."""
+REJECTION_LOG = 100
+"""Rejections kept in :attr:`Guard.rejections` (older ones are only counted)."""
+MESSAGE_CHARS = 300
+"""A rejection message quotes at most this much of the value."""
+MESSAGE_INTERVAL_S = 0.25
+"""At most one rejection message per interval is shown in the dashboard (all are counted)."""
+BLOCKED_MESSAGES = frozenset({"ShareUrlRequest", "ShareUrlDisconnect", "FileTransferStartUpload",
+                              "FileTransferPart"})
+"""Client message types dropped: a client must not open viser's public share tunnel or upload."""
+LOCAL_NAMES = frozenset({"localhost", "127.0.0.1", "::1"})
+WILDCARD_HOSTS = frozenset({"", "0.0.0.0", "::"})
+
+
+class Rejected(ValueError):
+    """A client message refused by the guard (the text names the control and the allowed range)."""
+
+
+def short(value: Any, limit: int = 60) -> str:
+    """``repr(value)`` cut to ``limit`` characters (never formats a huge value in full)."""
+    if isinstance(value, bool) or value is None:
+        return repr(value)
+    if isinstance(value, int):
+        if value.bit_length() > 200:
+            return f"an integer of {value.bit_length()} bits"
+        text = str(value)
+    elif isinstance(value, float):
+        text = f"{value:g}"
+    elif isinstance(value, (str, bytes)):
+        text = repr(value[: limit + 1])
+    elif isinstance(value, (list, tuple, dict)):
+        text = f"a {type(value).__name__} of {len(value)} items"
+    else:
+        text = f"a {type(value).__name__}"
+    return text if len(text) <= limit else text[: limit - 3] + "..."
+
+
+# ------------------------------------------------------------------------------ hosts and URLs
+def url_host(host: str) -> str:
+    """The host part of a URL for a bind address: IPv6 in brackets, a wildcard as 127.0.0.1."""
+    if host in WILDCARD_HOSTS:
+        return "127.0.0.1" if host != "::" else "[::1]"
+    if ":" in host and not host.startswith("["):
+        return f"[{host}]"
+    return host
+
+
+def display_url(host: str, port: int) -> str:
+    """``http://HOST:PORT/`` as a browser on this machine can open it."""
+    return f"http://{url_host(host)}:{port}/"
+
+
+@dataclass(frozen=True)
+class BindCheck:
+    """What ``--host`` means: its addresses, and whether other machines could reach it."""
+
+    host: str
+    addresses: tuple[str, ...]
+    remote: bool
+
+
+def _resolve(host: str, timeout: float) -> list[str]:
+    result: dict = {}
+
+    def run():
+        try:
+            infos = socket.getaddrinfo(host, None, type=socket.SOCK_STREAM)
+            result["addresses"] = sorted({info[4][0] for info in infos})
+        except (OSError, UnicodeError) as exc:
+            result["error"] = exc
+
+    thread = threading.Thread(target=run, daemon=True, name="calm-viz-resolve")
+    thread.start()
+    thread.join(timeout)
+    if thread.is_alive():
+        raise ValueError(f"--host {host!r} did not resolve within {timeout:g} s")
+    if "error" in result:
+        exc = result["error"]
+        raise ValueError(f"--host {host!r} does not resolve to an address ({getattr(exc, 'strerror', None) or exc})")
+    return result["addresses"]
+
+
+def check_bind_host(host: str, *, allow_remote: bool = False, timeout: float = 3.0) -> BindCheck:
+    """Resolve ``host`` before serving: a name that does not resolve, an address that is not this
+    machine's, or (without ``allow_remote``) an address other machines can reach is a ValueError
+    with a one-line reason. Wildcards (``''``, ``0.0.0.0``, ``::``) mean every interface."""
+    if not isinstance(host, str) or len(host) > 253 or any(c.isspace() for c in host) or "\x00" in host:
+        raise ValueError(f"--host must be a host name or IP address, got {short(host)}")
+    if host in WILDCARD_HOSTS:
+        addresses, remote = (host or "0.0.0.0",), True
+    else:
+        addresses = tuple(_resolve(host.strip("[]"), timeout))
+        remote = False
+        for addr in addresses:
+            ip = ipaddress.ip_address(addr.split("%")[0])
+            if ip.is_loopback:
+                continue
+            if ip.is_unspecified:
+                remote = True
+                continue
+            family = socket.AF_INET6 if ip.version == 6 else socket.AF_INET
+            try:
+                with socket.socket(family, socket.SOCK_STREAM) as s:
+                    s.bind((addr, 0))
+            except OSError as exc:
+                raise ValueError(f"--host {host!r} ({addr}) is not an address of this machine "
+                                 f"({exc.strerror or exc})") from None
+            remote = True
+    if remote and not allow_remote:
+        raise ValueError(f"--host {host!r} would let other machines reach the dashboard, which has no "
+                         "authentication; pass --allow-remote to bind it anyway (or use 127.0.0.1)")
+    return BindCheck(host, addresses, remote)
+
+
+def normalize_origin(origin: str) -> str:
+    """``scheme://host[:port]`` lower-cased; a ValueError for anything else."""
+    if not isinstance(origin, str) or len(origin) > 300:
+        raise ValueError(f"--allow-origin must look like http://host:port, got {short(origin)}")
+    parts = urlsplit(origin.strip())
+    try:
+        parts.port
+    except ValueError:
+        raise ValueError(f"--allow-origin {origin!r} has an invalid port") from None
+    if parts.scheme not in ("http", "https") or not parts.hostname or parts.path not in ("", "/") \
+            or parts.query or parts.fragment or parts.username or parts.password:
+        raise ValueError(f"--allow-origin must look like http://host:port (scheme, host, optional port; "
+                         f"no path), got {origin!r}")
+    return f"{parts.scheme}://{parts.netloc.lower()}"
+
+
+def _split_hostport(text: str) -> tuple[str, int | None]:
+    """``host[:port]`` or ``[v6][:port]`` -> (host lower-cased, port or None); ValueError if bad."""
+    text = text.strip().lower()
+    if text.startswith("["):
+        end = text.index("]")
+        host, rest = text[1:end], text[end + 1:]
+    else:
+        host, _, port = text.partition(":")
+        rest = ":" + port if _ else ""
+    if rest and not rest.startswith(":"):
+        raise ValueError(text)
+    port = int(rest[1:]) if rest else None
+    if port is not None and not 0 < port < 65536:
+        raise ValueError(text)
+    return host, port
+
+
+def _is_ip(host: str) -> bool:
+    try:
+        ipaddress.ip_address(host)
+        return True
+    except ValueError:
+        return False
+
+
+class OriginPolicy:
+    """Which ``Host`` and ``Origin`` headers a server on ``host:port`` accepts (see the module doc)."""
+
+    def __init__(self, host: str, port: int, allow_origins: Iterable[str] = ()):
+        self.port = int(port)
+        self.allow_origins = frozenset(normalize_origin(o) for o in allow_origins)
+        names = set(LOCAL_NAMES)
+        bind = host.strip("[]").lower()
+        wide = bind in WILDCARD_HOSTS or not (bind in LOCAL_NAMES or (_is_ip(bind) and ipaddress.ip_address(bind).is_loopback))
+        if bind not in WILDCARD_HOSTS:
+            names.add(bind)
+        if wide:
+            for name in (socket.gethostname(), socket.getfqdn()):
+                names.add(name.lower())
+        self.allow_any_ip = wide
+        self.hosts = {(n, self.port) for n in names}
+        for origin in self.allow_origins:
+            parts = urlsplit(origin)
+            self.hosts.add((parts.hostname, parts.port or (443 if parts.scheme == "https" else 80)))
+
+    def host_ok(self, host_header: str | None) -> bool:
+        if not host_header:
+            return False
+        try:
+            host, port = _split_hostport(host_header)
+        except ValueError:
+            return False
+        if port is None:  # the scheme's default port (a proxy in front may speak https)
+            return (host, 80) in self.hosts or (host, 443) in self.hosts
+        if (host, port) in self.hosts:
+            return True
+        return self.allow_any_ip and port == self.port and _is_ip(host)
+
+    def refusal(self, headers) -> str | None:
+        """Why a request with these headers is refused, or None."""
+        host_header = headers.get("Host")
+        if not self.host_ok(host_header):
+            return f"Host {short(host_header)} is not an address of this dashboard"
+        origin = headers.get("Origin")
+        if origin is None:
+            return None
+        try:
+            norm = normalize_origin(origin)
+        except ValueError:
+            return f"Origin {short(origin)} is not allowed"
+        if norm in self.allow_origins:
+            return None
+        parts = urlsplit(norm)
+        default = 443 if parts.scheme == "https" else 80
+        try:
+            host, port = _split_hostport(host_header)
+        except ValueError:
+            return f"Origin {short(origin)} is not allowed"
+        if (parts.hostname, parts.port or default) == (host, port or default):
+            return None
+        return f"Origin {short(origin)} is not allowed (use --allow-origin to add it)"
+
+
+# ---------------------------------------------------------------------------------- the guard
+@dataclass
+class Limit:
+    """A bound for one numeric control, overriding (or adding to) its own min and max."""
+
+    lo: float
+    hi: float
+    integer: bool | None = None
+
+
+@dataclass
+class Guard:
+    """The validating state of one hardened server (see the module doc)."""
+
+    server: Any
+    policy: OriginPolicy
+    limits: dict = field(default_factory=dict)
+    """uuid -> :class:`Limit`."""
+    on_reject: Callable[[str], None] | None = None
+    rejections: collections.deque = field(default_factory=lambda: collections.deque(maxlen=REJECTION_LOG))
+    counts: collections.Counter = field(default_factory=collections.Counter)
+    _last_shown: float = 0.0
+    _executor: ThreadPoolExecutor | None = None
+    _lock: threading.Lock = field(default_factory=threading.Lock)
+
+    # ............................................................................ bookkeeping
+    def note(self, kind: str, text: str, show: bool = False) -> None:
+        text = text if len(text) <= MESSAGE_CHARS else text[: MESSAGE_CHARS - 3] + "..."
+        with self._lock:
+            self.counts[kind] += 1
+            self.rejections.append((kind, text))
+            now = time.monotonic()
+            show = show and self.on_reject is not None and now - self._last_shown >= MESSAGE_INTERVAL_S
+            if show:
+                self._last_shown = now
+                if self._executor is None:
+                    self._executor = ThreadPoolExecutor(max_workers=1, thread_name_prefix="calm-viz-guard")
+        if show:
+            self._executor.submit(self._show, text)
+
+    def _show(self, text: str) -> None:
+        try:
+            self.on_reject(text)
+        except Exception:  # noqa: BLE001 - a broken reporter must not break the guard
+            self.counts["report_failed"] += 1
+
+    # ............................................................................. validation
+    def check(self, handle, updates) -> Any:
+        """The value to apply for a client's ``updates`` to ``handle``, or :class:`Rejected`."""
+        from viser import _gui_handles as gh
+
+        state = handle._impl
+        props = state.props
+        label = str(getattr(props, "label", None) or type(handle).__name__)[:40]
+        if not isinstance(updates, dict) or len(updates) != 1 or "value" not in updates:
+            keys = sorted(str(k)[:30] for k in updates)[:5] if isinstance(updates, dict) else []
+            raise Rejected(f"{label}: a client may set only its value, not {keys or short(updates)}")
+        value = updates["value"]
+        if state.removed:
+            raise Rejected(f"{label} was removed")
+        if getattr(props, "disabled", False):
+            raise Rejected(f"{label} is disabled now")
+        if not getattr(props, "visible", True):
+            raise Rejected(f"{label} is hidden now")
+        if isinstance(handle, gh.GuiProgressBarHandle):
+            raise Rejected(f"{label} is read-only")
+        if isinstance(handle, (gh.GuiButtonHandle, gh.GuiCheckboxHandle)):
+            if not isinstance(value, bool):
+                raise Rejected(f"{label} must be true or false, got {short(value)}")
+            return value
+        if isinstance(handle, (gh.GuiDropdownHandle, gh.GuiButtonGroupHandle)):
+            options = tuple(props.options)
+            if not isinstance(value, str) or value not in options:
+                shown = ", ".join(options[:12]) + (", ..." if len(options) > 12 else "")
+                raise Rejected(f"{label} must be one of its options, got {short(value)} (options: {shown})")
+            return value
+        if isinstance(handle, (gh.GuiSliderHandle, gh.GuiNumberHandle)):
+            return self._number(handle, label, value)
+        if isinstance(handle, gh.GuiTextHandle):
+            if not isinstance(value, str) or len(value) > TEXT_MAX:
+                raise Rejected(f"{label} must be text of at most {TEXT_MAX} characters, got {short(value)}")
+            return value
+        current = state.value
+        if isinstance(current, tuple) and current and all(isinstance(c, (int, float)) for c in current):
+            lo, hi = getattr(props, "min", None), getattr(props, "max", None)
+            if not isinstance(value, (list, tuple)) or len(value) != len(current):
+                raise Rejected(f"{label} must be {len(current)} numbers, got {short(value)}")
+            out = []
+            for i, v in enumerate(value):
+                lo_i = lo[i] if isinstance(lo, tuple) else lo
+                hi_i = hi[i] if isinstance(hi, tuple) else hi
+                out.append(self._scalar(f"{label}[{i}]", v, isinstance(current[i], int) and not isinstance(current[i], bool),
+                                        lo_i, hi_i))
+            return tuple(out)
+        raise Rejected(f"{label} ({type(handle).__name__}) takes no values from clients")
+
+    def _number(self, handle, label: str, value):
+        props = handle._impl.props
+        current = handle._impl.value
+        integer = isinstance(current, int) and not isinstance(current, bool)
+        limit = self.limits.get(handle._impl.uuid)
+        if limit is not None:
+            lo, hi = limit.lo, limit.hi
+            integer = integer if limit.integer is None else limit.integer
+        else:
+            lo, hi = getattr(props, "min", None), getattr(props, "max", None)
+        return self._scalar(label, value, integer, lo, hi)
+
+    @staticmethod
+    def _scalar(label: str, value, integer: bool, lo, hi):
+        bound = INT_LIMIT if integer else 1e300
+        lo = -bound if lo is None else max(float(lo), -bound)
+        hi = bound if hi is None else min(float(hi), bound)
+        what = "an integer" if integer else "a finite number"
+        rng = f">= {lo:g} and <= {hi:g}" if not integer else f">= {int(lo)} and <= {int(hi)}"
+        if isinstance(value, bool) or not isinstance(value, (int, float)):
+            raise Rejected(f"{label} must be {what} {rng}, got {short(value)}")
+        if isinstance(value, float) and not math.isfinite(value):
+            raise Rejected(f"{label} must be {what} {rng}, got {short(value)}")
+        if integer:
+            if isinstance(value, float) and not value.is_integer():
+                raise Rejected(f"{label} must be {what} {rng}, got {short(value)}")
+            if not lo <= value <= hi:
+                raise Rejected(f"{label} must be {what} {rng}, got {short(value)}")
+            return int(value)
+        if not lo - 1e-9 * max(1.0, abs(lo)) <= value <= hi + 1e-9 * max(1.0, abs(hi)):  # float round-off
+            raise Rejected(f"{label} must be {what} {rng}, got {short(value)}")
+        return float(min(max(value, lo), hi))
+
+    # ............................................................................. dispatch
+    def wrap_gui_handler(self, original):
+        """An async ``GuiUpdateMessage`` handler that validates, then calls viser's ``original``."""
+        from viser import _messages
+
+        async def guarded(client_id, message):
+            handle = self.server.gui._gui_input_handle_from_uuid.get(message.uuid) \
+                if isinstance(getattr(message, "uuid", None), str) else None
+            if handle is None:
+                self.note("unknown_control", f"update for an unknown control {short(getattr(message, 'uuid', None))}")
+                return
+            try:
+                value = self.check(handle, getattr(message, "updates", None))
+            except Rejected as exc:
+                self.note("rejected", str(exc), show=True)
+                self._snap_back(client_id, handle)
+                return
+            await original(client_id, _messages.GuiUpdateMessage(message.uuid, {"value": value}))
+
+        guarded.__calm_viz_guard__ = True
+        return guarded
+
+    def _snap_back(self, client_id, handle) -> None:
+        """Send the control's current value to the client that sent a rejected one."""
+        from viser import _messages
+
+        client = self.server.get_clients().get(client_id)
+        if client is None:
+            return
+        value = handle._impl.value
+        if isinstance(value, int) and not isinstance(value, bool) and abs(value) > INT_LIMIT:
+            return  # never echo an unencodable value
+        client._websock_connection.queue_message(_messages.GuiUpdateMessage(handle._impl.uuid, {"value": value}))
+
+
+# ------------------------------------------------------------------------ process-wide patches
+_GUARDS: dict[int, tuple[weakref.ref, Guard]] = {}
+_PATCH_LOCK = threading.Lock()
+_PATCHED = False
+
+
+def guard_for_port(port: int) -> Guard | None:
+    entry = _GUARDS.get(port)
+    if entry is None:
+        return None
+    server = entry[0]()
+    if server is None:
+        _GUARDS.pop(port, None)
+        return None
+    return entry[1]
+
+
+def _guard_for_connection(connection) -> Guard | None:
+    try:
+        sockname = connection.transport.get_extra_info("sockname")
+        return guard_for_port(int(sockname[1]))
+    except Exception:  # noqa: BLE001 - no socket name: not one of ours
+        return None
+
+
+def _install_patches() -> None:
+    global _PATCHED
+    with _PATCH_LOCK:
+        if _PATCHED:
+            return
+        import viser.infra._infra as infra
+        from websockets.asyncio.server import ServerConnection
+
+        original_handshake = ServerConnection.handshake
+        original_consumer = infra._message_consumer
+
+        async def handshake(self, *args, **kwargs):
+            guard = _guard_for_connection(self)
+            if guard is not None:
+                args = list(args)
+                inner = args[0] if args else kwargs.get("process_request")
+
+                def process_request(connection, request):
+                    reason = guard.policy.refusal(request.headers)
+                    if reason is not None:
+                        guard.note("refused", reason)
+                        return connection.respond(http.HTTPStatus.FORBIDDEN, f"Forbidden: {reason}\n")
+                    return inner(connection, request) if inner is not None else None
+
+                if args:
+                    args[0] = process_request
+                else:
+                    kwargs["process_request"] = process_request
+            return await original_handshake(self, *args, **kwargs)
+
+        async def message_consumer(websocket, handle_message, message_class):
+            guard = _guard_for_connection(websocket)
+            if guard is None:
+                return await original_consumer(websocket, handle_message, message_class)
+            bad = 0
+            while True:
+                raw = await websocket.recv()
+                try:
+                    if not isinstance(raw, bytes):
+                        raise TypeError("a text frame")
+                    message = message_class.deserialize(raw)
+                except Exception as exc:  # noqa: BLE001 - any undecodable frame is dropped
+                    bad += 1
+                    guard.note("malformed", f"dropped an undecodable message ({type(exc).__name__})")
+                    if bad >= MAX_MALFORMED_PER_CONNECTION:
+                        await websocket.close(1008, "too many malformed messages")
+                        return
+                    continue
+                if type(message).__name__ in BLOCKED_MESSAGES:
+                    guard.note("blocked", f"dropped a {type(message).__name__} message")
+                    continue
+                handle_message(message)
+
+        ServerConnection.handshake = handshake
+        infra._message_consumer = message_consumer
+        _PATCHED = True
+
+
+def protect(server, *, allow_origins: Iterable[str] = ()) -> Guard:
+    """Guard ``server`` (a running ``viser.ViserServer``): Origin/Host checks, tolerant frame
+    decoding and validated GUI updates. Idempotent; returns the server's :class:`Guard`."""
+    from viser import _messages
+
+    port = server.get_port()
+    existing = guard_for_port(port)
+    if existing is not None and existing.server is server:
+        if allow_origins:
+            existing.policy = OriginPolicy(server.get_host(), port,
+                                           set(existing.policy.allow_origins) | set(allow_origins))
+        guard = existing
+    else:
+        guard = Guard(server, OriginPolicy(server.get_host(), port, allow_origins))
+        _install_patches()
+        _GUARDS[port] = (weakref.ref(server), guard)
+    handlers = server._websock_server._incoming_handlers.setdefault(_messages.GuiUpdateMessage, [])
+    for i, cb in enumerate(handlers):
+        if not getattr(cb, "__calm_viz_guard__", False) and cb == server.gui._handle_gui_updates:
+            handlers[i] = guard.wrap_gui_handler(cb)
+    return guard
+
+
+def harden(server, dashboard=None, *, allow_origins: Iterable[str] = ()) -> Guard:
+    """:func:`protect` ``server`` and apply the dashboard's bounds: Seed 0..SEED_MAX, lambda
+    0..LAMBDA_MAX (its number box goes beyond the slider), rejection messages in its message line."""
+    guard = protect(server, allow_origins=allow_origins)
+    if dashboard is not None:
+        seed = getattr(dashboard, "gui_seed", None)
+        lam = getattr(dashboard, "gui_lambda", None)
+        if seed is not None:
+            guard.limits[seed._impl.uuid] = Limit(0, SEED_MAX, integer=True)
+        if lam is not None:
+            guard.limits[lam._impl.uuid] = Limit(0.0, LAMBDA_MAX, integer=False)
+        show = getattr(dashboard, "show_message", None)
+        if show is not None:
+            guard.on_reject = lambda text: show(text, "warning")
+    return guard

@@ -1,0 +1,488 @@
+"""The dashboard against hostile and careless clients, over a real websocket (calm_viz.app.guard).
+
+A minimal viser client: msgpack frames out (``{"type": "GuiUpdateMessage", "uuid", "updates"}``),
+zstd-compressed msgpack windows in (``viser/infra/_infra.py``, ``_message_producer``). It registers
+by sending a camera message, as the browser does.
+"""
+
+from __future__ import annotations
+
+import base64
+import collections
+import math
+import os
+import socket
+import threading
+import time
+
+import pytest
+
+viser = pytest.importorskip("viser")
+msgspec = pytest.importorskip("msgspec")
+zstandard = pytest.importorskip("zstandard")
+from websockets.sync.client import connect  # noqa: E402
+
+from calm_viz.app import guard as guard_mod  # noqa: E402
+from calm_viz.app.guard import (LAMBDA_MAX, REJECTION_LOG, SEED_MAX, OriginPolicy, check_bind_host,  # noqa: E402
+                                display_url, normalize_origin)
+
+FAST = dict(quick_episodes=8, full_episodes=16, quick_front_episodes=4, full_front_episodes=4, full_delay=0.0)
+CAMERA = {"type": "ViewerCameraMessage", "wxyz": [1.0, 0.0, 0.0, 0.0], "position": [0.0, 0.0, 3.0], "fov": 1.0,
+          "near": 0.01, "far": 100.0, "image_height": 600, "image_width": 800, "look_at": [0.0, 0.0, 0.0],
+          "up_direction": [0.0, 0.0, 1.0]}
+
+
+def rss_mb() -> float:
+    with open("/proc/self/status") as f:
+        for line in f:
+            if line.startswith("VmRSS:"):
+                return int(line.split()[1]) / 1024
+    return float("nan")
+
+
+def wait_for(pred, timeout=10.0, what="condition"):
+    end = time.monotonic() + timeout
+    while time.monotonic() < end:
+        if pred():
+            return
+        time.sleep(0.01)
+    raise AssertionError(f"timed out waiting for {what}")
+
+
+class Client:
+    """A websocket client speaking viser's wire format; keeps the GUI updates it receives."""
+
+    def __init__(self, port: int, origin: str | None = "auto"):
+        if origin == "auto":
+            origin = f"http://127.0.0.1:{port}"
+        self.ws = connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"],
+                          origin=origin, compression=None, max_size=None, open_timeout=10)
+        self.updates: collections.deque = collections.deque(maxlen=20000)
+        self.closed = threading.Event()
+        self._dec = zstandard.ZstdDecompressor()
+        self._thread = threading.Thread(target=self._read, daemon=True)
+        self._thread.start()
+        self.send(CAMERA)
+
+    def _read(self):
+        try:
+            for frame in self.ws:
+                n = int.from_bytes(frame[:8], "little")
+                m = int.from_bytes(frame[8:16], "little")
+                doc = msgspec.msgpack.decode(self._dec.decompress(frame[16:16 + m], max_output_size=n))
+                for msg in doc["messages"]:
+                    if msg.get("type") == "GuiUpdateMessage":
+                        self.updates.append((msg["uuid"], msg["updates"]))
+        except Exception:  # noqa: BLE001 - closed
+            pass
+        finally:
+            self.closed.set()
+
+    def send(self, msg) -> None:
+        self.ws.send(msg if isinstance(msg, (bytes, str)) else msgspec.msgpack.encode(msg))
+
+    def set(self, handle, value=None, **updates) -> None:
+        self.send({"type": "GuiUpdateMessage", "uuid": handle._impl.uuid,
+                   "updates": updates if updates else {"value": value}})
+
+    def values_for(self, handle) -> list:
+        return [u["value"] for uuid, u in list(self.updates) if uuid == handle._impl.uuid and "value" in u]
+
+    def close(self) -> None:
+        self.ws.close()
+        self._thread.join(5)
+
+
+def handshake_status(port: int, headers: dict, path: str = "/", upgrade: bool = True) -> int:
+    """Send a raw HTTP request (a websocket upgrade by default) and return the status code."""
+    lines = [f"GET {path} HTTP/1.1", *(f"{k}: {v}" for k, v in headers.items())]
+    if upgrade:
+        key = base64.b64encode(os.urandom(16)).decode()
+        lines += ["Upgrade: websocket", "Connection: Upgrade", f"Sec-WebSocket-Key: {key}",
+                  "Sec-WebSocket-Version: 13", f"Sec-WebSocket-Protocol: viser-v{viser.__version__}"]
+    with socket.create_connection(("127.0.0.1", port), timeout=5) as s:
+        s.sendall(("\r\n".join(lines) + "\r\n\r\n").encode())
+        head = s.recv(4096)
+    return int(head.split(b"\r\n", 1)[0].split()[1])
+
+
+@pytest.fixture(scope="module")
+def dash():
+    from calm_viz.app.server import Dashboard
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    d = Dashboard(server, "vdp-2mode", autoplay=False, session_kw=dict(**FAST))
+    assert d.worker.wait_idle(60)
+    yield d
+    d.close()
+    server.stop()
+
+
+@pytest.fixture
+def client(dash):
+    before = set(dash.server.get_clients())
+    c = Client(dash.server.get_port())
+    wait_for(lambda: set(dash.server.get_clients()) - before, what="the client to register")
+    yield c
+    c.close()
+
+
+def settle(d):
+    time.sleep(0.05)
+    assert d.worker.wait_idle(60)
+
+
+def rejected_with_snap_back(d, c, handle, value=None, raw=None, **updates):
+    """Send a bad update; the control keeps its value, the sender gets it back, a message is kept."""
+    before = handle.value
+    seen = len(c.values_for(handle))
+    count = d_guard(d).counts["rejected"]
+    if raw is not None:
+        c.send({"type": "GuiUpdateMessage", "uuid": handle._impl.uuid, "updates": raw})
+    else:
+        c.set(handle, value, **updates)
+    wait_for(lambda: len(c.values_for(handle)) > seen, what=f"the snap-back of {getattr(handle._impl.props, 'label', type(handle).__name__)}")
+    assert c.values_for(handle)[-1] == before
+    assert handle.value == before
+    assert d_guard(d).counts["rejected"] == count + 1
+    return d_guard(d).rejections[-1][1]
+
+
+def d_guard(d):
+    return guard_mod.guard_for_port(d.server.get_port())
+
+
+# ------------------------------------------------------------------------------------------ values
+def test_huge_seeds_are_refused_and_every_client_stays_connected(dash, client):
+    other = Client(dash.server.get_port())
+    try:
+        for bad in (1e300, 2 ** 64 - 1, float(2 ** 64), SEED_MAX + 1, -1, 1.5, "7", True, None, float("nan"),
+                    float("inf"), [1, 2], {"a": 1}):
+            text = rejected_with_snap_back(dash, client, dash.gui_seed, bad)
+            assert text.startswith(f"Seed must be an integer >= 0 and <= {SEED_MAX}, got"), text
+        client.set(dash.gui_seed, SEED_MAX)  # the top of the range is accepted
+        wait_for(lambda: dash.gui_seed.value == SEED_MAX, what="seed 2**32-1")
+        client.set(dash.gui_seed, 7.0)  # an integral float is an integer
+        wait_for(lambda: dash.gui_seed.value == 7 and type(dash.gui_seed.value) is int, what="seed 7")
+        wait_for(lambda: 7 in other.values_for(dash.gui_seed), what="the other tab to see seed 7")
+        settle(dash)
+        assert dash.session.settings.seed == 7
+        assert not client.closed.is_set() and not other.closed.is_set()
+        late = Client(dash.server.get_port())  # a new tab connects and gets the state
+        try:
+            wait_for(lambda: 7 in late.values_for(dash.gui_seed) or dash.gui_seed.value == 7, what="late tab")
+            assert not late.closed.is_set()
+        finally:
+            late.close()
+        assert "Seed must be an integer" in dash.gui_message.content
+    finally:
+        other.close()
+        client.set(dash.gui_seed, 0)
+        wait_for(lambda: dash.gui_seed.value == 0)
+
+
+def test_dropdowns_take_only_their_options_and_do_not_jam(dash, client):
+    text = rejected_with_snap_back(dash, client, dash.gui_scenario, "../../etc/passwd")
+    assert text.startswith("Scenario must be one of its options, got '../../etc/passwd' (options: pendulum-2mode")
+    rejected_with_snap_back(dash, client, dash.gui_system, "vdp-nope")
+    rejected_with_snap_back(dash, client, dash.gui_budget, 3)
+    # Landscape x is hidden on 2-D systems: it takes nothing
+    assert "hidden" in rejected_with_snap_back(dash, client, dash.gui_dim_x, "x1")
+    client.set(dash.gui_system, "vdp-literal")  # a valid change still works
+    wait_for(lambda: dash.gui_system.value == "vdp-literal")
+    settle(dash)
+    assert dash.session.settings.system == "vdp-literal"
+    assert "invalid control value" not in dash.gui_message.content
+    client.set(dash.gui_system, "vdp")
+    wait_for(lambda: dash.gui_system.value == "vdp")
+    settle(dash)
+
+
+def test_only_the_value_may_be_set(dash, client):
+    h = dash.gui_lambda
+    callbacks = list(h._impl.update_cb)
+    for updates in ({"update_cb": []}, {"value": 1.0, "disabled": True}, {"props": None}, {"visible": False},
+                    {"uuid": "x"}, {"sync_cb": None}, {}):
+        assert "may set only its value" in rejected_with_snap_back(dash, client, h, raw=updates)
+    assert h._impl.update_cb == callbacks and h._impl.sync_cb is not None and h.visible and not h.disabled
+    # a disabled control takes nothing (Stop is disabled while no training runs)
+    assert dash.gui_stop.disabled
+    assert "disabled" in rejected_with_snap_back(dash, client, dash.gui_stop, True)
+    # the progress bar is output only
+    assert "read-only" in rejected_with_snap_back(dash, client, dash.gui_progress, 50.0)
+    # lambda: the box goes beyond the slider, up to LAMBDA_MAX; below 0 and above it are refused
+    assert rejected_with_snap_back(dash, client, h, -5.0).startswith("lambda must be a finite number >= 0")
+    rejected_with_snap_back(dash, client, h, LAMBDA_MAX * 10)
+    rejected_with_snap_back(dash, client, h, "1")
+    client.set(h, 2.5 * h.max)
+    wait_for(lambda: h.value == 2.5 * h.max, what="lambda beyond the slider")
+    settle(dash)
+    assert dash.session.settings.lam == h.value
+    client.set(h, 0.7)
+    wait_for(lambda: h.value == 0.7)
+    # weights 0..1, Frame integer 0..max, Replay a boolean
+    rejected_with_snap_back(dash, client, dash.gui_weights[0], 1.5)
+    rejected_with_snap_back(dash, client, dash.gui_frame, 2.5)
+    rejected_with_snap_back(dash, client, dash.gui_frame, 10 ** 6)
+    rejected_with_snap_back(dash, client, dash.gui_play, 1)
+    settle(dash)
+
+
+# ------------------------------------------------------------------------------------ Origin, Host
+def test_foreign_origin_and_host_are_refused(dash):
+    port = dash.server.get_port()
+    own = {"Host": f"127.0.0.1:{port}"}
+    assert handshake_status(port, {**own, "Origin": f"http://127.0.0.1:{port}"}) == 101
+    assert handshake_status(port, own) == 101  # no Origin: not a browser
+    assert handshake_status(port, {"Host": f"localhost:{port}", "Origin": f"http://localhost:{port}"}) == 101
+    assert handshake_status(port, {**own, "Origin": "http://evil.example"}) == 403
+    assert handshake_status(port, {**own, "Origin": f"http://localhost:{port}"}) == 403  # not the page's host
+    assert handshake_status(port, {**own, "Origin": "null"}) == 403
+    assert handshake_status(port, {**own, "Origin": f"http://127.0.0.1:{port + 1}"}) == 403
+    # DNS rebinding: the page's origin equals its Host, but that Host is not ours
+    rebound = {"Host": f"evil.example:{port}", "Origin": f"http://evil.example:{port}"}
+    assert handshake_status(port, rebound) == 403
+    assert handshake_status(port, {"Host": f"evil.example:{port}"}, upgrade=False) == 403  # the page itself
+    assert handshake_status(port, own, upgrade=False) == 200
+    assert handshake_status(port, {}, upgrade=False) in (400, 403)
+    with pytest.raises(Exception) as exc:
+        Client(port, origin="http://evil.example")
+    assert "403" in str(exc.value)
+    assert d_guard(dash).counts["refused"] >= 6
+
+
+def test_origin_policy_rules():
+    p = OriginPolicy("127.0.0.1", 8080, ["https://proxy.example"])
+    ok = lambda h, o=None: p.refusal({"Host": h, **({"Origin": o} if o else {})}) is None  # noqa: E731
+    assert ok("127.0.0.1:8080", "http://127.0.0.1:8080") and ok("[::1]:8080", "http://[::1]:8080")
+    assert ok("LOCALHOST:8080", "http://localhost:8080")
+    assert ok("proxy.example", "https://proxy.example")  # allowed origin, its own host on port 443
+    assert ok("127.0.0.1:8080", "https://proxy.example")
+    assert not ok("127.0.0.1:8081") and not ok("10.0.0.5:8080") and not ok("evil.example:8080")
+    assert not ok("127.0.0.1:8080", "http://evil.example") and not ok("127.0.0.1:8080", "file://")
+    assert not ok("127.0.0.1:8080:9") and not ok("[::1:8080") and not ok("")
+    wide = OriginPolicy("0.0.0.0", 8080)
+    assert wide.refusal({"Host": "10.0.0.5:8080", "Origin": "http://10.0.0.5:8080"}) is None
+    assert wide.refusal({"Host": "rebind.example:8080"}) is not None
+    assert normalize_origin("HTTP://Example.com:81/") == "http://example.com:81"
+    for bad in ("example.com", "ftp://x", "http://x/path", "http://x:99999", "http://u:p@x"):
+        with pytest.raises(ValueError, match="--allow-origin"):
+            normalize_origin(bad)
+
+
+def test_allow_origin_adds_an_origin(dash):
+    port = dash.server.get_port()
+    g = d_guard(dash)
+    policy = g.policy
+    try:
+        guard_mod.protect(dash.server, allow_origins=["http://tool.example:9000"])
+        assert handshake_status(port, {"Host": f"127.0.0.1:{port}", "Origin": "http://tool.example:9000"}) == 101
+    finally:
+        g.policy = policy
+    assert handshake_status(port, {"Host": f"127.0.0.1:{port}", "Origin": "http://tool.example:9000"}) == 403
+
+
+# ------------------------------------------------------------------------------------- bind hosts
+def test_bind_host_is_resolved_before_serving(capsys):
+    assert check_bind_host("127.0.0.1").remote is False
+    assert check_bind_host("localhost").remote is False
+    for host, match in (("999.1.1.1", "does not resolve"), ("bogus.invalid", "does not resolve"),
+                        ("0.0.0.0", "--allow-remote"), ("", "--allow-remote"), ("a b", "host name or IP"),
+                        ("192.0.2.1", "not an address of this machine")):
+        with pytest.raises(ValueError, match=match):
+            check_bind_host(host)
+    assert check_bind_host("0.0.0.0", allow_remote=True).remote
+    assert display_url("::1", 8080) == "http://[::1]:8080/"
+    assert display_url("", 8080) == "http://127.0.0.1:8080/"
+    assert display_url("0.0.0.0", 81) == "http://127.0.0.1:81/"
+    assert display_url("localhost", 1) == "http://localhost:1/"
+    from calm_viz.cli import main
+    t0 = time.monotonic()
+    for host in ("999.1.1.1", "bogus.invalid", "0.0.0.0", ""):
+        assert main(["serve", "--host", host, "--port", "0"]) == 2
+        err = capsys.readouterr().err.strip()
+        assert err.startswith("calm-viz serve: error: --host") and "\n" not in err
+    assert main(["serve", "--allow-origin", "evil", "--port", "0"]) == 2
+    assert "--allow-origin must look like" in capsys.readouterr().err
+    assert time.monotonic() - t0 < 20  # no hang
+
+
+def test_serve_prints_a_bracketed_ipv6_url(capsys):
+    if not socket.has_ipv6:
+        pytest.skip("no IPv6")
+    try:
+        with socket.socket(socket.AF_INET6) as s:
+            s.bind(("::1", 0))
+    except OSError:
+        pytest.skip("::1 is not available here")
+    from calm_viz.app.server import serve
+    server, d = serve("::1", 0, "vdp-2mode", block=False, autoplay=False, session_kw=dict(**FAST))
+    try:
+        assert f"http://[::1]:{server.get_port()}/" in capsys.readouterr().out
+        assert d.worker.wait_idle(60)
+    finally:
+        d.close()
+        server.stop()
+
+
+# ------------------------------------------------------------------------------ malformed floods
+def malformed_messages(dash, n: int, seed: int = 0) -> list:
+    import random
+    rng = random.Random(seed)
+    uuids = [h._impl.uuid for h in (dash.gui_seed, dash.gui_lambda, dash.gui_scenario, dash.gui_weights[0],
+                                    dash.gui_train, dash.gui_play, dash.gui_frame)]
+    junk_values = [1e300, -1e300, float("nan"), float("inf"), 2 ** 64 - 1, -2 ** 63, "x" * 10000, None, True, [],
+                   {"k": [1, 2]}, b"\x00\xff", [[[[[[1]]]]]], "../../etc/passwd", -0.0, 3.5]
+    out = []
+    for i in range(n):
+        kind = i % 14
+        if kind == 0:
+            out.append(bytes(rng.getrandbits(8) for _ in range(rng.randint(0, 64))))
+        elif kind == 1:
+            out.append(msgspec.msgpack.encode(rng.choice([1, "s", [1, 2], None, 2.5])))
+        elif kind == 2:
+            out.append(msgspec.msgpack.encode({"uuid": rng.choice(uuids), "updates": {"value": 1}}))  # no type
+        elif kind == 3:
+            out.append(msgspec.msgpack.encode({"type": rng.choice(["Nope", "GuiRemoveMessage", "", "Message"]),
+                                               "uuid": "x"}))
+        elif kind == 4:
+            out.append(msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": rng.choice(uuids)}))  # no updates
+        elif kind == 5:
+            out.append(msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": rng.choice(uuids),
+                                               "updates": {"value": 1}, "extra": 1}))
+        elif kind == 6:
+            out.append(msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": rng.choice([1, None, [], "no"]),
+                                               "updates": {"value": 1}}))
+        elif kind == 7:
+            out.append(msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": rng.choice(uuids),
+                                               "updates": rng.choice([[], "value", None, 5, {"value": 1, "x": 2}])}))
+        elif kind in (8, 9, 10):
+            out.append(msgspec.msgpack.encode({"type": "GuiUpdateMessage", "uuid": rng.choice(uuids),
+                                               "updates": {"value": rng.choice(junk_values)}}))
+        elif kind == 11:
+            out.append("a text frame " + str(i))
+        elif kind == 12:
+            out.append(msgspec.msgpack.encode({"type": rng.choice(sorted(guard_mod.BLOCKED_MESSAGES))}))
+        else:
+            out.append(msgspec.msgpack.encode({**CAMERA, "fov": rng.choice(["x", None, [1]]),
+                                               "image_height": rng.choice([-1, 1e300, "h"])})[: rng.randint(1, 400)])
+    return out
+
+
+def test_a_thousand_malformed_messages(dash, client):
+    g = d_guard(dash)
+    seed_before = dash.gui_seed.value
+    total_before = sum(g.counts.values())
+    msgs = malformed_messages(dash, 1000)
+    for m in msgs:
+        client.send(m)
+    client.set(dash.gui_seed, 11)  # after the flood, on the same connection: applied
+    wait_for(lambda: dash.gui_seed.value == 11, timeout=20, what="the valid update after the flood")
+    assert not client.closed.is_set()
+    assert sum(g.counts.values()) - total_before >= 900
+    assert g.counts["malformed"] > 0 and g.counts["blocked"] > 0 and g.counts["rejected"] > 0
+    assert len(g.rejections) <= REJECTION_LOG
+    assert getattr(dash.server, "_share_tunnel", None) is None  # ShareUrlRequest did not open a tunnel
+    settle(dash)
+    assert dash.session.settings.seed == 11 and dash.gui_scenario.value == "vdp-2mode"
+    fresh = Client(dash.server.get_port())
+    try:
+        fresh.set(dash.gui_seed, seed_before)
+        wait_for(lambda: dash.gui_seed.value == seed_before, what="a fresh client's update")
+    finally:
+        fresh.close()
+    settle(dash)
+
+
+# ------------------------------------------------------------------------------------ five tabs
+def test_five_tabs_two_hundred_changes_then_everything_works(dash):
+    import random
+    rng = random.Random(1)
+    port = dash.server.get_port()
+    g = d_guard(dash)
+    clients = [Client(port) for _ in range(5)]
+    wait_for(lambda: len(dash.server.get_clients()) >= 5, what="five tabs")
+    settle(dash)
+    rss0 = rss_mb()
+    big = "z" * 200_000  # an oversized invalid value, sent again and again
+    last = {}
+    t0 = time.monotonic()
+    try:
+        for i in range(200):
+            c = clients[i % 5]
+            r = rng.random()
+            if r < 0.3:
+                v = round(rng.uniform(0.0, 3.0), 3)
+                c.set(dash.gui_lambda, v)
+                last["lambda"] = v
+            elif r < 0.5:
+                v = rng.randrange(0, 1000)
+                c.set(dash.gui_seed, v)
+                last["seed"] = v
+            elif r < 0.6:
+                v = rng.choice(["vdp", "vdp-literal"])
+                c.set(dash.gui_system, v)
+                last["system"] = v
+            elif r < 0.7:
+                c.set(dash.gui_scenario, big)
+            elif r < 0.8:
+                c.set(dash.gui_seed, rng.choice([1e300, -3, 2 ** 64 - 1, "x"]))
+            else:
+                c.set(dash.gui_lambda, rng.choice([float("nan"), -1.0, big]))
+            time.sleep(0.02)
+        assert time.monotonic() - t0 < 10
+        wait_for(lambda: dash.gui_lambda.value == last["lambda"] and dash.gui_seed.value == last["seed"]
+                 and dash.gui_system.value == last["system"], timeout=20, what="the last valid inputs")
+        settle(dash)
+        s = dash.session.settings
+        assert (s.lam, s.seed, s.system, s.scenario_name) == (last["lambda"], last["seed"], last["system"], "vdp-2mode")
+        assert all(not c.closed.is_set() for c in clients)
+        assert len(g.rejections) <= REJECTION_LOG
+        assert len(dash.messages) < 100  # rejection messages are rate-limited
+    finally:
+        for c in clients:
+            c.close()
+    grown = rss_mb() - rss0
+    assert grown < 50, f"RSS grew by {grown:.1f} MB"
+
+    # a new tab: it sees the final state and every control works
+    posted = []
+    real_post = dash.worker.post
+    dash.worker.post = lambda req: (posted.append(req.kind), real_post(req) if req.kind != "train" else None)
+    fresh = Client(port)
+    try:
+        wait_for(lambda: len(dash.server.get_clients()) >= 1, what="the new tab")
+        time.sleep(0.2)
+
+        def change(handle, value, kind=None):
+            n = len(posted)
+            fresh.set(handle, value)
+            wait_for(lambda: (handle.value == value if kind is None or not isinstance(value, bool)
+                              else True) and (kind is None or kind in posted[n:]),
+                     what=f"{handle.label} = {value!r}")
+            settle(dash)
+
+        change(dash.gui_lambda, 1.25, "evaluate")
+        change(dash.gui_seed, 3, "evaluate")
+        change(dash.gui_system, "vdp-literal", "evaluate")
+        change(dash.gui_weights[0], 0.6, "evaluate")
+        assert [round(h.value, 6) for h in dash.gui_weights[:2]] == [0.6, 0.4]
+        change(dash.gui_flip, True, "evaluate")
+        assert [round(h.value, 6) for h in dash.gui_weights[:2]] == [0.4, 0.6]
+        change(dash.gui_budget, "tiny")
+        change(dash.gui_load, True, "load")
+        change(dash.gui_episode, True, "episode")
+        change(dash.gui_train, True, "train")
+        change(dash.gui_play, True)
+        change(dash.gui_frame, 5)
+        assert dash.gui_play.value is False  # moving the frame stops the replay
+        change(dash.gui_scenario, "boeing747-2mode", "evaluate")
+        wait_for(lambda: dash.gui_dim_x.visible, what="4-D landscape dropdowns")
+        change(dash.gui_dim_x, "q", "landscape")
+        change(dash.gui_dim_y, "theta", "landscape")
+        assert dash.session.settings.scenario_name == "boeing747-2mode"
+        assert "invalid control value" not in dash.gui_message.content
+    finally:
+        dash.worker.post = real_post
+        fresh.close()
+    dash.gui_scenario.value = "vdp-2mode"
+    settle(dash)

@@ -47,16 +47,45 @@ class NeverScheduler:
         return torch.zeros(e.shape[0])
 
 
+PERIOD_MAX = 10 ** 9
+"""The largest period ``k`` of a periodic scheduler (beyond any horizon)."""
+TAU_MAX = 1e30
+"""The largest threshold ``tau`` (squared error; float32 holds it with room to spare)."""
+
+
+def _number_tensor(value, name: str) -> torch.Tensor:
+    """``value`` (a number, a list or a tensor of numbers, not booleans) as a tensor, or ValueError."""
+    if isinstance(value, bool) or (isinstance(value, torch.Tensor) and value.dtype == torch.bool):
+        raise ValueError(f"{name} must be a number, got {value!r}")
+    try:
+        t = torch.as_tensor(value)
+    except (TypeError, ValueError, RuntimeError, OverflowError) as exc:
+        raise ValueError(f"{name} must be a number, got {value!r} ({exc})") from None
+    if t.dtype == torch.bool or t.is_complex() or not (t.is_floating_point() or t.dtype in
+                                                        (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)):
+        raise ValueError(f"{name} must be a number, got {value!r}")
+    if t.ndim > 1 or t.numel() == 0:
+        raise ValueError(f"{name} must be a number or a 1-D list of numbers, got shape {tuple(t.shape)}")
+    return t
+
+
 class PeriodicScheduler:
     """Open loop: transmit at t = k, 2k, 3k, ... (``k`` an int, or a (N,) tensor for sweeps).
 
     t = 0 is never a transmission (the prior E[x0] = 0 is already good), so k = 1 sends 499 of 500.
+    ``k`` must be an integer in 1..PERIOD_MAX (1.5, NaN or a boolean is a ValueError, not rounded).
     """
 
     def __init__(self, k):
-        k_t = torch.as_tensor(k)
-        if (k_t < 1).any():
-            raise ValueError(f"periodic: period k must be an integer >= 1, got {k}")
+        k_t = _number_tensor(k, "periodic: period k")
+        if k_t.is_floating_point():
+            k64 = k_t.double()
+            if not torch.isfinite(k64).all() or (k64 != k64.round()).any():
+                raise ValueError(f"periodic: period k must be an integer in 1..{PERIOD_MAX}, got {k}")
+            if (k64 < 1).any() or (k64 > PERIOD_MAX).any():
+                raise ValueError(f"periodic: period k must be an integer in 1..{PERIOD_MAX}, got {k}")
+        elif (k_t < 1).any() or (k_t > PERIOD_MAX).any():
+            raise ValueError(f"periodic: period k must be an integer in 1..{PERIOD_MAX}, got {k}")
         self.k = k_t.long()
         self.spec = f"periodic:{int(self.k)}" if self.k.ndim == 0 else "periodic:sweep"
 
@@ -67,13 +96,16 @@ class PeriodicScheduler:
 
 
 class ThresholdScheduler:
-    """Event-triggered: transmit when ``||e||^2 >= tau`` (``tau`` a float, or a (N,) tensor)."""
+    """Event-triggered: transmit when ``||e||^2 >= tau`` (``tau`` a float, or a (N,) tensor).
+
+    ``tau`` must be a finite number in 0..TAU_MAX (NaN, inf or a boolean is a ValueError).
+    """
 
     def __init__(self, tau):
-        tau_t = torch.as_tensor(tau, dtype=torch.float32)
-        if not torch.isfinite(tau_t).all() or (tau_t < 0).any():
-            raise ValueError(f"threshold: tau must be a finite number >= 0, got {tau}")
-        self.tau = tau_t
+        raw = _number_tensor(tau, "threshold: tau").double()
+        if not torch.isfinite(raw).all() or (raw < 0).any() or (raw > TAU_MAX).any():
+            raise ValueError(f"threshold: tau must be a finite number in 0..{TAU_MAX:g}, got {tau}")
+        self.tau = raw.float()
         self.spec = f"threshold:{float(self.tau):g}" if self.tau.ndim == 0 else "threshold:sweep"
 
     def transmit_prob(self, e, t, aoi):

@@ -13,13 +13,60 @@ import torch
 
 WEIGHT_TOL = 1e-6
 """How far the weights may sum from 1 before they are rejected (use ``normalized`` in GUIs)."""
+SYMMETRY_RTOL = 1e-9
+"""A covariance may differ from its transpose by this much relative to its largest entry (round-off
+of a matrix written out in decimal); it is then stored symmetrized."""
+MAX_MODES = 64
+"""At most this many mixture components."""
+MAX_DIM = 64
+"""At most this many noise dimensions."""
+MEAN_MAX = 1e8
+"""|means| <= MEAN_MAX. The rollout runs in float32 and clamps states at systems.STATE_LIMIT (1e6),
+so a larger mean only diverges; 1e39 would overflow float32 to inf and print J = nan."""
+COV_MAX = 1e16
+"""|covariance entries| <= COV_MAX (a standard deviation of at most 1e8, as for the means)."""
+
+
+def _nested(value, name: str, depth: int = 0):
+    """Nested lists of numbers -> nested lists of floats, checked without recursion beyond 3 levels,
+    without booleans and without numbers float64 cannot hold (a 400-digit integer)."""
+    if isinstance(value, (list, tuple)):
+        if depth >= 3:
+            raise ValueError(f"GaussianMixture.{name} is nested too deeply (at most 3 levels of lists)")
+        if len(value) > max(MAX_MODES, MAX_DIM):
+            raise ValueError(f"GaussianMixture.{name} has {len(value)} entries in one list; at most "
+                             f"{max(MAX_MODES, MAX_DIM)} (MAX_MODES {MAX_MODES}, MAX_DIM {MAX_DIM})")
+        return [_nested(v, name, depth + 1) for v in value]
+    if isinstance(value, bool) or value is None:
+        raise ValueError(f"GaussianMixture.{name} must be numeric, got {value!r}"
+                         f"{' (booleans are not weights)' if isinstance(value, bool) else ''}")
+    if isinstance(value, (int, float)) or type(value).__module__ == "numpy" and hasattr(value, "dtype") \
+            and getattr(value.dtype, "kind", "") in "iuf":
+        try:
+            return float(value)
+        except OverflowError:
+            raise ValueError(f"GaussianMixture.{name} holds a number too large for float64 "
+                             f"({len(str(value))} digits)") from None
+    raise ValueError(f"GaussianMixture.{name} must be numeric, got {type(value).__name__} {str(value)[:40]!r}")
 
 
 def _as_tensor(value, name: str) -> torch.Tensor:
+    if isinstance(value, torch.Tensor):
+        if value.dtype == torch.bool or value.is_complex():
+            raise ValueError(f"GaussianMixture.{name} must be numeric (real), got a {value.dtype} tensor")
+        if value.ndim > 3 or any(d > max(MAX_MODES, MAX_DIM) for d in value.shape):
+            raise ValueError(f"GaussianMixture.{name} has shape {tuple(value.shape)}; at most {MAX_MODES} modes "
+                             f"of {MAX_DIM} dimensions")
+        return value.detach().to(torch.float64)
+    if type(value).__module__ == "numpy" and hasattr(value, "tolist"):
+        if getattr(getattr(value, "dtype", None), "kind", "f") not in "iuf":
+            raise ValueError(f"GaussianMixture.{name} must be numeric (real), got dtype {value.dtype}")
+        value = value.tolist()
+    nested = _nested(value, name)
     try:
-        return torch.as_tensor(value, dtype=torch.float64)
-    except (TypeError, ValueError) as exc:
-        raise ValueError(f"GaussianMixture.{name} must be numeric: {exc}") from None
+        return torch.as_tensor(nested, dtype=torch.float64)
+    except (TypeError, ValueError, RuntimeError) as exc:
+        raise ValueError(f"GaussianMixture.{name} must be a rectangular list of numbers ({exc})") from None
 
 
 @dataclass(frozen=True, eq=False)
@@ -28,7 +75,9 @@ class GaussianMixture:
 
     Raises ValueError naming the field (``weights``, ``means``, ``covs``) and the component index
     for non-finite, negative or unnormalised weights, wrong shapes, asymmetric or non-positive-
-    definite covariances.
+    definite covariances. Limits: at most MAX_MODES (64) components in MAX_DIM (64) dimensions,
+    |means| <= MEAN_MAX (1e8), |covariance entries| <= COV_MAX (1e16), no booleans, at most 3
+    levels of nested lists; symmetry within SYMMETRY_RTOL of the largest entry.
     """
 
     weights: torch.Tensor
@@ -43,6 +92,8 @@ class GaussianMixture:
         if w.ndim != 1 or w.numel() < 1:
             raise ValueError(f"GaussianMixture.weights must be a non-empty 1-D list, got shape {tuple(w.shape)}")
         k = w.numel()
+        if k > MAX_MODES:
+            raise ValueError(f"GaussianMixture.weights has {k} modes; at most MAX_MODES = {MAX_MODES}")
         for i in range(k):
             if not math.isfinite(w[i]):
                 raise ValueError(f"GaussianMixture.weights[{i}] must be finite, got {w[i].item()}")
@@ -54,16 +105,28 @@ class GaussianMixture:
         if mu.ndim != 2 or mu.shape[0] != k:
             raise ValueError(f"GaussianMixture.means must have shape ({k}, n), got {tuple(mu.shape)}")
         n = mu.shape[1]
+        if not 1 <= n <= MAX_DIM:
+            raise ValueError(f"GaussianMixture.means has dimension {n}; it must be in 1..MAX_DIM = {MAX_DIM}")
         if cov.ndim != 3 or cov.shape != (k, n, n):
             raise ValueError(f"GaussianMixture.covs must have shape ({k}, {n}, {n}), got {tuple(cov.shape)}")
+        cov = cov.clone()  # symmetrized below; never the caller's tensor
         chol = torch.empty_like(cov)
         for i in range(k):
             if not torch.isfinite(mu[i]).all():
                 raise ValueError(f"GaussianMixture.means[{i}] must be finite, got {mu[i].tolist()}")
+            if mu[i].abs().max() > MEAN_MAX:
+                raise ValueError(f"GaussianMixture.means[{i}] must be within +-{MEAN_MAX:g} (MEAN_MAX: the rollout "
+                                 f"runs in float32), got {mu[i].abs().max().item():g}")
             if not torch.isfinite(cov[i]).all():
                 raise ValueError(f"GaussianMixture.covs[{i}] must be finite")
-            if not torch.allclose(cov[i], cov[i].T, atol=1e-9):
-                raise ValueError(f"GaussianMixture.covs[{i}] must be symmetric, got {cov[i].tolist()}")
+            scale = cov[i].abs().max().item()
+            if scale > COV_MAX:
+                raise ValueError(f"GaussianMixture.covs[{i}] entries must be within +-{COV_MAX:g} (COV_MAX: the "
+                                 f"rollout runs in float32), got {scale:g}")
+            if (cov[i] - cov[i].T).abs().max().item() > SYMMETRY_RTOL * scale:
+                raise ValueError(f"GaussianMixture.covs[{i}] must be symmetric (within {SYMMETRY_RTOL:g} of its "
+                                 f"largest entry), got {cov[i].tolist()}")
+            cov[i] = (cov[i] + cov[i].T) / 2
             L, info = torch.linalg.cholesky_ex(cov[i])
             if info != 0:
                 raise ValueError(f"GaussianMixture.covs[{i}] must be positive definite, got {cov[i].tolist()}")
@@ -135,6 +198,8 @@ class GaussianMixture:
 
     @classmethod
     def from_dict(cls, d: dict) -> "GaussianMixture":
+        if not isinstance(d, dict):
+            raise ValueError(f"GaussianMixture must be an object with weights, means and covs, got {type(d).__name__}")
         for key in ("weights", "means", "covs"):
             if key not in d:
                 raise ValueError(f"GaussianMixture is missing the field {key!r}")

@@ -4,7 +4,11 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
+import signal
 import sys
+import threading
+import time
 
 from .scenarios import PRESET_NAMES, describe_scenarios, get_scenario
 
@@ -13,45 +17,128 @@ class CliError(Exception):
     """A user error: printed as one message, exit status 2."""
 
 
-def _positive_int(name):
+SEED_MAX = 2 ** 32 - 1
+"""--seed: an integer in 0..SEED_MAX."""
+EPISODES_MAX = 10_000
+"""--episodes, --eval-episodes: at most this many episodes."""
+HORIZON_MAX = 10_000
+"""--horizon: at most this many steps."""
+EPISODE_STEPS_MAX = 2_000_000
+"""--episodes x --horizon: at most this many simulated steps in one evaluation (memory)."""
+LAM_MAX = 1e12
+"""--lam (and any other non-negative number flag, e.g. --weights): finite and at most LAM_MAX."""
+INT_MAX = 2 ** 31 - 1
+"""Any other integer flag: at most INT_MAX."""
+NOISE_JSON_MAX_CHARS = 100_000
+"""--noise: at most this many characters ..."""
+NOISE_JSON_MAX_DEPTH = 8
+"""... nested at most this deep (a mixture needs 3 levels of lists inside the object)."""
+_INT_LIMITS = {"--seed": SEED_MAX, "--episodes": EPISODES_MAX, "--eval-episodes": EPISODES_MAX,
+               "--horizon": HORIZON_MAX, "--threads": 256, "--jobs": 64}
+
+
+def _int_in(name: str, lo: int, hi: int):
+    """An argparse type: an integer in lo..hi; the error names the flag and the range."""
     def parse(text):
         try:
-            v = int(text)
+            v = int(str(text).strip())
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer >= 1, got {text!r}") from None
-        if v < 1:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer >= 1, got {v}")
+            raise argparse.ArgumentTypeError(f"{name} must be an integer in {lo}..{hi}, got {str(text)[:40]!r}") from None
+        if not lo <= v <= hi:
+            shown = v if len(str(text)) <= 40 else f"a {len(str(text).strip())}-digit number"
+            raise argparse.ArgumentTypeError(f"{name} must be an integer in {lo}..{hi}, got {shown}")
         return v
     return parse
 
 
-def _nonneg_int(name):
+def _positive_int(name, maximum: int | None = None):
+    return _int_in(name, 1, maximum or _INT_LIMITS.get(name, INT_MAX))
+
+
+def _nonneg_int(name, maximum: int | None = None):
+    return _int_in(name, 0, maximum or _INT_LIMITS.get(name, INT_MAX))
+
+
+def _nonneg_float(name, maximum: float = LAM_MAX):
     def parse(text):
         try:
-            v = int(text)
+            v = float(str(text).strip())
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer >= 0, got {text!r}") from None
-        if v < 0:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer >= 0, got {v}")
+            raise argparse.ArgumentTypeError(f"{name} must be a number in 0..{maximum:g}, got {str(text)[:40]!r}") from None
+        if not 0 <= v <= maximum:  # NaN fails here too
+            raise argparse.ArgumentTypeError(f"{name} must be a finite number in 0..{maximum:g}, got {str(text)[:40]}")
         return v
     return parse
 
 
-def _nonneg_float(name):
+def _boolean(name):
+    """An argparse type for true/false flags: 1/true/yes/on or 0/false/no/off, anything else an error."""
     def parse(text):
-        try:
-            v = float(text)
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number >= 0, got {text!r}") from None
-        if not v >= 0 or v == float("inf"):
-            raise argparse.ArgumentTypeError(f"{name} must be a finite number >= 0, got {text}")
-        return v
+        t = str(text).strip().lower()
+        if t in ("1", "true", "yes", "on"):
+            return True
+        if t in ("0", "false", "no", "off"):
+            return False
+        raise argparse.ArgumentTypeError(f"{name} must be true or false (1/0, yes/no, on/off), got {str(text)[:40]!r}")
+    return parse
+
+
+def parse_noise_json(text: str) -> dict:
+    """``--noise`` text -> a JSON object, with size and nesting limits checked before parsing
+    (``json`` itself would recurse on 5000 nested brackets)."""
+    if len(text) > NOISE_JSON_MAX_CHARS:
+        raise ValueError(f"--noise is {len(text)} characters; at most {NOISE_JSON_MAX_CHARS}")
+    depth = 0
+    in_string = escaped = False
+    for ch in text:
+        if in_string:
+            if escaped:
+                escaped = False
+            elif ch == "\\":
+                escaped = True
+            elif ch == '"':
+                in_string = False
+        elif ch == '"':
+            in_string = True
+        elif ch in "[{":
+            depth += 1
+            if depth > NOISE_JSON_MAX_DEPTH:
+                raise ValueError(f"--noise is nested more than {NOISE_JSON_MAX_DEPTH} levels deep")
+        elif ch in "]}":
+            depth -= 1
+    try:
+        doc = json.loads(text, parse_constant=_reject_constant)
+    except (json.JSONDecodeError, RecursionError) as exc:
+        raise ValueError(f"--noise is not valid JSON ({exc})") from None
+    except ValueError as exc:  # an integer beyond Python's digit limit, NaN, Infinity
+        raise ValueError(f"--noise: {exc}") from None
+    if not isinstance(doc, dict):
+        raise ValueError('--noise must be a JSON object {"weights", "means", "covs"}')
+    return doc
+
+
+def _reject_constant(name: str):
+    raise ValueError(f"{name} is not a number --noise accepts (use finite numbers)")
+
+
+def _strict_bool(name):
+    def parse(text):
+        low = text.lower()
+        if low in ("1", "true", "yes", "on"):
+            return True
+        if low in ("0", "false", "no", "off"):
+            return False
+        raise argparse.ArgumentTypeError(f"{name} must be true or false (1/0, yes/no), got {text!r}")
     return parse
 
 
 def add_scenario_args(p: argparse.ArgumentParser, required: bool = True) -> None:
-    p.add_argument("--scenario", required=required, metavar="NAME",
+    """--scenario NAME or --scenario-file PATH (one is required when ``required``), and overrides."""
+    p.add_argument("--scenario", default=None, metavar="NAME",
                    help=f"a paper preset: {', '.join(PRESET_NAMES)}")
+    p.add_argument("--scenario-file", default=None, metavar="PATH",
+                   help="your own system, noise and lambda: a .toml or .json scenario file (docs/scenario-files.md)")
+    p.set_defaults(scenario_required=required)
     p.add_argument("--lam", type=_nonneg_float("--lam"), default=None, help="override lambda (>= 0)")
     p.add_argument("--weights", type=_nonneg_float("--weights"), nargs="+", default=None, metavar="W",
                    help="override the mixture weights (one per mode, normalised)")
@@ -61,21 +148,38 @@ def add_scenario_args(p: argparse.ArgumentParser, required: bool = True) -> None
 
 
 def scenario_from_args(args):
-    if args.scenario not in PRESET_NAMES:
-        raise CliError(f"unknown scenario {args.scenario!r}; valid: {', '.join(PRESET_NAMES)}")
+    """The scenario the arguments name (a preset or a file) with its overrides; CliError on bad input."""
+    import warnings
+
+    from .scenarios import load_scenario_file
+    if args.scenario is not None and args.scenario_file is not None:
+        raise CliError("give --scenario or --scenario-file, not both")
+    if args.scenario is None and args.scenario_file is None:
+        raise CliError(f"give --scenario NAME ({', '.join(PRESET_NAMES)}) or --scenario-file PATH")
+    if args.scenario is not None and args.scenario not in PRESET_NAMES:
+        raise CliError(f"unknown scenario {args.scenario!r}; valid: {', '.join(PRESET_NAMES)} (or --scenario-file PATH)")
     try:
-        scenario = get_scenario(args.scenario, lam=args.lam, system=args.system)
+        with warnings.catch_warnings(record=True) as caught:
+            warnings.simplefilter("always")
+            if args.scenario_file is not None:
+                if args.system is not None:
+                    raise ValueError("--system overrides a preset's system; a scenario file defines its own")
+                scenario = load_scenario_file(args.scenario_file)
+                if args.lam is not None:
+                    scenario = scenario.with_lam(args.lam)
+            else:
+                scenario = get_scenario(args.scenario, lam=args.lam, system=args.system)
+        for w in caught:
+            print(f"warning: {w.message}", file=sys.stderr)
         if args.noise is not None:
             from dataclasses import replace
 
             from .noise import GaussianMixture
-            try:
-                doc = json.loads(args.noise)
-            except json.JSONDecodeError as exc:
-                raise ValueError(f"--noise is not valid JSON ({exc})") from None
-            if not isinstance(doc, dict):
-                raise ValueError('--noise must be a JSON object {"weights", "means", "covs"}')
-            scenario = replace(scenario, noise=GaussianMixture.from_dict(doc))
+            doc = parse_noise_json(args.noise)  # size and nesting limits, then json
+            noise = GaussianMixture.from_dict(doc)
+            if noise.dim != scenario.system.dim:
+                raise ValueError(f"--noise has dimension {noise.dim}, the system has {scenario.system.dim}")
+            scenario = replace(scenario, noise=noise)
         return scenario if args.weights is None else scenario.with_weights(args.weights)
     except ValueError as exc:
         raise CliError(str(exc)) from None
@@ -102,22 +206,70 @@ def cmd_evaluate(args) -> int:
         estimator = parse_estimator(args.estimator, scenario)
     except SpecError as exc:
         raise CliError(str(exc)) from None
-    result = evaluate(scenario, scheduler, estimator, episodes=args.episodes, seed=args.seed,
-                      horizon=args.horizon, sample=args.sample)
+    if args.episodes * args.horizon > EPISODE_STEPS_MAX:
+        raise CliError(f"--episodes x --horizon is {args.episodes * args.horizon:,} steps; at most "
+                       f"{EPISODE_STEPS_MAX:,} in one evaluation (e.g. 200 x 500)")
+    result, record = evaluate(scenario, scheduler, estimator, episodes=args.episodes, seed=args.seed,
+                              horizon=args.horizon, sample=args.sample, return_record=True)
     out = {"scenario": scenario.name, "system": scenario.system_name, "scheduler": args.scheduler,
            "estimator": args.estimator, **result, "noise": scenario.noise.to_dict()}
+    problem = _nonfinite_reason(out, record)
     if args.json:
-        print(json.dumps(out))
-        return 0
-    print(f"scenario   {scenario.name} ({scenario.system_name}, lambda {scenario.lam:g})")
-    print(f"scheduler  {args.scheduler}    estimator  {args.estimator}")
-    print(f"episodes   {out['episodes']} x {out['horizon']} steps, seed {out['seed']}, discount {out['discount']}")
-    print(f"J_{out['horizon']:<8} {out['cost_mean']:.2f} +- {out['cost_ci95']:.2f} (95% CI)")
-    print(f"transmissions {out['transmissions_mean']:.2f} +- {out['transmissions_ci95']:.2f}")
-    print(f"per step   error {out['error_per_step']:.4f}, transmission rate {out['transmission_rate']:.4f}")
-    if out["diverged_episodes"]:
-        print(f"warning    {out['diverged_episodes']} episodes diverged (states clamped)")
+        doc = _json_safe(out)
+        if problem:
+            doc["error"] = problem
+        print(json.dumps(doc, allow_nan=False))
+    else:
+        ci = lambda key: "n/a (one episode)" if out[key] is None or not math.isfinite(out[key]) else f"{out[key]:.2f}"  # noqa: E731
+        print(f"scenario   {scenario.name} ({scenario.system_name}, lambda {scenario.lam:g})")
+        print(f"scheduler  {args.scheduler}    estimator  {args.estimator}")
+        print(f"episodes   {out['episodes']} x {out['horizon']} steps, seed {out['seed']}, discount {out['discount']}")
+        print(f"J_{out['horizon']:<8} {out['cost_mean']:.2f} +- {ci('cost_ci95')} (95% CI)")
+        print(f"transmissions {out['transmissions_mean']:.2f} +- {ci('transmissions_ci95')}")
+        print(f"per step   error {out['error_per_step']:.4f}, transmission rate {out['transmission_rate']:.4f}")
+        if out["diverged_episodes"]:
+            print(f"warning    {out['diverged_episodes']} episodes diverged (states clamped)")
+    if problem:
+        print(f"calm-viz evaluate: error: {problem}", file=sys.stderr)
+        return 1
     return 0
+
+
+def _nonfinite_reason(out: dict, record) -> str | None:
+    """Why a result is not a success: the non-finite numbers in it and the episodes behind them.
+    A 95% interval of a single episode is undefined (null), not an error."""
+    single = out.get("episodes") == 1
+    bad = [k for k, v in out.items() if isinstance(v, float) and not math.isfinite(v)
+           and not (single and k.endswith("_ci95"))]
+    if not bad:
+        return None
+    episodes = ""
+    try:
+        import torch
+        err = getattr(record, "error", None)
+        per = ~torch.isfinite(err.double().sum(0)) if err is not None else None
+        div = getattr(record, "diverged", None)
+        if div is not None:
+            per = div.bool() if per is None else per | div.bool()
+        idx = torch.nonzero(per).flatten().tolist() if per is not None else []
+        if idx:
+            shown = ", ".join(map(str, idx[:10])) + (", ..." if len(idx) > 10 else "")
+            episodes = f"; {len(idx)} of {out.get('episodes')} episodes diverged or overflowed float32 (episodes {shown})"
+    except Exception:  # noqa: BLE001 - the reason is best effort; the failure is reported anyway
+        pass
+    values = ", ".join(f"{k} = {out[k]}" for k in bad[:6])
+    return f"the result is not finite ({values}){episodes}"
+
+
+def _json_safe(value):
+    """``value`` with every non-finite float as null (so ``json.dumps(allow_nan=False)`` holds)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value
 
 
 def _check_writable(path: str) -> None:
@@ -127,6 +279,8 @@ def _check_writable(path: str) -> None:
     from pathlib import Path
 
     p = Path(path)
+    if p.is_symlink() or (p.exists() and not p.is_file() and not p.is_dir()):
+        raise CliError(f"--out {path!r} is a symbolic link or a special file; give a regular file path")
     if p.is_dir():
         raise CliError(f"--out {path!r} is a directory; give a file path such as {path.rstrip('/')}/pair.safetensors")
     parent = p.parent if str(p.parent) else Path(".")
@@ -156,10 +310,13 @@ def cmd_train(args) -> int:
     if args.all:
         from .pretrained import rebuild_all
         return rebuild_all(jobs=args.jobs, only=args.only)
-    if not args.scenario or not args.out:
-        raise CliError("train needs --scenario NAME and --out PATH (or --all)")
+    if not (args.scenario or args.scenario_file) or not args.out:
+        raise CliError("train needs --scenario NAME (or --scenario-file PATH) and --out PATH (or --all)")
     scenario = scenario_from_args(args)
     config = _train_config(args)
+    from pathlib import Path
+    if Path(args.out).exists() and not getattr(args, "force", False):
+        raise CliError(f"--out {args.out!r} exists; pass --force to overwrite it")
     _check_writable(args.out)
     init = None
     if args.init:
@@ -172,26 +329,99 @@ def cmd_train(args) -> int:
     import torch
     from tqdm import tqdm
 
-    from .train import train_and_save
+    from .train import train
 
     torch.set_num_threads(args.threads)
     bar = tqdm(total=config.total_iterations, desc=scenario.name, unit="it", disable=args.quiet)
 
     def progress(p):
+        bar.total = p["total_iterations"]  # several starts: known once the first reports
         bar.n = p["done_iterations"]
         if p["J"] is not None:
             bar.set_postfix_str(f"{p['phase']} J={p['J']:.1f} tx={p['transmission_rate']:.3f}", refresh=False)
         bar.refresh()
 
-    result, metrics = train_and_save(scenario, config, args.out, seed=args.seed, eval_episodes=args.eval_episodes,
-                                     init=init, callback=progress)
-    bar.close()
-    if result.status != "finished":
-        print(f"calm-viz train: {result.message}", file=sys.stderr)
-    print(f"{scenario.name}: J_500 {metrics['cost_mean']:.1f} +- {metrics['cost_ci95']:.1f}, "
+    stop = threading.Event()
+    with _stop_on_signals(stop):
+        # train_and_save's steps, so that a failed save still has the pair to write elsewhere
+        result = train(scenario, config, seed=args.seed, init=init, callback=progress, stop=stop)
+        bar.close()
+        if result.status != "finished":
+            print(f"calm-viz train: {result.message}", file=sys.stderr)
+        metrics = _evaluate_trained(scenario, result.pair, args.eval_episodes)
+        result.pair.meta.update({"metrics": metrics, "scenario_name": scenario.name})
+        saved = _save_with_fallback(result.pair, args.out, scenario.name)
+    J = metrics["cost_mean"]
+    print(f"{scenario.name}: J_500 {J:.1f} +- {metrics['cost_ci95']:.1f}, "
           f"transmissions {metrics['transmissions_mean']:.1f} ({metrics['episodes']} episodes, seed 0); "
-          f"trained in {result.pair.meta['train_seconds']:.1f} s; saved {args.out}")
+          f"trained in {result.pair.meta['train_seconds']:.1f} s; saved {saved} (status {result.status})")
+    if saved != args.out:
+        return 1
+    if not math.isfinite(J):
+        print(f"calm-viz train: error: the trained pair's J_500 is not finite ({J}); "
+              f"{metrics.get('diverged_episodes', '?')} evaluation episodes diverged", file=sys.stderr)
+        return 1
     return 0 if result.status != "failed" else 1
+
+
+def _evaluate_trained(scenario, pair, episodes: int) -> dict:
+    from .metrics import evaluate
+    return evaluate(scenario, pair.scheduler, pair.estimator, episodes=episodes, seed=0)
+
+
+class _stop_on_signals:
+    """While active, SIGINT (Ctrl-C) and SIGTERM set ``stop`` (training ends at the next iteration
+    and keeps its best pair, status ``stopped``); a second signal aborts at once."""
+
+    def __init__(self, stop: threading.Event):
+        self.stop = stop
+        self.previous = {}
+
+    def _handle(self, signum, frame):
+        if self.stop.is_set():
+            raise KeyboardInterrupt
+        self.stop.set()
+        name = signal.Signals(signum).name
+        print(f"\ncalm-viz train: {name}: stopping after this iteration and saving the best pair so far "
+              "(again to abort without saving)", file=sys.stderr, flush=True)
+
+    def __enter__(self):
+        if threading.current_thread() is threading.main_thread():
+            for sig in (signal.SIGINT, signal.SIGTERM):
+                self.previous[sig] = signal.signal(sig, self._handle)
+        return self
+
+    def __exit__(self, *exc):
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+        return False
+
+
+def _save_with_fallback(pair, out: str, name: str) -> str:
+    """Save to ``out``; if that fails (full disk, removed directory), save to a fallback path
+    (next to ``out``, then the current directory, then the temporary directory) and print it."""
+    import os
+    import tempfile
+    from pathlib import Path
+
+    from .checkpoint import CheckpointError, save_pair
+    try:
+        save_pair(pair, out)
+        return out
+    except (OSError, CheckpointError) as exc:
+        reason = getattr(exc, "strerror", None) or str(exc)
+    stamp = time.strftime("%Y%m%d-%H%M%S")
+    file = f"calm-viz-rescued-{name}-{stamp}-{os.getpid()}.safetensors"
+    for folder in (Path(out).parent, Path.cwd(), Path(tempfile.gettempdir())):
+        candidate = folder / file
+        try:
+            save_pair(pair, candidate)
+        except (OSError, CheckpointError):
+            continue
+        print(f"calm-viz train: error: could not write --out {out!r} ({reason}); saved the trained pair to "
+              f"{candidate} instead", file=sys.stderr)
+        return str(candidate)
+    raise CliError(f"could not write --out {out!r} ({reason}), nor a fallback copy; the trained pair is lost")
 
 
 def build_parser() -> argparse.ArgumentParser:
@@ -221,6 +451,7 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--budget", choices=list(BUDGETS), default="fast", help="named budget (paper = Algorithm 1's schedule)")
     p.add_argument("--out", metavar="PATH", help="checkpoint to write (.safetensors)")
     p.add_argument("--init", metavar="PATH", help="warm-start from this checkpoint")
+    p.add_argument("--force", action="store_true", help="overwrite --out if it exists")
     p.add_argument("--eval-episodes", type=_positive_int("--eval-episodes"), default=200)
     p.add_argument("--threads", type=_positive_int("--threads"), default=1, help="torch threads (default 1)")
     p.add_argument("--quiet", action="store_true", help="no progress bar")
@@ -233,12 +464,12 @@ def build_parser() -> argparse.ArgumentParser:
     for f in fields(TrainConfig):
         if f.name == "budget":
             continue
-        kind = {"int": int, "float": float, "bool": lambda t: t.lower() in ("1", "true", "yes")}[f.type]
+        kind = {"int": int, "float": float, "bool": _strict_bool(f"--{f.name.replace('_', '-')}"), "str": str}[f.type]
         hp.add_argument(f"--{f.name.replace('_', '-')}", dest=f.name, type=kind, default=None, help=docs.get(f.name, ""))
     p.set_defaults(func=cmd_train)
 
     import importlib
-    for module in ("calm_viz.reproduce", "calm_viz.app"):  # sub-commands that live with their subsystems
+    for module in ("calm_viz.reproduce", "calm_viz.app", "calm_viz.sweep"):  # sub-commands that live with their subsystems
         try:
             mod = importlib.import_module(module)
         except ModuleNotFoundError as exc:

@@ -10,6 +10,7 @@ paper's stage-one baseline (a PPO scheduler trained against the fixed linear est
 from __future__ import annotations
 
 import json
+import math
 import os
 import time
 from dataclasses import dataclass, field
@@ -25,8 +26,13 @@ SEED = 0
 EVAL_EPISODES = 200
 """Episodes (seed 0, 500 steps) behind each entry's recorded metrics."""
 
-PENDULUM_LAMS = (0.5, 2.0, 5.0, 10.0, 20.0, 45.0, 70.0, 150.0, 300.0)
-"""lambda sweep of pendulum-2mode: below ~1 silence never pays (always transmit), at 300 it rarely transmits."""
+PENDULUM_LAMS = (0.5, 1.0, 2.0, 3.0, 5.0, 10.0, 20.0, 45.0, 70.0, 150.0, 300.0)
+"""lambda sweep of pendulum-2mode: at 0.5 it transmits at nearly every step, at 300 rarely."""
+WEIGHT_GRID = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
+"""First-mode weights of the pairs shipped for every 2-mode preset (the dashboard's Flip and weight
+sliders load one at once)."""
+WEIGHT_PRESETS = ("pendulum-2mode", "vdp-2mode", "boeing747-2mode")
+"""The 2-mode presets with a weight grid (vdp-2mode-flipped is vdp-2mode at w1 = 0.7)."""
 TRACKING_LAMS = (5.0, 10.0, 15.0, 30.0, 40.0, 70.0, 150.0, 300.0)
 """lambda sweep of the tracking mixture (15, 30, 40 and 70 are the paper's presets)."""
 
@@ -41,9 +47,10 @@ class Spec:
     kind: str = "calm"
     budget: str = "fast"
     overrides: dict = field(default_factory=dict)
+    weights: tuple | None = None
 
     def scenario(self) -> Scenario:
-        return get_scenario(self.preset, lam=self.lam)
+        return get_scenario(self.preset, lam=self.lam, weights=self.weights)
 
 
 def _lam_name(preset_base: str, lam: float) -> str:
@@ -56,9 +63,15 @@ def specs() -> list[Spec]:
     tracking_presets = {15.0, 30.0, 40.0, 70.0}
     out += [Spec(f"tracking-4mode-lam{lam:g}", "tracking-4mode-lam15", lam) for lam in TRACKING_LAMS
             if lam not in tracking_presets]
+    for preset in WEIGHT_PRESETS:
+        taken = {round(float(get_scenario(n).noise.weights[0]), 6) for n in PRESET_NAMES
+                 if get_scenario(n).with_lam(get_scenario(preset).lam).same_system(get_scenario(preset))
+                 and get_scenario(n).noise.n_modes == 2}
+        out += [Spec(f"{preset}-w{w:g}", preset, weights=(w, round(1.0 - w, 6))) for w in WEIGHT_GRID
+                if round(w, 6) not in taken]
     # the paper's stage-one baseline: PPO against the fixed linear estimator, no estimator training
-    out += [Spec(f"{name}-ppo-linear", name, kind="ppo-linear", overrides={"outer_iters": 0, "pretrain_iters": 60})
-            for name in PRESET_NAMES]
+    out += [Spec(f"{name}-ppo-linear", name, kind="ppo-linear",
+                 overrides={"outer_iters": 0, "pretrain_iters": 60, "starts": "paper"}) for name in PRESET_NAMES]
     return out
 
 
@@ -83,32 +96,76 @@ def checkpoint_path(entry: dict) -> Path:
     return p if p.is_absolute() else ROOT / p
 
 
-def find_pretrained(scenario: Scenario, kind: str = "calm", entries: list[dict] | None = None) -> dict | None:
-    """The entry trained on exactly this system, lambda and mixture, if any."""
-    for entry in load_index() if entries is None else entries:
-        if entry.get("kind", "calm") != kind:
-            continue
+_PARSED: dict[str, Scenario | None] = {}
+"""Each distinct ``scenario_record`` parsed once (building a system solves its LQR): matching runs on
+every slider move."""
+
+
+def entry_scenario(entry: dict) -> Scenario | None:
+    """The scenario an index entry was trained on (its ``scenario_record``), None if unreadable."""
+    rec = entry.get("scenario_record") if isinstance(entry, dict) else None
+    if not isinstance(rec, dict):
+        return None
+    key = json.dumps(rec, sort_keys=True)
+    if key not in _PARSED:
         try:
-            if Scenario.from_dict(entry["scenario_record"]).matches(scenario):
-                return entry
-        except (KeyError, ValueError):
-            continue
+            _PARSED[key] = Scenario.from_dict(rec)
+        except (KeyError, TypeError, ValueError):
+            _PARSED[key] = None
+    return _PARSED[key]
+
+
+def _of_kind(entries: list[dict] | None, kind: str) -> list[tuple[dict, Scenario]]:
+    out = []
+    for entry in load_index() if entries is None else entries:
+        if isinstance(entry, dict) and entry.get("kind", "calm") == kind:
+            ref = entry_scenario(entry)
+            if ref is not None:
+                out.append((entry, ref))
+    return out
+
+
+def find_pretrained(scenario: Scenario, kind: str = "calm", entries: list[dict] | None = None) -> dict | None:
+    """The entry trained on exactly this system, lambda and mixture (:meth:`Scenario.matches`), if any."""
+    for entry, ref in _of_kind(entries, kind):
+        if ref.matches(scenario):
+            return entry
     return None
+
+
+LAMBDA_DISTANCE_WEIGHT = 0.25
+"""In :func:`scenario_distance`, a factor e in (1 + lambda) counts as much as 0.25 of weight moved."""
+
+
+def scenario_distance(a: Scenario, b: Scenario) -> float:
+    """How far a pair trained on ``b`` is from ``a``: the weight moved (L1 over modes) plus
+    LAMBDA_DISTANCE_WEIGHT x the log-ratio of (1 + lambda); inf unless the system, the number of modes
+    and the mode shapes (means, covariances) agree."""
+    na, nb = a.noise, b.noise
+    if a.system_name != b.system_name or na.n_modes != nb.n_modes:
+        return math.inf
+    if (na.means - nb.means).abs().max() > 1e-6 or (na.covs - nb.covs).abs().max() > 1e-6:
+        return math.inf
+    moved = float((na.weights - nb.weights).abs().sum())
+    return moved + LAMBDA_DISTANCE_WEIGHT * abs(math.log1p(a.lam) - math.log1p(b.lam))
+
+
+def nearest_pretrained(scenario: Scenario, entries: list[dict] | None = None, kind: str = "calm") -> dict | None:
+    """The entry nearest to ``scenario`` (:func:`scenario_distance`: same system and modes, nearest
+    mixture weights and lambda); an exact match if there is one; None if no entry is comparable.
+    The caller labels it: it was trained for other settings unless :func:`find_pretrained` agrees."""
+    best, best_d = None, math.inf
+    for entry, ref in _of_kind(entries, kind):
+        d = scenario_distance(scenario, ref)
+        if d < best_d:
+            best, best_d = entry, d
+    return best
 
 
 def lambda_family(scenario: Scenario, entries: list[dict] | None = None, kind: str = "calm") -> list[dict]:
     """Entries trained on this system and mixture at any lambda, sorted by lambda."""
-    out = []
-    for entry in load_index() if entries is None else entries:
-        if entry.get("kind", "calm") != kind:
-            continue
-        try:
-            ref = Scenario.from_dict(entry["scenario_record"])
-        except (KeyError, ValueError):
-            continue
-        if ref.with_lam(scenario.lam).matches(scenario):
-            out.append(entry)
-    return sorted(out, key=lambda e: e["lam"])
+    out = [(ref.lam, entry) for entry, ref in _of_kind(entries, kind) if ref.with_lam(scenario.lam).matches(scenario)]
+    return [entry for _, entry in sorted(out, key=lambda le: le[0])]
 
 
 def load_entry(entry: dict):

@@ -1,8 +1,11 @@
 """Scheduler and estimator specs as used on the command line and in scripts.
 
 Scheduler SPEC: ``always``, ``never``, ``periodic:K`` (K >= 1), ``threshold:TAU`` (TAU >= 0),
-``checkpoint:PATH`` (the scheduler half of a saved pair).
-Estimator SPEC: ``linear``, ``zero-mean``, ``checkpoint:PATH`` (the estimator half of a saved pair).
+``threshold:fit`` (the threshold of the fitted offset + threshold baseline), ``checkpoint:PATH`` (the
+scheduler half of a saved pair).
+Estimator SPEC: ``linear``, ``zero-mean``, ``offset:fit`` (the per-age offsets of the offset + threshold
+baseline, fitted on the scenario: :mod:`calm_viz.baselines`), ``checkpoint:PATH`` (the estimator half of
+a saved pair).
 """
 
 from __future__ import annotations
@@ -11,8 +14,9 @@ from .policies import (AlwaysScheduler, LinearEstimator, NeverScheduler, Periodi
                        ThresholdScheduler, ZeroMeanEstimator)
 from .scenarios import Scenario
 
-SCHEDULER_FORMS = "always, never, periodic:K (integer K >= 1), threshold:TAU (number TAU >= 0), checkpoint:PATH"
-ESTIMATOR_FORMS = "linear, zero-mean, checkpoint:PATH"
+SCHEDULER_FORMS = ("always, never, periodic:K (integer K >= 1), threshold:TAU (number TAU >= 0), threshold:fit, "
+                   "checkpoint:PATH")
+ESTIMATOR_FORMS = "linear, zero-mean, offset:fit, checkpoint:PATH"
 
 
 class SpecError(ValueError):
@@ -29,6 +33,9 @@ def parse_scheduler(spec: str, scenario: Scenario):
         if kind == "periodic" and arg:
             k = int(arg)
             return PeriodicScheduler(k)
+        if kind == "threshold" and arg == "fit":
+            from .baselines import offset_threshold
+            return offset_threshold(scenario).scheduler
         if kind == "threshold" and arg:
             return ThresholdScheduler(float(arg))
         if kind == "checkpoint" and arg:
@@ -46,6 +53,9 @@ def parse_estimator(spec: str, scenario: Scenario):
             return LinearEstimator(scenario.system, scenario.noise)
         if kind == "zero-mean" and not arg:
             return ZeroMeanEstimator(scenario.system)
+        if kind == "offset" and arg == "fit":
+            from .baselines import offset_threshold
+            return offset_threshold(scenario).estimator
         if kind == "checkpoint" and arg:
             from .checkpoint import load_pair
             return load_pair(arg, scenario=scenario).estimator

@@ -31,6 +31,10 @@ from .scenarios import Scenario
 
 VALIDATION_SEED = 1_000_003
 """Validation episodes use seed + VALIDATION_SEED, never the evaluation seeds."""
+STARTS = ("all", "paper")
+"""Values of TrainConfig.starts."""
+VALIDATION_FACTOR = 4
+"""The validation horizon is at least this many training horizons (a residual that drifts shows)."""
 
 
 @dataclass
@@ -89,6 +93,10 @@ class TrainConfig:
     """Validation horizon."""
     val_every: int = 10
     """Also validate every this many iterations inside a phase (for the live curve)."""
+    est_inputs: str = "auto"
+    """What the residual net reads besides the age: age, paper (xhat, as in the paper), bounded, or auto (age for linear systems, bounded otherwise)."""
+    starts: str = "all"
+    """all: the baseline starts compete and the paper's start and the best baseline start are trained; paper: only Algorithm 1's start (linear estimator, PPO from scratch)."""
 
     def validate(self) -> None:
         ints = ("pretrain_iters", "outer_iters", "ppo_iters", "est_iters")
@@ -115,6 +123,14 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name} must be a finite number >= 0, got {v!r}")
         if self.n_envs * self.horizon < self.minibatches:
             raise ValueError("TrainConfig.minibatches must not exceed n_envs * horizon")
+        if self.val_horizon < VALIDATION_FACTOR * self.horizon:
+            raise ValueError(f"TrainConfig.val_horizon must be >= {VALIDATION_FACTOR} x horizon "
+                             f"({VALIDATION_FACTOR * self.horizon}), got {self.val_horizon}")
+        from .policies import ESTIMATOR_INPUTS
+        if self.est_inputs not in ESTIMATOR_INPUTS:
+            raise ValueError(f"TrainConfig.est_inputs must be one of {', '.join(ESTIMATOR_INPUTS)}, got {self.est_inputs!r}")
+        if self.starts not in STARTS:
+            raise ValueError(f"TrainConfig.starts must be one of {', '.join(STARTS)}, got {self.starts!r}")
 
     @property
     def total_iterations(self) -> int:
@@ -123,7 +139,7 @@ class TrainConfig:
 
 BUDGETS = {
     "tiny": TrainConfig(budget="tiny", pretrain_iters=6, outer_iters=1, ppo_iters=4, est_iters=6, n_envs=64,
-                        est_batch=64, val_episodes=64, val_horizon=200, hidden=32),
+                        est_batch=64, val_episodes=64, val_horizon=320, hidden=32),
     "fast": TrainConfig(),
     "paper": TrainConfig(budget="paper", pretrain_iters=1000, outer_iters=10, ppo_iters=80, est_iters=150,
                           n_envs=256, est_lr=1e-3),
@@ -213,7 +229,7 @@ class Trainer:
             probe = draw(scenario, 64, 200, generator=self.gen)
             x_probe = simulate(scenario, AlwaysScheduler(), ZeroMeanEstimator(sys), probe).x
             x_scale = x_probe.reshape(-1, sys.dim).std(0).clamp(min=1e-3)
-            self.pair = new_pair(scenario, config.hidden, config.layers, e_scale, x_scale)
+            self.pair = new_pair(scenario, config.hidden, config.layers, e_scale, x_scale, config.est_inputs)
             if init is not None:
                 self.pair = Pair(copy.deepcopy(init.scheduler), copy.deepcopy(init.estimator), scenario, {})
                 self.pair.estimator.system = sys
@@ -232,6 +248,7 @@ class Trainer:
         self.last_tx = None
         self.steps = 0
         self.warm = init is not None
+        self.x_seen = torch.zeros(sys.dim)
 
     # ------------------------------------------------------------------------------------- phases
     def ppo_iteration(self) -> dict:
@@ -239,6 +256,7 @@ class Trainer:
         draws = draw(self.scenario, cfg.n_envs, cfg.horizon, generator=self.gen)
         rec = simulate(self.scenario, sched, self.pair.estimator, draws, sample=True)
         self.steps += cfg.n_envs * cfg.horizon
+        self._seen(rec)
         aoi_b, aoi_last = _aoi_before(rec)
         rewards = -rec.cost(self.scenario.lam) / self.r_scale
         with torch.no_grad():
@@ -295,6 +313,7 @@ class Trainer:
         draws = draw(self.scenario, cfg.est_batch, cfg.horizon, generator=self.gen)
         rec = simulate(self.scenario, self.pair.scheduler, self.pair.estimator, draws, sample=cfg.est_sample, grad=True)
         self.steps += cfg.est_batch * cfg.horizon
+        self._seen(rec)
         loss = discounted_cost(rec, self.scenario.lam, cfg.est_discount).mean() / (cfg.horizon * self.r_scale)
         if not torch.isfinite(loss):
             raise TrainingDiverged("estimator loss is NaN or inf")
@@ -305,6 +324,10 @@ class Trainer:
         if not _finite(self.pair.estimator):
             raise TrainingDiverged("estimator parameters became NaN or inf")
         return {"loss": loss.item(), "train_transmission_rate": rec.delta.mean().item()}
+
+    def _seen(self, rec: Record) -> None:
+        with torch.no_grad():
+            self.x_seen = torch.maximum(self.x_seen, torch.nan_to_num(rec.xhat.detach().abs()).amax((0, 1)))
 
     def validate(self) -> float:
         res = evaluate(self.scenario, self.pair.scheduler, self.pair.estimator, draws=self.val_draws)
@@ -333,10 +356,14 @@ class Trainer:
             steps += [(i, "scheduler", cfg.ppo_iters), (i, "estimator", cfg.est_iters)]
         return [s for s in steps if s[2] > 0]
 
-    def run(self, callback: Callable[[dict], None] | None = None, stop: threading.Event | None = None) -> TrainResult:
+    def run(self, callback: Callable[[dict], None] | None = None, stop: threading.Event | None = None, *,
+            start: str = "linear", done_before: int = 0, total: int | None = None) -> TrainResult:
+        """Execute the plan. ``start`` names this run's starting point; ``done_before`` and ``total``
+        place its iterations within a multi-start run for the progress reports."""
         plan = self.plan()
-        total = sum(s[2] for s in plan)
-        done = 0
+        own = sum(s[2] for s in plan)
+        total = own + done_before if total is None else total
+        done = done_before
         history: list[dict] = []
         t0 = time.perf_counter()
         status, message = "finished", ""
@@ -345,7 +372,8 @@ class Trainer:
         def report(outer, phase, it, extra):
             elapsed = time.perf_counter() - t0
             frac = done / total if total else 1.0
-            prog = {"outer": outer, "phase": phase, "iteration": it, "total_iterations": total, "done_iterations": done,
+            prog = {"start": start, "outer": outer, "phase": phase, "iteration": it, "total_iterations": total,
+                    "done_iterations": done,
                     "fraction": frac, "eta_s": (elapsed / frac - elapsed) if frac > 0 else None,
                     "J": self.last_J, "best_J": self.best_J if math.isfinite(self.best_J) else None,
                     "transmission_rate": self.last_tx, **diag, **extra,
@@ -379,9 +407,12 @@ class Trainer:
             self.restore(self.best_state)
         self.pair.scheduler.eval()
         self.pair.estimator.eval()
+        with torch.no_grad():
+            self.pair.estimator.x_seen.copy_(torch.maximum(self.pair.estimator.x_seen, self.x_seen))
         self.pair.meta = {"config": asdict(self.config), "seed": self.seed, "source": "trained",
-                          "status": status, "validation_J": self.best_J, "validation_seed": self.seed + VALIDATION_SEED,
-                          "train_seconds": time.perf_counter() - t0, "warm_start": self.warm}
+                          "status": status, "validation_J": self.best_J if math.isfinite(self.best_J) else None, "validation_seed": self.seed + VALIDATION_SEED,
+                          "train_seconds": time.perf_counter() - t0, "warm_start": self.warm, "start": start,
+                          "done_iterations": done, "estimator_inputs": self.pair.estimator.inputs}
         report(self.config.outer_iters, "done", 0, {"status": status, "message": message})
         return TrainResult(self.pair, history, status, message)
 
@@ -390,10 +421,87 @@ class _Stopped(Exception):
     pass
 
 
+def start_pairs(trainer: Trainer) -> list[tuple[str, Pair]]:
+    """The baseline starting points, each a pair of the learned class that *is* the baseline: always
+    transmit; the best threshold with the linear estimator; the fitted offset + threshold from each of
+    its starts (the mixture mean and each mode's mean). Fitted on their own episodes (seed-derived)."""
+    from .baselines import FIT_EPISODES, FIT_SEED, OffsetFit, family, fit
+    from .metrics import threshold_front
+    from .policies import LinearEstimator
+
+    s, seed = trainer.scenario, trainer.seed
+    base = trainer.pair
+
+    def make(tau: float, offsets=None) -> Pair:
+        pair = Pair(copy.deepcopy(base.scheduler).set_threshold(tau), copy.deepcopy(base.estimator), s, {})
+        if offsets is not None:
+            with torch.no_grad():
+                pair.estimator.age_offset.copy_(offsets - pair.estimator.offset)
+        return pair
+
+    out = [("always transmit", make(0.0))]
+    lin = threshold_front(s, LinearEstimator(s.system, s.noise), episodes=FIT_EPISODES, seed=seed + FIT_SEED)
+    out.append(("threshold + linear", make(float(lin.values[lin.best(s.lam)]))))
+    fitted = fit(s, seed=seed)
+    for i, name in enumerate(fitted.starts):
+        one = OffsetFit(fitted.taus, fitted.starts[i:i + 1], fitted.offsets[i:i + 1])
+        costs, _ = family(s, one, episodes=FIT_EPISODES, seed=seed + FIT_SEED)
+        k = costs.best(s.lam)
+        out.append((f"offset + threshold from the {name}", make(float(fitted.taus[k]), fitted.offsets[i, k])))
+    return out
+
+
 def train(scenario: Scenario, config: TrainConfig | None = None, *, seed: int = 0, init: Pair | None = None,
           callback: Callable[[dict], None] | None = None, stop: threading.Event | None = None) -> TrainResult:
-    """Train a CALM pair; see the module docstring. Deterministic for a given config and seed."""
-    return Trainer(scenario, config or get_budget("fast"), seed, init).run(callback, stop)
+    """Train a CALM pair; see the module docstring. Deterministic for a given config and seed.
+
+    With ``init`` this is one warm-started run. Otherwise several starts compete on the validation
+    batch: the baseline starting points (:func:`start_pairs`) are evaluated as they are, the paper's
+    start (linear estimator, PPO from scratch) and the best baseline start are trained
+    (``config.starts == "all"``; ``"paper"`` runs Algorithm 1's start alone), and the best pair seen on validation is returned, so the result is never
+    worse on validation than always-transmit, threshold + linear or offset + threshold. The checkpoint
+    metadata records every start's validation J and which one won (``start``).
+    """
+    config = config or get_budget("fast")
+    if init is not None:
+        return Trainer(scenario, config, seed, init).run(callback, stop, start="warm start")
+    if config.starts == "paper":
+        return Trainer(scenario, config, seed).run(callback, stop, start="linear (paper)")
+    paper = Trainer(scenario, config, seed)
+    candidates = start_pairs(paper)
+    scored = sorted(((_validation_J(paper, pair), name, pair) for name, pair in candidates), key=lambda c: c[0])
+    runs: list[tuple[str, Trainer]] = [("linear (paper)", paper)]
+    for J, name, pair in scored[:1]:
+        runs.append((name, Trainer(scenario, config, seed, init=pair)))
+    total = sum(sum(p[2] for p in t.plan()) for _, t in runs)
+    done, results, history = 0, [], []
+    for name, trainer in runs:
+        if stop is not None and stop.is_set() and results:
+            break
+        res = trainer.run(callback, stop, start=name, done_before=done, total=total)
+        done = res.pair.meta["done_iterations"]
+        history += res.history
+        results.append((trainer.best_J, name, res))
+    starts = {name: J for J, name, _ in scored}
+    starts.update({name: J for J, name, _ in results})
+    best_J, best_name, best = min(results, key=lambda r: r[0])
+    if scored and scored[0][0] < best_J:  # an untrained baseline start beats every trained run
+        best_J, best_name = scored[0][0], scored[0][1]
+        pair = scored[0][2]
+        pair.scheduler.eval()
+        pair.estimator.eval()
+        best = TrainResult(pair, best.history, best.status, best.message)
+        best.pair.meta = dict(results[-1][2].pair.meta, validation_J=best_J, warm_start=False)
+    best.pair.meta.update(start=best_name, validation_J=best_J if math.isfinite(best_J) else None,
+                          starts={k: (v if math.isfinite(v) else None) for k, v in starts.items()})
+    status = "stopped" if any(r[2].status == "stopped" for r in results) else best.status
+    message = best.message or f"best start: {best_name} (validation J {best_J:.4g})"
+    return TrainResult(best.pair, history, status, message)
+
+
+def _validation_J(trainer: Trainer, pair: Pair) -> float:
+    res = evaluate(trainer.scenario, pair.scheduler, pair.estimator, draws=trainer.val_draws)
+    return res["cost_mean"] if math.isfinite(res["cost_mean"]) else math.inf
 
 
 def field_docs() -> dict[str, str]:

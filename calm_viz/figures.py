@@ -13,8 +13,11 @@ by :func:`grid`) and wrapped without validation (``FAST``). The tests re-validat
 * :func:`trajectory_figure`: each state coordinate and its estimate over time, transmissions, error norm.
 * :func:`landscape_figure`: P(transmit) over the error plane, visited errors coloured by noise mode.
 * :func:`pareto_figure`: cost against transmissions for scheduler families and single pairs.
-* :func:`training_figure`: validation J, transmission rate and PPO diagnostics over iterations.
+* :func:`training_figure`: validation J (with baselines as lines), transmission rate and PPO
+  diagnostics where measured (estimator phases shaded).
 * :func:`message_figure`: an empty figure that says why there is nothing to show.
+* :func:`results_markdown`, :func:`results_csv`, :func:`standalone_html`: the results table and exports.
+* :data:`STYLES`: one colour and marker per method, shared by every figure and the table.
 """
 
 from __future__ import annotations
@@ -36,6 +39,30 @@ TRAINING_PANELS = (("J", "validation J_500"), ("transmission_rate", "transmissio
                    ("approx_kl", "approx KL"), ("clip_frac", "clip fraction"),
                    ("entropy", "entropy"), ("explained_var", "explained variance"))
 """(history key, panel title) of the training figure."""
+PPO_PHASES = ("pretrain", "scheduler")
+"""Training phases that run PPO: the PPO diagnostics are measured only there."""
+ESTIMATOR_SHADE = "rgba(255, 165, 0, 0.12)"
+"""Background of the estimator phases in the training figure."""
+STYLES = {
+    "pair": dict(color="#d62728", symbol="star", size=14),
+    "threshold": dict(color="#1f77b4"),
+    "periodic": dict(color="#2ca02c"),
+    "best threshold": dict(color="#1f77b4", symbol="diamond", size=11),
+    "offset threshold": dict(color="#17becf", symbol="cross", size=11),
+    "ppo": dict(color="#9467bd", symbol="square", size=11),
+    "always": dict(color="#7f7f7f", symbol="triangle-up", size=10),
+    "never": dict(color="#7f7f7f", symbol="triangle-down", size=10),
+    "sweep": dict(color="#d62728", dash="dot"),
+    "iso": dict(color="#d62728", dash="dash"),
+}
+"""Colour, marker symbol and size (points) or dash (curves) of each method, everywhere."""
+
+
+def style(kind: str, **extra) -> dict:
+    """A copy of ``STYLES[kind]`` updated with ``extra``."""
+    return {**STYLES[kind], **extra}
+
+
 GRID_COLOR = "#e5e5e5"
 LAYOUT = dict(paper_bgcolor="white", plot_bgcolor="white", font=dict(size=11),
               margin=dict(l=55, r=20, t=85, b=45),
@@ -142,12 +169,14 @@ def trajectory_figure(x, xhat, delta, *, labels: Sequence[str] | None = None, ti
 
 # --------------------------------------------------------------------------------------- landscape
 def landscape_figure(land: Mapping, visited: Mapping | None = None, *, labels: Sequence[str] | None = None,
-                     mode_weights: Sequence[float] | None = None, title: str = "") -> go.Figure:
+                     mode_weights: Sequence[float] | None = None, title: str = "", projected: bool = False) -> go.Figure:
     """The scheduling landscape and the errors actually met.
 
     ``land``: ``{"e1" (R1,), "e2" (R2,), "prob" (R2, R1), "dims"}`` as from
     :func:`calm_viz.metrics.landscape`; ``visited``: ``{"e" (M, n), "mode" (M,), "delta" (M,)}`` as from
     :func:`calm_viz.metrics.visited_errors` (points outside the plotted range are dropped).
+    ``projected``: the visited errors are projections of higher-dimensional ones onto this slice, so
+    each point shows the decision actually taken (filled = sent, open = silent) rather than the slice's.
     """
     e1, e2 = as_numpy(land["e1"]).astype(np.float32), as_numpy(land["e2"]).astype(np.float32)
     prob = as_numpy(land["prob"]).astype(np.float32)
@@ -164,13 +193,23 @@ def landscape_figure(land: Mapping, visited: Mapping | None = None, *, labels: S
         e = as_numpy(visited["e"]).astype(np.float32)
         mode = as_numpy(visited["mode"]).astype(int)
         inside = (e[:, i] >= e1[0]) & (e[:, i] <= e1[-1]) & (e[:, j] >= e2[0]) & (e[:, j] <= e2[-1])
+        sent = as_numpy(visited["delta"]).astype(np.float64) > 0.5 if projected else None
         for k in np.unique(mode):
             sel = inside & (mode == k)
             weight = f" (w={mode_weights[k]:.2f})" if mode_weights is not None and k < len(mode_weights) else ""
-            data.append(dict(type="scattergl", x=e[sel, i], y=e[sel, j], mode="markers", name=f"mode {k + 1}{weight}",
-                             marker=dict(size=3, opacity=0.5, color=MODE_COLORS[k % len(MODE_COLORS)])))
+            color = MODE_COLORS[k % len(MODE_COLORS)]
+            if not projected:
+                data.append(dict(type="scattergl", x=e[sel, i], y=e[sel, j], mode="markers", name=f"mode {k + 1}{weight}",
+                                 marker=dict(size=3, opacity=0.5, color=color)))
+                continue
+            for was_sent, symbol, what in ((True, "circle", "sent"), (False, "circle-open", "silent")):
+                part = sel & (sent == was_sent)
+                data.append(dict(type="scattergl", x=e[part, i], y=e[part, j], mode="markers",
+                                 name=f"mode {k + 1}{weight} {what} (projected)",
+                                 marker=dict(size=4, opacity=0.6, color=color, symbol=symbol)))
+    top = 40 + 16 * title.count("<br>")
     layout = dict(title=dict(text=title or "Scheduling landscape"), legend=LEGEND_BELOW,
-                  margin=dict(l=60, r=20, t=40, b=110),
+                  margin=dict(l=60, r=20, t=top, b=110),
                   xaxis=dict(AXIS, title=dict(text=name_i), range=[float(e1[0]), float(e1[-1])]),
                   yaxis=dict(AXIS, title=dict(text=name_j), range=[float(e2[0]), float(e2[-1])]))
     return figure(data, layout)
@@ -196,41 +235,50 @@ def landscape_at(land: Mapping, points) -> np.ndarray:
 # ------------------------------------------------------------------------------------------ Pareto
 def pareto_figure(curves: Sequence[Mapping] = (), points: Sequence[Mapping] = (), *, title: str = "",
                   xaxis_title: str = "transmissions in 500 steps", yaxis_title: str = "J_500",
-                  log_y: bool = True) -> go.Figure:
-    """Cost against transmissions.
+                  log_y: bool = True, y: str = "cost", lines: Sequence[Mapping] = ()) -> go.Figure:
+    """A y quantity (``y``: ``cost`` for J_500 at one lambda, ``error`` for the discounted error
+    alone) against transmissions.
 
-    ``curves``: families swept over a parameter, each ``{"name", "transmissions" (K,), "cost" (K,)}``
-    with optional ``"cost_ci95"`` (K,), ``"labels"`` (K,) hover text, ``"dash"``, ``"color"``.
-    ``points``: single pairs, each ``{"name", "transmissions", "cost"}`` with optional
-    ``"cost_ci95"``, ``"transmissions_ci95"``, ``"symbol"``, ``"color"``, ``"size"``.
+    ``curves``: families swept over a parameter, each ``{"name", "transmissions" (K,), y (K,)}``
+    with optional ``y + "_ci95"`` (K,), ``"labels"`` (K,) hover text, ``"dash"``, ``"color"``.
+    ``points``: single pairs, each ``{"name", "transmissions", y}`` with optional
+    ``y + "_ci95"``, ``"transmissions_ci95"``, ``"hover"``, ``"symbol"``, ``"color"``, ``"size"``.
+    ``lines``: straight reference lines ``{"name", "x" (2,), "y" (2,)}`` (an iso-cost line), dashed.
     ``log_y``: the costs span orders of magnitude (rare transmissions cost a lot), so log by default.
     """
     data = []
     for c in curves:
-        tx, cost = as_numpy(c["transmissions"]).astype(np.float64), as_numpy(c["cost"]).astype(np.float64)
+        tx, val = as_numpy(c["transmissions"]).astype(np.float64), as_numpy(c[y]).astype(np.float64)
         order = np.argsort(tx, kind="stable")
-        trace = dict(type="scatter", x=tx[order], y=cost[order], mode="lines+markers", name=c["name"],
+        trace = dict(type="scatter", x=tx[order], y=val[order], mode="lines+markers", name=c["name"],
                      line=dict(dash=c.get("dash", "solid"), width=1.5), marker=dict(size=5))
         if c.get("color"):
             trace["line"]["color"] = trace["marker"]["color"] = c["color"]
-        if c.get("cost_ci95") is not None:
-            trace["error_y"] = dict(type="data", array=as_numpy(c["cost_ci95"]).astype(np.float64)[order],
+        if c.get(y + "_ci95") is not None:
+            trace["error_y"] = dict(type="data", array=as_numpy(c[y + "_ci95"]).astype(np.float64)[order],
                                     thickness=0.8, width=2)
         if c.get("labels") is not None:
             trace["text"] = [str(c["labels"][k]) for k in order]
-            trace["hovertemplate"] = "%{text}<br>tx=%{x:.1f}, J=%{y:.1f}<extra>" + c["name"] + "</extra>"
+            trace["hovertemplate"] = "%{text}<br>tx=%{x:.1f}, y=%{y:.4g}<extra>" + c["name"] + "</extra>"
         data.append(trace)
     for p in points:
-        trace = dict(type="scatter", x=[float(p["transmissions"])], y=[float(p["cost"])], mode="markers",
+        trace = dict(type="scatter", x=[float(p["transmissions"])], y=[float(p[y])], mode="markers",
                      name=p["name"], marker=dict(symbol=p.get("symbol", "star"), size=p.get("size", 14),
                                                  line=dict(width=1, color="#333333")))
         if p.get("color"):
             trace["marker"]["color"] = p["color"]
-        for key, axis in (("cost_ci95", "error_y"), ("transmissions_ci95", "error_x")):
+        if p.get("hover"):
+            trace["text"] = [p["hover"]]
+            trace["hovertemplate"] = "%{text}<extra>" + p["name"] + "</extra>"
+        for key, axis in ((y + "_ci95", "error_y"), ("transmissions_ci95", "error_x")):
             v = p.get(key)
             if v is not None and np.isfinite(v):
                 trace[axis] = dict(type="data", array=[float(v)])
         data.append(trace)
+    for ln in lines:
+        data.append(dict(type="scatter", x=as_numpy(ln["x"]).astype(np.float64), y=as_numpy(ln["y"]).astype(np.float64),
+                         mode="lines", name=ln["name"], hoverinfo="skip",
+                         line=dict(dash=ln.get("dash", "dash"), width=1.2, color=ln.get("color", "#555555"))))
     layout = dict(title=dict(text=title or "Pareto"), xaxis=dict(AXIS, title=dict(text=xaxis_title)),
                   yaxis=dict(AXIS, title=dict(text=yaxis_title + (" (log)" if log_y else "")),
                              type="log" if log_y else "linear"), legend=LEGEND_BELOW,
@@ -238,30 +286,132 @@ def pareto_figure(curves: Sequence[Mapping] = (), points: Sequence[Mapping] = ()
     return figure(data, layout)
 
 
+def iso_cost_line(lam: float, cost: float, sent_per_transmission: float, tx_range: tuple[float, float],
+                  *, points: int = 60) -> dict:
+    """The line ``error = cost - lam * sent`` of constant J_500 = ``cost`` in the (transmissions,
+    discounted error) plane; ``sent = sent_per_transmission x transmissions`` (the discount's mean
+    weight over the episode). Only its part with error > 0 is kept. For :func:`pareto_figure`'s ``lines``."""
+    tx = np.linspace(max(0.0, tx_range[0]), max(tx_range[1], tx_range[0] + 1e-9), points)
+    err = cost - lam * sent_per_transmission * tx
+    keep = err > 0
+    return {"name": f"iso-cost J = {cost:.4g} at lambda {lam:g}", "x": tx[keep], "y": err[keep], **STYLES["iso"]}
+
+
 # ---------------------------------------------------------------------------------------- training
-def training_figure(history: Sequence[Mapping], *, title: str = "") -> go.Figure:
+def _phase_spans(steps: np.ndarray, phases: list[str], phase: str) -> list[tuple[float, float]]:
+    """(first, last) iteration of each run of consecutive ``phase`` entries."""
+    spans, start = [], None
+    for k, ph in enumerate(phases + [""]):
+        if ph == phase and start is None:
+            start = k
+        elif ph != phase and start is not None:
+            spans.append((float(steps[max(start - 1, 0)]), float(steps[k - 1])))
+            start = None
+    return spans
+
+
+def training_figure(history: Sequence[Mapping], *, title: str = "",
+                    baselines: Mapping[str, float] | None = None) -> go.Figure:
     """Validation J, transmission rate and PPO diagnostics over the iterations of a run.
 
     ``history``: progress dicts (keys of :data:`TRAINING_PANELS`, ``phase``, ``done_iterations``);
-    missing or None values are left out. The x axis is the count of finished iterations.
+    missing or None values are left out, and the PPO diagnostics are drawn only for the PPO phases
+    (:data:`PPO_PHASES`; the estimator phases, shaded, do not measure them). ``baselines``: name ->
+    validation-scale J drawn as horizontal lines on the J panel. The x axis counts finished iterations.
     """
     layout, refs = grid(2, 3, titles=[t for _, t in TRAINING_PANELS], vspace=0.16, hspace=0.1)
     steps = np.array([h.get("done_iterations", k) for k, h in enumerate(history)], dtype=np.float64)
     phases = [str(h.get("phase", "")) for h in history]
+    ppo = np.array([ph in PPO_PHASES for ph in phases], dtype=bool)
     data = []
     for idx, (key, _) in enumerate(TRAINING_PANELS):
         vals = np.array([np.nan if h.get(key) is None else float(h[key]) for h in history], dtype=np.float64)
-        keep = np.isfinite(vals)
+        keep = np.isfinite(vals) & (ppo if idx >= 2 else True)
         xa, ya = refs[idx]
         data.append(dict(type="scatter", x=steps[keep], y=vals[keep], mode="lines+markers", name=key,
                          showlegend=False, text=[p for p, k in zip(phases, keep) if k],
                          marker=dict(size=3), line=dict(width=1.2), xaxis=xa, yaxis=ya))
+    shapes = []
+    for lo, hi in _phase_spans(steps, phases, "estimator"):
+        for xa, ya in refs:
+            shapes.append(dict(type="rect", xref=xa, yref=f"{ya} domain", x0=lo, x1=hi, y0=0, y1=1,
+                               fillcolor=ESTIMATOR_SHADE, line=dict(width=0), layer="below"))
+    for k, (name, J) in enumerate((baselines or {}).items()):
+        if J is not None and np.isfinite(J) and len(steps):
+            color = MODE_COLORS[(k + 2) % len(MODE_COLORS)]
+            data.append(dict(type="scatter", x=[float(steps.min()), float(max(steps.max(), steps.min() + 1))],
+                             y=[float(J)] * 2, mode="lines", name=name, showlegend=False, hoverinfo="name+y",
+                             line=dict(dash="dash", width=1, color=color), xaxis=refs[0][0], yaxis=refs[0][1]))
+            layout["annotations"].append(dict(text=name, x=float(steps.max()), y=float(J), xref=refs[0][0],
+                                              yref=refs[0][1], xanchor="right", yanchor="bottom", showarrow=False,
+                                              font=dict(size=9, color=color)))
+    layout["shapes"] = shapes
     for idx in range(3, 6):
         layout[f"xaxis{_axis_id(idx + 1)}"]["title"] = dict(text="iteration")
     if not title:
         last = history[-1] if history else {}
         title = (f"Training: {last.get('done_iterations', 0)}/{last.get('total_iterations', 0)} iterations, "
-                 f"phase {last.get('phase', '-')}") if history else "Training: no run yet"
+                 f"phase {last.get('phase', '-')} (estimator phases shaded)") if history else "Training: no run yet"
     layout["title"] = dict(text=title)
     layout["showlegend"] = False
     return figure(data, layout)
+
+
+# ------------------------------------------------------------------------------ table and exports
+def format_interval(mean: float, half: float | None, *, digits: int = 2) -> str:
+    """``mean +- half`` with the half-width to ``digits`` significant digits and the mean to the
+    same decimal place (90.6 +- 0.57, 7560 +- 54); the mean alone (4 significant digits) without
+    a finite half-width."""
+    if mean is None or not np.isfinite(mean):
+        return "not finite"
+    if half is None or not np.isfinite(half) or half <= 0:
+        return f"{mean:.4g}"
+    decimals = max(0, digits - 1 - int(np.floor(np.log10(half))))
+    return f"{mean:.{decimals}f} ± {half:.{decimals}f}"
+
+
+RESULT_COLUMNS = ("method", "J_500", "J_500_ci95", "diff_vs_pair", "diff_vs_pair_ci95", "transmissions",
+                  "transmissions_ci95", "error_per_step", "episodes", "seed", "lam")
+"""Columns of :func:`results_csv` (the keys of a result row)."""
+
+
+def results_markdown(rows: Sequence[Mapping], *, title: str = "") -> str:
+    """The results table as markdown: J_500 with its interval, the paired difference to the pair
+    (the first row), transmissions and error per step. ``rows`` have the keys of RESULT_COLUMNS."""
+    head = "| method | J_500 | J − J(pair), paired | transmissions | error/step |\n|---|---|---|---|---|"
+    lines = [f"**{title}**\n" if title else "", head]
+    for r in rows:
+        diff = "—" if r.get("diff_vs_pair") is None else format_interval(r["diff_vs_pair"], r.get("diff_vs_pair_ci95"))
+        lines.append(f"| {r['method']} | {format_interval(r['J_500'], r.get('J_500_ci95'))} | {diff} | "
+                     f"{format_interval(r['transmissions'], r.get('transmissions_ci95'))} | "
+                     f"{r['error_per_step']:.4g} |")
+    return "\n".join(line for line in lines if line)
+
+
+def results_csv(rows: Sequence[Mapping]) -> str:
+    """The results table as CSV (full precision), one row per method."""
+    import csv
+    import io
+    out = io.StringIO()
+    w = csv.DictWriter(out, fieldnames=RESULT_COLUMNS, extrasaction="ignore", lineterminator="\n")
+    w.writeheader()
+    for r in rows:
+        w.writerow({k: ("" if r.get(k) is None else r.get(k)) for k in RESULT_COLUMNS})
+    return out.getvalue()
+
+
+def standalone_html(figs: Mapping[str, go.Figure], *, title: str = "calm-viz", table_md: str = "") -> str:
+    """One self-contained HTML page (plotly.js inlined, works offline) with every figure in ``figs``
+    and, if given, the results table (as preformatted markdown)."""
+    import html
+    parts = [f"<!doctype html><html><head><meta charset='utf-8'><title>{html.escape(title)}</title></head><body>",
+             f"<h1>{html.escape(title)}</h1>"]
+    if table_md:
+        parts.append(f"<pre>{html.escape(table_md)}</pre>")
+    first = True
+    for name, fig in figs.items():
+        parts.append(f"<h2>{html.escape(name)}</h2>")
+        parts.append(fig.to_html(include_plotlyjs=first, full_html=False))
+        first = False
+    parts.append("</body></html>")
+    return "\n".join(parts)

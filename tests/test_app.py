@@ -11,12 +11,13 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 
-from calm_viz.app.worker import (Catalog, Request, Session, Settings, Task, Worker, describe_scenario,
-                                 entry_scenario)
-from calm_viz.checkpoint import new_pair, save_pair
+from calm_viz import metrics, pretrained
+from calm_viz.app.jobs import Request, Task, Worker
+from calm_viz.app.worker import Session, Settings, describe_scenario
+from calm_viz.checkpoint import load_pair, new_pair, save_pair
 from calm_viz.scenarios import get_scenario
 
-FAST = dict(quick_episodes=8, full_episodes=16, quick_front_episodes=4, full_front_episodes=4, full_delay=0.0)
+FAST = dict(quick_episodes=8, full_episodes=16, full_delay=0.0)
 """Small evaluations: these tests check plumbing, not numbers."""
 
 
@@ -45,6 +46,9 @@ class RecordingView:
 
     def show_message(self, text, level="info"):
         self.messages.append((level, text))
+
+    def show_runs(self, runs):
+        self.runs = list(runs)
 
     def revert_settings(self, settings):
         self.reverted.append(settings)
@@ -91,10 +95,10 @@ def vdp_index(tmp_path):
     return FakeIndex(entries)
 
 
-def run(session: Session, kind: str, settings: Settings, worker=None):
+def run(session: Session, kind: str, settings: Settings, worker=None, arg=None):
     """Run one request synchronously on the calling thread."""
     w = worker or SimpleNamespace(has_pending=lambda: False)
-    session.handle(Task(w, Request(kind, settings)))
+    session.handle(Task(w, Request(kind, settings, arg)))
 
 
 # ------------------------------------------------------------------------------------------- worker
@@ -196,73 +200,6 @@ def test_worker_survives_a_failing_request():
     assert w.handled == ["evaluate", "episode"]
 
 
-# ------------------------------------------------------------------------------- lambda re-pricing
-def test_repriced_rollouts_equal_a_fresh_evaluation_at_any_lambda():
-    from calm_viz import metrics
-    from calm_viz.app.worker import simulate_families, simulate_pair
-    from calm_viz.policies import LinearEstimator, PeriodicScheduler, ThresholdScheduler
-    s = get_scenario("pendulum-2mode")
-    pair = new_pair(s, hidden=16, layers=1)
-    priced = simulate_pair(s, pair.scheduler, pair.estimator, 12, seed=3)
-    linear = LinearEstimator(s.system, s.noise)
-    taus = np.array([0.5, 5.0, 50.0], dtype=np.float32)
-    thr, per = simulate_families(s, [(ThresholdScheduler, taus), (PeriodicScheduler, (1, 3))], linear, 6, seed=3)
-    for lam in (0.0, 45.0, 300.0):
-        sl = s.with_lam(lam)
-        ref = metrics.evaluate(sl, pair.scheduler, pair.estimator, episodes=12, seed=3)
-        got = priced.summary(lam)
-        for key in ("cost_mean", "cost_ci95", "transmissions_mean", "transmissions_ci95", "error_per_step",
-                    "transmission_rate", "diverged_episodes"):
-            assert got[key] == pytest.approx(ref[key], rel=1e-6, abs=1e-9), (lam, key)
-        for fam, front in ((metrics.threshold_front(sl, linear, taus=taus, episodes=6, seed=3), thr),
-                           (metrics.periodic_front(sl, linear, ks=(1, 3), episodes=6, seed=3), per)):
-            mine = front.front(lam)
-            for key in ("transmissions", "transmissions_ci95", "cost", "cost_ci95"):
-                np.testing.assert_allclose(mine[key], fam[key], rtol=1e-6, err_msg=f"{lam} {key}")
-            np.testing.assert_allclose(mine["value"], fam["value"])
-
-
-# --------------------------------------------------------------------------------------- matching
-def test_catalog_matches_exactly_system_lambda_and_weights(vdp_index):
-    cat = Catalog(vdp_index)
-    assert cat.find(get_scenario("vdp-2mode"))["name"] == "vdp-2mode"
-    assert cat.find(get_scenario("vdp-2mode", weights=[0.7, 0.3]))["name"] == "vdp-2mode-flipped"
-    assert cat.find(get_scenario("vdp-2mode", lam=2.0))["name"] == "vdp-2mode-lam2"
-    assert cat.find(get_scenario("vdp-2mode", lam=0.71)) is None
-    assert cat.find(get_scenario("vdp-2mode", weights=[0.31, 0.69])) is None
-    assert cat.find(get_scenario("vdp-2mode", system="vdp-literal")) is None
-    assert cat.find(get_scenario("pendulum-2mode")) is None
-    assert cat.find(get_scenario("vdp-2mode"), kind="ppo-linear") is None
-    fam = cat.family(get_scenario("vdp-2mode", lam=5.0))
-    assert [e["name"] for e, _ in fam] == ["vdp-2mode", "vdp-2mode-lam2"]  # any lambda, same mixture, sorted
-    # pairs are loaded once
-    cat.load(fam[0][0]), cat.load(fam[0][0])
-    assert vdp_index.loads == 1
-
-
-def test_catalog_skips_unreadable_entries_and_reads_preset_only_entries(tmp_path):
-    s = get_scenario("pendulum-2mode")
-    broken = {"name": "broken", "kind": "calm", "scenario_record": {"name": "x"}}
-    legacy = {"name": "legacy", "scenario": "pendulum-2mode", "lam": 45.0, "weights": [0.3, 0.7]}
-    cat = Catalog(FakeIndex([broken, "not a dict", legacy]))
-    assert cat.find(s)["name"] == "legacy"
-    assert entry_scenario(legacy).matches(s)
-    assert Catalog(FakeIndex([])).find(s) is None
-
-
-def test_catalog_agrees_with_the_shipped_index():
-    pretrained = pytest.importorskip("calm_viz.pretrained")
-    index = pretrained.load_index()
-    if not index:
-        pytest.skip("no pretrained/index.json in this checkout")
-    cat = Catalog(pretrained)
-    for name in ("vdp-2mode", "vdp-2mode-flipped"):
-        s = get_scenario(name)
-        ours, theirs = cat.find(s), pretrained.find_pretrained(s, entries=index)
-        assert (ours and ours["name"]) == (theirs and theirs["name"])
-    assert cat.find(get_scenario("vdp-2mode", lam=0.123)) is None
-
-
 # ---------------------------------------------------------------------------------------- session
 def test_session_without_pairs_shows_the_baselines_and_says_not_trained():
     view = RecordingView()
@@ -270,36 +207,80 @@ def test_session_without_pairs_shows_the_baselines_and_says_not_trained():
     run(session, "evaluate", Settings.preset("pendulum-2mode"))
     quick, full = view.evaluations
     assert (quick.stage, full.stage) == ("quick", "full")
-    assert quick.status["source"] == "none" and not quick.status["trained_for_settings"]
-    assert quick.status["episodes"] == 8 and full.status["episodes"] == 16
+    assert quick.status.source == "none" and not quick.status.trained_for_settings
+    assert quick.status.episodes == 8 and full.status.episodes == 16
     assert [c["name"] for c in quick.curves] == ["threshold + linear", "periodic + linear"]
-    assert [p["name"] for p in quick.points] == ["best threshold + linear"]
+    names = [p["name"] for p in quick.points]
+    assert names[0].startswith("best threshold + linear") and "always + linear" in names and "never + linear" in names
     assert quick.episode["x"].shape == (500, 2) and quick.landscape["prob"].shape == (81, 81)
-    assert math.isfinite(full.status["J"]) and session.timings[0]["stage"] == "quick"
+    assert math.isfinite(full.status.J) and session.timings[0]["stage"] == "quick"
 
 
-def test_session_loads_the_exact_match_and_marks_other_settings_not_trained(vdp_index):
+def test_the_table_and_the_status_equal_metrics_evaluate_at_any_lambda(vdp_index):
+    """The pair's row is calm-viz evaluate's numbers (same episodes and seed); a lambda move re-prices
+    the cached rollouts without simulating, and the baselines' paired differences are J - J(pair)."""
+    from calm_viz.policies import AlwaysScheduler, LinearEstimator
     view = RecordingView()
     session = Session(view, pretrained=vdp_index, **FAST)
-    base = Settings.preset("vdp-2mode")
-    run(session, "evaluate", base)
-    st = view.evaluations[-1].status
-    assert (st["source"], st["name"], st["trained_for_settings"]) == ("pretrained", "vdp-2mode", True)
-    assert [p["name"] for p in view.evaluations[-1].points][-1] == "CALM (vdp-2mode)"
-    assert "CALM lambda sweep (pretrained)" in [c["name"] for c in view.evaluations[-1].curves]
-    assert "threshold + CALM estimator" in [c["name"] for c in view.evaluations[-1].curves]
+    run(session, "evaluate", Settings.preset("vdp-2mode", seed=3))
+    pair = session.current.pair
+    misses = session.evaluator.cache.misses
+    for lam in (0.7, 0.75, 0.0, 0.3):  # the nearest pair stays vdp-2mode
+        run(session, "evaluate", Settings("vdp-2mode", "vdp", lam, (0.3, 0.7), seed=3))
+        full = view.evaluations[-1]
+        s = get_scenario("vdp-2mode", lam=lam)
+        ref = metrics.evaluate(s, pair.scheduler, pair.estimator, episodes=16, seed=3)
+        row = full.table[0]
+        assert row["method"].startswith("CALM (vdp-2mode")
+        assert row["J_500"] == pytest.approx(ref["cost_mean"], rel=1e-6)
+        assert row["J_500_ci95"] == pytest.approx(ref["cost_ci95"], rel=1e-6)
+        assert row["transmissions"] == pytest.approx(ref["transmissions_mean"], rel=1e-6)
+        assert full.status.J == pytest.approx(ref["cost_mean"], rel=1e-6)
+        always = next(r for r in full.table if r["method"] == "always + linear")
+        lin = metrics.evaluate(s, AlwaysScheduler(), LinearEstimator(s.system, s.noise), episodes=16, seed=3)
+        assert always["J_500"] == pytest.approx(lin["cost_mean"], rel=1e-5)
+        assert always["diff_vs_pair"] == pytest.approx(lin["cost_mean"] - ref["cost_mean"], rel=1e-4)
+        assert always["transmissions"] == 500
+    assert session.evaluator.cache.misses == misses  # only re-priced
 
-    misses = session.cache.misses
-    run(session, "evaluate", Settings("vdp-2mode", "vdp", 1.5, (0.3, 0.7)))  # no pair for lambda 1.5
-    assert session.cache.misses == misses  # a lambda move re-prices, it does not simulate
-    st = view.evaluations[-1].status
-    assert (st["name"], st["trained_for_settings"]) == ("vdp-2mode", False)
-    assert st["trained_for"] == describe_scenario(get_scenario("vdp-2mode"))
 
-    run(session, "evaluate", Settings("vdp-2mode", "vdp", 0.7, (0.7, 0.3)))  # flipped: loaded instead
-    st = view.evaluations[-1].status
-    assert (st["name"], st["trained_for_settings"]) == ("vdp-2mode-flipped", True)
+def test_pretrained_matching_is_exact_and_nearest_is_nearest(vdp_index):
+    entries = vdp_index.entries
+    find = lambda s: (pretrained.find_pretrained(s, entries=entries) or {}).get("name")  # noqa: E731
+    near = lambda s: (pretrained.nearest_pretrained(s, entries=entries) or {}).get("name")  # noqa: E731
+    assert find(get_scenario("vdp-2mode")) == "vdp-2mode"
+    assert find(get_scenario("vdp-2mode", weights=[0.7, 0.3])) == "vdp-2mode-flipped"
+    assert find(get_scenario("vdp-2mode", lam=2.0)) == "vdp-2mode-lam2"
+    assert find(get_scenario("vdp-2mode", lam=0.71)) is None
+    assert find(get_scenario("vdp-2mode", system="vdp-literal")) is None
+    assert pretrained.find_pretrained(get_scenario("vdp-2mode"), kind="ppo-linear", entries=entries) is None
+    assert near(get_scenario("vdp-2mode", weights=[0.65, 0.35])) == "vdp-2mode-flipped"
+    assert near(get_scenario("vdp-2mode", weights=[0.35, 0.65])) == "vdp-2mode"
+    assert near(get_scenario("vdp-2mode", lam=1.8)) == "vdp-2mode-lam2"
+    assert near(get_scenario("vdp-2mode", lam=0.8)) == "vdp-2mode"
+    assert near(get_scenario("pendulum-2mode")) is None and near(get_scenario("vdp-2mode", system="vdp-literal")) is None
+    fam = pretrained.lambda_family(get_scenario("vdp-2mode", lam=5.0), entries=entries)
+    assert [e["name"] for e in fam] == ["vdp-2mode", "vdp-2mode-lam2"]  # any lambda, same mixture, sorted
+    broken = [{"name": "broken", "kind": "calm", "scenario_record": {"name": "x"}}, "not a dict"]
+    assert pretrained.find_pretrained(get_scenario("vdp-2mode"), entries=broken + entries)["name"] == "vdp-2mode"
 
+
+def test_session_loads_the_exact_match_and_labels_the_nearest(vdp_index):
+    view = RecordingView()
+    session = Session(view, pretrained=vdp_index, **FAST)
+    run(session, "evaluate", Settings.preset("vdp-2mode"))
+    st = view.evaluations[-1].status
+    assert (st.source, st.name, st.trained_for_settings, st.nearest) == ("pretrained", "vdp-2mode", True, False)
+    curves = [c["name"] for c in view.evaluations[-1].curves]
+    assert "CALM lambda sweep (pretrained)" in curves and "threshold + CALM estimator" in curves
+    run(session, "evaluate", Settings("vdp-2mode", "vdp", 0.7, (0.6, 0.4)))  # off the grid: the nearest, labelled
+    st = view.evaluations[-1].status
+    assert (st.name, st.trained_for_settings, st.nearest) == ("vdp-2mode-flipped", False, True)
+    assert view.evaluations[-1].table[0]["method"] == "CALM (vdp-2mode-flipped, nearest)"
+    run(session, "evaluate", Settings("vdp-2mode", "vdp", 0.7, (0.7, 0.3)))  # on the grid: exact
+    st = view.evaluations[-1].status
+    assert (st.name, st.trained_for_settings, st.nearest) == ("vdp-2mode-flipped", True, False)
+    assert vdp_index.loads == 3  # each pair loaded once (vdp-2mode, its lambda-2 sibling, the flipped one)
     run(session, "load", Settings("vdp-2mode", "vdp", 1.5, (0.7, 0.3)))
     assert "no pretrained pair" in view.texts("warning")[-1]
 
@@ -316,12 +297,22 @@ def test_session_rejects_bad_settings_and_keeps_the_last_good_ones(vdp_index):
                         (Settings("vdp-2mode", "vdp", -1.0, (0.3, 0.7)), "lambda must be a finite number"),
                         (Settings("vdp-2mode", "vdp", 0.7, (float("nan"), 0.7)), "weights[0] must be finite"),
                         (Settings("vdp-2mode", "vdp", 0.7, (0.3, 0.7), seed=-3), "seed must be an integer"),
+                        (Settings("vdp-2mode", "vdp", 0.7, (0.3, 0.7), seed=2 ** 64), "seed must be an integer"),
                         (Settings("vdp-2mode", "vdp", 0.7, (0.3, 0.7), dims=(0, 0)), "landscape coordinates")):
         run(session, "evaluate", bad)
         assert needle in view.texts("warning")[-1], bad
         assert "kept vdp, lambda 0.7, weights (0.30, 0.70)" in view.texts("warning")[-1]
         assert view.reverted[-1] == good
     assert len(view.evaluations) == n_eval and session.current.pair is pair and session.settings == good
+
+
+def test_a_failed_evaluation_reverts_the_controls(vdp_index):
+    view = RecordingView()
+    session = Session(view, pretrained=vdp_index, **FAST)
+    good = Settings.preset("vdp-2mode")
+    run(session, "evaluate", good)
+    session.on_error(Request("evaluate", Settings.preset("vdp-2mode", seed=5)), RuntimeError("boom"))
+    assert "evaluate failed: RuntimeError: boom" in view.texts("error")[-1] and view.reverted[-1] == good
 
 
 def test_session_reports_a_corrupt_checkpoint_and_keeps_the_last_good_pair(vdp_index, tmp_path):
@@ -336,21 +327,10 @@ def test_session_reports_a_corrupt_checkpoint_and_keeps_the_last_good_pair(vdp_i
     assert "could not be loaded" in view.texts("error")[-1] and "kept the current pair" in view.texts("error")[-1]
     assert session.current.pair is good
     st = view.evaluations[-1].status
-    assert (st["name"], st["trained_for_settings"]) == ("vdp-2mode", False)
+    assert (st.name, st.trained_for_settings) == ("vdp-2mode", False)
 
 
-def test_session_keeps_a_pair_per_system_across_a_switch(vdp_index):
-    view = RecordingView()
-    session = Session(view, pretrained=vdp_index, **FAST)
-    run(session, "evaluate", Settings.preset("vdp-2mode"))
-    vdp_pair = session.current.pair
-    run(session, "evaluate", Settings.preset("pendulum-2mode"))
-    assert session.current.pair is None and view.evaluations[-1].status["source"] == "none"
-    run(session, "evaluate", Settings("vdp-2mode", "vdp", 1.5, (0.3, 0.7)))
-    assert session.current.pair is vdp_pair
-
-
-def test_session_next_episode_and_landscape_redraw(vdp_index):
+def test_session_next_episode_and_landscape_slices(vdp_index):
     view = RecordingView()
     session = Session(view, pretrained=vdp_index, **FAST)
     base = Settings.preset("vdp-2mode")
@@ -361,9 +341,12 @@ def test_session_next_episode_and_landscape_redraw(vdp_index):
     assert not np.allclose(view.episodes[0]["x"], view.episodes[1]["x"])
     boeing = Settings.preset("boeing747-2mode", dims=(1, 3))
     run(session, "evaluate", boeing)
-    assert view.evaluations[-1].landscape["dims"] == (1, 3)
-    run(session, "landscape", Settings.preset("boeing747-2mode", dims=(0, 2)))
-    assert view.landscapes[-1].landscape["dims"] == (0, 2)
+    land = view.evaluations[-1].landscape
+    assert land["dims"] == (1, 3) and land["through"] == -1 and land["fixed"] is None
+    run(session, "landscape", Settings.preset("boeing747-2mode", dims=(0, 2), through=1))
+    land, visited = view.landscapes[-1].landscape, view.landscapes[-1].visited
+    assert land["dims"] == (0, 2) and land["through"] == 1
+    np.testing.assert_allclose(land["fixed"], visited["e"][visited["mode"] == 1].mean(0), rtol=1e-5)
 
 
 class FakeTrain:
@@ -398,11 +381,14 @@ class FakeTrain:
                                message="NaN in the estimator loss" if status == "failed" else "")
 
 
+def budget(name):
+    return SimpleNamespace(budget=name)
+
+
 def test_training_warm_starts_from_the_current_pair(vdp_index):
     view = RecordingView()
     fake = FakeTrain()
-    session = Session(view, pretrained=vdp_index, train_fn=fake, get_budget=lambda name: SimpleNamespace(budget=name),
-                      **FAST)
+    session = Session(view, pretrained=vdp_index, train_fn=fake, get_budget=budget, **FAST)
     run(session, "evaluate", Settings.preset("vdp-2mode"))
     pretrained_pair = session.current.pair
     settings = Settings("vdp-2mode", "vdp", 1.5, (0.3, 0.7), seed=7, budget="tiny")
@@ -412,32 +398,81 @@ def test_training_warm_starts_from_the_current_pair(vdp_index):
     assert call.scenario.lam == 1.5
     assert "warm-started from vdp-2mode" in view.texts("info")[0]
     st = view.evaluations[-1].status
-    assert (st["source"], st["trained_for_settings"]) == ("trained now", True)
-    assert view.statuses[0]["state"] == "training"
-    assert view.progress[-1][0]["phase"] == "done" and len(view.progress[-1][1]) == 5
+    assert (st.source, st.name, st.trained_for_settings) == ("trained now", "run #1", True)
+    assert view.statuses[0].state == "training"
+    progress, history = view.progress[-1]
+    assert (progress.state, progress.done, progress.total) == ("finished", 5, 5) and len(history) == 5
     # a pair on another system is not a warm start
     run(session, "train", Settings.preset("pendulum-2mode", budget="tiny"))
-    assert fake.calls[-1].init is None and "from scratch" in view.texts("info")[-2]
+    assert fake.calls[-1].init is None and any("from scratch" in t for t in view.texts("info"))
+
+
+def test_every_run_is_kept_listed_and_preferred_over_pretrained_after_a_switch(vdp_index, tmp_path):
+    from calm_viz.cli import main
+    view = RecordingView()
+    session = Session(view, pretrained=vdp_index, train_fn=FakeTrain(), get_budget=budget, runs_dir=tmp_path / "runs",
+                      **FAST)
+    preset = Settings.preset("vdp-2mode", seed=4, budget="tiny")
+    run(session, "train", preset)  # for exactly the pretrained pair's settings
+    (r1,) = session.runs.all()
+    assert (r1.budget, r1.seed, r1.done, r1.total, r1.status) == ("tiny", 4, 5, 5, "finished")
+    assert r1.J == pytest.approx(20.0) and "#1 vdp, lambda 0.7" in view.runs[-1].label
+    run(session, "evaluate", Settings.preset("pendulum-2mode"))
+    run(session, "evaluate", Settings.preset("vdp-2mode"))  # back: the run, not the pretrained pair
+    st = view.evaluations[-1].status
+    assert (st.source, st.name, st.trained_for_settings) == ("trained now", "run #1", True)
+    run(session, "load", Settings.preset("vdp-2mode"))
+    assert session.current.name == "vdp-2mode"
+    run(session, "select", Settings.preset("vdp-2mode"), arg=1)  # re-selectable
+    assert session.current.pair is r1.pair
+    run(session, "select", Settings.preset("vdp-2mode"), arg=9)
+    assert "no run #9" in view.texts("warning")[-1]
+    path = session.runs.save(1)
+    assert path.parent == tmp_path / "runs" and load_pair(path).meta["iterations_done"] == 5
+    assert main(["evaluate", "--scenario", "vdp-2mode", "--scheduler", f"checkpoint:{path}",
+                 "--estimator", f"checkpoint:{path}", "--episodes", "4"]) == 0
+
+
+def test_auto_train_replaces_the_nearest_pair_only_when_better(vdp_index):
+    view = RecordingView()
+    better = FakeTrain()  # J 100, 50, ... 20: better than where it started
+    session = Session(view, pretrained=vdp_index, train_fn=better, get_budget=budget, **FAST)
+    off_grid = Settings("vdp-2mode", "vdp", 0.7, (0.6, 0.4), auto_train=True)
+    run(session, "evaluate", off_grid)
+    (call,) = better.calls
+    assert call.config.budget == "tiny" and call.init is not None  # warm-started from the nearest pair
+    assert session.runs.all()[0].auto and session.current.name == "run #1"
+    assert "beats the nearest pair" in view.texts("info")[-1]
+    assert view.evaluations[-1].status.trained_for_settings
+
+    view2 = RecordingView()
+    worse = FakeTrain(iterations=1)  # one report: no better than the start
+    session2 = Session(view2, pretrained=vdp_index, train_fn=worse, get_budget=budget, **FAST)
+    run(session2, "evaluate", off_grid)
+    assert session2.current.name == "vdp-2mode-flipped" and session2.current.nearest
+    assert "did not beat the nearest pair" in view2.texts("info")[-1] and len(session2.runs.all()) == 1
+    run(session2, "evaluate", Settings("vdp-2mode", "vdp", 0.7, (0.7, 0.3), auto_train=True))  # exact: no training
+    assert len(worse.calls) == 1
 
 
 def test_training_failure_keeps_the_last_good_pair_and_says_why(vdp_index):
     view = RecordingView()
-    session = Session(view, pretrained=vdp_index, train_fn=FakeTrain(status="failed"),
-                      get_budget=lambda name: SimpleNamespace(budget=name), **FAST)
+    session = Session(view, pretrained=vdp_index, train_fn=FakeTrain(status="failed"), get_budget=budget, **FAST)
+    run(session, "evaluate", Settings.preset("vdp-2mode"))
     run(session, "train", Settings.preset("vdp-2mode"))
     assert "NaN in the estimator loss" in view.texts("error")[-1]
-    assert session.current.source == "trained now"
-    run(session, "train", Settings.preset("vdp-2mode", budget="huge"))
+    assert session.current.name == "vdp-2mode" and session.runs.all()[0].status == "failed"
+    assert view.progress[-1][0].state == "failed"
     session._get_budget = __import__("calm_viz.train", fromlist=["get_budget"]).get_budget
     run(session, "train", Settings.preset("vdp-2mode", budget="huge"))
     assert "unknown budget 'huge'" in view.texts("warning")[-1]
 
 
-def test_stop_and_system_switch_end_training_within_a_second(vdp_index):
+def test_stop_and_system_switch_end_training_within_a_second_and_keep_the_run(vdp_index):
+    from calm_viz.app.views import format_progress
     view = RecordingView()
     fake = FakeTrain(run_until_stopped=True)
-    session = Session(view, pretrained=vdp_index, train_fn=fake, get_budget=lambda name: SimpleNamespace(budget=name),
-                      **FAST)
+    session = Session(view, pretrained=vdp_index, train_fn=fake, get_budget=budget, **FAST)
     worker = Worker(session.handle, on_error=session.on_error)
     try:
         worker.post(Request("train", Settings.preset("vdp-2mode")))
@@ -448,7 +483,10 @@ def test_stop_and_system_switch_end_training_within_a_second(vdp_index):
         assert worker.wait_idle(30)
         assert fake.ended_at - t0 < 1.0 and session.stop_latency_s < 1.0
         assert "training stopped" in view.texts("warning")[-1]
-        assert session.current.source == "trained now" and view.evaluations[-1].status["trained_for_settings"]
+        assert view.evaluations[-1].status.trained_for_settings
+        progress = view.progress[-1][0]
+        assert progress.state == "stopped" and "**stopped** after" in format_progress(progress)
+        assert "ETA" not in format_progress(progress)
         n = len(view.progress)
         worker.post(Request("train", Settings.preset("vdp-2mode")))
         while len(view.progress) == n:
@@ -457,7 +495,7 @@ def test_stop_and_system_switch_end_training_within_a_second(vdp_index):
         assert worker.wait_idle(30)
         assert any("training settings changed" in t for t in view.texts("warning"))
         assert view.evaluations[-1].scenario.system_name == "pendulum"
-        assert session.by_system["vdp"].source == "trained now"
+        assert [r.status for r in session.runs.all()] == ["stopped", "stopped"]  # nothing lost
     finally:
         worker.close()
 
@@ -466,14 +504,13 @@ def test_training_progress_reaches_the_view_at_a_bounded_rate(vdp_index):
     from calm_viz.app.worker import PROGRESS_HZ
     view = RecordingView()
     fake = FakeTrain(iterations=400, pause=0.002)
-    session = Session(view, pretrained=vdp_index, train_fn=fake, get_budget=lambda name: SimpleNamespace(budget=name),
-                      **FAST)
+    session = Session(view, pretrained=vdp_index, train_fn=fake, get_budget=budget, **FAST)
     t0 = time.monotonic()
     run(session, "train", Settings.preset("vdp-2mode"))
     elapsed = time.monotonic() - t0
     assert len(session.history) == 400  # every iteration is kept for the Training plot ...
     assert len(view.progress) <= elapsed * PROGRESS_HZ + 3  # ... but the GUI hears of them a few times a second
-    assert view.progress[-1][0]["phase"] == "done" and len(view.progress[-1][1]) == 400
+    assert view.progress[-1][0].state == "finished" and len(view.progress[-1][1]) == 400
 
 
 def test_real_tiny_training_warm_start_through_the_session():
@@ -482,10 +519,22 @@ def test_real_tiny_training_warm_start_through_the_session():
     settings = Settings.preset("pendulum-2mode", budget="tiny")
     run(session, "train", settings)
     first = session.current.pair
-    assert first is not None and view.evaluations[-1].status["source"] == "trained now"
+    assert first is not None and view.evaluations[-1].status.source == "trained now"
     assert view.progress and view.progress[-1][1][-1]["phase"] == "done"
     run(session, "train", settings)
-    assert session.current.pair.meta["warm_start"] is True
+    assert session.current.pair.meta["warm_start"] is True and len(session.runs.all()) == 2
+
+
+def test_parsing_typed_numbers_never_changes_them_silently():
+    from calm_viz.app.views import parse_lambda, parse_seed
+    assert parse_lambda("1e-3") == 0.001 and parse_lambda(" 2.5E2 ") == 250.0 and parse_lambda("1e9") == 1e9
+    for bad in ("-1", "nan", "inf", "1e400", "abc", ""):
+        with pytest.raises(ValueError, match="lambda must be"):
+            parse_lambda(bad)
+    assert parse_seed("42") == 42 and parse_seed("1e6") == 1_000_000 and parse_seed(str(2 ** 32 - 1)) == 2 ** 32 - 1
+    for bad in ("1.5", "-1", "1e20", str(2 ** 64), "2**64", "x"):
+        with pytest.raises(ValueError, match="seed must be an integer"):
+            parse_seed(bad)
 
 
 # ------------------------------------------------------------------------------------ the viser GUI
@@ -494,7 +543,8 @@ def dashboard(vdp_index):
     viser = pytest.importorskip("viser")
     from calm_viz.app.server import Dashboard
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    dash = Dashboard(server, "vdp-2mode", autoplay=False, session_kw=dict(pretrained=vdp_index, **FAST))
+    dash = Dashboard(server, "vdp-2mode", autoplay=False, auto_train=False,
+                     session_kw=dict(pretrained=vdp_index, **FAST))
     assert dash.worker.wait_idle(60)
     yield dash
     dash.close()
@@ -510,7 +560,7 @@ def test_dashboard_opens_on_the_pretrained_pair(dashboard):
     d = dashboard
     assert "pretrained `vdp-2mode`, trained for these settings" in d.gui_status.content
     assert "vdp-2mode" in d.plot_landscape.figure.layout.title.text
-    assert d.plot_pareto.figure.layout.title.text.startswith("Pareto at lambda = 0.7")
+    assert "lambda = 0.7," in d.plot_pareto.figure.layout.title.text
     assert d.gui_flip.visible and [h.visible for h in d.gui_weights] == [True, True, False, False]
     assert d.scene.system == "vdp" and d.scene.frames == 500
 
@@ -519,24 +569,50 @@ def test_dashboard_lambda_weights_and_flip(dashboard):
     d = dashboard
     d.gui_lambda.value = 1.5
     settle(d)
-    assert d.plot_pareto.figure.layout.title.text.startswith("Pareto at lambda = 1.5")
+    assert "lambda = 1.5," in d.plot_pareto.figure.layout.title.text and d.gui_lambda_text.value == "1.5"
     assert "not trained for these settings" in d.gui_status.content
     d.gui_lambda.value = 0.7
-    d.gui_weights[0].value = 0.6  # the other weight follows
+    d.gui_weights[0].value = 0.6  # the other weight follows; off the grid: the nearest pair, labelled
     settle(d)
     assert [round(h.value, 6) for h in d.gui_weights[:2]] == [0.6, 0.4]
-    d._on_flip()
+    assert "**nearest pair**: pretrained `vdp-2mode-flipped`" in d.gui_status.content
+    d._control(d._on_flip)
     settle(d)
     assert [round(h.value, 6) for h in d.gui_weights[:2]] == [0.4, 0.6]
     d.gui_weights[0].value = 0.7
     settle(d)
     assert "pretrained `vdp-2mode-flipped`, trained for these settings" in d.gui_status.content
-    d._on_flip()
+    d._control(d._on_flip)
     settle(d)
     assert "pretrained `vdp-2mode`, trained for these settings" in d.gui_status.content
+    assert "| CALM (vdp-2mode) |" in d.gui_table.content and "| always + linear |" in d.gui_table.content
 
 
-def test_dashboard_robustness_messages(dashboard):
+def test_dashboard_typed_lambda_and_seed_are_parsed_or_refused(dashboard):
+    d = dashboard
+    d.gui_lambda_text.value = "1e-3"
+    settle(d)
+    assert d.gui_lambda.value == 0.001 and d.session.settings.lam == 0.001
+    d.gui_lambda_text.value = "2.5E3"  # beyond the slider: the slider grows, nothing is clamped
+    settle(d)
+    assert d.session.settings.lam == 2500.0 and d.gui_lambda.max >= 2500.0
+    d.gui_lambda_text.value = "-1"
+    settle(d)
+    assert "lambda must be a finite number >= 0" in d.gui_message.content and d.gui_lambda_text.value == "2500"
+    d.gui_seed.value = "1e20"
+    settle(d)
+    assert "seed must be an integer in 0..4294967295" in d.gui_message.content
+    assert d.gui_seed.value == "0" and d.session.settings.seed == 0
+    d.gui_seed.value = "1.5"
+    settle(d)
+    assert "kept seed 0" in d.gui_message.content and d.gui_seed.value == "0"
+    d.gui_seed.value = "12"
+    settle(d)
+    assert d.session.settings.seed == 12 and "seed 12" in d.plot_pareto.figure.layout.title.text
+
+
+def test_dashboard_robustness_messages_and_messages_clear(dashboard, monkeypatch):
+    import calm_viz.app.server as srv
     d = dashboard
     d.gui_weights[0].value = 1.0  # -> (1, 0)
     settle(d)
@@ -548,9 +624,27 @@ def test_dashboard_robustness_messages(dashboard):
     settle(d)
     assert "lambda must be a finite number" in d.gui_message.content
     assert d.gui_lambda.value == 0.7  # reverted to the last good value
-    d.gui_seed.value = -5
+    monkeypatch.setattr(srv, "MESSAGE_TTL_S", 0.05)
+    d.show_message("short-lived")
+    time.sleep(0.3)
+    assert d.gui_message.content == ""
+
+
+def test_dashboard_runs_are_listed_selectable_and_savable(dashboard, tmp_path):
+    d = dashboard
+    d.session._train_fn, d.session._get_budget = FakeTrain(), budget
+    d.session.runs.runs_dir = tmp_path
+    d.gui_train.value = True  # a button press from Python
     settle(d)
-    assert "seed must be an integer" in d.gui_message.content and d.gui_seed.value == 0
+    assert "#1 vdp, lambda 0.7" in d.gui_runs.content and d.gui_run.value.startswith("#1 ")
+    assert not d.gui_save_run.disabled
+    path = d.save_run()
+    assert path is not None and path.exists() and "saved #1" in d.gui_message.content
+    assert load_pair(path).meta["status"] == "finished"
+    name, data = d.export("csv")
+    assert name.endswith(".csv") and data.decode().splitlines()[0].startswith("method,J_500")
+    name, data = d.export("html")
+    assert name.endswith(".html") and b"Plotly" in data and len(data) > 1_000_000  # plotly.js inlined: offline
 
 
 def test_dashboard_scenario_switch_resets_the_controls(dashboard):
@@ -567,6 +661,7 @@ def test_dashboard_scenario_switch_resets_the_controls(dashboard):
     d.gui_dim_y.value = "theta"
     settle(d)
     assert "slice (u, theta)" in d.plot_landscape.figure.layout.title.text
+    assert "slice through mode 2's mean visited error" in d.plot_landscape.figure.layout.title.text
 
 
 def test_dashboard_system_variant(dashboard):
@@ -600,8 +695,17 @@ def test_scene_draws_every_system_and_replays():
         np.testing.assert_allclose(angles, [MAX_SWING, MAX_SWING], rtol=1e-6)
         scene.play(True)
         frame = scene.frame
-        time.sleep(0.3)
+        time.sleep(0.4)
+        assert scene.frame == frame  # no browser connected: the replay waits
+        scene.server.get_clients = lambda: {1: object()}
+        time.sleep(0.4)
         assert scene.frame != frame  # the replay advances
+        scene.hold(0.6)
+        frame = scene.frame
+        time.sleep(0.4)
+        assert scene.frame == frame  # paused while the user interacts
+        time.sleep(0.6)
+        assert scene.frame != frame
     finally:
         scene.close()
         server.stop()

@@ -245,10 +245,9 @@ def _transmit_by_mode(traces: list[dict]) -> list[float]:
 
 
 def test_flipping_vdp_weights_loads_the_flipped_pair_and_moves_the_transmit_region(browser):
-    from calm_viz.app.worker import Catalog
+    from calm_viz.pretrained import find_pretrained
     from calm_viz.scenarios import get_scenario
-    cat = Catalog()
-    if cat.find(get_scenario("vdp-2mode")) is None or cat.find(get_scenario("vdp-2mode-flipped")) is None:
+    if find_pretrained(get_scenario("vdp-2mode")) is None or find_pretrained(get_scenario("vdp-2mode-flipped")) is None:
         pytest.skip("the pretrained index has no vdp-2mode / vdp-2mode-flipped pairs")
     server, dash = start("vdp-2mode")
     page = Page(browser, dash)

@@ -122,21 +122,69 @@ def test_pareto_figure_sorts_families_and_marks_points():
     assert figures.pareto_figure(curves, log_y=False).layout.yaxis.type == "linear"
 
 
-def test_training_figure_skips_missing_values():
+def test_training_figure_skips_missing_values_and_shows_ppo_diagnostics_only_where_measured():
     history = [{"phase": "start", "done_iterations": 0, "J": None},
                {"phase": "pretrain", "done_iterations": 1, "J": 100.0, "transmission_rate": 0.5, "approx_kl": 0.01,
                 "clip_frac": 0.1, "entropy": 0.6, "explained_var": 0.2, "total_iterations": 4},
                {"phase": "estimator", "done_iterations": 2, "J": 90.0, "transmission_rate": 0.4,
-                "total_iterations": 4}]
-    fig = valid(figures.training_figure(history))
+                "approx_kl": 0.01, "clip_frac": 0.1, "entropy": 0.6, "explained_var": 0.2,  # repeated, not measured
+                "total_iterations": 4},
+               {"phase": "estimator", "done_iterations": 3, "J": 80.0, "total_iterations": 4}]
+    fig = valid(figures.training_figure(history, baselines={"best threshold": 95.0, "none": None}))
     by_name = {t.name: t for t in fig.data}
-    assert set(by_name) == {key for key, _ in figures.TRAINING_PANELS}
-    np.testing.assert_allclose(by_name["J"].x, [1, 2])
-    np.testing.assert_allclose(by_name["J"].y, [100, 90])
-    np.testing.assert_allclose(by_name["approx_kl"].y, [0.01])
-    assert list(by_name["J"].text) == ["pretrain", "estimator"]
-    assert fig.layout.title.text == "Training: 2/4 iterations, phase estimator"
+    assert set(by_name) == {key for key, _ in figures.TRAINING_PANELS} | {"best threshold"}
+    np.testing.assert_allclose(by_name["J"].x, [1, 2, 3])
+    np.testing.assert_allclose(by_name["J"].y, [100, 90, 80])
+    np.testing.assert_allclose(by_name["approx_kl"].x, [1])  # not in the estimator phase
+    assert list(by_name["J"].text) == ["pretrain", "estimator", "estimator"]
+    np.testing.assert_allclose(by_name["best threshold"].y, [95, 95])
+    shaded = {(sh.x0, sh.x1) for sh in fig.layout.shapes}
+    assert shaded == {(1.0, 3.0)} and len(fig.layout.shapes) == 6  # the estimator phase, on every panel
+    assert fig.layout.title.text.startswith("Training: 3/4 iterations, phase estimator")
     assert figures.training_figure([]).layout.title.text == "Training: no run yet"
+
+
+def test_intervals_keep_their_real_precision_and_the_table_exports():
+    assert figures.format_interval(90.6, 0.6) == "90.60 ± 0.60"
+    assert figures.format_interval(7559.5, 53.7) == "7560 ± 54"
+    assert figures.format_interval(1.23456, 0.0012) == "1.2346 ± 0.0012"
+    assert figures.format_interval(3.0, float("nan")) == "3" and figures.format_interval(float("inf"), 1) == "not finite"
+    rows = [{"method": "CALM", "J_500": 90.6, "J_500_ci95": 0.6, "diff_vs_pair": None, "transmissions": 70.1,
+             "transmissions_ci95": 0.8, "error_per_step": 0.087, "episodes": 200, "seed": 0, "lam": 0.7},
+            {"method": "always + linear", "J_500": 340.0, "J_500_ci95": 0.01, "diff_vs_pair": 249.4,
+             "diff_vs_pair_ci95": 0.5, "transmissions": 500.0, "transmissions_ci95": 0.0, "error_per_step": 0.0,
+             "episodes": 200, "seed": 0, "lam": 0.7}]
+    md = figures.results_markdown(rows, title="t")
+    assert "| CALM | 90.60 ± 0.60 | — | 70.10 ± 0.80 | 0.087 |" in md
+    assert "| always + linear | 340.000 ± 0.010 | 249.40 ± 0.50 | 500 | 0 |" in md
+    lines = figures.results_csv(rows).splitlines()
+    assert lines[0] == ",".join(figures.RESULT_COLUMNS) and lines[1].startswith("CALM,90.6,0.6,,")
+    html = figures.standalone_html({"a": figures.message_figure("x")}, table_md=md)
+    assert html.count("<h2>") == 1 and "plotly" in html.lower() and "always + linear" in html
+
+
+def test_error_view_and_iso_cost_line():
+    curves = [{"name": "thr", "transmissions": np.array([10.0, 100.0]), "cost": np.array([5.0, 4.0]),
+               "error": np.array([3.0, 1.0]), "error_ci95": np.array([0.1, 0.2])}]
+    points = [{"name": "pair", "transmissions": 50.0, "cost": 9.0, "error": 2.0, "error_ci95": 0.3}]
+    iso = figures.iso_cost_line(0.02, 3.0, 0.9, (0.0, 200.0))
+    fig = valid(figures.pareto_figure(curves, points, y="error", lines=[iso], log_y=False))
+    thr, pair, line = fig.data
+    np.testing.assert_allclose(thr.y, [3.0, 1.0]) and np.testing.assert_allclose(thr.error_y.array, [0.1, 0.2])
+    assert pair.y == (2.0,) and pair.error_y.array == (0.3,)
+    np.testing.assert_allclose(line.y, 3.0 - 0.02 * 0.9 * np.asarray(line.x))
+    assert (np.asarray(line.y) > 0).all() and max(line.x) < 3.0 / (0.02 * 0.9) + 1e-6
+
+
+def test_projected_landscape_marks_each_decision():
+    land = {"e1": np.linspace(-1, 1, 5), "e2": np.linspace(-1, 1, 5), "prob": np.zeros((5, 5)), "dims": (0, 1)}
+    visited = {"e": np.array([[0.1, 0.1, 9, 9], [0.2, 0.2, 9, 9], [0.3, 0.3, 9, 9]]), "mode": np.array([0, 0, 1]),
+               "delta": np.array([1.0, 0.0, 1.0])}
+    fig = valid(figures.landscape_figure(land, visited, projected=True, title="a<br>b<br>c"))
+    pts = {t.name: len(t.x) for t in fig.data if t.type == "scattergl"}
+    assert pts == {"mode 1 sent (projected)": 1, "mode 1 silent (projected)": 1, "mode 2 sent (projected)": 1,
+                   "mode 2 silent (projected)": 0}
+    assert fig.layout.margin.t == 72  # room for a three-line title
 
 
 def test_message_figure_and_grid():

@@ -3,6 +3,10 @@
 The true state is drawn solid, the estimate as a translucent ghost of the same body, and a flash
 (a yellow sphere and a line from the ghost to the truth) marks each transmission.
 
+The replay throttles itself: ``FPS`` frames a second, none while no browser is connected, and none for
+a moment after any control input (:meth:`SystemScene.hold`), so a redraw does not compete with it.
+Browsers stop painting hidden tabs on their own; the server cannot see tab visibility.
+
 * ``pendulum``: an inverted pendulum on a cart; the rod's angle is theta.
 * ``tracking``: a robot beside its straight path; lateral offset = distance error, heading = angle error.
 * ``boeing747``: an aircraft pitched by theta and lifted by the vertical speed w.
@@ -17,6 +21,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 
 import numpy as np
 import viser
@@ -34,7 +39,10 @@ MAX_PITCH = math.radians(25)
 MAX_LIFT = 1.0
 PHASE_RADIUS = 2.0
 """Van der Pol: the largest |x_i| of an episode is drawn at this distance from the origin."""
-FPS = 20.0
+FPS = 10.0
+"""Replay rate: every frame is a scene update that each open tab must render (in software without a GPU)."""
+FRAME_SLIDER_HZ = 2.0
+"""The GUI's frame slider follows the replay at most this often (each update re-renders the panel)."""
 
 
 def quat_axis_angle(axis, angle: float) -> np.ndarray:
@@ -83,6 +91,9 @@ class SystemScene:
         self._poses = None
         self._frame = 0
         self._playing = autoplay
+        self._held_until = 0.0
+        self.frames_played = 0
+        """Frames the replay advanced (for tests: does it pause?)."""
         self._closed = threading.Event()
         self._roots: dict[str, object] = {}
         self._flash = None
@@ -205,15 +216,26 @@ class SystemScene:
     def play(self, on: bool = True) -> None:
         self._playing = bool(on)
 
+    def hold(self, seconds: float) -> None:
+        """Pause the replay for ``seconds`` from now (a user is interacting)."""
+        self._held_until = max(self._held_until, time.monotonic() + seconds)
+
+    def _should_advance(self) -> bool:
+        if not self._playing or self._poses is None or time.monotonic() < self._held_until:
+            return False
+        return bool(self.server.get_clients())
+
     def _play_loop(self) -> None:
         period = 1.0 / FPS
+        every = max(1, round(FPS / FRAME_SLIDER_HZ))
         while not self._closed.wait(period):
-            if not self._playing or self._poses is None:
+            if not self._should_advance():
                 continue
             with self._lock:
                 t = (self._frame + 1) % max(1, self.frames)
                 self.show_frame(t)
-            if self.on_frame is not None:
+                self.frames_played += 1
+            if self.on_frame is not None and self.frames_played % every == 0:
                 try:
                     self.on_frame(t)
                 except Exception:  # noqa: BLE001 - a GUI hiccup must not stop the replay

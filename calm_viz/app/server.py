@@ -1,17 +1,20 @@
 """The CALM dashboard: a viser server to explore the estimation/communication trade-off live.
 
 Browse to the printed URL, move lambda, flip the mixture weights, and watch the scheduling
-landscape, the trajectories and the Pareto fronts follow, while a pair trains in the background.
+landscape, the trajectories, the Pareto fronts and the results table follow, while a pair trains in
+the background.
 
-* Controls (shared by every browser tab): scenario and system, lambda (slider with a number box),
-  one weight per mixture mode (kept normalised) and a Flip for two modes, the seed; Load
-  pretrained, Train (warm-started from the current pair), Stop; a progress bar with ETA and a status
-  line (J_500, transmissions, where the pair came from).
-* Views, in a docked panel with tabs: Trajectories, Landscape, Pareto, Training (plotly), and the
-  system itself in the 3-D scene, replaying the current episode.
-* Every control only posts a request to the one background worker (:mod:`calm_viz.app.worker`);
-  the latest request wins. The worker reports back through this class's ``show_*`` methods, which
-  draw with :mod:`calm_viz.figures` and :mod:`calm_viz.app.scene`. No science happens here.
+* Controls (shared by every browser tab): scenario and system, lambda (slider, and a text box that
+  takes any value such as ``1e-3``), one weight per mixture mode (kept normalised) and a Flip for two
+  modes, the seed (text, 0 .. 2**32 - 1), auto-train; Load pretrained, Train (warm-started from the
+  current pair), Stop; a progress line, a status line; this session's runs (select, save, download).
+* Views, in a docked panel with tabs: Trajectories, Landscape, Pareto (discounted error against
+  transmissions with the iso-cost line, or J_500 at lambda), Results (the table), Training; and the
+  system itself in the 3-D scene, replaying the current episode. Figures and table export as HTML/CSV.
+* Every control takes the dashboard's one lock, updates the controls, re-sends their values to every
+  tab (so each tab ends showing the server's state) and posts a request to the job thread
+  (:mod:`calm_viz.app.jobs`); the latest request wins. The session (:mod:`calm_viz.app.worker`)
+  reports back through the ``show_*`` methods, which draw with :mod:`calm_viz.figures`. No science here.
 """
 
 from __future__ import annotations
@@ -22,27 +25,41 @@ import time
 
 import numpy as np
 import viser
+from viser._messages import GuiUpdateMessage
 
 from .. import figures
 from ..scenarios import PRESET_NAMES, get_scenario
 from ..systems import SYSTEMS
+from .evaluation import Evaluation, Progress, Status
+from .jobs import Request, Worker
 from .scene import SystemScene
-from .worker import (SOURCE_PRETRAINED, Evaluation, Request, Session, Settings, Worker,
-                     set_torch_threads)
+from .views import (format_progress, format_runs, format_status, landscape_title, parse_lambda, parse_seed,
+                    weights_label)
+from .worker import Session, Settings, set_torch_threads
 
 DEFAULT_SCENARIO = "pendulum-2mode"
 MAX_MODES = 4
 """Weight sliders created (the presets have at most four modes); unused ones are hidden."""
 LAMBDA_RANGE = 10.0
-"""The lambda slider spans 0 .. LAMBDA_RANGE x the preset's lambda (the number box goes beyond)."""
+"""The lambda slider spans 0 .. LAMBDA_RANGE x the preset's lambda (the text box goes beyond)."""
 BUDGETS = ("tiny", "fast", "paper")
 PLOT_ASPECT = 1.0
 """Height/width of the plots in the docked panel."""
 TRAINING_PLOT_HZ = 1.0
-"""The Training plot redraws at most this often (the progress bar and ETA at the worker's rate):
-six SVG subplots cost a browser tens of milliseconds each time, in every open tab."""
+"""The Training plot redraws at most this often (the progress line at the worker's rate)."""
 PANEL_WIDTH = 640
 CONTROL_WIDTH = 330
+MESSAGE_TTL_S = 10.0
+"""A message clears this long after it was shown (unless a newer one replaced it)."""
+INTERACTION_PAUSE_S = 1.5
+"""The replay pauses this long after any control input, so the redraw gets the browser."""
+VIEW_ERROR, VIEW_COST = "error vs transmissions (no lambda)", "J_500 at lambda"
+"""The two Pareto views."""
+SLICE_ZERO = "other coordinates at 0"
+SCENE_LEGEND = ("**3-D scene**: solid = true state · translucent ghost = estimate · "
+                "yellow flash = a transmission")
+HIDE_NUMBER_BOXES = "div:has(> [id='{uuid}']) input:not([type=hidden]) {{ display: none !important; }}"
+"""CSS that hides a slider's number box (the client mangles typed scientific notation in it)."""
 
 
 def lambda_range(preset_lam: float) -> tuple[float, float]:
@@ -67,8 +84,7 @@ def rebalance(weights: list[float], k: int, value: float) -> list[float] | None:
         scaled = [w * (1.0 - value) / rest for w in others]
     else:
         scaled = [(1.0 - value) / len(others)] * len(others) if others else []
-    out = scaled[:k] + [value] + scaled[k:]
-    return out
+    return scaled[:k] + [value] + scaled[k:]
 
 
 def compatible_systems(scenario_name: str) -> list[str]:
@@ -77,68 +93,117 @@ def compatible_systems(scenario_name: str) -> list[str]:
     return [own] + [name for name in SYSTEMS if name != own and name.startswith(own + "-")]
 
 
+def slice_options(n_modes: int) -> list[str]:
+    return [SLICE_ZERO] + [f"through mode {k + 1}'s errors' mean" for k in range(n_modes)]
+
+
 class Dashboard:
     """The GUI of one viser server; ``session_kw`` go to :class:`~calm_viz.app.worker.Session`."""
 
     def __init__(self, server: viser.ViserServer, scenario_name: str = DEFAULT_SCENARIO, *,
-                 autoplay: bool = True, session_kw: dict | None = None):
+                 autoplay: bool = True, auto_train: bool = True, session_kw: dict | None = None):
         if scenario_name not in PRESET_NAMES:
             raise ValueError(f"unknown scenario {scenario_name!r}; valid: {', '.join(PRESET_NAMES)}")
         self.server = server
         self._lock = threading.RLock()
+        """The session's one lock: every control update runs under it."""
         self._syncing = False
         self._last_training_plot = 0.0
+        self._message_serial = 0
+        self._closed = False
         self.messages: list[tuple[str, str]] = []
         """(level, text) of every message shown, newest last."""
         self.last_evaluation: Evaluation | None = None
+        self._history: list[dict] = []
         self._sent: dict[int, str] = {}
         self._scene_key = None
         self.session = Session(self, **(session_kw or {}))
         self.worker = Worker(self.session.handle, on_error=self.session.on_error)
-        self._build_gui(scenario_name, autoplay)
+        self._build_gui(scenario_name, autoplay, auto_train)
         self.scene = SystemScene(server, autoplay=autoplay, on_frame=self._on_scene_frame)
         self.scene.set_system(get_scenario(scenario_name).system_name)
         self.post("evaluate")
         _harden(server, self)  # calm_viz.app.guard: Origin/Host check, every client value validated
 
     # ------------------------------------------------------------------------------------ layout
-    def _build_gui(self, scenario_name: str, autoplay: bool) -> None:
+    def _build_gui(self, scenario_name: str, autoplay: bool, auto_train: bool) -> None:
         gui = self.server.gui
         gui.configure_theme(show_share_button=False, brand_color=(214, 96, 77))
         preset = get_scenario(scenario_name)
-        lam_max, lam_step = lambda_range(preset.lam)
-        weights = preset.noise.weights.tolist()
         with gui.add_folder("Scenario"):
-            self.gui_scenario = gui.add_dropdown("Scenario", PRESET_NAMES, initial_value=scenario_name)
-            systems = compatible_systems(scenario_name)
-            self.gui_system = gui.add_dropdown("System", systems, initial_value=systems[0])
-            self.gui_lambda = gui.add_slider("lambda", 0.0, lam_max, lam_step, preset.lam,
-                                             hint="price of one transmission; the box accepts any value >= 0")
-            self.gui_weights = [gui.add_slider(f"weight {k + 1}", 0.0, 1.0, 0.01,
-                                               weights[k] if k < len(weights) else 0.0,
-                                               visible=k < len(weights)) for k in range(MAX_MODES)]
-            self.gui_flip = gui.add_button("Flip weights", visible=len(weights) == 2,
-                                           hint="swap the two mixture weights")
-            self.gui_seed = gui.add_number("Seed", 0, min=0, step=1)
+            self._build_scenario(preset, scenario_name, auto_train)
         with gui.add_folder("Pair"):
-            self.gui_status = gui.add_markdown("starting ...")
-            self.gui_load = gui.add_button("Load pretrained")
-            self.gui_budget = gui.add_dropdown("Budget", BUDGETS, initial_value="fast")
-            self.gui_train = gui.add_button("Train", hint="train on these settings, warm-started from the current pair")
-            self.gui_stop = gui.add_button("Stop", disabled=True, color="red")
-            self.gui_progress = gui.add_progress_bar(0.0)
-            self.gui_eta = gui.add_markdown("no training yet")
-            self.gui_message = gui.add_markdown("")
+            self._build_pair()
         with gui.add_folder("Views"):
-            self.gui_episode = gui.add_button("New episode", hint="show the next seeded episode")
-            labels = list(preset.system.state_labels)
-            self.gui_dim_x = gui.add_dropdown("Landscape x", labels, initial_value=labels[0], visible=len(labels) > 2)
-            self.gui_dim_y = gui.add_dropdown("Landscape y", labels, initial_value=labels[1], visible=len(labels) > 2)
-            self.gui_play = gui.add_checkbox("Replay", autoplay)
-            self.gui_frame = gui.add_slider("Frame", 0, 499, 1, 0)
-
+            self._build_views(preset, autoplay)
         gui.main_panel.dock_left()
         gui.main_panel.set_width(CONTROL_WIDTH)
+        self._build_panel()
+        self._connect()
+
+    def _build_scenario(self, preset, scenario_name: str, auto_train: bool) -> None:
+        gui = self.server.gui
+        lam_max, lam_step = lambda_range(preset.lam)
+        weights = preset.noise.weights.tolist()
+        self.gui_scenario = gui.add_dropdown("Scenario", PRESET_NAMES, initial_value=scenario_name)
+        systems = compatible_systems(scenario_name)
+        self.gui_system = gui.add_dropdown("System", systems, initial_value=systems[0])
+        self.gui_lambda = gui.add_slider("lambda", 0.0, lam_max, lam_step, preset.lam,
+                                         hint="price of one transmission (type any value in the box below)")
+        self.gui_lambda_text = gui.add_text("lambda =", f"{preset.lam:g}",
+                                            hint="any number >= 0, e.g. 0.001 or 1e-3; Enter to apply")
+        self.gui_weights = [gui.add_slider(f"weight {k + 1}", 0.0, 1.0, 0.01,
+                                           weights[k] if k < len(weights) else 0.0,
+                                           visible=k < len(weights)) for k in range(MAX_MODES)]
+        self.gui_flip = gui.add_button("Flip weights", visible=len(weights) == 2,
+                                       hint="swap the two mixture weights")
+        self.gui_seed = gui.add_text("Seed", "0", hint="an integer 0 .. 4294967295 (2**32 - 1)")
+        self.gui_auto = gui.add_checkbox("Auto-train nearest", auto_train,
+                                         hint="off the pretrained grid: warm-start a short run from the nearest "
+                                              "pair and use it if it does better on validation")
+        css = "\n".join(HIDE_NUMBER_BOXES.format(uuid=h._impl.uuid) for h in [self.gui_lambda, *self.gui_weights])
+        self.gui_css = gui.add_html(f"<style>{css}</style>")
+
+    def _build_pair(self) -> None:
+        gui = self.server.gui
+        self.gui_status = gui.add_markdown("starting ...")
+        self.gui_load = gui.add_button("Load pretrained")
+        self.gui_budget = gui.add_dropdown("Budget", BUDGETS, initial_value="fast")
+        self.gui_train = gui.add_button("Train", hint="train on these settings, warm-started from the current pair")
+        self.gui_stop = gui.add_button("Stop", disabled=True, color="red")
+        self.gui_progress = gui.add_progress_bar(0.0)
+        self.gui_eta = gui.add_markdown("no training yet")
+        self.gui_message = gui.add_markdown("")
+        with gui.add_folder("Runs of this session", expand_by_default=False):
+            self.gui_runs = gui.add_markdown(format_runs([]))
+            self.gui_run = gui.add_dropdown("Run", ("-",), initial_value="-")
+            self.gui_use_run = gui.add_button("Use run", disabled=True)
+            self.gui_save_run = gui.add_button("Save run", disabled=True,
+                                               hint="write a checkpoint to the runs directory and download it")
+
+    def _build_views(self, preset, autoplay: bool) -> None:
+        gui = self.server.gui
+        self.gui_episode = gui.add_button("New episode", hint="show the next seeded episode")
+        labels = list(preset.system.state_labels)
+        many = len(labels) > 2
+        self.gui_dim_x = gui.add_dropdown("Landscape x", labels, initial_value=labels[0], visible=many)
+        self.gui_dim_y = gui.add_dropdown("Landscape y", labels, initial_value=labels[1], visible=many)
+        options = slice_options(preset.noise.n_modes)
+        likely = int(np.argmax(preset.noise.weights.numpy()))
+        self.gui_slice = gui.add_dropdown("Slice", options, initial_value=options[1 + likely], visible=many,
+                                          hint="the other coordinates of the 4-D landscape slice")
+        self.gui_pareto = gui.add_dropdown("Pareto view", (VIEW_ERROR, VIEW_COST), initial_value=VIEW_ERROR)
+        self.gui_play = gui.add_checkbox("Replay", autoplay)
+        self.gui_frame = gui.add_slider("Frame", 0, 499, 1, 0)
+        gui.add_markdown(SCENE_LEGEND)
+        self.gui_offset = gui.add_checkbox("Offset + threshold baseline", False,
+                                           hint="add the fitted offset + threshold baseline to the full stage "
+                                                "(its fit takes about 10 s per new setting)")
+        self.gui_export_html = gui.add_button("Download figures (HTML)")
+        self.gui_export_csv = gui.add_button("Download table (CSV)")
+
+    def _build_panel(self) -> None:
+        gui = self.server.gui
         self.panel = gui.add_panel()
         blank = figures.message_figure("computing ...")
         with self.panel.add_tab("Trajectories"):
@@ -147,41 +212,69 @@ class Dashboard:
             self.plot_landscape = gui.add_plotly(blank, aspect=PLOT_ASPECT)
         with self.panel.add_tab("Pareto"):
             self.plot_pareto = gui.add_plotly(blank, aspect=PLOT_ASPECT)
+        with self.panel.add_tab("Results"):
+            self.gui_table = gui.add_markdown("computing ...")
         with self.panel.add_tab("Training"):
             self.plot_training = gui.add_plotly(figures.training_figure([]), aspect=PLOT_ASPECT)
         self.panel.dock_right()
         self.panel.set_width(PANEL_WIDTH)
 
-        self.gui_scenario.on_update(lambda _: self._on_scenario())
-        self.gui_system.on_update(lambda _: self.post("evaluate"))
-        self.gui_lambda.on_update(lambda _: self.post("evaluate"))
+    def _connect(self) -> None:
+        self.gui_scenario.on_update(lambda _: self._control(self._on_scenario))
+        for handle in (self.gui_system, self.gui_auto, self.gui_offset):
+            handle.on_update(lambda _: self._control(lambda: "evaluate"))
+        self.gui_lambda.on_update(lambda _: self._control(self._on_lambda_slider))
+        self.gui_lambda_text.on_update(lambda _: self._control(self._on_lambda_text))
         for k, handle in enumerate(self.gui_weights):
-            handle.on_update(lambda _, k=k: self._on_weight(k))
-        self.gui_flip.on_click(lambda _: self._on_flip())
-        self.gui_seed.on_update(lambda _: self.post("evaluate"))
-        self.gui_load.on_click(lambda _: self.post("load"))
-        self.gui_train.on_click(lambda _: self.post("train"))
+            handle.on_update(lambda _, k=k: self._control(lambda: self._on_weight(k)))
+        self.gui_flip.on_click(lambda _: self._control(self._on_flip))
+        self.gui_seed.on_update(lambda _: self._control(self._on_seed))
+        self.gui_load.on_click(lambda _: self._control(lambda: "load"))
+        self.gui_train.on_click(lambda _: self._control(lambda: "train"))
         self.gui_stop.on_click(lambda _: self.worker.stop())
-        self.gui_episode.on_click(lambda _: self.post("episode"))
-        self.gui_dim_x.on_update(lambda _: self.post("landscape"))
-        self.gui_dim_y.on_update(lambda _: self.post("landscape"))
+        self.gui_use_run.on_click(lambda _: self._control(self._on_use_run))
+        self.gui_save_run.on_click(lambda event: self.save_run(getattr(event, "client", None)))
+        self.gui_episode.on_click(lambda _: self._control(lambda: "episode"))
+        for handle in (self.gui_dim_x, self.gui_dim_y, self.gui_slice):
+            handle.on_update(lambda _: self._control(lambda: "landscape"))
+        self.gui_pareto.on_update(lambda _: self._redraw_pareto())
         self.gui_play.on_update(lambda _: self.scene.play(self.gui_play.value))
         self.gui_frame.on_update(lambda _: self._on_frame())
+        self.gui_export_html.on_click(lambda event: self.export("html", getattr(event, "client", None)))
+        self.gui_export_csv.on_click(lambda event: self.export("csv", getattr(event, "client", None)))
 
     # -------------------------------------------------------------------------------- controls
     def settings(self) -> Settings:
-        """What the controls say now."""
+        """What the controls say now (the seed box must hold a valid seed: ValueError otherwise)."""
         name = self.gui_scenario.value
         k = get_scenario(name).noise.n_modes
         labels = list(self.gui_dim_x.options)
         dims = (labels.index(self.gui_dim_x.value), labels.index(self.gui_dim_y.value))
-        seed = self.gui_seed.value
-        seed = int(seed) if isinstance(seed, (int, float)) and math.isfinite(seed) and seed == int(seed) else seed
+        options = list(self.gui_slice.options)
+        through = options.index(self.gui_slice.value) - 1 if self.gui_slice.value in options else -1
         return Settings(name, self.gui_system.value, float(self.gui_lambda.value),
-                        tuple(float(h.value) for h in self.gui_weights[:k]), seed,
-                        self.gui_budget.value, dims)
+                        tuple(float(h.value) for h in self.gui_weights[:k]), parse_seed(self.gui_seed.value),
+                        self.gui_budget.value, dims, through, bool(self.gui_auto.value), bool(self.gui_offset.value))
 
-    def post(self, kind: str) -> None:
+    def _control(self, fn) -> None:
+        """Run a control's update ``fn`` under the one lock; it returns the request kind to post (or
+        None); then every tab is sent the controls' values, so each ends showing the server's state."""
+        if self._syncing:
+            return
+        self.scene.hold(INTERACTION_PAUSE_S)
+        with self._lock:
+            kind = fn()
+            if kind is not None:
+                self.post(kind)
+            self._resend()
+
+    def _resend(self) -> None:
+        """Queue the current value of every scenario control for every tab (merged with pending updates)."""
+        handles = [self.gui_lambda, self.gui_lambda_text, self.gui_seed, *self.gui_weights]
+        for h in handles:
+            h._impl.gui_api._websock_interface.queue_message(GuiUpdateMessage(h._impl.uuid, {"value": h.value}))
+
+    def post(self, kind: str, arg=None) -> None:
         """Post a request built from the controls (a no-op while the controls are being synced)."""
         if self._syncing:
             return
@@ -189,9 +282,9 @@ class Dashboard:
             try:
                 settings = self.settings()
             except (ValueError, TypeError) as exc:
-                self.show_message(f"invalid control value: {exc}", "warning")
+                self.show_message(f"{exc}; not applied", "warning")
                 return
-        self.worker.post(Request(kind, settings))
+            self.worker.post(Request(kind, settings, arg))
 
     def _sync(self, fn) -> None:
         """Run ``fn`` (which assigns control values) without posting requests."""
@@ -202,9 +295,7 @@ class Dashboard:
             finally:
                 self._syncing = was
 
-    def _on_scenario(self) -> None:
-        if self._syncing:
-            return
+    def _on_scenario(self) -> str:
         name = self.gui_scenario.value
         preset = get_scenario(name)
 
@@ -214,14 +305,49 @@ class Dashboard:
             self.gui_system.value = systems[0]
             lam_max, lam_step = lambda_range(preset.lam)
             self.gui_lambda.max, self.gui_lambda.step = lam_max, lam_step
-            self.gui_lambda.value = preset.lam
+            self._write_lambda(preset.lam)
             self._write_weights(preset.noise.weights.tolist())
             labels = list(preset.system.state_labels)
             self.gui_dim_x.options, self.gui_dim_y.options = labels, labels
             self.gui_dim_x.value, self.gui_dim_y.value = labels[0], labels[1]
-            self.gui_dim_x.visible = self.gui_dim_y.visible = len(labels) > 2
+            options = slice_options(preset.noise.n_modes)
+            self.gui_slice.options = options
+            self.gui_slice.value = options[1 + int(np.argmax(preset.noise.weights.numpy()))]
+            self.gui_dim_x.visible = self.gui_dim_y.visible = self.gui_slice.visible = len(labels) > 2
         self._sync(apply)
-        self.post("evaluate")
+        return "evaluate"
+
+    def _write_lambda(self, lam: float) -> None:
+        if lam > self.gui_lambda.max:
+            self.gui_lambda.max, self.gui_lambda.step = lambda_range(lam / LAMBDA_RANGE * 1.0001)
+        self.gui_lambda.value = float(lam)
+        self.gui_lambda_text.value = f"{lam:g}" if float(f"{lam:g}") == lam else repr(float(lam))
+
+    def _on_lambda_slider(self) -> str:
+        lam = float(self.gui_lambda.value)
+        self._sync(lambda: setattr(self.gui_lambda_text, "value", f"{lam:g}"))
+        return "evaluate"
+
+    def _on_lambda_text(self) -> str | None:
+        try:
+            lam = parse_lambda(self.gui_lambda_text.value)
+        except ValueError as exc:
+            self.show_message(f"{exc}; kept lambda {self.gui_lambda.value:g}", "warning")
+            self._sync(lambda: self._write_lambda(self.gui_lambda.value))
+            return None
+        self._sync(lambda: self._write_lambda(lam))
+        return "evaluate"
+
+    def _on_seed(self) -> str | None:
+        try:
+            seed = parse_seed(self.gui_seed.value)
+        except ValueError as exc:
+            last = self.session.settings.seed if self.session.settings is not None else 0
+            self.show_message(f"{exc}; kept seed {last}", "warning")
+            self._sync(lambda: setattr(self.gui_seed, "value", str(last)))
+            return None
+        self._sync(lambda: setattr(self.gui_seed, "value", str(seed)))
+        return "evaluate"
 
     def _write_weights(self, weights: list[float]) -> None:
         for k, handle in enumerate(self.gui_weights):
@@ -230,35 +356,57 @@ class Dashboard:
                 handle.value = float(weights[k])
         self.gui_flip.visible = len(weights) == 2
 
-    def _on_weight(self, k: int) -> None:
-        if self._syncing:
-            return
-        with self._lock:
-            n = get_scenario(self.gui_scenario.value).noise.n_modes
-            if k >= n:
-                return
-            value = self.gui_weights[k].value
-            current = [float(h.value) for h in self.gui_weights[:n]]
-            previous = list(self.session.settings.weights) if self.session.settings is not None else None
-            new = rebalance(current, k, value) if isinstance(value, (int, float)) and math.isfinite(value) else None
-            if new is None:
-                self.show_message("the weights cannot all be zero: at least one mode needs weight > 0; "
-                                  "kept the last good weights", "warning")
-                if previous is not None and len(previous) == n:
-                    self._sync(lambda: self._write_weights(previous))
-                return
-            self._sync(lambda: self._write_weights(new))
-        self.post("evaluate")
+    def _on_weight(self, k: int) -> str | None:
+        n = get_scenario(self.gui_scenario.value).noise.n_modes
+        if k >= n:
+            return None
+        value = self.gui_weights[k].value
+        current = [float(h.value) for h in self.gui_weights[:n]]
+        previous = list(self.session.settings.weights) if self.session.settings is not None else None
+        new = rebalance(current, k, value) if isinstance(value, (int, float)) and math.isfinite(value) else None
+        if new is None:
+            self.show_message("the weights cannot all be zero: at least one mode needs weight > 0; "
+                              "kept the last good weights", "warning")
+            if previous is not None and len(previous) == n:
+                self._sync(lambda: self._write_weights(previous))
+            return None
+        self._sync(lambda: self._write_weights(new))
+        return "evaluate"
 
-    def _on_flip(self) -> None:
-        with self._lock:
-            n = get_scenario(self.gui_scenario.value).noise.n_modes
-            if n != 2:
-                self.show_message("Flip swaps the weights of a two-mode mixture", "warning")
-                return
-            w = [float(h.value) for h in self.gui_weights[:2]]
-            self._sync(lambda: self._write_weights(w[::-1]))
-        self.post("evaluate")
+    def _on_flip(self) -> str | None:
+        n = get_scenario(self.gui_scenario.value).noise.n_modes
+        if n != 2:
+            self.show_message("Flip swaps the weights of a two-mode mixture", "warning")
+            return None
+        w = [float(h.value) for h in self.gui_weights[:2]]
+        self._sync(lambda: self._write_weights(w[::-1]))
+        return "evaluate"
+
+    def _on_use_run(self) -> str | None:
+        value = str(self.gui_run.value)
+        if not value.startswith("#"):
+            return None
+        self.post("select", int(value[1:].split()[0]))
+        return None
+
+    def save_run(self, client=None):
+        """Save the run chosen in the Runs dropdown (a checkpoint in the runs directory) and, for a
+        browser's click, send it to that browser as a download. Returns the path (None on failure)."""
+        value = str(self.gui_run.value)
+        if not value.startswith("#"):
+            self.show_message("no run to save yet", "warning")
+            return None
+        try:
+            path = self.session.runs.save(int(value[1:].split()[0]))
+        except (KeyError, ValueError, OSError) as exc:
+            self.show_message(f"the run could not be saved: {exc}", "error")
+            return None
+        if client is not None and hasattr(client, "send_file_download"):
+            client.send_file_download(path.name, path.read_bytes())
+        self.show_message(f"saved {value.split(' · ')[0]} to {path} (calm-viz evaluate --scheduler learned:{path} "
+                          f"--estimator learned:{path})", "info")
+        self.show_runs(self.session.runs.all())
+        return path
 
     def _on_frame(self) -> None:
         if self._syncing:
@@ -271,37 +419,52 @@ class Dashboard:
         self._sync(lambda: setattr(self.gui_frame, "value", int(t)))
 
     # ------------------------------------------------------------------------ the worker reports
+    def _pareto_figure(self, ev: Evaluation):
+        s = ev.scenario
+        what = f"lambda = {s.lam:g}, weights {weights_label(s)} ({ev.stage}: {ev.status.episodes} episodes, seed " \
+               f"{ev.settings.seed})"
+        if self.gui_pareto.value == VIEW_COST:
+            return figures.pareto_figure(ev.curves, ev.points, title=f"Pareto at {what}")
+        return figures.pareto_figure(ev.curves, ev.points, y="error", lines=[ev.iso] if ev.iso else [],
+                                     yaxis_title="discounted error sum (J_500 without lambda)",
+                                     title=f"Pareto, error vs transmissions; iso-cost at {what}")
+
+    def _redraw_pareto(self) -> None:
+        if self.last_evaluation is not None:
+            self._draw(self.plot_pareto, self._pareto_figure(self.last_evaluation))
+
+    def _landscape_figure(self, ev: Evaluation, what: str):
+        s = ev.scenario
+        note = ""
+        if s.system.dim > 2:
+            through = ev.landscape.get("through", -1)
+            note = ("slice with the other coordinates at 0" if through < 0 else
+                    f"slice through mode {through + 1}'s mean visited error") + "; dots: visited errors projected " \
+                   "(filled = sent, open = silent)"
+        return figures.landscape_figure(ev.landscape, ev.visited, labels=s.system.state_labels,
+                                        mode_weights=s.noise.weights.tolist(), projected=s.system.dim > 2,
+                                        title=landscape_title(what, s, ev.visited, note))
+
     def show_evaluation(self, ev: Evaluation) -> None:
-        """Quick stage: every view; full stage: the Pareto plot and the status (the rest is unchanged)."""
-        scenario = ev.scenario
-        fig_pareto = figures.pareto_figure(
-            ev.curves, ev.points,
-            title=f"Pareto at lambda = {scenario.lam:g}, weights {weights_label(scenario)} ({ev.stage}: pair on "
-                  f"{ev.status['episodes']} episodes, fronts on {ev.status.get('front_episodes', '?')})")
-        if ev.stage == "full":
-            with self.server.atomic():
-                self._draw(self.plot_pareto, fig_pareto)
-                self._write_status(ev.status)
-            self.last_evaluation = ev
-            return
-        labels = scenario.system.state_labels
-        source = ev.status["name"] if ev.status["source"] == SOURCE_PRETRAINED else ev.status["source"]
-        pair_label = f"CALM ({source})" if ev.status["source"] != "none" else "best threshold + linear"
-        land_title = landscape_title(pair_label, scenario, ev.visited)
-        fig_land = figures.landscape_figure(ev.landscape, ev.visited, labels=labels,
-                                            mode_weights=scenario.noise.weights.tolist(), title=land_title)
-        fig_traj = self._trajectory_figure(ev.episode)
+        """Quick stage: every view; full stage: the Pareto plot, the table and the status."""
+        table = figures.results_markdown(ev.table, title=f"Results at lambda {ev.scenario.lam:g}, {ev.stage} stage: "
+                                         f"{ev.status.episodes} common episodes, seed {ev.settings.seed} "
+                                         "(paired 95% t intervals against the first row)")
         with self.server.atomic():
-            self._draw(self.plot_landscape, fig_land)
-            self._draw(self.plot_pareto, fig_pareto)
-            self._draw(self.plot_trajectories, fig_traj)
+            if ev.stage == "quick":
+                self._draw(self.plot_landscape, self._landscape_figure(ev, self.session.pair_label()
+                                                                        if ev.status.source != "none"
+                                                                        else "best threshold + linear"))
+                self._draw(self.plot_trajectories, self._trajectory_figure(ev.episode))
+            self._draw(self.plot_pareto, self._pareto_figure(ev))
+            self.gui_table.content = table
             self._write_status(ev.status)
-        self._show_scene(ev.episode)
+        if ev.stage == "quick":
+            self._show_scene(ev.episode)
         self.last_evaluation = ev
 
     def _draw(self, handle, fig) -> None:
-        """Send ``fig`` unless the browser already has exactly this figure (a hidden tab would
-        redraw it for nothing)."""
+        """Send ``fig`` unless the browser already has exactly this figure."""
         if self._sent.get(id(handle)) != (json := fig.to_json()):
             handle.figure = fig
             self._sent[id(handle)] = json
@@ -324,39 +487,43 @@ class Dashboard:
         self._show_scene(episode)
 
     def show_landscape(self, ev: Evaluation) -> None:
-        scenario = ev.scenario
-        dims = ", ".join(scenario.system.state_labels[d] for d in ev.landscape["dims"])
-        fig = figures.landscape_figure(
-            ev.landscape, ev.visited, labels=scenario.system.state_labels,
-            mode_weights=scenario.noise.weights.tolist(),
-            title=landscape_title(f"slice ({dims})", scenario, ev.visited))
-        self._draw(self.plot_landscape, fig)
+        dims = ", ".join(ev.scenario.system.state_labels[d] for d in ev.landscape["dims"])
+        self._draw(self.plot_landscape, self._landscape_figure(ev, f"{self.session.pair_label()} slice ({dims})"))
 
-    def show_progress(self, progress: dict, history: list[dict]) -> None:
-        frac = float(progress.get("fraction") or 0.0)
-        eta = progress.get("eta_s")
-        J = progress.get("J")
-        phase = progress.get("phase", "")
-        text = (f"**{phase}** (outer {progress.get('outer', 0)}), {progress.get('done_iterations', 0)}/"
-                f"{progress.get('total_iterations', 0)} iterations, "
-                f"ETA {'-' if eta is None else f'{eta:.0f} s'}, "
-                f"validation J {'-' if J is None else f'{J:.0f}'}, "
-                f"{progress.get('steps_per_s', 0.0):.0f} steps/s")
+    def show_progress(self, progress: Progress, history: list[dict]) -> None:
         now = time.monotonic()
-        redraw = phase in ("start", "done") or now - self._last_training_plot >= 1.0 / TRAINING_PLOT_HZ
+        ended = progress.state != "running"
+        redraw = ended or progress.phase == "start" or now - self._last_training_plot >= 1.0 / TRAINING_PLOT_HZ
+        self._history = history
         with self.server.atomic():
-            self.gui_progress.value = max(0.0, min(100.0, 100.0 * frac))
-            self.gui_progress.animated = phase != "done"
-            self.gui_eta.content = text
+            self.gui_progress.value = max(0.0, min(100.0, 100.0 * progress.fraction))
+            self.gui_progress.animated = not ended
+            self.gui_eta.content = format_progress(progress)
             if redraw:
                 self._last_training_plot = now
-                self.plot_training.figure = figures.training_figure(history)
+                self.plot_training.figure = figures.training_figure(history, baselines=self._training_baselines())
 
-    def show_status(self, status: dict) -> None:
+    def _training_baselines(self) -> dict:
+        ev = self.last_evaluation
+        if ev is None:
+            return {}
+        return {f"{r['method']} (evaluation)": r["J_500"] for r in ev.table[1:]
+                if r["method"].startswith(("best threshold", "PPO"))}
+
+    def show_status(self, status: Status) -> None:
         self._write_status(status)
 
-    def _write_status(self, status: dict) -> None:
-        training = status["state"] == "training"
+    def show_runs(self, runs: list) -> None:
+        labels = [r.label for r in reversed(runs)] or ["-"]
+        with self.server.atomic():
+            self.gui_runs.content = format_runs(runs)
+            self.gui_run.options = labels
+            if self.gui_run.value not in labels:
+                self.gui_run.value = labels[0]
+            self.gui_use_run.disabled = self.gui_save_run.disabled = not runs
+
+    def _write_status(self, status: Status) -> None:
+        training = status.state == "training"
         self.gui_train.disabled = training
         self.gui_load.disabled = training
         self.gui_episode.disabled = training
@@ -364,65 +531,55 @@ class Dashboard:
         self.gui_status.content = format_status(status)
 
     def show_message(self, text: str, level: str = "info") -> None:
+        """Show ``text`` in the message line; it clears after MESSAGE_TTL_S unless replaced."""
         self.messages.append((level, text))
         mark = {"warning": "⚠️ ", "error": "⛔ "}.get(level, "")
+        self._message_serial += 1
+        serial = self._message_serial
         self.gui_message.content = f"{mark}{text}  \n<small>{time.strftime('%H:%M:%S')}</small>"
+
+        def clear():
+            if self._message_serial == serial and not self._closed:
+                self.gui_message.content = ""
+        timer = threading.Timer(MESSAGE_TTL_S, clear)
+        timer.daemon = True
+        timer.start()
 
     def revert_settings(self, settings: Settings) -> None:
         def apply():
             if self.gui_scenario.value != settings.scenario_name:
                 return  # a new scenario was chosen meanwhile; its own request follows
             self.gui_system.value = settings.system or self.gui_system.value
-            self.gui_lambda.value = settings.lam
+            self._write_lambda(settings.lam)
             self._write_weights(list(settings.weights))
-            self.gui_seed.value = settings.seed
-        self._sync(apply)
+            self.gui_seed.value = str(settings.seed)
+        with self._lock:
+            self._sync(apply)
+            self._resend()
+
+    def export(self, what: str, client=None) -> tuple[str, bytes] | None:
+        """The figures as one standalone HTML page, or the table as CSV: (file name, bytes), also sent
+        to ``client`` as a download."""
+        ev = self.last_evaluation
+        if ev is None:
+            return None
+        stem = f"calm-viz-{ev.scenario.system_name}-lam{ev.scenario.lam:g}-seed{ev.settings.seed}"
+        if what == "csv":
+            name, data = f"{stem}.csv", figures.results_csv(ev.table).encode()
+        else:
+            figs = {"Landscape": self.plot_landscape.figure, "Pareto": self.plot_pareto.figure,
+                    "Trajectories": self.plot_trajectories.figure,
+                    "Training": figures.training_figure(self._history, baselines=self._training_baselines())}
+            name = f"{stem}.html"
+            data = figures.standalone_html(figs, title=stem, table_md=figures.results_markdown(ev.table)).encode()
+        if client is not None and hasattr(client, "send_file_download"):
+            client.send_file_download(name, data)
+        return name, data
 
     def close(self) -> None:
+        self._closed = True
         self.worker.close()
         self.scene.close()
-
-
-def weights_label(scenario) -> str:
-    return "(" + ", ".join(f"{w:.2f}" for w in scenario.noise.weights.tolist()) + ")"
-
-
-def landscape_title(what: str, scenario, visited: dict) -> str:
-    """``Landscape: CALM (x) · transmits on 33% of mode-1 errors (w 0.30), 6% of mode-2 (w 0.70)``."""
-    share = figures.transmit_share_by_mode(visited)
-    w = scenario.noise.weights.tolist()
-    parts = [f"{100 * share[k]:.0f}% of mode {k + 1} (w {w[k]:.2f})" for k in sorted(share) if k < len(w)]
-    return f"Landscape: {what} · transmits on " + ", ".join(parts)
-
-
-def format_status(status: dict) -> str:
-    """The status line (markdown) from a session status dict."""
-    lines = []
-    if status["J"] is not None and not math.isfinite(status["J"]):
-        lines.append("⚠️ **J_500** is not finite: the estimate ran away in some episodes")
-    elif status["J"] is not None:
-        ci = f" ± {status['J_ci95']:.0f}" if status.get("J_ci95") is not None and math.isfinite(status["J_ci95"]) else ""
-        lines.append(f"**J_500** {status['J']:.1f}{ci} · **transmissions** {status['transmissions']:.1f}/500 "
-                     f"(rate {status['transmission_rate']:.3f}) · {status['episodes']} episodes")
-    src = status["source"]
-    if src == "none":
-        lines.append("**pair**: none — showing the best threshold + linear baseline; "
-                     "**not trained for these settings** (press Train)")
-    else:
-        who = f"pretrained `{status['name']}`" if src == SOURCE_PRETRAINED else "trained now"
-        if status["trained_for_settings"]:
-            lines.append(f"**pair**: {who}, trained for these settings")
-        else:
-            lines.append(f"**pair**: {who}, **not trained for these settings** "
-                         f"(trained for {status['trained_for']}; press Train)")
-    lines.append(f"settings: {status['scenario']}")
-    if status.get("diverged"):
-        lines.append(f"⚠️ {status['diverged']} episodes diverged (states clamped)")
-    if status["state"] == "training":
-        lines.append("_training ..._")
-    elif status["state"] == "evaluating":
-        lines.append("_refining ..._")
-    return "  \n".join(lines)
 
 
 def _harden(server, dashboard):

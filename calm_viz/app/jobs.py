@@ -1,0 +1,147 @@
+"""The dashboard's job thread: one background thread serving the latest request.
+
+:class:`Worker` runs one request at a time. It holds at most one pending request: posting a new one
+replaces the pending one (latest value wins, no pile-up) and asks the running task to end early (its
+``cancel`` event is set). A *light* request (another episode, other landscape coordinates) neither
+interrupts the running task nor replaces a pending heavy one. :meth:`Worker.stop` ends the running
+task only. The worker knows nothing of what a request means: a handler runs it.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+import traceback
+from dataclasses import dataclass, field, replace
+from typing import Any, Callable
+
+LIGHT_KINDS = ("episode", "landscape")
+"""Requests that redraw one view and never interrupt training or an evaluation."""
+
+
+@dataclass(frozen=True)
+class Request:
+    """``kind``: ``evaluate`` | ``load`` | ``train`` | ``select`` | ``episode`` | ``landscape``."""
+
+    kind: str
+    settings: Any
+    """What the controls said (:class:`calm_viz.app.worker.Settings`)."""
+    arg: Any = None
+    """A request's own argument (the run to select)."""
+    posted_at: float = field(default_factory=time.perf_counter)
+
+
+class Task:
+    """What a running request may ask of the worker."""
+
+    def __init__(self, worker: "Worker", request: Request):
+        self.worker, self.request = worker, request
+        self.cancel = threading.Event()
+        self.cancelled_at: float | None = None
+        """When :meth:`Worker.stop` asked this task to end."""
+
+    def superseded(self) -> bool:
+        """A newer request is waiting."""
+        return self.worker.has_pending()
+
+
+class Worker:
+    """One background thread serving the latest request; see the module docstring."""
+
+    def __init__(self, handler: Callable[[Task], None], *, on_error: Callable[[Request, BaseException], None] | None = None,
+                 name: str = "calm-viz-worker"):
+        self._handler, self._on_error = handler, on_error
+        self._cond = threading.Condition()
+        self._pending: Request | None = None
+        self._pending_interrupts = False
+        self._task: Task | None = None
+        self._closed = False
+        self.handled: list[str] = []
+        """Kinds of the requests run so far, in order (for tests and the benchmark)."""
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
+
+    def post(self, request: Request) -> None:
+        """Queue ``request`` in place of any pending one and ask the running task to end.
+
+        A light request (``LIGHT_KINDS``: another episode, other landscape coordinates) neither
+        interrupts the running task nor replaces a pending heavy one (which redraws those views
+        anyway); it only passes its settings on to it.
+        """
+        with self._cond:
+            if self._closed:
+                return
+            pending = self._pending
+            light = request.kind in LIGHT_KINDS
+            if light and pending is not None and pending.kind not in LIGHT_KINDS:
+                request = replace(pending, settings=request.settings)
+                light = False
+            self._pending = request
+            self._pending_interrupts = not light
+            if not light and self._task is not None:
+                self._task.cancel.set()
+            self._cond.notify_all()
+
+    def stop(self) -> bool:
+        """End the running task early (training keeps its best pair); True if one was running."""
+        with self._cond:
+            if self._pending is not None and self._pending.kind == "train":
+                self._pending = None
+            if self._task is None:
+                return False
+            self._task.cancel.set()
+            self._task.cancelled_at = time.perf_counter()
+            return True
+
+    def has_pending(self) -> bool:
+        """A request that interrupts the running one is waiting."""
+        with self._cond:
+            return self._pending is not None and self._pending_interrupts
+
+    @property
+    def running(self) -> str | None:
+        """The kind of the running request, or None."""
+        with self._cond:
+            return None if self._task is None else self._task.request.kind
+
+    def wait_idle(self, timeout: float = 30.0) -> bool:
+        """Block until nothing runs or waits; False on timeout."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while self._task is not None or self._pending is not None:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(left)
+        return True
+
+    def close(self, timeout: float = 5.0) -> None:
+        with self._cond:
+            self._closed = True
+            self._pending = None
+            if self._task is not None:
+                self._task.cancel.set()
+            self._cond.notify_all()
+        self._thread.join(timeout)
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while self._pending is None and not self._closed:
+                    self._cond.wait()
+                if self._closed:
+                    return
+                task = self._task = Task(self, self._pending)
+                self._pending = None
+            try:
+                self._handler(task)
+            except Exception as exc:  # noqa: BLE001 - a failed request must not kill the worker
+                if self._on_error is not None:
+                    self._on_error(task.request, exc)
+                else:
+                    traceback.print_exc()
+            finally:
+                with self._cond:
+                    self.handled.append(task.request.kind)
+                    self._task = None
+                    self._cond.notify_all()

@@ -1,0 +1,104 @@
+"""Every pair trained in a dashboard session, kept: listed, re-selectable and savable.
+
+A :class:`Run` records what it was trained for (the scenario, so the system, lambda and mixture), the
+budget and seed, how far it got (iterations done of total, finished / stopped / failed) and its best
+validation J. :class:`RunLibrary` keeps them all for the whole session (switching scenario or system
+never drops one) and saves one as a checkpoint (:func:`calm_viz.checkpoint.save_pair`) that
+``calm-viz evaluate --scheduler learned:PATH --estimator learned:PATH`` loads.
+"""
+
+from __future__ import annotations
+
+import math
+import os
+import re
+import threading
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from ..checkpoint import save_pair
+from ..scenarios import Scenario
+
+RUNS_DIR = Path(os.environ.get("CALM_VIZ_RUNS", "runs"))
+"""Where saved runs go (override with the CALM_VIZ_RUNS environment variable)."""
+
+
+def describe(scenario: Scenario) -> str:
+    """``pendulum, lambda 45, weights (0.30, 0.70)``."""
+    weights = ", ".join(f"{w:.2f}" for w in scenario.noise.weights.tolist())
+    return f"{scenario.system_name}, lambda {scenario.lam:g}, weights ({weights})"
+
+
+@dataclass
+class Run:
+    """One training run of this session and the pair it left."""
+
+    id: int
+    pair: Any
+    scenario: Scenario
+    """What it was trained for."""
+    budget: str
+    seed: int
+    done: int
+    total: int
+    status: str
+    """``finished``, ``stopped`` or ``failed``."""
+    J: float | None
+    """Best validation J (on the validation episodes of the scenario it was trained for)."""
+    auto: bool = False
+    """Started by auto-train (from the nearest pair) rather than by Train."""
+    saved_to: Path | None = None
+
+    @property
+    def label(self) -> str:
+        J = "-" if self.J is None or not math.isfinite(self.J) else f"{self.J:.4g}"
+        return f"#{self.id} {describe(self.scenario)} · {self.budget} seed {self.seed} · {self.status} · J {J}"
+
+    def file_name(self) -> str:
+        s = self.scenario
+        weights = "-".join(f"{w:.2f}" for w in s.noise.weights.tolist())
+        return re.sub(r"[^A-Za-z0-9_.=-]", "_", f"run{self.id}-{s.system_name}-lam{s.lam:g}-w{weights}.safetensors")
+
+
+class RunLibrary:
+    """The session's runs in order; safe to read from GUI threads while the worker adds."""
+
+    def __init__(self, runs_dir: str | os.PathLike | None = None):
+        self.runs_dir = Path(runs_dir) if runs_dir is not None else RUNS_DIR
+        self._runs: list[Run] = []
+        self._lock = threading.Lock()
+
+    def add(self, pair, scenario: Scenario, *, budget: str, seed: int, done: int, total: int, status: str,
+            J: float | None, auto: bool = False) -> Run:
+        with self._lock:
+            run = Run(len(self._runs) + 1, pair, scenario, budget, seed, done, total, status, J, auto)
+            self._runs.append(run)
+        return run
+
+    def all(self) -> list[Run]:
+        with self._lock:
+            return list(self._runs)
+
+    def get(self, run_id: int) -> Run:
+        for run in self.all():
+            if run.id == run_id:
+                return run
+        raise KeyError(f"no run #{run_id} in this session")
+
+    def matching(self, scenario: Scenario) -> Run | None:
+        """The best (lowest validation J) run trained for exactly ``scenario``; the latest on a tie."""
+        fits = [r for r in self.all() if r.scenario.matches(scenario) and r.status != "failed"]
+        key = lambda r: (r.J if r.J is not None and math.isfinite(r.J) else math.inf, -r.id)  # noqa: E731
+        return min(fits, key=key) if fits else None
+
+    def save(self, run_id: int, directory: str | os.PathLike | None = None) -> Path:
+        """Write run ``run_id`` as a checkpoint in ``directory`` (default :attr:`runs_dir`)."""
+        run = self.get(run_id)
+        pair = run.pair
+        pair.meta.update({"run": run.id, "budget": run.budget, "seed": run.seed, "iterations_done": run.done,
+                          "iterations_total": run.total, "status": run.status, "validation_J": run.J,
+                          "source": "dashboard"})
+        path = save_pair(pair, Path(directory if directory is not None else self.runs_dir) / run.file_name())
+        run.saved_to = path
+        return path

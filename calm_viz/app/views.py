@@ -1,0 +1,115 @@
+"""Text the dashboard shows, and the parsing of what a user types: pure functions, no GUI.
+
+* :func:`format_status`, :func:`format_progress`, :func:`format_runs`: markdown for the status line,
+  the progress line and the list of this session's runs.
+* :func:`landscape_title`: the landscape's title with each mode's transmit share, wrapped so that it
+  fits any number of modes.
+* :func:`parse_lambda`, :func:`parse_seed`: typed text (scientific notation included) to a value, or
+  a ValueError that says what is accepted; nothing is rounded or changed silently.
+"""
+
+from __future__ import annotations
+
+import math
+
+from .. import figures
+from .evaluation import Progress, Status
+from .worker import SEED_MAX, SOURCE_NONE, SOURCE_PRETRAINED
+
+TITLE_MODES_PER_LINE = 2
+"""Landscape title: this many modes' transmit shares per line."""
+
+
+def weights_label(scenario) -> str:
+    return "(" + ", ".join(f"{w:.2f}" for w in scenario.noise.weights.tolist()) + ")"
+
+
+def landscape_title(what: str, scenario, visited: dict, note: str = "") -> str:
+    """``Landscape: CALM (x) · transmits on`` then, two modes a line, ``33% of mode-1 errors (w 0.30)``."""
+    share = figures.transmit_share_by_mode(visited)
+    w = scenario.noise.weights.tolist()
+    parts = [f"{100 * share[k]:.0f}% of mode {k + 1} (w {w[k]:.2f})" for k in sorted(share) if k < len(w)]
+    rows = [", ".join(parts[i:i + TITLE_MODES_PER_LINE]) for i in range(0, len(parts), TITLE_MODES_PER_LINE)]
+    head = f"Landscape: {what} · transmits on"
+    return head + "<br>" + ",<br>".join(rows) + (f"<br><i>{note}</i>" if note else "")
+
+
+def parse_lambda(text: str) -> float:
+    """A lambda typed as text: any finite number >= 0 (``0.001``, ``1e-3``, ``1E9``)."""
+    try:
+        value = float(str(text).strip())
+    except ValueError:
+        raise ValueError(f"lambda must be a finite number >= 0 (1e-3 and 2.5E2 work), got {str(text)[:40]!r}") from None
+    if not math.isfinite(value) or value < 0:
+        raise ValueError(f"lambda must be a finite number >= 0, got {str(text)[:40]!r}")
+    return value
+
+
+def parse_seed(text: str) -> int:
+    """A seed typed as text: an integer in 0..SEED_MAX (``42``, ``1e6``); ``1.5`` or ``2**64`` are refused."""
+    raw = str(text).strip()
+    try:
+        value = int(raw)
+    except ValueError:
+        try:
+            f = float(raw)
+        except ValueError:
+            f = math.nan
+        if not (math.isfinite(f) and f.is_integer()):
+            raise ValueError(f"seed must be an integer in 0..{SEED_MAX}, got {raw[:40]!r}") from None
+        value = int(f)
+    if not 0 <= value <= SEED_MAX:
+        raise ValueError(f"seed must be an integer in 0..{SEED_MAX} (2**32 - 1), got {raw[:40]!r}")
+    return value
+
+
+def format_status(status: Status) -> str:
+    """The status line (markdown)."""
+    lines = []
+    if status.J is not None and not math.isfinite(status.J):
+        lines.append("⚠️ **J_500** is not finite: the estimate ran away in some episodes")
+    elif status.J is not None:
+        lines.append(f"**J_500** {figures.format_interval(status.J, status.J_ci95)} · **transmissions** "
+                     f"{status.transmissions:.1f}/500 (rate {status.transmission_rate:.3f}) · {status.episodes} episodes")
+    if status.source == SOURCE_NONE:
+        lines.append("**pair**: none — showing the best threshold + linear baseline; "
+                     "**not trained for these settings** (press Train)")
+    else:
+        who = f"pretrained `{status.name}`" if status.source == SOURCE_PRETRAINED else f"trained now ({status.name})"
+        if status.trained_for_settings:
+            lines.append(f"**pair**: {who}, trained for these settings")
+        else:
+            near = "**nearest pair**" if status.nearest else "**pair**"
+            lines.append(f"{near}: {who}, **not trained for these settings** "
+                         f"(trained for {status.trained_for}; press Train)")
+    lines.append(f"settings: {status.scenario}")
+    if status.diverged:
+        lines.append(f"⚠️ {status.diverged} episodes diverged (states clamped)")
+    if status.state == "training":
+        lines.append("_training ..._")
+    elif status.state == "evaluating":
+        lines.append("_refining ..._")
+    return "  \n".join(lines)
+
+
+def format_progress(p: Progress) -> str:
+    """The progress line: live numbers while running, and what a run ended as once it has."""
+    J = "-" if p.J is None else f"{p.J:.4g}"
+    if p.state == "running":
+        eta = "-" if p.eta_s is None else f"{p.eta_s:.0f} s"
+        return (f"**{p.phase}** (outer {p.outer}), {p.done}/{p.total} iterations, ETA {eta}, "
+                f"validation J {J}, {p.steps_per_s:.0f} steps/s")
+    ended = {"finished": "finished", "stopped": "**stopped**", "failed": "**failed**"}.get(p.state, p.state)
+    return f"{ended} after {p.done}/{p.total} iterations, validation J {J}"
+
+
+def format_runs(runs: list) -> str:
+    """This session's runs as a markdown list (newest first)."""
+    if not runs:
+        return "_no runs yet: Train (or auto-train) adds one here_"
+    lines = []
+    for run in reversed(runs):
+        saved = f" · saved `{run.saved_to}`" if run.saved_to else ""
+        auto = " · auto" if run.auto else ""
+        lines.append(f"- {run.label} · {run.done}/{run.total} iterations{auto}{saved}")
+    return "\n".join(lines)

@@ -33,10 +33,10 @@ from .scenarios import Scenario
 
 FIT_ITERS = 4
 """Fixed-point iterations of the offset fit (rollout, refit) per start and tau."""
-FIT_EPISODES = 48
+FIT_EPISODES = 32
 """Episodes per (start, tau) block in the fit."""
-FIT_TAUS = 16
-"""Thresholds in the fit's grid (a log grid, as the threshold family's)."""
+FIT_TAUS = 40
+"""Thresholds in the fit's grid: the threshold family's log grid (metrics.default_taus)."""
 FIT_SEED = 2_000_003
 """The fit uses seed + FIT_SEED, never the evaluation episodes."""
 MIN_COUNT = 20
@@ -55,12 +55,18 @@ class OffsetFit:
         return OffsetEstimator(scenario.system, self.offsets[start, tau])
 
 
+LINEAR_START = "linear estimator (not refitted)"
+"""The first start keeps the linear estimator's offset G E[w] at every age: the family then contains
+threshold + linear on the same grid, so offset + threshold is never worse than it."""
+
+
 def start_offsets(scenario: Scenario) -> tuple[tuple[str, ...], torch.Tensor]:
-    """(names, (S, n) offsets) of the fit's starting points: the mixture mean, then each mode's mean."""
+    """(names, (S, n) offsets) of the fit's starting points: the linear estimator (kept as it is), the
+    mixture mean and each mode's mean (refitted)."""
     G = scenario.system.noise_gain.double()
     noise = scenario.noise
-    names = ("mixture mean",) + tuple(f"mode {m + 1} mean" for m in range(noise.n_modes))
-    rows = [G @ noise.mean()] + [G @ noise.means[m] for m in range(noise.n_modes)]
+    names = (LINEAR_START, "mixture mean") + tuple(f"mode {m + 1} mean" for m in range(noise.n_modes))
+    rows = [G @ noise.mean(), G @ noise.mean()] + [G @ noise.means[m] for m in range(noise.n_modes)]
     return names, torch.stack(rows).float()
 
 
@@ -101,11 +107,12 @@ def fit(scenario: Scenario, taus=None, *, episodes: int = FIT_EPISODES, horizon:
     draws = draw(scenario, episodes, horizon, seed + FIT_SEED).repeat(blocks)
     tau_per_episode = torch.as_tensor(np.tile(taus, S)).repeat_interleave(episodes)
     scheduler = ThresholdScheduler(tau_per_episode)
+    fixed = torch.tensor([name == LINEAR_START for name in names]).repeat_interleave(K)
     for _ in range(iters):
         est = OffsetEstimator(scenario.system, offsets.repeat_interleave(episodes, dim=0))
         with torch.inference_mode():
             record = simulate(scenario, scheduler, est, draws)
-        offsets = refit(scenario.system, record, offsets, blocks)
+        offsets = torch.where(fixed[:, None, None], offsets, refit(scenario.system, record, offsets, blocks))
     return OffsetFit(taus, names, offsets.reshape(S, K, AOI_CAP + 1, n))
 
 

@@ -199,11 +199,20 @@ def build_one(spec: Spec) -> dict:
             "train_seconds": round(time.perf_counter() - t0, 2), "scenario_record": scenario.to_dict()}
 
 
-def rebuild_all(jobs: int = 2, only: list[str] | None = None) -> int:
-    """Retrain every pretrained pair (or those named in ``only``) with ``jobs`` processes."""
-    import multiprocessing as mp
+def _build_entry(spec: Spec) -> dict:
+    """:func:`build_one` as a sweep task: its index entry under ``entry``."""
+    return {"entry": build_one(spec)}
 
-    from tqdm import tqdm
+
+def rebuild_all(jobs: int = 2, only: list[str] | None = None) -> int:
+    """Retrain every pretrained pair (or those named in ``only``) with ``jobs`` processes.
+
+    A sweep (:func:`calm_viz.sweep.run_tasks`, local process pool) of :func:`build_one` over
+    :func:`specs`: a failed pair is reported and keeps its old entry, the others are still rebuilt;
+    Ctrl-C keeps the pairs finished so far. The index is written in :func:`specs` order either way."""
+    import tempfile
+
+    from .sweep import run_tasks
 
     todo = specs()
     if only:
@@ -215,14 +224,20 @@ def rebuild_all(jobs: int = 2, only: list[str] | None = None) -> int:
     # the slow (full CALM) pairs first, so the two processes finish together
     todo.sort(key=lambda s: s.kind != "calm")
     PRETRAINED_DIR.mkdir(parents=True, exist_ok=True)
-    keep = {e["name"]: e for e in load_index()} if only else {}
+    old = {e["name"]: e for e in load_index()}
+    keep = dict(old) if only else {}
     t0 = time.perf_counter()
-    ctx = mp.get_context("spawn")
-    with ctx.Pool(processes=jobs) as pool, tqdm(total=len(todo), desc="pretrained", unit="pair") as bar:
-        for entry in pool.imap_unordered(build_one, todo):
-            keep[entry["name"]] = entry
-            bar.set_postfix_str(f"{entry['name']} J={entry['metrics']['cost_mean']:.1f}")
-            bar.update()
+    with tempfile.TemporaryDirectory(prefix="calm-viz-rebuild-") as tmp:
+        summary = run_tasks(_build_entry, [(s.name, s, {}) for s in todo], Path(tmp) / "results.jsonl", jobs=jobs,
+                            desc="pretrained", unit="pair",
+                            postfix=lambda row: f"{row['name']} J={row['entry']['metrics']['cost_mean']:.1f}")
+    for row in summary.finished:
+        keep[row["name"]] = row["entry"]
+    incomplete = summary.failed or summary.interrupted
+    if incomplete:  # unbuilt pairs keep their old entries
+        for name in {s.name for s in todo} - {row["name"] for row in summary.finished}:
+            if name in old:
+                keep[name] = old[name]
     order = [s.name for s in specs()]
     for name in set(keep) - set(order):  # entries that are no longer specified
         stale = PRETRAINED_DIR / f"{name}.safetensors"
@@ -233,5 +248,8 @@ def rebuild_all(jobs: int = 2, only: list[str] | None = None) -> int:
     with open(index_path(), "w") as f:
         json.dump(entries, f, indent=1)
         f.write("\n")
-    print(f"rebuilt {len(todo)} pairs in {time.perf_counter() - t0:.1f} s with {jobs} processes -> {index_path()}")
-    return 0
+    for row in summary.failed:
+        print(f"failed: {row['name']}: {row.get('error')}")
+    print(f"rebuilt {len(summary.finished)} of {len(todo)} pairs in {time.perf_counter() - t0:.1f} s with {jobs} "
+          f"processes -> {index_path()}" + ("; interrupted" if summary.interrupted else ""))
+    return summary.exit_code

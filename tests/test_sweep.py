@@ -1,0 +1,178 @@
+"""calm-viz sweep: grids and sweep files, the local and Ray backends on the same 4 tiny runs, an
+isolated failure, resume (after a failure, a cut line and Ctrl-C), the front of a sweep."""
+
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from dataclasses import fields
+from pathlib import Path
+
+import pytest
+
+from calm_viz import sweep
+from calm_viz.train import TrainConfig
+from calm_viz.scenarios import get_scenario
+
+SMALL = {"pretrain_iters": 2, "ppo_iters": 2, "est_iters": 2, "n_envs": 16, "est_batch": 16, "horizon": 20,
+         "val_episodes": 16, "val_horizon": 80, "hidden": 8}
+"""Overrides of the tiny budget that keep a run near a second."""
+if "starts" in {f.name for f in fields(TrainConfig)}:
+    SMALL["starts"] = "paper"  # Algorithm 1's start only (no baseline fits)
+EVAL = 8
+
+
+def _four_runs():
+    return sweep.expand_grid("pendulum-2mode", lam=[5.0, 45.0], weights=[[0.3, 0.7]], flip=True, seed=0,
+                             budget="tiny", overrides=SMALL, eval_episodes=EVAL)
+
+
+def test_grid_names_flips_and_sweep_files(tmp_path):
+    runs = _four_runs()
+    assert len(runs) == 4
+    assert sorted((r["lam"], tuple(r["weights"])) for r in runs) == [
+        (5.0, (0.3, 0.7)), (5.0, (0.7, 0.3)), (45.0, (0.3, 0.7)), (45.0, (0.7, 0.3))]
+    assert all(r["config"]["pretrain_iters"] == 2 and r["config"]["budget"] == "tiny" for r in runs)
+    assert all(r["scenario"]["noise"]["weights"] == r["weights"] and r["scenario"]["lam"] == r["lam"] for r in runs)
+    assert len({r["name"] for r in runs}) == 4
+    # the name carries a digest of the run: a changed run is a new run
+    other = sweep.expand_grid("pendulum-2mode", lam=[5.0], weights=[[0.3, 0.7]], overrides={**SMALL, "hidden": 16},
+                              eval_episodes=EVAL)
+    assert other[0]["name"] not in {r["name"] for r in runs}
+
+    toml = tmp_path / "study.toml"
+    toml.write_text('scenario = "pendulum-2mode"\nlam = [5.0, 45.0]\nweights = [[0.3, 0.7]]\nflip = true\n'
+                    f'budget = "tiny"\neval_episodes = {EVAL}\n[overrides]\n'
+                    + "".join(f"{k} = {v}\n" for k, v in SMALL.items()))
+    from_toml = sweep.runs_from_doc(sweep.read_sweep_file(toml))
+    jsn = tmp_path / "study.json"
+    jsn.write_text(json.dumps({"runs": [{"scenario": "pendulum-2mode", "lam": lam, "weights": [[0.3, 0.7]],
+                                         "flip": True} for lam in (5.0, 45.0)],
+                               "budget": "tiny", "eval_episodes": EVAL, "overrides": SMALL}))
+    from_json = sweep.runs_from_doc(sweep.read_sweep_file(jsn))
+    assert sorted(r["name"] for r in from_toml) == sorted(r["name"] for r in from_json) == sorted(r["name"] for r in runs)
+
+    scenario_file = Path(__file__).resolve().parent.parent / "examples" / "vdp-2mode.toml"
+    if scenario_file.is_file():
+        r = sweep.expand_grid(str(scenario_file), seed=[0, 1], eval_episodes=EVAL)
+        assert len(r) == 2 and r[0]["scenario"]["system_spec"]
+
+    for bad, msg in (({"scenario": "pendulum-2mode", "lamda": 3}, "unknown key"),
+                     ({"scenario": "no-such"}, "unknown scenario"),
+                     ({"scenario": "pendulum-2mode", "overrides": {"no_such_field": 1}}, "override"),
+                     ({"scenario": "pendulum-2mode", "seed": -1}, "seed"),
+                     ({"scenario": "pendulum-2mode", "weights": [[1, 1, 1]]}, "weights")):
+        with pytest.raises(ValueError, match=msg):
+            sweep.runs_from_doc(bad)
+
+
+@pytest.fixture(scope="module")
+def local_sweep(tmp_path_factory):
+    """The 4 runs on the local pool, one of them failing (its checkpoint path is a non-empty folder)."""
+    directory = tmp_path_factory.mktemp("sweep-local")
+    runs = _four_runs()
+    blocked = directory / sweep.CHECKPOINT_DIR / f"{runs[1]['name']}.safetensors"
+    (blocked / "in-the-way").mkdir(parents=True)
+    t0 = time.perf_counter()
+    first = sweep.run_sweep(runs, directory, jobs=2, quiet=True)
+    seconds = time.perf_counter() - t0
+    return directory, runs, blocked, first, seconds
+
+
+def test_local_sweep_isolates_a_failure_and_resumes(local_sweep):
+    directory, runs, blocked, first, _ = local_sweep
+    assert len(first.finished) == 3 and len(first.failed) == 1 and first.exit_code == 1
+    failed = first.failed[0]
+    assert failed["name"] == runs[1]["name"] and failed["error"] and "Traceback" in failed["traceback"]
+    rows = sweep.load_results(directory)
+    assert len(rows) == 4
+    for row in rows:
+        for key in ("scenario", "config", "seed", "budget", "wall_s", "finished_at"):
+            assert key in row
+    done = [r for r in rows if r["status"] == "finished"]
+    assert all((directory / r["checkpoint"]).is_file() and r["metrics"]["episodes"] == EVAL for r in done)
+
+    import shutil
+    shutil.rmtree(blocked)
+    second = sweep.run_sweep(runs, directory, jobs=2, quiet=True)
+    assert len(second.skipped) == 3 and [r["name"] for r in second.finished] == [runs[1]["name"]]
+    rows = sweep.load_results(directory)
+    assert len(rows) == 4 and all(r["status"] == "finished" for r in rows)
+    assert len((directory / sweep.RESULTS_FILE).read_text().splitlines()) == 5  # appended, never rewritten
+
+
+def test_front_entries_load_and_reproduce_the_metrics(local_sweep):
+    from calm_viz.metrics import evaluate
+    from calm_viz.pretrained import load_entry
+
+    directory = local_sweep[0]
+    s = get_scenario("pendulum-2mode")  # weights (0.3, 0.7), lambda 45
+    front = sweep.front_entries(directory, s)
+    assert [e["lam"] for e in front] == [5.0, 45.0]
+    assert all(e["weights"] == [0.3, 0.7] and Path(e["checkpoint"]).is_absolute() for e in front)
+    flipped = sweep.front_entries(directory, s.with_weights([0.7, 0.3]).with_lam(1.0))
+    assert [e["lam"] for e in flipped] == [5.0, 45.0] and all(e["weights"] == [0.7, 0.3] for e in flipped)
+    assert sweep.front_entries(directory, get_scenario("vdp-2mode")) == []
+    entry = front[1]
+    pair = load_entry(entry)
+    again = evaluate(s, pair.scheduler, pair.estimator, episodes=EVAL, seed=0)
+    assert again["cost_mean"] == pytest.approx(entry["metrics"]["cost_mean"], rel=1e-9)
+
+
+def test_cut_last_line_is_ignored(tmp_path):
+    rows = [{"name": "a", "status": "finished"}, {"name": "b", "status": "failed"}, {"name": "b", "status": "finished"}]
+    (tmp_path / sweep.RESULTS_FILE).write_text("".join(json.dumps(r) + "\n" for r in rows) + '{"name": "c", "sta')
+    got = sweep.load_results(tmp_path)
+    assert [(r["name"], r["status"]) for r in got] == [("a", "finished"), ("b", "finished")]
+
+
+def test_ray_backend_gives_the_same_runs(local_sweep, tmp_path):
+    try:
+        import ray
+    except ModuleNotFoundError:
+        if os.environ.get("CI"):
+            pytest.fail("CI is set but ray (the [ray] extra) is not installed")
+        pytest.skip("ray is not installed (pip install -e '.[ray]')")
+    directory, runs = local_sweep[0], local_sweep[1]
+    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)
+    try:
+        t0 = time.perf_counter()
+        result = sweep.run_sweep(runs, tmp_path, backend="ray", jobs=2, quiet=True)
+        seconds = time.perf_counter() - t0
+    finally:
+        ray.shutdown()
+    assert len(result.finished) == 4 and not result.failed
+    local = {r["name"]: r for r in sweep.load_results(directory)}
+    for row in sweep.load_results(tmp_path):
+        assert row["metrics"]["cost_mean"] == local[row["name"]]["metrics"]["cost_mean"]  # same seeds, same pair
+    print(f"ray: 4 runs in {seconds:.1f} s (local pool: {local_sweep[4]:.1f} s incl. one failure)")
+
+
+def test_ctrl_c_keeps_finished_runs_and_resume_completes(tmp_path):
+    """A sweep in a subprocess is interrupted (SIGINT to its process group, like Ctrl-C in a terminal)
+    after its first finished run; the finished rows stay, and a second call runs only the rest."""
+    lams = ["1", "2", "3", "4", "5"]
+    sets = [a for k, v in SMALL.items() for a in ("--set", f"{k}={v}")]
+    cmd = [sys.executable, "-m", "calm_viz.sweep", "--out", str(tmp_path), "--scenario", "pendulum-2mode",
+           "--lam", *lams, "--eval-episodes", str(EVAL), "--jobs", "1", "--quiet", *sets]
+    proc = subprocess.Popen(cmd, start_new_session=True, stderr=subprocess.PIPE, text=True)
+    results = tmp_path / sweep.RESULTS_FILE
+    deadline = time.monotonic() + 60
+    while time.monotonic() < deadline and not (results.is_file() and results.read_text().count("\n") >= 1):
+        assert proc.poll() is None, proc.stderr.read()
+        time.sleep(0.1)
+    os.killpg(proc.pid, signal.SIGINT)
+    rc = proc.wait(timeout=30)
+    err = proc.stderr.read()
+    assert rc == 130, err
+    assert "interrupted" in err
+    kept = sweep.load_results(tmp_path)
+    assert 1 <= len(kept) < len(lams) and all(r["status"] == "finished" for r in kept)
+    runs = sweep.expand_grid("pendulum-2mode", lam=[float(v) for v in lams], budget="tiny", overrides=SMALL,
+                             eval_episodes=EVAL)
+    second = sweep.run_sweep(runs, tmp_path, jobs=2, quiet=True)
+    assert sorted(second.skipped) == sorted(r["name"] for r in kept)
+    assert len(second.finished) == len(lams) - len(kept) and not second.failed
+    assert len(sweep.load_results(tmp_path)) == len(lams)

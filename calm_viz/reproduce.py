@@ -92,6 +92,7 @@ ROW_LABELS = {
     "ppo_linear": "PPO scheduler + linear (stage one)",
     "threshold_calm_estimator": "threshold + CALM estimator (best tau)",
     "periodic_calm_estimator": "periodic + CALM estimator (best k)",
+    "calm_sweep": "CALM sweep (best pair of --sweep DIR)",
 }
 
 
@@ -188,13 +189,35 @@ def _write(fig, path: Path) -> Path:
     return path
 
 
+def add_sweep_front(res: dict, directory, episodes: int = 200, seed: int = 0) -> dict:
+    """Add a sweep directory's pairs on this scenario's system and mixture (``calm-viz sweep``, any
+    lambda) to ``res``: the front ``fronts["calm_sweep"]`` at the scenario's lambda on the same episodes,
+    and the best of them as ``rows["calm_sweep"]`` (paired with the CALM pair)."""
+    from .sweep import front_entries
+
+    s = get_scenario(res["scenario"])
+    family = front_entries(directory, s)
+    res["sweep"] = {"directory": str(directory), "pairs": [e["name"] for e in family]}
+    if not family:
+        return res
+    kw = dict(episodes=episodes, seed=seed, horizon=EVAL_HORIZON)
+    costs = pairs_front(s, [load_entry(e) for e in family], [e["lam"] for e in family], **kw)
+    pair = load_entry(find_pretrained(s))
+    calm, _ = measure(s, pair.scheduler, pair.estimator, **kw)
+    res["fronts"]["calm_sweep"] = _jsonable(costs.front(s.lam))
+    res["rows"]["calm_sweep"] = _row(costs, s.lam, costs.best(s.lam), calm, "trained at lam")
+    return res
+
+
 def run(scenarios=PRESET_NAMES, episodes: int = 200, seed: int = 0, out: Path | None = None,
-        figures_dir: Path | None = None, quiet: bool = False) -> list[dict]:
+        figures_dir: Path | None = None, quiet: bool = False, sweep: Path | None = None) -> list[dict]:
     t0 = time.perf_counter()
     entries = load_index()
     results = []
     for name in scenarios:
         res = reproduce_scenario(name, episodes, seed, entries)
+        if sweep is not None:
+            add_sweep_front(res, sweep, episodes, seed)
         results.append(res)
         if not quiet:
             print(_console_block(res), flush=True)
@@ -236,6 +259,8 @@ def register_cli(sub) -> None:
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("artifacts"), help="folder for reproduce.json and reproduce.md")
     p.add_argument("--figures", type=Path, default=None, metavar="DIR", help="also export figures as HTML here")
+    p.add_argument("--sweep", type=Path, default=None, metavar="DIR",
+                   help="a calm-viz sweep directory: its pairs on each scenario's mixture as an extra CALM front")
     p.set_defaults(func=_cmd)
 
 
@@ -244,8 +269,10 @@ def _cmd(args) -> int:
 
     if args.episodes < 2 or args.seed < 0:
         raise CliError("--episodes must be >= 2 and --seed >= 0")
+    if args.sweep is not None and not (args.sweep / "results.jsonl").is_file():
+        raise CliError(f"--sweep {str(args.sweep)!r} is not a sweep directory (no results.jsonl)")
     try:
-        run(args.scenario, args.episodes, args.seed, args.out, args.figures)
+        run(args.scenario, args.episodes, args.seed, args.out, args.figures, sweep=args.sweep)
     except ValueError as exc:
         raise CliError(str(exc)) from None
     return 0

@@ -45,7 +45,7 @@ def test_grid_names_flips_and_sweep_files(tmp_path):
     toml = tmp_path / "study.toml"
     toml.write_text('scenario = "pendulum-2mode"\nlam = [5.0, 45.0]\nweights = [[0.3, 0.7]]\nflip = true\n'
                     f'budget = "tiny"\neval_episodes = {EVAL}\n[overrides]\n'
-                    + "".join(f"{k} = {v}\n" for k, v in SMALL.items()))
+                    + "".join(f"{k} = {json.dumps(v)}\n" for k, v in SMALL.items()))
     from_toml = sweep.runs_from_doc(sweep.read_sweep_file(toml))
     jsn = tmp_path / "study.json"
     jsn.write_text(json.dumps({"runs": [{"scenario": "pendulum-2mode", "lam": lam, "weights": [[0.3, 0.7]],
@@ -78,25 +78,26 @@ def local_sweep(tmp_path_factory):
     t0 = time.perf_counter()
     first = sweep.run_sweep(runs, directory, jobs=2, quiet=True)
     seconds = time.perf_counter() - t0
-    return directory, runs, blocked, first, seconds
+    rows_first = sweep.load_results(directory)
+    import shutil
+    shutil.rmtree(blocked)
+    second = sweep.run_sweep(runs, directory, jobs=2, quiet=True)  # resume: only the failed run again
+    return directory, runs, (first, rows_first), second, seconds
 
 
 def test_local_sweep_isolates_a_failure_and_resumes(local_sweep):
-    directory, runs, blocked, first, _ = local_sweep
+    directory, runs, (first, rows), second, _ = local_sweep
     assert len(first.finished) == 3 and len(first.failed) == 1 and first.exit_code == 1
     failed = first.failed[0]
     assert failed["name"] == runs[1]["name"] and failed["error"] and "Traceback" in failed["traceback"]
-    rows = sweep.load_results(directory)
     assert len(rows) == 4
     for row in rows:
         for key in ("scenario", "config", "seed", "budget", "wall_s", "finished_at"):
             assert key in row
     done = [r for r in rows if r["status"] == "finished"]
+    assert len(done) == 3
     assert all((directory / r["checkpoint"]).is_file() and r["metrics"]["episodes"] == EVAL for r in done)
 
-    import shutil
-    shutil.rmtree(blocked)
-    second = sweep.run_sweep(runs, directory, jobs=2, quiet=True)
     assert len(second.skipped) == 3 and [r["name"] for r in second.finished] == [runs[1]["name"]]
     rows = sweep.load_results(directory)
     assert len(rows) == 4 and all(r["status"] == "finished" for r in rows)
@@ -176,3 +177,17 @@ def test_ctrl_c_keeps_finished_runs_and_resume_completes(tmp_path):
     assert sorted(second.skipped) == sorted(r["name"] for r in kept)
     assert len(second.finished) == len(lams) - len(kept) and not second.failed
     assert len(sweep.load_results(tmp_path)) == len(lams)
+
+
+def test_reproduce_adds_the_sweep_front(local_sweep, tmp_path):
+    from calm_viz import reproduce
+
+    directory = local_sweep[0]
+    res = reproduce.run(["pendulum-2mode"], episodes=8, seed=0, out=tmp_path, quiet=True, sweep=directory)[0]
+    front = res["fronts"]["calm_sweep"]
+    assert front["value"] == [5.0, 45.0] and len(front["cost_mean"]) == 2
+    assert res["rows"]["calm_sweep"]["cost_mean"] == min(front["cost_mean"])
+    assert len(res["sweep"]["pairs"]) == 2
+    assert "CALM sweep" in (tmp_path / "reproduce.md").read_text()
+    from calm_viz.cli import main
+    assert main(["reproduce", "--scenario", "pendulum-2mode", "--sweep", str(tmp_path / "nothing")]) == 2

@@ -7,7 +7,12 @@ import numpy as np
 import pytest
 import torch
 
-gym = pytest.importorskip("gymnasium", reason="the [rl] extra (gymnasium) is not installed")
+try:
+    import gymnasium as gym
+except ModuleNotFoundError:
+    if os.environ.get("CI"):
+        raise  # CI installs the [rl] extra: its tests must run there
+    pytest.skip("the [rl] extra (gymnasium) is not installed", allow_module_level=True)
 
 from gymnasium.utils.env_checker import check_env  # noqa: E402
 
@@ -136,8 +141,12 @@ def test_agent_scheduler_pairs_with_evaluate():
 
 
 def test_sb3_ppo_learns():
-    pytest.importorskip("stable_baselines3", reason="the [rl] extra (stable-baselines3) is not installed")
-    from stable_baselines3 import PPO
+    try:
+        from stable_baselines3 import PPO
+    except ModuleNotFoundError:
+        if os.environ.get("CI"):
+            raise
+        pytest.skip("the [rl] extra (stable-baselines3) is not installed")
 
     s = get_scenario("pendulum-2mode")
     lin = LinearEstimator(s.system, s.noise)

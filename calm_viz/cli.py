@@ -213,6 +213,8 @@ def cmd_evaluate(args) -> int:
                               horizon=args.horizon, sample=args.sample, return_record=True)
     out = {"scenario": scenario.name, "system": scenario.system_name, "scheduler": args.scheduler,
            "estimator": args.estimator, **result, "noise": scenario.noise.to_dict()}
+    from .metrics import beyond_training_range
+    out["beyond_training_range"] = beyond_training_range(record, estimator)
     problem = _nonfinite_reason(out, record)
     if args.json:
         doc = _json_safe(out)
@@ -229,6 +231,9 @@ def cmd_evaluate(args) -> int:
         print(f"per step   error {out['error_per_step']:.4f}, transmission rate {out['transmission_rate']:.4f}")
         if out["diverged_episodes"]:
             print(f"warning    {out['diverged_episodes']} episodes diverged (states clamped)")
+        if out["beyond_training_range"]:
+            print(f"warning    on {100 * out['beyond_training_range']:.1f}% of steps the estimate left the range of "
+                  "states seen in training (the residual network extrapolates there)")
     if problem:
         print(f"calm-viz evaluate: error: {problem}", file=sys.stderr)
         return 1

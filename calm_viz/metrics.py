@@ -142,6 +142,15 @@ class Costs:
         return {"diff_mean": mean, "diff_ci95": half, "ratio": float(a.mean() / b.mean()) if b.mean() else math.nan}
 
 
+def beyond_training_range(record: Record, estimator) -> float | None:
+    """Share of steps whose estimate left the range of states met in training (``x_seen``), for a
+    learned estimator that reads the state (None otherwise: an age-only residual cannot drift there)."""
+    seen = getattr(estimator, "x_seen", None)
+    if seen is None or getattr(estimator, "inputs", "age") == "age" or not bool((seen > 0).any()):
+        return None
+    return float((record.xhat.abs() > seen).any(-1).double().mean())
+
+
 def summarize(record: Record, lam: float, discount: float = EVAL_DISCOUNT) -> dict:
     """The headline numbers of a record at price ``lam``."""
     return Costs.of(record, discount=discount).summary(lam)
@@ -175,15 +184,34 @@ def evaluate(scenario: Scenario, scheduler, estimator, *, episodes: int = 200, s
 
 # --------------------------------------------------------------------------------------- landscape
 def landscape(scheduler, *, extent: float | tuple[float, float, float, float] = 10.0, resolution: int = 101,
-              dims: tuple[int, int] = (0, 1), dim: int = 2, fixed=None) -> dict:
+              dims: tuple[int, ...] | None = None, dim: int | None = None, fixed=None) -> dict:
     """Transmission probability on a grid of lookahead errors.
 
-    For n > 2 it is a slice through coordinates ``dims``, the others held at ``fixed`` (n,)
-    (default 0). Returns ``{"e1": (R,), "e2": (R,), "prob": (R, R) [row = e2, column = e1], "dims"}``.
+    ``dim`` defaults to the scheduler's own (``scheduler.dim``), else 2. For n = 1 the grid is a line
+    (``e2`` has one point, 0, and ``prob`` one row); for n > 2 it is a slice through coordinates ``dims``
+    (default (0, 1)), the others held at ``fixed`` (n,) (default 0). Returns
+    ``{"e1": (R,), "e2": (R,) or (1,), "prob": (R2, R) [row = e2, column = e1], "dims"}``.
     """
+    if dim is None:
+        dim = int(getattr(scheduler, "dim", 2))
+    own = getattr(scheduler, "dim", None)
+    if own is not None and own != dim:
+        raise ValueError(f"landscape: the scheduler is for a {own}-D system, dim={dim} was given")
+    if not isinstance(dim, int) or dim < 1:
+        raise ValueError(f"landscape: dim must be an integer >= 1, got {dim!r}")
     if isinstance(extent, (int, float)):
         extent = (-extent, extent, -extent, extent)
     x_lo, x_hi, y_lo, y_hi = extent
+    dims = ((0,) if dim == 1 else (0, 1)) if dims is None else tuple(dims)
+    if dim == 1:
+        if dims != (0,) and dims != (0, 0):
+            raise ValueError(f"dims of a 1-D landscape must be (0,), got {dims}")
+        e1 = torch.linspace(x_lo, x_hi, resolution)
+        with torch.no_grad():
+            p = scheduler.transmit_prob(e1[:, None], 1, torch.zeros(resolution, dtype=torch.long))
+        return {"e1": e1.numpy(), "e2": np.zeros(1, dtype=np.float32), "prob": p.reshape(1, -1).numpy(), "dims": (0, 0)}
+    if len(dims) != 2:
+        raise ValueError(f"dims must be two different coordinates in 0..{dim - 1}, got {dims}")
     i, j = dims
     if not (0 <= i < dim and 0 <= j < dim and i != j):
         raise ValueError(f"dims must be two different coordinates in 0..{dim - 1}, got {dims}")
@@ -209,7 +237,8 @@ LANDSCAPE_MARGIN = 0.15
 def error_extent(record: Record, dims=(0, 1)) -> tuple[float, float, float, float]:
     """A landscape range (x_lo, x_hi, y_lo, y_hi) that holds the visited lookahead errors (t >= 1)
     of coordinates ``dims``; finite and non-empty for any record."""
-    e = record.e[1:].reshape(-1, record.e.shape[-1]).double().numpy()[:, list(dims)]
+    dims = list(dims) if record.e.shape[-1] > 1 else [0, 0]
+    e = record.e[1:].reshape(-1, record.e.shape[-1]).double().numpy()[:, dims]
     e = e[np.isfinite(e).all(1)]
     if len(e) == 0:
         return (-1.0, 1.0, -1.0, 1.0)

@@ -23,6 +23,7 @@ import numpy as np
 from .metrics import (EVAL_HORIZON, PERIODS, Costs, default_taus, error_extent, landscape, measure, pairs_front, sweep,
                       visited_errors)
 from .policies import LinearEstimator, PeriodicScheduler, ThresholdScheduler
+from .baselines import family, offset_threshold
 from .pretrained import find_pretrained, lambda_family, load_entry, load_index
 from .scenarios import PAPER_RESULTS, PRESET_NAMES, get_scenario
 
@@ -43,13 +44,17 @@ def _row(costs: Costs, lam: float, i: int, calm: Costs, label: str | None = None
     return row
 
 
-def reproduce_scenario(name: str, episodes: int = 200, seed: int = 0, entries=None) -> dict:
-    s = get_scenario(name)
+def reproduce_scenario(name: str, episodes: int = 200, seed: int = 0, entries=None, *, scenario=None,
+                       pair=None, pair_name: str = "") -> dict:
+    """Every method on one scenario's episodes. ``scenario`` and ``pair`` (a user scenario and its
+    trained pair) replace the preset ``name`` and its pretrained pair."""
+    s = get_scenario(name) if scenario is None else scenario
     entries = load_index() if entries is None else entries
-    entry = find_pretrained(s, entries=entries)
-    if entry is None:
-        raise ValueError(f"no pretrained CALM pair for {name}; run `calm-viz train --all`")
-    pair = load_entry(entry)
+    if pair is None:
+        entry = find_pretrained(s, entries=entries)
+        if entry is None:
+            raise ValueError(f"no pretrained CALM pair for {name}; run `calm-viz train --all` (or give --pair PATH)")
+        pair, pair_name = load_entry(entry), entry["name"]
     lin = LinearEstimator(s.system, s.noise)
     kw = dict(episodes=episodes, seed=seed, horizon=EVAL_HORIZON)
     taus = default_taus(s, TAU_POINTS)
@@ -69,12 +74,17 @@ def reproduce_scenario(name: str, episodes: int = 200, seed: int = 0, entries=No
         rows["ppo_linear"] = _row(measure(s, load_entry(ppo).scheduler, lin, **kw)[0], lam, 0, calm)
     for key, label in (("threshold_calm_estimator", "tau"), ("periodic_calm_estimator", "k")):
         rows[key] = _row(fronts[key], lam, fronts[key].best(lam), calm, label)
+    fitted = offset_threshold(s, seed=seed)
+    fronts["offset_threshold"], _ = family(s, fitted.fit, episodes=episodes, seed=seed)
+    rows["offset_threshold"] = _row(measure(s, fitted.scheduler, fitted.estimator, **kw)[0], lam, 0, calm)
+    rows["offset_threshold"]["param"] = f"tau={fitted.tau:.4g}, from the {fitted.start}"
     paper = PAPER_RESULTS.get(name, {})
     calm_J = rows["calm"]["cost_mean"]
     out = {"scenario": name, "lam": lam, "system": s.system_name, "episodes": episodes, "seed": seed,
-           "horizon": EVAL_HORIZON, "pretrained": entry["name"], "rows": rows,
+           "horizon": EVAL_HORIZON, "pretrained": pair_name, "rows": rows,
            "paper": {k: {"transmissions": v[0], "cost": v[1]} for k, v in paper.items()},
            "calm_over_best_threshold_linear": calm_J / rows["threshold_linear"]["cost_mean"],
+           "calm_over_offset_threshold": calm_J / rows["offset_threshold"]["cost_mean"],
            "fronts": {k: _jsonable(f.front(lam)) for k, f in fronts.items()}}
     if "calm" in paper:
         out["calm_over_paper"] = calm_J / paper["calm"][1]
@@ -86,7 +96,8 @@ def _jsonable(d: dict) -> dict:
 
 
 ROW_LABELS = {
-    "calm": "CALM (pretrained pair)",
+    "calm": "CALM (the pair)",
+    "offset_threshold": "offset + threshold (fitted, no learning)",
     "threshold_linear": "threshold + linear (best tau)",
     "periodic_linear": "periodic + linear (best k)",
     "ppo_linear": "PPO scheduler + linear (stage one)",
@@ -122,13 +133,14 @@ def markdown(results: list[dict], meta: dict) -> str:
             name = f"**{label}**" if key == "calm" else label
             lines.append(f"| {res['scenario']} | {res['lam']:g} | {name}{' (' + param + ')' if param else ''} "
                          f"| {tx} | {J} | {diff} | {ptx} | {pJ} |")
-    lines += ["", "| scenario | CALM / paper CALM | CALM / best threshold+linear | paper CALM / best threshold+linear |",
-              "|---|---|---|---|"]
+    lines += ["", "| scenario | CALM / paper CALM | CALM / best threshold+linear | CALM / offset+threshold | "
+              "paper CALM / best threshold+linear |", "|---|---|---|---|---|"]
     for res in results:
         ratio = f"{res['calm_over_paper']:.3f}" if "calm_over_paper" in res else "(no paper number)"
         thr = res["rows"]["threshold_linear"]["cost_mean"]
         paper_vs = f"{res['paper']['calm']['cost'] / thr:.3f}" if "calm" in res["paper"] else ""
-        lines.append(f"| {res['scenario']} | {ratio} | {res['calm_over_best_threshold_linear']:.3f} | {paper_vs} |")
+        lines.append(f"| {res['scenario']} | {ratio} | {res['calm_over_best_threshold_linear']:.3f} | "
+                     f"{res['calm_over_offset_threshold']:.3f} | {paper_vs} |")
     return "\n".join(lines) + "\n"
 
 
@@ -249,12 +261,16 @@ def _console_block(res: dict) -> str:
     if "calm_over_paper" in res:
         lines.append(f"   CALM / paper CALM = {res['calm_over_paper']:.3f}")
     lines.append(f"   CALM / best threshold+linear = {res['calm_over_best_threshold_linear']:.3f}")
+    lines.append(f"   CALM / offset+threshold = {res['calm_over_offset_threshold']:.3f}")
     return "\n".join(lines)
 
 
 def register_cli(sub) -> None:
     p = sub.add_parser("reproduce", help="evaluate the pretrained pairs against every baseline, beside the paper")
     p.add_argument("--scenario", nargs="+", default=list(PRESET_NAMES), choices=list(PRESET_NAMES), metavar="NAME")
+    p.add_argument("--scenario-file", type=Path, default=None, metavar="PATH",
+                   help="your own scenario (docs/scenario-files.md) instead of the presets; needs --pair")
+    p.add_argument("--pair", type=Path, default=None, metavar="PATH", help="with --scenario-file: the trained pair")
     p.add_argument("--episodes", type=int, default=200)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--out", type=Path, default=Path("artifacts"), help="folder for reproduce.json and reproduce.md")
@@ -272,8 +288,32 @@ def _cmd(args) -> int:
     if args.sweep is not None and not (args.sweep / "results.jsonl").is_file():
         raise CliError(f"--sweep {str(args.sweep)!r} is not a sweep directory (no results.jsonl)")
     try:
+        if args.scenario_file is not None:
+            return _cmd_file(args)
         run(args.scenario, args.episodes, args.seed, args.out, args.figures, sweep=args.sweep)
     except ValueError as exc:
         raise CliError(str(exc)) from None
     return 0
 
+
+
+def _cmd_file(args) -> int:
+    """``reproduce --scenario-file F --pair P``: the table for a user scenario and its pair."""
+    from .checkpoint import load_pair
+    from .cli import CliError
+    from .scenarios import load_scenario_file
+
+    if args.pair is None:
+        raise CliError("--scenario-file needs --pair PATH (a pair trained with calm-viz train --scenario-file)")
+    scenario = load_scenario_file(args.scenario_file)
+    pair = load_pair(args.pair, scenario=scenario)
+    res = reproduce_scenario(scenario.name, args.episodes, args.seed, [], scenario=scenario, pair=pair,
+                             pair_name=str(args.pair))
+    print(_console_block(res), flush=True)
+    if args.out is not None:
+        args.out.mkdir(parents=True, exist_ok=True)
+        meta = {"episodes": args.episodes, "seed": args.seed}
+        (args.out / f"reproduce-{scenario.name}.md").write_text(markdown([res], meta))
+        with open(args.out / f"reproduce-{scenario.name}.json", "w") as f:
+            json.dump({"meta": meta, "results": [res]}, f, indent=1)
+    return 0

@@ -1,6 +1,6 @@
 """The one batched simulation core: N episodes of T steps under any scheduler and estimator.
 
-Step order (paper, Algorithm 1; NOTES "Step order"). At each t:
+Step order (paper, Algorithm 1; docs/paper-notes.md "Step order"). At each t:
 
 1. the estimator's prior ``xhat_t`` is known; the scheduler sees ``e_t = x_t - xhat_t``;
 2. it decides ``delta_t``; on a transmission ``xhat_t <- x_t`` and ``t_last <- t``;

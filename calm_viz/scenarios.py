@@ -141,10 +141,33 @@ PAPER_RESULTS = {
 """The paper's reported (transmissions, J_500) per scenario and method (single trajectories)."""
 
 
+_USER: dict[str, Scenario] = {}
+"""Scenarios registered in this process (:func:`register_scenario`), listed after the presets."""
+
+
+def register_scenario(scenario: Scenario) -> None:
+    """Make a user scenario (e.g. from a file) available by name to :func:`get_scenario` and the
+    dashboard's scenario list. A preset's name cannot be taken."""
+    if scenario.name in _PRESETS:
+        raise ValueError(f"scenario name {scenario.name!r} is a preset; rename the scenario file's 'name'")
+    _USER[scenario.name] = scenario
+
+
+def scenario_names() -> tuple[str, ...]:
+    """The presets, then the registered user scenarios."""
+    return PRESET_NAMES + tuple(_USER)
+
+
 def get_scenario(name: str, *, lam: float | None = None, weights=None, system: str | None = None) -> Scenario:
-    """A named preset, optionally with lambda, weights or system (e.g. ``vdp-literal``) overridden."""
+    """A named preset (or registered user scenario), optionally with lambda, weights or system (e.g.
+    ``vdp-literal``, presets only) overridden."""
+    if name in _USER:
+        if system is not None and system != _USER[name].system_name:
+            raise ValueError(f"scenario {name!r} defines its own system; it cannot be replaced by {system!r}")
+        scenario = _USER[name] if lam is None else _USER[name].with_lam(lam)
+        return scenario if weights is None else scenario.with_weights(weights)
     if name not in _PRESETS:
-        raise ValueError(f"unknown scenario {name!r}; valid: {', '.join(PRESET_NAMES)} (or a scenario file)")
+        raise ValueError(f"unknown scenario {name!r}; valid: {', '.join(scenario_names())} (or a scenario file)")
     p = _PRESETS[name]
     sys_name = system or p.system
     scenario = Scenario(name, get_system(sys_name), GaussianMixture(p.weights, p.means, p.covs),
@@ -153,7 +176,7 @@ def get_scenario(name: str, *, lam: float | None = None, weights=None, system: s
 
 
 def describe_scenarios() -> list[tuple[str, str]]:
-    return [(name, p.description) for name, p in _PRESETS.items()]
+    return [(name, p.description) for name, p in _PRESETS.items()] + [(n, s.description) for n, s in _USER.items()]
 
 
 SCENARIO_FILE_MAX_BYTES = 1 << 20

@@ -185,7 +185,7 @@ def _aoi_before(rec: Record) -> tuple[torch.Tensor, torch.Tensor]:
     return before, rec.aoi[-1] + 1
 
 
-def gae(rewards, values, v_last, gamma, lam):
+def gae(rewards, values, v_last, gamma, gae_lambda):
     """Generalised advantage estimation over a truncated horizon (bootstrapped with ``v_last``)."""
     T = rewards.shape[0]
     adv = torch.zeros_like(rewards)
@@ -193,7 +193,7 @@ def gae(rewards, values, v_last, gamma, lam):
     for t in reversed(range(T)):
         v_next = v_last if t == T - 1 else values[t + 1]
         delta = rewards[t] + gamma * v_next - values[t]
-        last = delta + gamma * lam * last
+        last = delta + gamma * gae_lambda * last
         adv[t] = last
     return adv, adv + values
 
@@ -467,6 +467,7 @@ def train(scenario: Scenario, config: TrainConfig | None = None, *, seed: int = 
         return Trainer(scenario, config, seed, init).run(callback, stop, start="warm start")
     if config.starts == "paper":
         return Trainer(scenario, config, seed).run(callback, stop, start="linear (paper)")
+    t0 = time.perf_counter()
     paper = Trainer(scenario, config, seed)
     candidates = start_pairs(paper)
     scored = sorted(((_validation_J(paper, pair), name, pair) for name, pair in candidates), key=lambda c: c[0])
@@ -493,6 +494,7 @@ def train(scenario: Scenario, config: TrainConfig | None = None, *, seed: int = 
         best = TrainResult(pair, best.history, best.status, best.message)
         best.pair.meta = dict(results[-1][2].pair.meta, validation_J=best_J, warm_start=False)
     best.pair.meta.update(start=best_name, validation_J=best_J if math.isfinite(best_J) else None,
+                          train_seconds=time.perf_counter() - t0,
                           starts={k: (v if math.isfinite(v) else None) for k, v in starts.items()})
     status = "stopped" if any(r[2].status == "stopped" for r in results) else best.status
     message = best.message or f"best start: {best_name} (validation J {best_J:.4g})"

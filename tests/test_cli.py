@@ -58,7 +58,7 @@ def test_noise_override_replaces_the_mixture(capsys):
     three = '{"weights": [1.0], "means": [[0, 0, 0]], "covs": [[[1, 0, 0], [0, 1, 0], [0, 0, 1]]]}'
     assert main(["evaluate", "--scenario", "pendulum-2mode", "--noise", three, "--scheduler", "never",
                  "--estimator", "linear"]) == 2
-    assert "noise dimension 3 does not match" in capsys.readouterr().err
+    assert "--noise has dimension 3, the system has 2" in capsys.readouterr().err
 
 
 def test_scenarios_lists_every_preset(capsys):

@@ -74,10 +74,11 @@ def test_progress_reports_and_stop_within_an_iteration(pend):
         if p["phase"] == "pretrain" and p["iteration"] == 2:
             stop.set()
 
-    res = train(pend, get_budget("fast", n_envs=32, est_batch=32, val_episodes=16, val_horizon=50), callback=cb, stop=stop)
+    res = train(pend, get_budget("fast", n_envs=32, est_batch=32, val_episodes=16, horizon=12, val_horizon=50),
+                callback=cb, stop=stop)
     assert res.status == "stopped" and "kept the best pair" in res.message
     assert seen[-1]["phase"] == "done" and seen[-2]["iteration"] == 2
-    keys = {"outer", "phase", "J", "transmission_rate", "approx_kl", "clip_frac", "entropy", "explained_var",
+    keys = {"start", "outer", "phase", "J", "transmission_rate", "approx_kl", "clip_frac", "entropy", "explained_var",
             "steps_per_s", "eta_s", "fraction"}
     assert keys <= seen[1].keys() and seen[1]["approx_kl"] is not None and seen[1]["steps_per_s"] > 0
 
@@ -112,17 +113,34 @@ def test_warm_start_begins_where_the_init_pair_is(pend, trained):
     assert evaluate(target, trained.pair.scheduler, trained.pair.estimator, draws=val)["cost_mean"] == expected
 
 
-def test_gae_bootstraps_at_the_truncation():
+def test_gae_bootstraps_at_the_truncation_and_weighs_by_gae_lambda():
     r = torch.tensor([[1.0], [1.0]])
-    v = torch.tensor([[0.0], [0.0]])
-    adv, ret = gae(r, v, torch.tensor([10.0]), gamma=0.5, lam=1.0)
-    # returns = 1 + 0.5 * (1 + 0.5 * 10)
-    assert ret[0, 0].item() == pytest.approx(1 + 0.5 * (1 + 0.5 * 10))
-    assert ret[1, 0].item() == pytest.approx(1 + 0.5 * 10)
+    v = torch.tensor([[0.0], [0.5]])
+    adv, ret = gae(r, v, torch.tensor([10.0]), gamma=0.5, gae_lambda=0.5)
+    # by hand: delta_1 = 1 + 0.5 * 10 - 0.5 = 5.5, delta_0 = 1 + 0.5 * 0.5 - 0 = 1.25,
+    # A_1 = 5.5, A_0 = delta_0 + gamma * gae_lambda * A_1 = 1.25 + 0.25 * 5.5
+    assert adv[1, 0].item() == pytest.approx(5.5)
+    assert adv[0, 0].item() == pytest.approx(1.25 + 0.25 * 5.5)
+    assert ret[0, 0].item() == pytest.approx(1.25 + 0.25 * 5.5)  # returns = advantages + values
+    assert ret[1, 0].item() == pytest.approx(6.0)
 
 
 @pytest.mark.parametrize("bad, field", [(dict(horizon=0), "horizon"), (dict(gamma=1.5), "gamma"),
-                                        (dict(lr=float("nan")), "lr"), (dict(pretrain_iters=-1), "pretrain_iters")])
+                                        (dict(lr=float("nan")), "lr"), (dict(pretrain_iters=-1), "pretrain_iters"),
+                                        (dict(val_horizon=100), "val_horizon"), (dict(starts="some"), "starts"),
+                                        (dict(est_inputs="x"), "est_inputs")])
 def test_bad_config_names_the_field(bad, field):
     with pytest.raises(ValueError, match=f"TrainConfig.{field}"):
         get_budget("tiny", **bad)
+
+
+def test_multi_start_keeps_the_best_start_and_records_it(pend):
+    """At lambda 2 the paper's start stays always-transmit; the offset starts find the silent mode and win."""
+    low = pend.with_lam(2.0)
+    res = train(low, get_budget("tiny"), seed=0)
+    meta = res.pair.meta
+    assert meta["start"].startswith("offset + threshold")
+    assert meta["validation_J"] == min(v for v in meta["starts"].values() if v is not None)
+    assert meta["starts"]["always transmit"] > meta["validation_J"] * 1.2
+    out = evaluate(low, res.pair.scheduler, res.pair.estimator, episodes=64, seed=0)
+    assert out["transmission_rate"] < 0.7 and out["cost_mean"] < 0.8 * 2.0 * sum(0.9999 ** t for t in range(500))

@@ -353,10 +353,11 @@ def _lock(directory: Path):
 
 
 def run_tasks(fn: Callable[[Any], dict], tasks: list[tuple[str, Any, dict]], results: Path, *,
-              backend: str = "local", jobs: int = 2, address: str | None = None, desc: str = "sweep",
+              backend: "str | LocalBackend | RayBackend" = "local", jobs: int = 2, address: str | None = None, desc: str = "sweep",
               unit: str = "run", quiet: bool = False, postfix: Callable[[dict], str] | None = None) -> Summary:
     """Run ``fn(payload)`` for each task ``(name, payload, row)`` not already finished in ``results``
-    (a JSON-lines table), on ``backend`` with ``jobs`` workers; append ``{name, status, **row, **fn's
+    (a JSON-lines table), on ``backend`` (a name, with ``jobs`` workers, or a backend object the caller
+    keeps and shuts down: its workers stay warm across calls); append ``{name, status, **row, **fn's
     dict, wall_s, finished_at, worker}`` as each one ends. Ctrl-C ends the workers and returns with
     ``interrupted`` set. ``fn`` must be importable (a module-level function)."""
     from tqdm import tqdm
@@ -376,7 +377,8 @@ def run_tasks(fn: Callable[[Any], dict], tasks: list[tuple[str, Any, dict]], res
                 todo.append((name, payload, row))
         if not todo:
             return summary
-        pool = make_backend(backend, jobs, address)
+        own = isinstance(backend, str)
+        pool = make_backend(backend, jobs, address) if own else backend
         handles: dict = {}
         bar = tqdm(total=len(todo), desc=desc, unit=unit, disable=quiet, dynamic_ncols=True)
         try:
@@ -394,7 +396,8 @@ def run_tasks(fn: Callable[[Any], dict], tasks: list[tuple[str, Any, dict]], res
                     elif postfix is not None:
                         bar.set_postfix_str(postfix(record), refresh=False)
                     bar.update()
-            pool.shutdown()
+            if own:
+                pool.shutdown()
         except KeyboardInterrupt:
             summary.interrupted = True
             if isinstance(pool, RayBackend):
@@ -412,9 +415,10 @@ def run_tasks(fn: Callable[[Any], dict], tasks: list[tuple[str, Any, dict]], res
 
 
 # ---------------------------------------------------------------------------------------- sweeps
-def run_sweep(runs: list[dict], directory, *, backend: str = "local", jobs: int = 2, address: str | None = None,
+def run_sweep(runs: list[dict], directory, *, backend="local", jobs: int = 2, address: str | None = None,
               quiet: bool = False) -> Summary:
-    """Run a study (runs from :func:`expand_grid` / :func:`runs_from_doc`) into ``directory``."""
+    """Run a study (runs from :func:`expand_grid` / :func:`runs_from_doc`) into ``directory``; see
+    :func:`run_tasks` for ``backend``."""
     directory = Path(directory).resolve()
     (directory / CHECKPOINT_DIR).mkdir(parents=True, exist_ok=True)
     names = [r["name"] for r in runs]

@@ -69,19 +69,27 @@ def test_grid_names_flips_and_sweep_files(tmp_path):
 
 
 @pytest.fixture(scope="module")
-def local_sweep(tmp_path_factory):
+def pool():
+    """One local pool for the module: its spawned workers import torch once."""
+    backend = sweep.LocalBackend(2)
+    yield backend
+    backend.shutdown()
+
+
+@pytest.fixture(scope="module")
+def local_sweep(tmp_path_factory, pool):
     """The 4 runs on the local pool, one of them failing (its checkpoint path is a non-empty folder)."""
     directory = tmp_path_factory.mktemp("sweep-local")
     runs = _four_runs()
     blocked = directory / sweep.CHECKPOINT_DIR / f"{runs[1]['name']}.safetensors"
     (blocked / "in-the-way").mkdir(parents=True)
     t0 = time.perf_counter()
-    first = sweep.run_sweep(runs, directory, jobs=2, quiet=True)
+    first = sweep.run_sweep(runs, directory, backend=pool, quiet=True)
     seconds = time.perf_counter() - t0
     rows_first = sweep.load_results(directory)
     import shutil
     shutil.rmtree(blocked)
-    second = sweep.run_sweep(runs, directory, jobs=2, quiet=True)  # resume: only the failed run again
+    second = sweep.run_sweep(runs, directory, backend=pool, quiet=True)  # resume: only the failed run again
     return directory, runs, (first, rows_first), second, seconds
 
 
@@ -151,7 +159,7 @@ def test_ray_backend_gives_the_same_runs(local_sweep, tmp_path):
     print(f"ray: 4 runs in {seconds:.1f} s (local pool: {local_sweep[4]:.1f} s incl. one failure)")
 
 
-def test_ctrl_c_keeps_finished_runs_and_resume_completes(tmp_path):
+def test_ctrl_c_keeps_finished_runs_and_resume_completes(tmp_path, pool):
     """A sweep in a subprocess is interrupted (SIGINT to its process group, like Ctrl-C in a terminal)
     after its first finished run; the finished rows stay, and a second call runs only the rest."""
     lams = ["1", "2", "3", "4", "5"]
@@ -173,7 +181,7 @@ def test_ctrl_c_keeps_finished_runs_and_resume_completes(tmp_path):
     assert 1 <= len(kept) < len(lams) and all(r["status"] == "finished" for r in kept)
     runs = sweep.expand_grid("pendulum-2mode", lam=[float(v) for v in lams], budget="tiny", overrides=SMALL,
                              eval_episodes=EVAL)
-    second = sweep.run_sweep(runs, tmp_path, jobs=2, quiet=True)
+    second = sweep.run_sweep(runs, tmp_path, backend=pool, quiet=True)
     assert sorted(second.skipped) == sorted(r["name"] for r in kept)
     assert len(second.finished) == len(lams) - len(kept) and not second.failed
     assert len(sweep.load_results(tmp_path)) == len(lams)

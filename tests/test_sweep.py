@@ -73,7 +73,7 @@ def pool():
     """One local pool for the module: its spawned workers import torch once."""
     backend = sweep.LocalBackend(2)
     yield backend
-    backend.shutdown()
+    backend.shutdown(cancel=True)
 
 
 @pytest.fixture(scope="module")
@@ -199,3 +199,22 @@ def test_reproduce_adds_the_sweep_front(local_sweep, tmp_path):
     assert "CALM sweep" in (tmp_path / "reproduce.md").read_text()
     from calm_viz.cli import main
     assert main(["reproduce", "--scenario", "pendulum-2mode", "--sweep", str(tmp_path / "nothing")]) == 2
+
+
+@pytest.mark.slow
+def test_train_all_is_a_sweep_and_keeps_the_index_format(tmp_path):
+    """``calm-viz train --all --only NAME`` into an empty pretrained folder: the entry is build_one's,
+    and an existing entry of another name is kept."""
+    other = {"name": "vdp-2mode", "kind": "calm", "checkpoint": "pretrained/vdp-2mode.safetensors"}
+    (tmp_path / "index.json").write_text(json.dumps([other]))
+    env = {**os.environ, "CALM_VIZ_PRETRAINED": str(tmp_path)}
+    name = "vdp-2mode-ppo-linear"
+    code = f"from calm_viz.pretrained import rebuild_all; raise SystemExit(rebuild_all(1, [{name!r}]))"
+    subprocess.run([sys.executable, "-c", code], check=True, env=env, timeout=600)
+    entries = json.loads((tmp_path / "index.json").read_text())
+    assert [e["name"] for e in entries] == ["vdp-2mode", name]
+    entry = entries[1]
+    for key in ("scenario", "kind", "lam", "weights", "system", "checkpoint", "metrics", "seed", "budget",
+                "config_overrides", "status", "train_seconds", "scenario_record"):
+        assert key in entry, key
+    assert entry["kind"] == "ppo-linear" and (tmp_path / f"{name}.safetensors").is_file()

@@ -58,10 +58,14 @@ def _scenario(scenario) -> Scenario:
     if isinstance(scenario, Scenario):
         return scenario
     if isinstance(scenario, str):
+        if scenario.lower().endswith((".toml", ".json")):
+            from .scenarios import load_scenario_file
+            return load_scenario_file(scenario)
         return get_scenario(scenario)
     if isinstance(scenario, dict):
         return Scenario.from_dict(scenario)
-    raise TypeError(f"scenario must be a Scenario, a preset name or a scenario record, got {type(scenario).__name__}")
+    raise TypeError("scenario must be a Scenario, a preset name, a scenario file or a scenario record, "
+                    f"got {type(scenario).__name__}")
 
 
 def _estimator(estimator, scenario: Scenario):
@@ -331,7 +335,7 @@ def env_id(name: str) -> str:
 
 def register_scenario(scenario, name: str | None = None, *, estimator="linear", horizon: int = DEFAULT_HORIZON,
                       **kwargs) -> str:
-    """Register a scenario (a Scenario, a preset name or a scenario record) for ``gymnasium.make``
+    """Register a scenario (a Scenario, a preset name, a scenario file or a record) for ``gymnasium.make``
     (one episode) and ``gymnasium.make_vec(..., vectorization_mode="vector_entry_point")`` (batched).
     Returns its id, ``calm_viz/<name>-v0`` (``name`` defaults to the scenario's name)."""
     s = _scenario(scenario)

@@ -115,6 +115,11 @@ def test_registered_ids_and_user_scenarios():
     assert user.scenario.noise.weights.tolist() == pytest.approx([0.7, 0.3])
     with pytest.raises(ValueError):
         envs.SchedulingEnv("pendulum-2mode", "no-such-estimator")
+    from pathlib import Path
+    example = Path(__file__).resolve().parent.parent / "examples" / "vdp-2mode.toml"
+    if example.is_file():
+        eid = envs.register_scenario(str(example), "vdp-from-file")
+        assert gym.make(eid).unwrapped.scenario.system.dim == 2
 
 
 def test_checkpoint_estimator_spec(tmp_path):

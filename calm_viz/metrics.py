@@ -18,7 +18,7 @@ from dataclasses import dataclass
 
 import numpy as np
 import torch
-from scipy import stats
+from scipy.special import stdtrit
 
 from .policies import PeriodicScheduler, ThresholdScheduler
 from .rollout import Draws, Record, draw, simulate
@@ -49,7 +49,7 @@ def t_half_width(values: np.ndarray, axis: int = -1) -> np.ndarray | float:
     n = v.shape[axis]
     if n < 2:
         return np.full(np.delete(v.shape, axis), np.nan) if v.ndim > 1 else float("nan")
-    q = stats.t.ppf(0.5 + CONFIDENCE / 2, n - 1)
+    q = float(stdtrit(n - 1, 0.5 + CONFIDENCE / 2))  # the Student-t quantile
     out = q * v.std(axis=axis, ddof=1) / math.sqrt(n)
     return out if np.ndim(out) else float(out)
 

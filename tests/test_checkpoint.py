@@ -1,6 +1,4 @@
 import json
-import subprocess
-import sys
 
 import pytest
 import torch
@@ -55,10 +53,95 @@ def test_missing_corrupt_and_mismatched_files_say_what_is_wrong(saved, tmp_path)
         load_pair(path, scenario=get_scenario("tracking-4mode-lam15"))
 
 
-def test_loading_never_unpickles(saved):
+def test_loading_never_unpickles(saved, tmp_path, monkeypatch):
+    """The loader works with pickle and torch.load disabled, and a pickle file is refused, not run."""
+    import pickle
+    _, pair, path = saved
+
+    def forbidden(*a, **k):
+        raise AssertionError("the loader unpickled something")
+    monkeypatch.setattr(pickle, "loads", forbidden)
+    monkeypatch.setattr(pickle, "load", forbidden)
+    monkeypatch.setattr(torch, "load", forbidden)
+    back = load_pair(path)
+    assert torch.equal(back.scheduler.net[0].weight, pair.scheduler.net[0].weight)
+    evil = tmp_path / "evil.safetensors"
+    evil.write_bytes(b"\x80\x04\x95" + b"cos\nsystem\n(S'echo pwned'\ntR." * 3)
+    with pytest.raises(CheckpointError, match="not a readable safetensors file"):
+        load_pair(evil)
+
+
+def test_checksum_catches_flipped_weight_bytes(saved, tmp_path):
     _, _, path = saved
-    assert path.read_bytes()[8:9] == b"{"  # a safetensors JSON header, no pickle stream
-    assert b"\x80\x04" not in path.read_bytes()[:200]
+    data = bytearray(path.read_bytes())
+    header = 8 + int.from_bytes(data[:8], "little")
+    for k, offset in enumerate((0, 17, 101, len(data) - header - 3)):
+        bad = bytearray(data)
+        bad[header + offset] ^= 0x10
+        p = tmp_path / f"flipped{k}.safetensors"
+        p.write_bytes(bytes(bad))
+        with pytest.raises(CheckpointError, match="checksum|NaN"):
+            load_pair(p)
+
+
+def _with_meta(path, tmp_path, edit) -> "Path":
+    """A copy of the checkpoint at ``path`` with its metadata document changed by ``edit``."""
+    from safetensors.torch import load_file, save_file
+    doc = read_meta(path)
+    edit(doc)
+    out = tmp_path / "edited.safetensors"
+    save_file(load_file(str(path)), str(out), metadata={"calm_viz": json.dumps(doc)})
+    return out
+
+
+@pytest.mark.parametrize("edit, message", [
+    (lambda d: d["networks"]["scheduler"].update(hidden=-4), "networks.scheduler.hidden must be an integer in 1..4096"),
+    (lambda d: d["networks"]["estimator"].update(layers=200_000), "networks.estimator.layers must be an integer in 1..16"),
+    (lambda d: d["networks"]["scheduler"].update(hidden=1e9), "networks.scheduler.hidden"),
+    (lambda d: d["networks"].update(dim=3), "networks.dim 3 does not match"),
+    (lambda d: d.pop("networks"), "'networks' must be an object"),
+    (lambda d: d.update(scenario=[1, 2]), "'scenario' must be an object"),
+    (lambda d: d["scenario"].pop("noise"), "invalid scenario record"),
+    (lambda d: d["networks"]["estimator"].update(inputs="everything"), "networks.estimator.inputs"),
+    (lambda d: d.update(checksum="0" * 64), "fails its checksum"),
+])
+def test_metadata_is_validated_before_anything_is_built(saved, tmp_path, edit, message):
+    _, _, path = saved
+    with pytest.raises(CheckpointError, match=message):
+        load_pair(_with_meta(path, tmp_path, edit))
+
+
+def test_odd_paths_are_named_and_saves_do_not_collide(saved, tmp_path):
+    import os
+    import threading
+    s, pair, path = saved
+    link = tmp_path / "link.safetensors"
+    link.symlink_to(tmp_path / "missing.safetensors")
+    with pytest.raises(CheckpointError, match="is a symbolic link"):
+        save_pair(pair, link)
+    fifo = tmp_path / "fifo.safetensors"
+    os.mkfifo(fifo)
+    with pytest.raises(CheckpointError, match="is a FIFO"):
+        load_pair(fifo)
+    with pytest.raises(CheckpointError, match="exists; pass --force"):
+        save_pair(pair, path, overwrite=False)
+    target = tmp_path / "shared.safetensors"
+    errors = []
+
+    def writer():
+        try:
+            for _ in range(10):
+                save_pair(pair, target)
+        except Exception as exc:  # noqa: BLE001 - collected and asserted below
+            errors.append(exc)
+    threads = [threading.Thread(target=writer) for _ in range(4)]
+    for t in threads:
+        t.start()
+    for t in threads:
+        t.join()
+    assert not errors
+    assert load_pair(target).scenario.matches(s)
+    assert not [p for p in tmp_path.iterdir() if p.name.endswith(".tmp")]
 
 
 def test_cli_mixes_a_learned_half_with_a_baseline_half(saved, capsys):
@@ -82,22 +165,29 @@ def test_cli_mixes_a_learned_half_with_a_baseline_half(saved, capsys):
     (["--scenario", "vdp-2mode", "--out", "X", "--horizon", "0"], "TrainConfig.horizon"),
     (["--scenario", "vdp-2mode", "--out", "X", "--init", "/nonexistent.safetensors"], "does not exist"),
 ])
-def test_train_rejects_bad_input_before_training(argv, message, tmp_path):
+def test_train_rejects_bad_input_before_training(argv, message, tmp_path, capsys):
     argv = [a.replace("X", str(tmp_path / "out.safetensors")) for a in argv]
-    proc = subprocess.run([sys.executable, "-m", "calm_viz.cli", "train", *argv, "--quiet"],
-                          capture_output=True, text=True, timeout=60)
-    assert proc.returncode != 0
-    assert message in proc.stderr
-    assert "J=" not in proc.stderr  # no training progress was made
+    with pytest.raises(SystemExit) if "--lam" in argv else _nothing():
+        rc = main(["train", *argv, "--quiet"])
+        assert rc != 0
+    err = capsys.readouterr().err
+    assert message in err
+    assert "J=" not in err  # no training progress was made
     assert not (tmp_path / "out.safetensors").exists()
+
+
+class _nothing:
+    def __enter__(self):
+        return self
+
+    def __exit__(self, *exc):
+        return False
 
 
 def test_train_cli_writes_a_checkpoint_with_metrics(tmp_path):
     out = tmp_path / "p.safetensors"
-    proc = subprocess.run([sys.executable, "-m", "calm_viz.cli", "train", "--scenario", "vdp-2mode", "--budget", "tiny",
-                           "--out", str(out), "--quiet", "--eval-episodes", "20", "--seed", "4"],
-                          capture_output=True, text=True, timeout=120)
-    assert proc.returncode == 0, proc.stderr
+    assert main(["train", "--scenario", "vdp-2mode", "--budget", "tiny", "--out", str(out), "--quiet",
+                 "--eval-episodes", "20", "--seed", "4"]) == 0
     doc = read_meta(out)
     assert doc["seed"] == 4 and doc["config"]["budget"] == "tiny" and doc["metrics"]["episodes"] == 20
     assert doc["scenario"]["system"] == "vdp" and doc["scenario"]["lam"] == 0.7

@@ -15,7 +15,7 @@ handle, to any value). This module closes that, for the servers it is told about
   only ``value`` may be set; a disabled or hidden control takes nothing; a dropdown takes one of its
   options; a checkbox or button a boolean; a slider or number box a finite number (an integer for
   integer controls) within the control's range or a documented bound (:data:`SEED_MAX`,
-  :data:`LAMBDA_MAX`, :data:`INT_LIMIT`); text at most :data:`TEXT_MAX` characters. A rejected
+  :data:`INT_LIMIT`); text at most :data:`TEXT_MAX` characters. A rejected
   value never reaches the handle: the sender's control snaps back and the message is shown.
 * **Frames.** An undecodable frame is dropped (the connection stays; after
   :data:`MAX_MALFORMED_PER_CONNECTION` it is closed with 1008) instead of ending the connection with
@@ -53,8 +53,6 @@ from urllib.parse import urlsplit
 
 SEED_MAX = 2 ** 32 - 1
 """Seeds are integers in 0..SEED_MAX (numpy's and torch's common range)."""
-LAMBDA_MAX = 1e12
-"""lambda (the price of one transmission) is at most this (float32 holds J sums far beyond it)."""
 INT_LIMIT = 2 ** 53 - 1
 """Any integer control without a tighter bound: |value| <= 2**53 - 1 (exact in JavaScript and
 encodable by msgpack; viser drops every client when it cannot encode a stored value)."""
@@ -545,16 +543,15 @@ def protect(server, *, allow_origins: Iterable[str] = ()) -> Guard:
 
 
 def harden(server, dashboard=None, *, allow_origins: Iterable[str] = ()) -> Guard:
-    """:func:`protect` ``server`` and apply the dashboard's bounds: Seed 0..SEED_MAX, lambda
-    0..LAMBDA_MAX (its number box goes beyond the slider), rejection messages in its message line."""
+    """:func:`protect` ``server`` and apply the dashboard's bounds: a numeric Seed control 0..SEED_MAX
+    (a text Seed is parsed by the dashboard itself), rejection messages in its message line."""
+    from viser import _gui_handles as gh
+
     guard = protect(server, allow_origins=allow_origins)
     if dashboard is not None:
         seed = getattr(dashboard, "gui_seed", None)
-        lam = getattr(dashboard, "gui_lambda", None)
-        if seed is not None:
+        if isinstance(seed, (gh.GuiNumberHandle, gh.GuiSliderHandle)):
             guard.limits[seed._impl.uuid] = Limit(0, SEED_MAX, integer=True)
-        if lam is not None:
-            guard.limits[lam._impl.uuid] = Limit(0.0, LAMBDA_MAX, integer=False)
         show = getattr(dashboard, "show_message", None)
         if show is not None:
             guard.on_reject = lambda text: show(text, "warning")

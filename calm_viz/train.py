@@ -458,9 +458,10 @@ def train(scenario: Scenario, config: TrainConfig | None = None, *, seed: int = 
     With ``init`` this is one warm-started run. Otherwise several starts compete on the validation
     batch: the baseline starting points (:func:`start_pairs`) are evaluated as they are, the paper's
     start (linear estimator, PPO from scratch) and the best baseline start are trained
-    (``config.starts == "all"``; ``"paper"`` runs Algorithm 1's start alone), and the best pair seen on validation is returned, so the result is never
-    worse on validation than always-transmit, threshold + linear or offset + threshold. The checkpoint
-    metadata records every start's validation J and which one won (``start``).
+    (``config.starts == "all"``; ``"paper"`` runs Algorithm 1's start alone), and the best pair seen
+    on validation is returned, so the result is never worse on validation than always-transmit,
+    threshold + linear or offset + threshold. The checkpoint metadata records every start's best
+    validation J and which one won (``start``).
     """
     config = config or get_budget("fast")
     if init is not None:

@@ -494,6 +494,9 @@ def main(argv=None) -> int:
     except CliError as exc:
         print(f"calm-viz {args.command}: error: {exc}", file=sys.stderr)
         return 2
+    except KeyboardInterrupt:  # Ctrl-C outside training (or a second one during it): no traceback
+        print(f"\ncalm-viz {args.command}: interrupted", file=sys.stderr)
+        return 130
 
 
 if __name__ == "__main__":

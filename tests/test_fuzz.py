@@ -362,6 +362,36 @@ def test_sigterm_during_training_saves_the_best_pair_as_stopped(tmp_path, monkey
     load_pair(out)
 
 
+def test_a_second_ctrl_c_aborts_without_a_traceback(tmp_path, monkeypatch):
+    import calm_viz.train as train_mod
+    started = threading.Event()
+    real_train = train_mod.train
+
+    def train(*a, callback=None, **kw):
+        def cb(p):
+            started.set()
+            time.sleep(0.05)  # the signals arrive while training runs
+            if callback:
+                callback(p)
+        return real_train(*a, callback=cb, **kw)
+
+    def twice():
+        started.wait(60)
+        os.kill(os.getpid(), signal.SIGINT)
+        time.sleep(0.01)
+        os.kill(os.getpid(), signal.SIGINT)
+
+    monkeypatch.setattr(train_mod, "train", train)
+    out = tmp_path / "pair.safetensors"
+    threading.Thread(target=twice, daemon=True).start()
+    previous = signal.getsignal(signal.SIGINT)
+    code, stdout, err, tb = run_cli(["train", "--scenario", "vdp-2mode", "--out", str(out), "--quiet", *SMALL_TRAIN,
+                                     "--outer-iters", "200"], limit=120)
+    assert tb is None, tb
+    assert code == 130 and "calm-viz train: interrupted" in err and "Traceback" not in err, (code, err)
+    assert signal.getsignal(signal.SIGINT) is previous and not out.exists()
+
+
 def test_a_failed_save_after_training_writes_a_fallback(tmp_path, monkeypatch):
     import errno
 
@@ -798,3 +828,13 @@ def test_checkpoint_corruption_kind(kind, good_pair):
 def test_the_good_checkpoint_loads(good_pair):
     root, good = good_pair
     assert check_loaded(load_pair(good)) is None
+
+
+@pytest.mark.xfail(reason="system validation by lead: nonlinear system args are not checked (found by the slow "
+                          "scenario fuzz: eps = 1e300 or NaN gives non-finite rollouts)", strict=False)
+@pytest.mark.parametrize("eps", [float("nan"), float("inf"), 1e300])
+def test_a_scenario_record_with_non_finite_system_args_is_refused(eps):
+    record = get_scenario("vdp-2mode").to_dict()
+    record["system_spec"]["args"]["eps"] = eps
+    with pytest.raises(ValueError):
+        Scenario.from_dict(record)

@@ -207,7 +207,7 @@ def landscape_figure(land: Mapping, visited: Mapping | None = None, *, labels: S
                 data.append(dict(type="scattergl", x=e[part, i], y=e[part, j], mode="markers",
                                  name=f"mode {k + 1}{weight} {what} (projected)",
                                  marker=dict(size=4, opacity=0.6, color=color, symbol=symbol)))
-    top = 40 + 16 * title.count("<br>")
+    top = 48 + 18 * title.count("<br>")
     layout = dict(title=dict(text=title or "Scheduling landscape"), legend=LEGEND_BELOW,
                   margin=dict(l=60, r=20, t=top, b=110),
                   xaxis=dict(AXIS, title=dict(text=name_i), range=[float(e1[0]), float(e1[-1])]),
@@ -361,11 +361,13 @@ def training_figure(history: Sequence[Mapping], *, title: str = "",
 def format_interval(mean: float, half: float | None, *, digits: int = 2) -> str:
     """``mean +- half`` with the half-width to ``digits`` significant digits and the mean to the
     same decimal place (90.6 +- 0.57, 7560 +- 54); the mean alone (4 significant digits) without
-    a finite half-width."""
+    a finite half-width; ``+- 0`` where the episodes do not differ at all."""
     if mean is None or not np.isfinite(mean):
         return "not finite"
-    if half is None or not np.isfinite(half) or half <= 0:
+    if half is None or not np.isfinite(half):
         return f"{mean:.4g}"
+    if half <= 1e-9 * max(1.0, abs(mean)):  # no spread at all (always transmitting): rounding noise
+        return f"{mean:.6g} ± 0"
     decimals = max(0, digits - 1 - int(np.floor(np.log10(half))))
     return f"{mean:.{decimals}f} ± {half:.{decimals}f}"
 

@@ -513,6 +513,7 @@ def test_training_progress_reaches_the_view_at_a_bounded_rate(vdp_index):
     assert view.progress[-1][0].state == "finished" and len(view.progress[-1][1]) == 400
 
 
+@pytest.mark.slow
 def test_real_tiny_training_warm_start_through_the_session():
     view = RecordingView()
     session = Session(view, pretrained=FakeIndex([]), **FAST)
@@ -596,16 +597,20 @@ def test_dashboard_typed_lambda_and_seed_are_parsed_or_refused(dashboard):
     d.gui_lambda_text.value = "2.5E3"  # beyond the slider: the slider grows, nothing is clamped
     settle(d)
     assert d.session.settings.lam == 2500.0 and d.gui_lambda.max >= 2500.0
+    n = len(d.session.timings)
     d.gui_lambda_text.value = "-1"
     settle(d)
-    assert "lambda must be a finite number >= 0" in d.gui_message.content and d.gui_lambda_text.value == "2500"
+    assert "lambda must be a finite number >= 0" in d.gui_message.content and "kept lambda 2500" in d.gui_message.content
+    assert d.gui_lambda.value == 2500.0 and len(d.session.timings) == n  # nothing evaluated
     d.gui_seed.value = "1e20"
     settle(d)
-    assert "seed must be an integer in 0..4294967295" in d.gui_message.content
-    assert d.gui_seed.value == "0" and d.session.settings.seed == 0
+    assert "seed must be an integer in 0..4294967295" in d.gui_message.content and "kept seed 0" in d.gui_message.content
+    d.gui_lambda.value = 30.0  # other controls still work while the seed box holds text being typed
+    settle(d)
+    assert d.session.settings.seed == 0 and d.session.settings.lam == 30.0 and d.gui_lambda_text.value == "30"
     d.gui_seed.value = "1.5"
     settle(d)
-    assert "kept seed 0" in d.gui_message.content and d.gui_seed.value == "0"
+    assert "kept seed 0" in d.gui_message.content and d.session.settings.seed == 0
     d.gui_seed.value = "12"
     settle(d)
     assert d.session.settings.seed == 12 and "seed 12" in d.plot_pareto.figure.layout.title.text

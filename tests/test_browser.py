@@ -47,14 +47,14 @@ def browser():
         b.close()
 
 
-def start(scenario: str):
+def start(scenario: str, **kw):
     import viser
 
     from calm_viz.app.server import Dashboard
     from calm_viz.app.worker import set_torch_threads
     set_torch_threads(1)
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    dash = Dashboard(server, scenario, autoplay=False)
+    dash = Dashboard(server, scenario, autoplay=False, **{"auto_train": False, **kw})
     assert dash.worker.wait_idle(60)
     return server, dash
 
@@ -74,8 +74,7 @@ def pendulum(_pendulum_server):
     dash.worker.stop()
     assert dash.worker.wait_idle(60)
     dash.gui_scenario.value = "pendulum-2mode"
-    dash.gui_lambda.value = 45.0
-    dash._sync(lambda: dash._write_weights([0.3, 0.7]))
+    dash._sync(lambda: (dash._write_lambda(45.0), dash._write_weights([0.3, 0.7])))
     dash.post("evaluate")
     time.sleep(0.05)
     assert dash.worker.wait_idle(60)
@@ -152,6 +151,15 @@ class Page:
         return self.page.locator(f'[id="{handle._impl.uuid}"]').locator("xpath=..").locator(
             "input:not([type=hidden])").first
 
+    def text_box(self, handle):
+        """A text input: its label has for=UUID, the input sits in the same row."""
+        return self.page.locator(f'label[for="{handle._impl.uuid}"]').locator("xpath=ancestor::div[2]").locator(
+            "input").first
+
+    def slider_value(self, handle) -> float:
+        return float(self.page.evaluate("s => document.querySelector(s).value",
+                                        f'[id="{handle._impl.uuid}"] input[type=hidden]'))
+
     def shot(self, name: str) -> None:
         SHOTS.mkdir(exist_ok=True)
         self.page.screenshot(path=str(SHOTS / f"{name}.png"))
@@ -192,7 +200,7 @@ def test_lambda_slider_changes_the_pareto_plot_and_the_status_in_every_tab(brows
     try:
         a.tab("Pareto")
         b.tab("Pareto")
-        before = a.wait_title("Pareto at lambda = 45,")
+        before = a.wait_title("Pareto", contains="lambda = 45,")
         status_before = a.text()
         step = pendulum.gui_lambda.step
         slider = a.slider(pendulum.gui_lambda)
@@ -205,23 +213,30 @@ def test_lambda_slider_changes_the_pareto_plot_and_the_status_in_every_tab(brows
         a.wait_text(f"lambda {value}, weights", timeout=10000)
         assert a.text() != status_before
         curves = {t["name"]: t for t in a.plot_data("Pareto")}
-        assert {"threshold + linear", "periodic + linear", "best threshold + linear"} <= set(curves)
+        assert {"threshold + linear", "periodic + linear"} <= set(curves)
+        assert any(name.startswith("best threshold + linear") for name in curves)
+        assert any(name.startswith("PPO + linear") for name in curves)  # kept off the preset lambda
+        assert any(name.startswith("iso-cost J") for name in curves)
         a.shot("lambda-moved")
         # the second tab follows: its slider, its Pareto plot and its status
-        hidden = f'[id="{pendulum.gui_lambda._impl.uuid}"] input[type=hidden]'
         b.wait_title("Pareto", contains=f"lambda = {value},", timeout=10000)
-        b.page.wait_for_function("([s, v]) => document.querySelector(s).value == v", arg=[hidden, value],
-                                 timeout=10000)
+        b.page.wait_for_function("([s, v]) => document.querySelector(s).value == v",
+                                 arg=[f'[id="{pendulum.gui_lambda._impl.uuid}"] input[type=hidden]', value], timeout=10000)
         b.wait_text(f"lambda {value}, weights", timeout=10000)
-        # a negative lambda typed into the number box: a message in both tabs, the last good value back
+        # typed lambda: scientific notation is parsed on the server, a negative one is refused with a message
         time.sleep(0.15)
-        box = a.number_box(pendulum.gui_lambda)
+        box = a.text_box(pendulum.gui_lambda_text)
+        box.fill("1e-3")
+        box.press("Enter")
+        for page in (a, b):
+            page.wait_title("Pareto", contains="lambda = 0.001,", timeout=10000)
+        assert pendulum.session.settings.lam == 0.001
+        time.sleep(0.15)
         box.fill("-5")
         box.press("Enter")
         for page in (a, b):
             page.wait_text("lambda must be a finite number >= 0", timeout=10000)
-            page.page.wait_for_function("([s, v]) => document.querySelector(s).value == v", arg=[hidden, value],
-                                        timeout=10000)
+        assert pendulum.session.settings.lam == 0.001
         # a flip in one tab shows in the other
         time.sleep(0.15)
         a.page.get_by_role("button", name="Flip weights", exact=True).click()
@@ -230,6 +245,62 @@ def test_lambda_slider_changes_the_pareto_plot_and_the_status_in_every_tab(brows
     finally:
         a.close()
         b.close()
+
+
+@pytest.mark.slow
+def test_interleaved_presses_leave_every_tab_equal_to_the_server(browser, pendulum):
+    """Weight and lambda pressed 5 ms apart, 20 times: every tab ends showing the server's values."""
+    a, b = Page(browser, pendulum), Page(browser, pendulum)
+    try:
+        d = pendulum
+        w_slider, l_slider = a.slider(d.gui_weights[0]), a.slider(d.gui_lambda)
+        for i in range(20):
+            key = "ArrowRight" if i % 2 == 0 else "ArrowLeft"
+            w_slider.focus()
+            w_slider.press(key)
+            time.sleep(0.005)
+            l_slider.focus()
+            l_slider.press(key)
+        time.sleep(0.5)
+        assert d.worker.wait_idle(60)
+        time.sleep(0.5)
+        server = [d.gui_lambda.value] + [h.value for h in d.gui_weights[:2]]
+        for page in (a, b):
+            shown = [page.slider_value(h) for h in (d.gui_lambda, d.gui_weights[0], d.gui_weights[1])]
+            np.testing.assert_allclose(shown, server, rtol=1e-6, atol=1e-9)
+        assert abs(sum(server[1:]) - 1) < 1e-9 and d.session.settings.weights == tuple(server[1:])
+    finally:
+        a.close()
+        b.close()
+
+
+def test_results_table_equals_calm_viz_evaluate(browser, pendulum, capsys):
+    import json
+    import re
+
+    from calm_viz import pretrained
+    from calm_viz.cli import main
+    from calm_viz.scenarios import get_scenario
+    page = Page(browser, pendulum)
+    try:
+        page.page.get_by_role("tab", name="Results", exact=True).click()
+        page.wait_text("full stage: 200 common episodes, seed 0", timeout=30000)
+        text = page.text()
+        entry = pretrained.find_pretrained(get_scenario("pendulum-2mode"))
+        ckpt = pretrained.checkpoint_path(entry)
+        for row, sched, est in (("CALM (pendulum-2mode)", f"checkpoint:{ckpt}", f"checkpoint:{ckpt}"),
+                                ("always + linear", "always", "linear")):
+            assert main(["evaluate", "--scenario", "pendulum-2mode", "--scheduler", sched, "--estimator", est,
+                         "--episodes", "200", "--seed", "0", "--json"]) == 0
+            ref = json.loads(capsys.readouterr().out)
+            line = next(ln for ln in text.splitlines() if ln.startswith(row))
+            mean, half = map(float, re.search(r"([\d.]+) ± ([\d.]+)", line).groups())
+            decimals = len(re.search(r"± ([\d.]+)", line).group(1).partition(".")[2])
+            assert mean == pytest.approx(round(ref["cost_mean"], decimals), abs=1.01 * 10 ** -decimals), row
+            assert half == pytest.approx(round(ref["cost_ci95"], decimals), abs=1.01 * 10 ** -decimals), row
+        page.shot("results")
+    finally:
+        page.close()
 
 
 def _transmit_by_mode(traces: list[dict]) -> list[float]:
@@ -244,33 +315,56 @@ def _transmit_by_mode(traces: list[dict]) -> list[float]:
     return out
 
 
-def test_flipping_vdp_weights_loads_the_flipped_pair_and_moves_the_transmit_region(browser):
-    from calm_viz.pretrained import find_pretrained
+def _shares(title: str) -> dict[int, float]:
+    """Mode -> percent of its visited errors sent, read from a landscape title."""
+    import re
+    return {int(k): float(p) for p, k in re.findall(r"(\d+)% of mode (\d+)", title)}
+
+
+@pytest.fixture(scope="module")
+def flipped_backend(tmp_path_factory):
+    """A pretrained backend with a pendulum-2mode pair trained for the flipped weights (0.7, 0.3): the
+    shipped one if the index has it; else, with CALM_VIZ_TRAIN_MISSING=1, one trained now (fast budget)."""
+    from types import SimpleNamespace
+
+    from calm_viz import pretrained
     from calm_viz.scenarios import get_scenario
-    if find_pretrained(get_scenario("vdp-2mode")) is None or find_pretrained(get_scenario("vdp-2mode-flipped")) is None:
-        pytest.skip("the pretrained index has no vdp-2mode / vdp-2mode-flipped pairs")
-    server, dash = start("vdp-2mode")
+    flipped = get_scenario("pendulum-2mode", weights=[0.7, 0.3])
+    if pretrained.find_pretrained(flipped) is not None:
+        return None
+    if os.environ.get("CALM_VIZ_TRAIN_MISSING") != "1":
+        pytest.skip("no pretrained pendulum-2mode pair for weights (0.7, 0.3) yet (set CALM_VIZ_TRAIN_MISSING=1)")
+    from calm_viz.train import get_budget, train_and_save
+    path = tmp_path_factory.mktemp("flipped") / "pendulum-2mode-w0.7.safetensors"
+    train_and_save(flipped, get_budget("fast"), path, seed=0)
+    extra = {"name": "pendulum-2mode-w0.7", "kind": "calm", "checkpoint": str(path),
+             "scenario_record": flipped.to_dict()}
+    return SimpleNamespace(load_index=lambda: pretrained.load_index() + [extra], load_entry=pretrained.load_entry)
+
+
+def test_flip_on_pendulum_loads_the_flipped_pair_at_once_and_the_shares_swap(browser, flipped_backend):
+    kw = {} if flipped_backend is None else {"session_kw": {"pretrained": flipped_backend}}
+    server, dash = start("pendulum-2mode", **kw)
     page = Page(browser, dash)
     try:
         page.tab("Landscape")
-        page.wait_title("Landscape: CALM (vdp-2mode) ")
-        before = page.plot_data("Landscape")
-        p_before = _transmit_by_mode(before)
-        page.shot("vdp-before-flip")
+        before = _shares(page.wait_title("Landscape: CALM (pendulum-2mode)"))
+        assert before[1] > 90 and before[2] < 10, before  # weights (0.3, 0.7): the unlikely mode 1 is sent
+        page.shot("pendulum-before-flip")
+        time.sleep(0.3)
+        n = len(dash.session.timings)
+        t0 = time.perf_counter()
         page.page.get_by_role("button", name="Flip weights", exact=True).click()
-        page.wait_title("Landscape: CALM (vdp-2mode-flipped)", timeout=15000)
-        page.wait_text("pretrained vdp-2mode-flipped, trained for these settings", timeout=15000)
-        after = page.plot_data("Landscape")
-        p_after = _transmit_by_mode(after)
-        page.shot("vdp-after-flip")
-        heat_b = np.array(next(t for t in before if t["type"] == "heatmap")["z"])
-        heat_a = np.array(next(t for t in after if t["type"] == "heatmap")["z"])
-        assert not np.allclose(heat_b, heat_a)
-        # weights (0.3, 0.7): the transmit region covers the unlikely mode 1's errors; flipped, mode 2's
-        assert p_before[0] > p_before[1], p_before
-        assert p_after[1] > p_after[0], p_after
-        # and the server's own decisions say the same
-        assert "(w 0.70)" in page.title("Landscape")
+        title = page.wait_title("Landscape: CALM (", contains="mode 1 (w 0.70)", timeout=15000)
+        elapsed = time.perf_counter() - t0
+        quick = next(t for t in dash.session.timings[n:] if t["stage"] == "quick")
+        page.wait_text("trained for these settings", timeout=15000)
+        assert "nearest" not in title and dash.session.current.source == "pretrained"
+        after = _shares(title)
+        page.shot("pendulum-after-flip")
+        assert after[1] < 10 and after[2] > 90, after  # the likely mode is now mode 1: its errors stay silent
+        print(f"flip: server {quick['total_s']:.3f} s, click to painted {elapsed:.3f} s")
+        assert quick["total_s"] < 1.0 and elapsed < 2.0
     finally:
         page.close()
         dash.close()
@@ -312,5 +406,28 @@ def test_train_shows_progress_and_stop_stops_it(browser, pendulum):
             "() => { const b = Array.from(document.querySelectorAll('button')).find(b => b.innerText.trim() == 'Train');"
             " return b && !b.disabled }", timeout=30000)
         assert pendulum.session.current.source == "trained now"
+        # the run is kept: listed, preferred after a switch away and back, re-selectable, savable
+        page.wait_text("stopped after", timeout=10000)
+        (run,) = pendulum.session.runs.all()
+        assert run.status == "stopped" and 0 < run.done < run.total
+        pendulum.gui_scenario.value = "vdp-2mode"
+        page.wait_text("settings: vdp, lambda 0.7", timeout=30000)
+        pendulum.gui_scenario.value = "pendulum-2mode"
+        page.wait_text(f"trained now (run #{run.id}), trained for these settings", timeout=30000)
+        page.page.get_by_role("button", name="Load pretrained", exact=True).click()
+        page.wait_text("pretrained pendulum-2mode, trained for these settings", timeout=30000)
+        time.sleep(0.15)
+        page.page.get_by_text("Runs of this session").click()
+        page.page.get_by_role("button", name="Use run", exact=True).click()
+        page.wait_text(f"trained now (run #{run.id})", timeout=30000)
+        import tempfile
+        pendulum.session.runs.runs_dir = Path(tempfile.mkdtemp(prefix="calm-viz-runs-"))
+        page.page.get_by_role("button", name="Save run", exact=True).click()
+        page.wait_text("saved #1", timeout=10000)
+        assert run.saved_to is not None and run.saved_to.exists()
+        from calm_viz.cli import main
+        assert main(["evaluate", "--scenario", "pendulum-2mode", "--scheduler", f"checkpoint:{run.saved_to}",
+                     "--estimator", f"checkpoint:{run.saved_to}", "--episodes", "8"]) == 0
+        run.saved_to.unlink()
     finally:
         page.close()

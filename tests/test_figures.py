@@ -148,6 +148,7 @@ def test_intervals_keep_their_real_precision_and_the_table_exports():
     assert figures.format_interval(90.6, 0.6) == "90.60 ± 0.60"
     assert figures.format_interval(7559.5, 53.7) == "7560 ± 54"
     assert figures.format_interval(1.23456, 0.0012) == "1.2346 ± 0.0012"
+    assert figures.format_interval(21947.829177791, 1e-12) == "21947.8 ± 0"
     assert figures.format_interval(3.0, float("nan")) == "3" and figures.format_interval(float("inf"), 1) == "not finite"
     rows = [{"method": "CALM", "J_500": 90.6, "J_500_ci95": 0.6, "diff_vs_pair": None, "transmissions": 70.1,
              "transmissions_ci95": 0.8, "error_per_step": 0.087, "episodes": 200, "seed": 0, "lam": 0.7},
@@ -156,7 +157,7 @@ def test_intervals_keep_their_real_precision_and_the_table_exports():
              "episodes": 200, "seed": 0, "lam": 0.7}]
     md = figures.results_markdown(rows, title="t")
     assert "| CALM | 90.60 ± 0.60 | — | 70.10 ± 0.80 | 0.087 |" in md
-    assert "| always + linear | 340.000 ± 0.010 | 249.40 ± 0.50 | 500 | 0 |" in md
+    assert "| always + linear | 340.000 ± 0.010 | 249.40 ± 0.50 | 500 ± 0 | 0 |" in md
     lines = figures.results_csv(rows).splitlines()
     assert lines[0] == ",".join(figures.RESULT_COLUMNS) and lines[1].startswith("CALM,90.6,0.6,,")
     html = figures.standalone_html({"a": figures.message_figure("x")}, table_md=md)
@@ -184,7 +185,7 @@ def test_projected_landscape_marks_each_decision():
     pts = {t.name: len(t.x) for t in fig.data if t.type == "scattergl"}
     assert pts == {"mode 1 sent (projected)": 1, "mode 1 silent (projected)": 1, "mode 2 sent (projected)": 1,
                    "mode 2 silent (projected)": 0}
-    assert fig.layout.margin.t == 72  # room for a three-line title
+    assert fig.layout.margin.t == 84  # room for a three-line title
 
 
 def test_message_figure_and_grid():

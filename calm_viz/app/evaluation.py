@@ -312,7 +312,7 @@ def run_stage(ev: Evaluator, inp: StageInput, episodes: int, *, full: bool, stal
     if inp.pair is None:
         rows = rows[1:]
     points = [point(name, c, lam, i, **figures.style(kind)) for name, c, i, kind in rows]
-    table = [table_row(name, c, lam, i, costs) for name, c, i, _ in rows]
+    table = [table_row(name, c, lam, i, None if kind == "pair" else costs) for name, c, i, kind in rows]
     if full and inp.pair is not None and not stale():
         fam = ev.baselines(s, inp.taus, seed, episodes, estimator=inp.pair.estimator, singles=False)
         curves += [curve("threshold + CALM estimator", fam.threshold, lam, "tau", **figures.style("threshold", dash="dash")),

@@ -39,7 +39,7 @@ MAX_PITCH = math.radians(25)
 MAX_LIFT = 1.0
 PHASE_RADIUS = 2.0
 """Van der Pol: the largest |x_i| of an episode is drawn at this distance from the origin."""
-FPS = 10.0
+FPS = 6.0
 """Replay rate: every frame is a scene update that each open tab must render (in software without a GPU)."""
 FRAME_SLIDER_HZ = 2.0
 """The GUI's frame slider follows the replay at most this often (each update re-renders the panel)."""

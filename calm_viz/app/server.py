@@ -28,14 +28,14 @@ import viser
 from viser._messages import GuiUpdateMessage
 
 from .. import figures
-from ..scenarios import PRESET_NAMES, get_scenario
+from ..scenarios import PRESET_NAMES
 from ..systems import SYSTEMS
 from .evaluation import Evaluation, Progress, Status
 from .jobs import Request, Worker
 from .scene import SystemScene
 from .views import (format_progress, format_runs, format_status, landscape_title, parse_lambda, parse_seed,
                     weights_label)
-from .worker import Session, Settings, set_torch_threads
+from .worker import Session, Settings, base_scenario, set_torch_threads
 
 DEFAULT_SCENARIO = "pendulum-2mode"
 MAX_MODES = 4
@@ -51,7 +51,7 @@ PANEL_WIDTH = 640
 CONTROL_WIDTH = 330
 MESSAGE_TTL_S = 10.0
 """A message clears this long after it was shown (unless a newer one replaced it)."""
-INTERACTION_PAUSE_S = 1.5
+INTERACTION_PAUSE_S = 3.0
 """The replay pauses this long after any control input, so the redraw gets the browser."""
 VIEW_ERROR, VIEW_COST = "error vs transmissions (no lambda)", "J_500 at lambda"
 """The two Pareto views."""
@@ -89,7 +89,7 @@ def rebalance(weights: list[float], k: int, value: float) -> list[float] | None:
 
 def compatible_systems(scenario_name: str) -> list[str]:
     """The preset's system and its variants (``vdp`` and the paper's literal ``vdp-literal``)."""
-    own = get_scenario(scenario_name).system_name
+    own = base_scenario(scenario_name, None).system_name
     return [own] + [name for name in SYSTEMS if name != own and name.startswith(own + "-")]
 
 
@@ -111,6 +111,8 @@ class Dashboard:
         self._last_training_plot = 0.0
         self._message_serial = 0
         self._closed = False
+        self._seed = 0
+        """The last valid seed typed (the box may hold text on its way to one)."""
         self.messages: list[tuple[str, str]] = []
         """(level, text) of every message shown, newest last."""
         self.last_evaluation: Evaluation | None = None
@@ -121,7 +123,7 @@ class Dashboard:
         self.worker = Worker(self.session.handle, on_error=self.session.on_error)
         self._build_gui(scenario_name, autoplay, auto_train)
         self.scene = SystemScene(server, autoplay=autoplay, on_frame=self._on_scene_frame)
-        self.scene.set_system(get_scenario(scenario_name).system_name)
+        self.scene.set_system(base_scenario(scenario_name, None).system_name)
         self.post("evaluate")
         _harden(server, self)  # calm_viz.app.guard: Origin/Host check, every client value validated
 
@@ -129,7 +131,7 @@ class Dashboard:
     def _build_gui(self, scenario_name: str, autoplay: bool, auto_train: bool) -> None:
         gui = self.server.gui
         gui.configure_theme(show_share_button=False, brand_color=(214, 96, 77))
-        preset = get_scenario(scenario_name)
+        preset = base_scenario(scenario_name, None)
         with gui.add_folder("Scenario"):
             self._build_scenario(preset, scenario_name, auto_train)
         with gui.add_folder("Pair"):
@@ -245,15 +247,15 @@ class Dashboard:
 
     # -------------------------------------------------------------------------------- controls
     def settings(self) -> Settings:
-        """What the controls say now (the seed box must hold a valid seed: ValueError otherwise)."""
+        """What the controls say now (the seed: the last valid one typed)."""
         name = self.gui_scenario.value
-        k = get_scenario(name).noise.n_modes
+        k = base_scenario(name, None).noise.n_modes
         labels = list(self.gui_dim_x.options)
         dims = (labels.index(self.gui_dim_x.value), labels.index(self.gui_dim_y.value))
         options = list(self.gui_slice.options)
         through = options.index(self.gui_slice.value) - 1 if self.gui_slice.value in options else -1
         return Settings(name, self.gui_system.value, float(self.gui_lambda.value),
-                        tuple(float(h.value) for h in self.gui_weights[:k]), parse_seed(self.gui_seed.value),
+                        tuple(float(h.value) for h in self.gui_weights[:k]), self._seed,
                         self.gui_budget.value, dims, through, bool(self.gui_auto.value), bool(self.gui_offset.value))
 
     def _control(self, fn) -> None:
@@ -297,7 +299,7 @@ class Dashboard:
 
     def _on_scenario(self) -> str:
         name = self.gui_scenario.value
-        preset = get_scenario(name)
+        preset = base_scenario(name, None)
 
         def apply():
             systems = compatible_systems(name)
@@ -317,11 +319,12 @@ class Dashboard:
         self._sync(apply)
         return "evaluate"
 
-    def _write_lambda(self, lam: float) -> None:
+    def _write_lambda(self, lam: float, text: bool = True) -> None:
         if lam > self.gui_lambda.max:
             self.gui_lambda.max, self.gui_lambda.step = lambda_range(lam / LAMBDA_RANGE * 1.0001)
         self.gui_lambda.value = float(lam)
-        self.gui_lambda_text.value = f"{lam:g}" if float(f"{lam:g}") == lam else repr(float(lam))
+        if text:
+            self.gui_lambda_text.value = f"{lam:g}" if float(f"{lam:g}") == lam else repr(float(lam))
 
     def _on_lambda_slider(self) -> str:
         lam = float(self.gui_lambda.value)
@@ -329,24 +332,28 @@ class Dashboard:
         return "evaluate"
 
     def _on_lambda_text(self) -> str | None:
+        """Apply a typed lambda; text that is not (yet) a valid number is left as typed, with a message
+        saying which lambda is kept (each keystroke arrives: ``1e`` on the way to ``1e-3``)."""
         try:
             lam = parse_lambda(self.gui_lambda_text.value)
         except ValueError as exc:
             self.show_message(f"{exc}; kept lambda {self.gui_lambda.value:g}", "warning")
-            self._sync(lambda: self._write_lambda(self.gui_lambda.value))
             return None
-        self._sync(lambda: self._write_lambda(lam))
+        if lam == self.gui_lambda.value:
+            return None
+        self._sync(lambda: self._write_lambda(lam, text=False))
         return "evaluate"
 
     def _on_seed(self) -> str | None:
+        """Apply a typed seed (kept as typed when invalid, with a message naming the seed kept)."""
         try:
             seed = parse_seed(self.gui_seed.value)
         except ValueError as exc:
-            last = self.session.settings.seed if self.session.settings is not None else 0
-            self.show_message(f"{exc}; kept seed {last}", "warning")
-            self._sync(lambda: setattr(self.gui_seed, "value", str(last)))
+            self.show_message(f"{exc}; kept seed {self._seed}", "warning")
             return None
-        self._sync(lambda: setattr(self.gui_seed, "value", str(seed)))
+        if seed == self._seed:
+            return None
+        self._seed = seed
         return "evaluate"
 
     def _write_weights(self, weights: list[float]) -> None:
@@ -357,7 +364,7 @@ class Dashboard:
         self.gui_flip.visible = len(weights) == 2
 
     def _on_weight(self, k: int) -> str | None:
-        n = get_scenario(self.gui_scenario.value).noise.n_modes
+        n = base_scenario(self.gui_scenario.value, None).noise.n_modes
         if k >= n:
             return None
         value = self.gui_weights[k].value
@@ -374,7 +381,7 @@ class Dashboard:
         return "evaluate"
 
     def _on_flip(self) -> str | None:
-        n = get_scenario(self.gui_scenario.value).noise.n_modes
+        n = base_scenario(self.gui_scenario.value, None).noise.n_modes
         if n != 2:
             self.show_message("Flip swaps the weights of a two-mode mixture", "warning")
             return None
@@ -553,6 +560,7 @@ class Dashboard:
             self._write_lambda(settings.lam)
             self._write_weights(list(settings.weights))
             self.gui_seed.value = str(settings.seed)
+            self._seed = settings.seed
         with self._lock:
             self._sync(apply)
             self._resend()

@@ -49,7 +49,7 @@ describe_scenario = describe
 
 
 @functools.lru_cache(maxsize=32)
-def _base_scenario(name: str, system: str | None) -> Scenario:
+def base_scenario(name: str, system: str | None) -> Scenario:
     """A preset with its system built once (building a system solves its LQR)."""
     return get_scenario(name, system=system)
 
@@ -77,7 +77,7 @@ class Settings:
             raise ValueError(f"lambda must be a finite number >= 0, got {lam!r}")
         if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed <= SEED_MAX:
             raise ValueError(f"seed must be an integer in 0..{SEED_MAX} (2**32 - 1), got {self.seed!r}")
-        base = _base_scenario(self.scenario_name, self.system)
+        base = base_scenario(self.scenario_name, self.system)
         scenario = base if lam is None else base.with_lam(lam)
         scenario = scenario if self.weights is None else scenario.with_weights(self.weights)
         n = scenario.system.dim
@@ -342,7 +342,7 @@ class Session:
                     sweep.append((self._load_entry(entry), pretrained_module.entry_scenario(entry).lam))
                 except (ValueError, OSError):
                     continue
-        preset = _base_scenario(self.settings.scenario_name, self.settings.system)
+        preset = base_scenario(self.settings.scenario_name, self.settings.system)
         taus = metrics.default_taus(preset, QUICK_TAUS).astype(np.float32)  # per preset: a lambda move re-uses them
         offset = offset_threshold_hook(scenario) if full and self.settings.offset else None
         return StageInput(scenario, self.settings.seed, taus, self.current.pair, self.pair_label(), ppo, ppo_label,

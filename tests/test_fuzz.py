@@ -180,7 +180,7 @@ def gen_cli(rng: random.Random, paths: dict) -> list[str]:
         return ["scenarios"] + (["--json"] if rng.random() < 0.5 else [])
     if r < 0.14:  # serve: always with an input that must be refused, so nothing ever binds
         bad = rng.choice([["--host", "999.1.1.1"], ["--host", "bogus.invalid"], ["--host", "0.0.0.0"],
-                          ["--host", ""], ["--host", "192.0.2.1"], ["--host", "a b"], ["--port", rng.choice(NUMBERS[4:])],
+                          ["--host", ""], ["--host", "192.0.2.1"], ["--host", "a b"], ["--port", rng.choice(["-1", "65536", "99999", "1.5", "x", "", "1e3", str(2 ** 64)])],
                           ["--scenario", "nope"], ["--allow-origin", rng.choice(["evil", "ftp://x", "http://x/p"])]])
         return ["serve", *bad, "--port", "0"] if bad[0] != "--port" else ["serve", *bad]
     if r < 0.24:  # train: always with one refused input, so it fails before training

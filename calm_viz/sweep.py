@@ -237,23 +237,38 @@ class LocalBackend:
     name = "local"
 
     def __init__(self, jobs: int):
+        self.jobs = jobs
+        self.pool = self._new_pool()
+        self.started: set = set()  # futures seen running: the suspects when a worker dies
+
+    def _new_pool(self):
         import multiprocessing as mp
 
-        self.pool = cf.ProcessPoolExecutor(max_workers=jobs, mp_context=mp.get_context("spawn"),
-                                           initializer=_ignore_sigint)
+        return cf.ProcessPoolExecutor(max_workers=self.jobs, mp_context=mp.get_context("spawn"),
+                                      initializer=_ignore_sigint)
 
     def submit(self, fn, payload):
-        return self.pool.submit(_call, fn, payload)
+        try:
+            return self.pool.submit(_call, fn, payload)
+        except cf.process.BrokenProcessPool:  # a worker died earlier: start a new pool
+            self.pool.shutdown(wait=False, cancel_futures=True)
+            self.pool = self._new_pool()
+            return self.pool.submit(_call, fn, payload)
 
     def wait(self, handles, timeout: float):
         done, _ = cf.wait(handles, timeout=timeout, return_when=cf.FIRST_COMPLETED)
+        self.started.update(h for h in handles if h.running())
         return done
 
     def result(self, handle) -> dict:
+        suspect = handle in self.started
+        self.started.discard(handle)
         try:
             return handle.result()
-        except Exception as exc:  # noqa: BLE001 - the worker process itself died (killed, out of memory)
-            return {"status": "failed", "error": f"worker died: {type(exc).__name__}: {exc}"}
+        except cf.process.BrokenProcessPool as exc:  # a worker process died (killed, out of memory, crashed)
+            return {"status": "failed", "error": f"worker died: {exc}", "worker_died": "suspect" if suspect else "queued"}
+        except Exception as exc:  # noqa: BLE001
+            return {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
 
     def shutdown(self, cancel: bool = False) -> None:
         if cancel:
@@ -359,7 +374,11 @@ def run_tasks(fn: Callable[[Any], dict], tasks: list[tuple[str, Any, dict]], res
     (a JSON-lines table), on ``backend`` (a name, with ``jobs`` workers, or a backend object the caller
     keeps and shuts down: its workers stay warm across calls); append ``{name, status, **row, **fn's
     dict, wall_s, finished_at, worker}`` as each one ends. Ctrl-C ends the workers and returns with
-    ``interrupted`` set. ``fn`` must be importable (a module-level function)."""
+    ``interrupted`` set. ``fn`` must be importable (a module-level function).
+
+    A worker process that dies (killed, out of memory) breaks the local pool and every run on it: the
+    runs that had not started are resubmitted to a new pool, the ones that were running are retried
+    one at a time, alone, so the run that kills its worker is recorded as failed and no other."""
     from tqdm import tqdm
 
     results = Path(results)
@@ -382,12 +401,28 @@ def run_tasks(fn: Callable[[Any], dict], tasks: list[tuple[str, Any, dict]], res
         handles: dict = {}
         bar = tqdm(total=len(todo), desc=desc, unit=unit, disable=quiet, dynamic_ncols=True)
         try:
+            payloads = {name: payload for name, payload, _ in todo}
+            tries = dict.fromkeys(payloads, 1)
+            alone: list = []  # runs that were running when a worker died: retried one at a time
+            solo: set = set()
             for name, payload, row in todo:  # one submit path for every backend
                 handles[pool.submit(fn, payload)] = (name, row)
-            while handles:
+            while handles or alone:
+                if alone and not handles:
+                    name, row = alone.pop(0)
+                    solo.add(name)
+                    handles[pool.submit(fn, payloads[name])] = (name, row)
                 for h in pool.wait(list(handles), timeout=0.5):
                     name, row = handles.pop(h)
                     out = pool.result(h)
+                    died = out.pop("worker_died", None)
+                    if died and name not in solo and tries[name] < 3:
+                        tries[name] += 1
+                        if died == "suspect" or tries[name] > 2:
+                            alone.append((name, row))
+                        else:
+                            handles[pool.submit(fn, payloads[name])] = (name, row)
+                        continue
                     record = {"name": name, "status": out.pop("status"), **row, **out}
                     _append(results, record)
                     (summary.finished if record["status"] == "finished" else summary.failed).append(record)

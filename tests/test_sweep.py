@@ -218,3 +218,21 @@ def test_train_all_is_a_sweep_and_keeps_the_index_format(tmp_path):
                 "config_overrides", "status", "train_seconds", "scenario_record"):
         assert key in entry, key
     assert entry["kind"] == "ppo-linear" and (tmp_path / f"{name}.safetensors").is_file()
+
+
+def test_runner_survives_a_dying_worker(tmp_path):
+    """A run that kills its worker process is recorded as failed; the runs in flight with it are
+    resubmitted to a new pool and finish; an exception is recorded with its message."""
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from sweep_tasks import echo_or_crash
+
+    tasks = [("crash", {"crash": True}, {})] + [(f"ok{i}", {"value": i}, {"i": i}) for i in range(4)]
+    tasks.append(("raises", {"raise": "boom"}, {}))
+    summary = sweep.run_tasks(echo_or_crash, tasks, tmp_path / "results.jsonl", jobs=2, quiet=True)
+    by_name = {r["name"]: r for r in sweep.load_results(tmp_path)}
+    assert by_name["crash"]["status"] == "failed" and "worker died" in by_name["crash"]["error"]
+    assert by_name["raises"]["status"] == "failed" and "boom" in by_name["raises"]["error"]
+    assert all(by_name[f"ok{i}"]["status"] == "finished" and by_name[f"ok{i}"]["value"] == 2 * i for i in range(4))
+    assert by_name["ok3"]["i"] == 3
+    assert len(summary.finished) == 4 and len(summary.failed) == 2
+    assert len((tmp_path / "results.jsonl").read_text().splitlines()) == 6  # one row per task

@@ -580,3 +580,46 @@ def test_five_tabs_two_hundred_changes_then_everything_works(dash):
         fresh.close()
         for h in handles:
             h._impl.update_cb.remove(probes[h._impl.uuid])
+
+
+# ------------------------------------------------------------------------------------ a real browser
+CHROMIUM = "/usr/bin/chromium"
+ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
+        "--disable-background-networking", "--disable-component-update", "--disable-sync"]
+
+
+@pytest.mark.browser
+@pytest.mark.slow  # about 30 s here (the page load); tests/test_browser.py drives the guarded page too
+def test_a_real_browser_passes_the_guard(dash):
+    """The page the dashboard serves connects (its Origin and Host are accepted) and its controls'
+    messages pass validation: a button, a slider key press and a dropdown reach the dashboard."""
+    if not os.path.exists(CHROMIUM):
+        pytest.skip("no /usr/bin/chromium (apt-get install chromium)")
+    sync_api = pytest.importorskip("playwright.sync_api")
+    port = dash.server.get_port()
+    g = d_guard(dash)
+    rejected = g.counts["rejected"] + g.counts["refused"] + g.counts["malformed"]
+    with sync_api.sync_playwright() as p:
+        browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
+        try:
+            page = browser.new_page(viewport={"width": 1400, "height": 1000})
+            page.goto(f"http://127.0.0.1:{port}/")
+            page.wait_for_function("() => !document.body.innerText.includes('Connecting...')", timeout=30000)
+            w0 = round(dash.gui_weights[0].value, 6)
+            page.get_by_role("button", name="Flip weights", exact=True).click()
+            wait_for(lambda: round(dash.gui_weights[0].value, 6) == round(1 - w0, 6), what="Flip from the browser")
+            time.sleep(0.15)
+            lam = dash.gui_lambda.value
+            slider = page.locator(f'[id="{dash.gui_lambda._impl.uuid}"]').get_by_role("slider")
+            slider.focus()
+            slider.press("ArrowRight")
+            wait_for(lambda: dash.gui_lambda.value > lam, what="a lambda step from the browser")
+            time.sleep(0.15)
+            page.locator(f'[id="{dash.gui_system._impl.uuid}"]').click()
+            page.get_by_role("option", name="vdp-literal", exact=True).click()
+            wait_for(lambda: dash.gui_system.value == "vdp-literal", what="a dropdown choice from the browser")
+        finally:
+            browser.close()
+    assert g.counts["rejected"] + g.counts["refused"] + g.counts["malformed"] == rejected
+    dash.gui_system.value = "vdp"
+    settle(dash)

@@ -1,7 +1,7 @@
 """The scheduler's MDP as Gymnasium environments, over the one batched rollout core.
 
-The estimator is held fixed (any estimator spec: ``linear``, ``checkpoint:PATH``, ...); the agent is
-the sensor's scheduler. Every step uses :func:`calm_viz.rollout.transmit` and
+The estimator is held fixed (any estimator spec: ``linear``, ``offset:fit``, ``checkpoint:PATH``, or an
+estimator object); the agent is the sensor's scheduler. Every step uses :func:`calm_viz.rollout.transmit` and
 :func:`calm_viz.rollout.advance`, the step functions of :func:`calm_viz.rollout.simulate`, so an
 agent's episodes are the same MDP CALM's PPO and the baselines are evaluated on.
 

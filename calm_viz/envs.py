@@ -180,6 +180,9 @@ class SchedulingVectorEnv(gym.vector.VectorEnv):
         return self.batch.start(draws).numpy()
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        if isinstance(seed, (list, tuple)):
+            raise ValueError("the batch is seeded as a whole (common random numbers): give one int seed, "
+                             "not one per episode")
         if seed is not None:
             self._gen = make_generator(int(seed))
         self._autoreset = False

@@ -83,6 +83,8 @@ def test_reset_seed_is_deterministic_and_autoreset_continues():
     b, _ = venv.reset(seed=3)
     c, _ = venv.reset(seed=4)
     assert np.array_equal(a, b) and not np.array_equal(a, c)
+    with pytest.raises(ValueError, match="one int seed"):
+        venv.reset(seed=[1, 2, 3, 4, 5, 6, 7, 8])
     venv.reset(seed=3)
     rewards = [venv.step(np.ones(8, dtype=np.int64))[1] for _ in range(5)]
     obs, reward, _, truncated, _ = venv.step(np.ones(8, dtype=np.int64))  # next-step autoreset

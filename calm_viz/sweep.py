@@ -503,18 +503,15 @@ def front_entries(directory, scenario) -> list[dict]:
     """Finished runs of a sweep trained on ``scenario``'s system and mixture, at any lambda, sorted by
     (lambda, seed): index-like entries (name, kind, lam, weights, system, seed, budget, metrics,
     scenario_record, and ``checkpoint``, an absolute path) that ``pretrained.load_entry`` loads."""
-    from .scenarios import Scenario
+    from .pretrained import entry_scenario  # parses each distinct scenario record once
 
     directory = Path(directory).resolve()
     out = []
     for row in load_results(directory):
         if row.get("status") != "finished" or "checkpoint" not in row:
             continue
-        try:
-            ref = Scenario.from_dict(row["scenario"])
-        except (KeyError, TypeError, ValueError):
-            continue
-        if not ref.with_lam(scenario.lam).matches(scenario):
+        ref = entry_scenario({"scenario_record": row.get("scenario")})
+        if ref is None or not ref.with_lam(scenario.lam).matches(scenario):
             continue
         path = directory / row["checkpoint"]
         if not path.is_file():

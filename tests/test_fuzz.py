@@ -375,12 +375,23 @@ def test_a_second_ctrl_c_aborts_without_a_traceback(tmp_path, monkeypatch):
                 callback(p)
         return real_train(*a, callback=cb, **kw)
 
-    def twice():
+    import calm_viz.cli as cli
+    handled = threading.Event()
+    real_handle = cli._stop_on_signals._handle
+
+    def handle(self, signum, frame):
+        try:
+            return real_handle(self, signum, frame)
+        finally:
+            handled.set()
+
+    def twice():  # the second signal after the first was handled (two pending signals merge into one)
         started.wait(60)
         os.kill(os.getpid(), signal.SIGINT)
-        time.sleep(0.01)
+        handled.wait(30)
         os.kill(os.getpid(), signal.SIGINT)
 
+    monkeypatch.setattr(cli._stop_on_signals, "_handle", handle)
     monkeypatch.setattr(train_mod, "train", train)
     out = tmp_path / "pair.safetensors"
     threading.Thread(target=twice, daemon=True).start()

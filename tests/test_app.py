@@ -13,7 +13,7 @@ import pytest
 
 from calm_viz import metrics, pretrained
 from calm_viz.app.jobs import Request, Task, Worker
-from calm_viz.app.worker import Session, Settings, describe_scenario
+from calm_viz.app.worker import Session, Settings
 from calm_viz.checkpoint import load_pair, new_pair, save_pair
 from calm_viz.scenarios import get_scenario
 

@@ -100,6 +100,7 @@ class SystemScene:
         self._link = None
         self._orbit = None
         server.scene.set_up_direction("+z")
+        server.scene.configure_default_lights(True, cast_shadow=False)  # shadow passes are costly without a GPU
         server.scene.add_grid("/ground", width=8, height=8, cell_size=0.5, position=(0, 0, -0.01))
         self._thread = threading.Thread(target=self._play_loop, name="calm-viz-replay", daemon=True)
         self._thread.start()
@@ -110,7 +111,7 @@ class SystemScene:
         opacity = None if role == "true" else GHOST_OPACITY
         s = self.server.scene
         root = s.add_frame(f"/system/{role}", show_axes=False)
-        kw = dict(color=color, opacity=opacity, cast_shadow=role == "true")
+        kw = dict(color=color, opacity=opacity, cast_shadow=False)
         if system == "pendulum":
             s.add_cylinder(f"/system/{role}/rod", radius=0.04, height=2.0, position=(0, 0, 1.0), **kw)
             s.add_icosphere(f"/system/{role}/bob", radius=0.18, position=(0, 0, 2.0), **kw)

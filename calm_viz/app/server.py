@@ -53,6 +53,8 @@ MESSAGE_TTL_S = 10.0
 """A message clears this long after it was shown (unless a newer one replaced it)."""
 INTERACTION_PAUSE_S = 3.0
 """The replay pauses this long after any control input, so the redraw gets the browser."""
+SCENE_DELAY_S = 0.25
+"""A new episode reaches the 3-D scene this long after the figures (software WebGL is slow to rebuild)."""
 VIEW_ERROR, VIEW_COST = "error vs transmissions (no lambda)", "J_500 at lambda"
 """The two Pareto views."""
 SLICE_ZERO = "other coordinates at 0"
@@ -118,6 +120,7 @@ class Dashboard:
         self.last_evaluation: Evaluation | None = None
         self._history: list[dict] = []
         self._sent: dict[int, str] = {}
+        self._drawn: dict[int, object] = {}
         self._scene_key = None
         self.session = Session(self, **(session_kw or {}))
         self.worker = Worker(self.session.handle, on_error=self.session.on_error)
@@ -459,10 +462,11 @@ class Dashboard:
                                          "(paired 95% t intervals against the first row)")
         with self.server.atomic():
             if ev.stage == "quick":
-                self._draw(self.plot_landscape, self._landscape_figure(ev, self.session.pair_label()
-                                                                        if ev.status.source != "none"
-                                                                        else "best threshold + linear"))
-                self._draw(self.plot_trajectories, self._trajectory_figure(ev.episode))
+                what = self.session.pair_label() if ev.status.source != "none" else "best threshold + linear"
+                self._draw_once(self.plot_landscape, (ev.landscape.get("serial"), what, weights_label(ev.scenario)),
+                                lambda: self._landscape_figure(ev, what))
+                self._draw_once(self.plot_trajectories, (ev.episode["key"], ev.episode["seed"]),
+                                lambda: self._trajectory_figure(ev.episode))
             self._draw(self.plot_pareto, self._pareto_figure(ev))
             self.gui_table.content = table
             self._write_status(ev.status)
@@ -476,12 +480,30 @@ class Dashboard:
             handle.figure = fig
             self._sent[id(handle)] = json
 
+    def _draw_once(self, handle, key, build) -> None:
+        """Build and draw a figure only when ``key`` (what it is drawn from) changed."""
+        if self._drawn.get(id(handle)) != key:
+            self._drawn[id(handle)] = key
+            self._draw(handle, build())
+
     def _show_scene(self, episode: dict) -> None:
-        if episode.get("key") is not None and episode.get("key") == self._scene_key:
+        """Load ``episode`` into the 3-D scene SCENE_DELAY_S after the figures were sent (the plots
+        paint first; a newer episode meanwhile replaces it)."""
+        key = episode.get("key")
+        if key is not None and key == self._scene_key:
             return
-        self._scene_key = episode.get("key")
-        self.scene.set_episode(episode)
-        self._sync(lambda: setattr(self.gui_frame, "max", max(1, len(episode["delta"]) - 1)))
+        self._scene_key = key
+
+        def apply():
+            if self._scene_key == key and not self._closed:
+                self.scene.set_episode(episode)
+                self._sync(lambda: setattr(self.gui_frame, "max", max(1, len(episode["delta"]) - 1)))
+        if self.scene.system is None or self.scene.frames == 0:
+            apply()
+            return
+        timer = threading.Timer(SCENE_DELAY_S, apply)
+        timer.daemon = True
+        timer.start()
 
     def _trajectory_figure(self, ep: dict):
         # nothing here depends on lambda, so a lambda move does not resend (and redraw) this figure
@@ -490,11 +512,13 @@ class Dashboard:
         return figures.trajectory_figure(ep["x"], ep["xhat"], ep["delta"], labels=ep["labels"], title=title)
 
     def show_episode(self, episode: dict) -> None:
+        self._drawn.pop(id(self.plot_trajectories), None)
         self._draw(self.plot_trajectories, self._trajectory_figure(episode))
         self._show_scene(episode)
 
     def show_landscape(self, ev: Evaluation) -> None:
         dims = ", ".join(ev.scenario.system.state_labels[d] for d in ev.landscape["dims"])
+        self._drawn.pop(id(self.plot_landscape), None)
         self._draw(self.plot_landscape, self._landscape_figure(ev, f"{self.session.pair_label()} slice ({dims})"))
 
     def show_progress(self, progress: Progress, history: list[dict]) -> None:

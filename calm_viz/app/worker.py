@@ -18,11 +18,10 @@ tests); it holds no GUI. Its state is touched only on the job thread.
 
 from __future__ import annotations
 
-import functools
 import math
 import time
 import traceback
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -30,66 +29,22 @@ import torch
 
 from .. import metrics
 from .. import pretrained as pretrained_module
-from ..scenarios import Scenario, get_scenario
+from ..scenarios import Scenario
 from .evaluation import (FULL_EPISODES, QUICK_EPISODES, QUICK_TAUS, Evaluation, Evaluator, Progress, StageInput,
                          Status, landscape, offset_threshold_hook, run_stage)
 from .jobs import Request, Task, Worker  # noqa: F401 - re-exported for the server and the tests
 from .runs import RunLibrary, describe
+from .settings import SEED_MAX, Settings, base_scenario  # noqa: F401 - SEED_MAX re-exported
 
 FULL_DELAY_S = 0.4
 """The full stage starts after this long without a newer request (so a drag does not start it)."""
 PROGRESS_HZ = 4.0
 """Training progress reaches the view at most this often."""
-SEED_MAX = 2 ** 32 - 1
-"""Seeds are 0 .. SEED_MAX (exact in a browser's numbers, and any torch generator takes them)."""
+INDEX_TTL_S = 1.0
 AUTO_BUDGET = "tiny"
 """Budget of an auto-train run from the nearest pair."""
 SOURCE_PRETRAINED, SOURCE_TRAINED, SOURCE_NONE = "pretrained", "trained now", "none"
 describe_scenario = describe
-
-
-@functools.lru_cache(maxsize=32)
-def base_scenario(name: str, system: str | None) -> Scenario:
-    """A preset with its system built once (building a system solves its LQR)."""
-    return get_scenario(name, system=system)
-
-
-@dataclass(frozen=True)
-class Settings:
-    """Everything the controls say; :meth:`scenario` validates it (ValueError naming the field)."""
-
-    scenario_name: str
-    system: str | None = None
-    lam: float | None = None
-    weights: tuple[float, ...] | None = None
-    seed: int = 0
-    budget: str = "fast"
-    dims: tuple[int, int] = (0, 1)
-    through: int = -1
-    """Landscape slice of an n > 2 system: other coordinates at 0 (-1) or at mode k's visited-error mean."""
-    auto_train: bool = False
-    offset: bool = False
-    """Include the offset + threshold baseline in the full stage (its fit takes seconds)."""
-
-    def scenario(self) -> Scenario:
-        lam = self.lam
-        if lam is not None and not (isinstance(lam, (int, float)) and math.isfinite(lam) and lam >= 0):
-            raise ValueError(f"lambda must be a finite number >= 0, got {lam!r}")
-        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed <= SEED_MAX:
-            raise ValueError(f"seed must be an integer in 0..{SEED_MAX} (2**32 - 1), got {self.seed!r}")
-        base = base_scenario(self.scenario_name, self.system)
-        scenario = base if lam is None else base.with_lam(lam)
-        scenario = scenario if self.weights is None else scenario.with_weights(self.weights)
-        n = scenario.system.dim
-        if len(self.dims) != 2 or self.dims[0] == self.dims[1] or not all(0 <= d < n for d in self.dims):
-            raise ValueError(f"landscape coordinates must be two different ones in 0..{n - 1}, got {self.dims}")
-        return scenario
-
-    @classmethod
-    def preset(cls, name: str, **kw) -> "Settings":
-        """The settings of a named preset (its system, lambda and weights)."""
-        s = get_scenario(name)
-        return cls(name, s.system_name, s.lam, tuple(s.noise.weights.tolist()), **kw)
 
 
 class View(Protocol):
@@ -142,6 +97,9 @@ class Session:
         self.runs = RunLibrary(runs_dir)
         self.evaluator = Evaluator()
         self._pairs: dict[str, Any] = {}
+        self._index: tuple[float, list] | None = None
+        self._land_key, self._land = None, None
+        self._serials, self._record_serial = 0, 0
         self.history: list[dict] = []
         self.record = None
         self.costs: metrics.Costs | None = None
@@ -182,11 +140,17 @@ class Session:
 
     # ------------------------------------------------------------------------------ pair choice
     def _entries(self) -> list[dict]:
+        """The pretrained index, read at most once a second (matching runs on every slider move)."""
+        now = time.monotonic()
+        if self._index is not None and now - self._index[0] < INDEX_TTL_S:
+            return self._index[1]
         try:
-            return self.backend.load_index()
+            entries = self.backend.load_index()
         except (ValueError, OSError) as exc:
             self.view.show_message(f"the pretrained index could not be read: {exc}", "error")
-            return []
+            entries = []
+        self._index = (now, entries)
+        return entries
 
     def _load_entry(self, entry: dict):
         """The entry's pair, loaded once; CheckpointError (a ValueError) or OSError propagate."""
@@ -301,11 +265,22 @@ class Session:
                 "labels": scenario.system.state_labels, "system": scenario.system_name,
                 "index": self.episode_index, "seed": self.settings.seed, "lam": scenario.lam,
                 "cost": float(self.costs.costs(scenario.lam)[0, self.episode_index]),
-                "key": (id(self.record), self.episode_index)}
+                "key": (self._record_serial, self.episode_index)}
 
     def _landscape(self, scenario: Scenario) -> tuple[dict, dict]:
-        return landscape(self._landscape_scheduler, self.record, self.settings.dims, scenario.system.dim,
-                         self.settings.through)
+        """The landscape of the shown scheduler over its record (the same objects again when neither
+        changed: a lambda move does not recompute or resend it)."""
+        key = (self._landscape_scheduler, self.record, self.settings.dims, self.settings.through)
+        if self._land_key is None or any(a is not b and a != b for a, b in zip(key[2:], self._land_key[2:])) \
+                or key[0] is not self._land_key[0] or key[1] is not self._land_key[1]:
+            self._land_key = key
+            land, visited = landscape(key[0], key[1], key[2], scenario.system.dim, key[3])
+            self._land = (dict(land, serial=self._serial()), visited)
+        return self._land
+
+    def _serial(self) -> int:
+        self._serials += 1
+        return self._serials
 
     def pair_label(self) -> str:
         cur = self.current
@@ -357,6 +332,8 @@ class Session:
         if res is None:
             return None
         if stage == "quick":
+            if res.record is not self.record:
+                self._record_serial = self._serial()
             self.costs, self.record, self._landscape_scheduler = res.costs, res.record, res.scheduler
             self.episode_index = min(self.episode_index, episodes - 1)
             land, visited = self._landscape(scenario)

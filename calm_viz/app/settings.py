@@ -1,0 +1,56 @@
+"""What the dashboard's controls say, validated: :class:`Settings` and the presets it starts from."""
+
+from __future__ import annotations
+
+import functools
+import math
+from dataclasses import dataclass
+
+from ..scenarios import Scenario, get_scenario
+
+SEED_MAX = 2 ** 32 - 1
+"""Seeds are 0 .. SEED_MAX (exact in a browser's numbers, and any torch generator takes them)."""
+
+
+@functools.lru_cache(maxsize=32)
+def base_scenario(name: str, system: str | None) -> Scenario:
+    """A preset with its system built once (building a system solves its LQR)."""
+    return get_scenario(name, system=system)
+
+
+@dataclass(frozen=True)
+class Settings:
+    """Everything the controls say; :meth:`scenario` validates it (ValueError naming the field)."""
+
+    scenario_name: str
+    system: str | None = None
+    lam: float | None = None
+    weights: tuple[float, ...] | None = None
+    seed: int = 0
+    budget: str = "fast"
+    dims: tuple[int, int] = (0, 1)
+    through: int = -1
+    """Landscape slice of an n > 2 system: other coordinates at 0 (-1) or at mode k's visited-error mean."""
+    auto_train: bool = False
+    offset: bool = False
+    """Include the offset + threshold baseline in the full stage (its fit takes seconds)."""
+
+    def scenario(self) -> Scenario:
+        lam = self.lam
+        if lam is not None and not (isinstance(lam, (int, float)) and math.isfinite(lam) and lam >= 0):
+            raise ValueError(f"lambda must be a finite number >= 0, got {lam!r}")
+        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed <= SEED_MAX:
+            raise ValueError(f"seed must be an integer in 0..{SEED_MAX} (2**32 - 1), got {self.seed!r}")
+        base = base_scenario(self.scenario_name, self.system)
+        scenario = base if lam is None else base.with_lam(lam)
+        scenario = scenario if self.weights is None else scenario.with_weights(self.weights)
+        n = scenario.system.dim
+        if len(self.dims) != 2 or self.dims[0] == self.dims[1] or not all(0 <= d < n for d in self.dims):
+            raise ValueError(f"landscape coordinates must be two different ones in 0..{n - 1}, got {self.dims}")
+        return scenario
+
+    @classmethod
+    def preset(cls, name: str, **kw) -> "Settings":
+        """The settings of a named preset (its system, lambda and weights)."""
+        s = get_scenario(name)
+        return cls(name, s.system_name, s.lam, tuple(s.noise.weights.tolist()), **kw)

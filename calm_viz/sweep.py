@@ -17,7 +17,7 @@ Output: one directory ::
   everything that defines the run, so a changed run is a new run. Failed runs are retried.
 * **Isolated failures**: an exception in a run is recorded (status ``failed``, error, traceback); the
   other runs go on. Exit status 1 if any run failed.
-* **Ctrl-C** stops the workers and keeps every finished row (rows are appended and fsynced one by one;
+* **Ctrl-C** (or SIGTERM) stops the workers and keeps every finished row (rows are appended and fsynced one by one;
   a half-written last line from a killed process is ignored by :func:`load_results`).
 * **Backends**: ``local`` (default; a process pool, spawn context, no extra dependency) and ``ray``
   (extra ``[ray]``; ``--address`` joins a cluster, default a local instance). Both go through
@@ -367,6 +367,31 @@ def _lock(directory: Path):
     return f
 
 
+class _TermAsInterrupt:
+    """While active (in the main thread), SIGTERM is handled like Ctrl-C: the workers are ended and
+    every finished row is kept, instead of the workers outliving a killed sweep."""
+
+    def __enter__(self):
+        import signal
+        import threading
+
+        self.previous = None
+        if threading.current_thread() is threading.main_thread():
+            self.previous = signal.signal(signal.SIGTERM, self._raise)
+        return self
+
+    @staticmethod
+    def _raise(signum, frame):
+        raise KeyboardInterrupt
+
+    def __exit__(self, *exc):
+        import signal
+
+        if self.previous is not None:
+            signal.signal(signal.SIGTERM, self.previous)
+        return False
+
+
 def run_tasks(fn: Callable[[Any], dict], tasks: list[tuple[str, Any, dict]], results: Path, *,
               backend: "str | LocalBackend | RayBackend" = "local", jobs: int = 2, address: str | None = None, desc: str = "sweep",
               unit: str = "run", quiet: bool = False, postfix: Callable[[dict], str] | None = None) -> Summary:
@@ -374,7 +399,7 @@ def run_tasks(fn: Callable[[Any], dict], tasks: list[tuple[str, Any, dict]], res
     (a JSON-lines table), on ``backend`` (a name, with ``jobs`` workers, or a backend object the caller
     keeps and shuts down: its workers stay warm across calls); append ``{name, status, **row, **fn's
     dict, wall_s, finished_at, worker}`` as each one ends. Ctrl-C ends the workers and returns with
-    ``interrupted`` set. ``fn`` must be importable (a module-level function).
+    ``interrupted`` set (so does SIGTERM). ``fn`` must be importable (a module-level function).
 
     A worker process that dies (killed, out of memory) breaks the local pool and every run on it: the
     runs that had not started are resubmitted to a new pool, the ones that were running are retried
@@ -400,6 +425,7 @@ def run_tasks(fn: Callable[[Any], dict], tasks: list[tuple[str, Any, dict]], res
         pool = make_backend(backend, jobs, address) if own else backend
         handles: dict = {}
         bar = tqdm(total=len(todo), desc=desc, unit=unit, disable=quiet, dynamic_ncols=True)
+        term = _TermAsInterrupt().__enter__()
         try:
             payloads = {name: payload for name, payload, _ in todo}
             tries = dict.fromkeys(payloads, 1)
@@ -442,6 +468,7 @@ def run_tasks(fn: Callable[[Any], dict], tasks: list[tuple[str, Any, dict]], res
             bar.write(f"{desc}: interrupted; {len(summary.finished)} finished now "
                       f"({len(summary.finished) + len(summary.skipped)} in all) kept in {results}")
         finally:
+            term.__exit__()
             bar.close()
     finally:
         summary.seconds = time.perf_counter() - t0

@@ -345,7 +345,7 @@ def register_scenario(scenario, name: str | None = None, *, estimator="linear", 
     eid = env_id(name or s.name)
     kw = {"scenario": s, "estimator": estimator, "horizon": horizon, **kwargs}
     gym.register(eid, entry_point=SchedulingEnv, vector_entry_point=SchedulingVectorEnv, kwargs=kw,
-                 max_episode_steps=None, disable_env_checker=True)
+                 max_episode_steps=None)
     return eid
 
 
@@ -354,7 +354,7 @@ def _register_presets() -> None:
         eid = env_id(name)
         if eid not in gym.registry:
             gym.register(eid, entry_point=SchedulingEnv, vector_entry_point=SchedulingVectorEnv,
-                         kwargs={"scenario": name}, disable_env_checker=True)
+                         kwargs={"scenario": name})
 
 
 _register_presets()

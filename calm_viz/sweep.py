@@ -190,24 +190,45 @@ def read_sweep_file(path) -> dict:
 
 
 def execute_run(payload: dict) -> dict:
-    """Train, evaluate and save one run (in a worker). ``payload``: ``{"run": ..., "directory": ...}``."""
+    """Train, evaluate and save one run (in a worker). ``payload``: ``{"run": ...}``. The checkpoint is
+    saved in the worker's scratch space and returned as bytes (``checkpoint_bytes``): the driver writes
+    it into the sweep directory, so a Ray cluster needs no shared filesystem."""
+    import tempfile
+
     import torch
 
     from .scenarios import Scenario
     from .train import get_budget, train_and_save
 
     torch.set_num_threads(1)
-    run, directory = payload["run"], Path(payload["directory"])
+    run = payload["run"]
     scenario = Scenario.from_dict(run["scenario"])
     cfg = get_budget(run["budget"], **run["overrides"])
     rel = Path(CHECKPOINT_DIR) / f"{run['name']}.safetensors"
-    result, metrics = train_and_save(scenario, cfg, directory / rel, seed=run["seed"],
-                                     eval_episodes=run["eval_episodes"],
-                                     meta={"kind": "calm", "source": "sweep", "sweep_run": run["name"]})
+    with tempfile.TemporaryDirectory(prefix="calm-viz-run-") as tmp:
+        out = Path(tmp) / rel.name
+        result, metrics = train_and_save(scenario, cfg, out, seed=run["seed"], eval_episodes=run["eval_episodes"],
+                                         meta={"kind": "calm", "source": "sweep", "sweep_run": run["name"]})
+        data = out.read_bytes()
     meta = result.pair.meta
     return {"metrics": metrics, "train_status": result.status, "train_message": result.message,
             "validation_J": meta.get("validation_J"), "train_seconds": meta.get("train_seconds"),
-            "checkpoint": rel.as_posix()}
+            "checkpoint": rel.as_posix(), "checkpoint_bytes": data}
+
+
+def _write_checkpoint(directory: Path, record: dict) -> dict:
+    """Driver side of :func:`execute_run`: write the returned checkpoint atomically, drop the bytes."""
+    data = record.pop("checkpoint_bytes", None)
+    if data is not None:
+        path = directory / record["checkpoint"]
+        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
+        try:
+            tmp.write_bytes(data)
+            os.replace(tmp, path)
+        finally:
+            if tmp.exists():
+                tmp.unlink()
+    return record
 
 
 # ------------------------------------------------------------------------------------------- runner
@@ -394,12 +415,15 @@ class _TermAsInterrupt:
 
 def run_tasks(fn: Callable[[Any], dict], tasks: list[tuple[str, Any, dict]], results: Path, *,
               backend: "str | LocalBackend | RayBackend" = "local", jobs: int = 2, address: str | None = None, desc: str = "sweep",
-              unit: str = "run", quiet: bool = False, postfix: Callable[[dict], str] | None = None) -> Summary:
+              unit: str = "run", quiet: bool = False, postfix: Callable[[dict], str] | None = None,
+              on_result: Callable[[dict], dict] | None = None) -> Summary:
     """Run ``fn(payload)`` for each task ``(name, payload, row)`` not already finished in ``results``
     (a JSON-lines table), on ``backend`` (a name, with ``jobs`` workers, or a backend object the caller
     keeps and shuts down: its workers stay warm across calls); append ``{name, status, **row, **fn's
     dict, wall_s, finished_at, worker}`` as each one ends. Ctrl-C ends the workers and returns with
     ``interrupted`` set (so does SIGTERM). ``fn`` must be importable (a module-level function).
+    ``on_result(record) -> record`` runs in the driver on each finished record before it is written;
+    an exception there turns the record into a failure.
 
     A worker process that dies (killed, out of memory) breaks the local pool and every run on it: the
     runs that had not started are resubmitted to a new pool, the ones that were running are retried
@@ -450,6 +474,13 @@ def run_tasks(fn: Callable[[Any], dict], tasks: list[tuple[str, Any, dict]], res
                             handles[pool.submit(fn, payloads[name])] = (name, row)
                         continue
                     record = {"name": name, "status": out.pop("status"), **row, **out}
+                    if on_result is not None and record["status"] == "finished":
+                        try:
+                            record = on_result(record)
+                        except Exception as exc:  # noqa: BLE001 - e.g. the checkpoint cannot be written
+                            record.pop("checkpoint_bytes", None)
+                            record.update(status="failed", error=f"{type(exc).__name__}: {exc}",
+                                          traceback=traceback.format_exc(limit=20))
                     _append(results, record)
                     (summary.finished if record["status"] == "finished" else summary.failed).append(record)
                     if record["status"] == "failed":
@@ -489,14 +520,13 @@ def run_sweep(runs: list[dict], directory, *, backend="local", jobs: int = 2, ad
     tmp = directory / (MANIFEST_FILE + ".tmp")
     tmp.write_text(json.dumps({"runs": runs}, indent=1) + "\n")
     os.replace(tmp, directory / MANIFEST_FILE)
-    tasks = [(r["name"], {"run": r, "directory": str(directory)}, {k: v for k, v in r.items() if k != "name"})
-             for r in runs]
+    tasks = [(r["name"], {"run": r}, {k: v for k, v in r.items() if k != "name"}) for r in runs]
 
     def postfix(row):
         return f"{row['name'][:40]} J={row['metrics']['cost_mean']:.1f}"
 
     return run_tasks(execute_run, tasks, directory / RESULTS_FILE, backend=backend, jobs=jobs, address=address,
-                     desc="sweep", quiet=quiet, postfix=postfix)
+                     desc="sweep", quiet=quiet, postfix=postfix, on_result=lambda rec: _write_checkpoint(directory, rec))
 
 
 def _read_rows(path: Path) -> list[dict]:

@@ -182,7 +182,10 @@ def read_sweep_file(path) -> dict:
     text = p.read_text(encoding="utf-8")
     try:
         if p.suffix.lower() == ".toml":
-            import tomllib
+            try:
+                import tomllib
+            except ModuleNotFoundError:  # Python 3.10
+                raise ValueError("TOML sweep files need Python >= 3.11; use JSON (the same keys)") from None
             return tomllib.loads(text)
         return json.loads(text)
     except ValueError as exc:

@@ -273,7 +273,8 @@ def sb3_vec_env(scenario="pendulum-2mode", estimator="linear", num_envs: int = 6
     """The batch as a Stable-Baselines3 ``VecEnv`` (one rollout core step per SB3 step). SB3's own
     autoreset: at the truncation the done flags are set, ``infos[i]["terminal_observation"]`` holds
     ``e_T`` and ``"TimeLimit.truncated"`` is True (SB3's PPO bootstraps there), and the returned
-    observation starts the next batch. The first batch is ``draw(scenario, num_envs, horizon, seed)``."""
+    observation starts the next batch. The first batch is ``draw(scenario, num_envs, horizon, seed)``;
+    ``VecEnv.seed(s)`` (which ``PPO(..., seed=s)`` calls) makes the next reset start from seed ``s``."""
     from stable_baselines3.common.vec_env import VecEnv
 
     class _SB3SchedulingVecEnv(VecEnv):
@@ -289,6 +290,9 @@ def sb3_vec_env(scenario="pendulum-2mode", estimator="linear", num_envs: int = 6
                                          generator=self._gen)).numpy()
 
         def reset(self):
+            if self._seeds[0] is not None:  # VecEnv.seed(s), e.g. from PPO(..., seed=s): the batch's seed
+                self._gen = make_generator(int(self._seeds[0]))
+            self._reset_seeds()
             return self._new_batch()
 
         def step_async(self, actions):

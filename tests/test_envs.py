@@ -165,6 +165,10 @@ def test_sb3_ppo_learns():
     always = evaluate(s, AlwaysScheduler(), lin, episodes=64, seed=0)["cost_mean"]
     never = evaluate(s, NeverScheduler(), lin, episodes=64, seed=0)["cost_mean"]
     assert J < 0.8 * min(always, never), (J, always, never)
+    fresh = envs.sb3_vec_env(s, "linear", 4, seed=1, horizon=5)
+    fresh.seed(7)  # as PPO(seed=7) does: the batch's seed
+    assert np.array_equal(fresh.reset(), draw(s, 4, 5, seed=7).x0.numpy())
+    assert not np.array_equal(fresh.reset(), draw(s, 4, 5, seed=7).x0.numpy())  # then the generator goes on
 
 
 def test_base_modules_do_not_import_the_extras():

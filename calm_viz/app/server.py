@@ -43,6 +43,8 @@ MAX_MODES = 4
 LAMBDA_RANGE = 10.0
 """The lambda slider spans 0 .. LAMBDA_RANGE x the preset's lambda (the text box goes beyond)."""
 BUDGETS = ("tiny", "fast", "paper")
+WEIGHT_STEP = 0.01
+"""Step of the weight sliders (the session prefetches one step either side)."""
 PLOT_ASPECT = 1.0
 """Height/width of the plots in the docked panel."""
 TRAINING_PLOT_HZ = 1.0
@@ -122,7 +124,7 @@ class Dashboard:
         self._sent: dict[int, str] = {}
         self._drawn: dict[int, object] = {}
         self._scene_key = None
-        self.session = Session(self, **(session_kw or {}))
+        self.session = Session(self, **{"prefetch_step": WEIGHT_STEP, **(session_kw or {})})
         self.worker = Worker(self.session.handle, on_error=self.session.on_error)
         self._build_gui(scenario_name, autoplay, auto_train)
         self.scene = SystemScene(server, autoplay=autoplay, on_frame=self._on_scene_frame)
@@ -157,7 +159,7 @@ class Dashboard:
                                          hint="price of one transmission (type any value in the box below)")
         self.gui_lambda_text = gui.add_text("lambda =", f"{preset.lam:g}",
                                             hint="any number >= 0, e.g. 0.001 or 1e-3; Enter to apply")
-        self.gui_weights = [gui.add_slider(f"weight {k + 1}", 0.0, 1.0, 0.01,
+        self.gui_weights = [gui.add_slider(f"weight {k + 1}", 0.0, 1.0, WEIGHT_STEP,
                                            weights[k] if k < len(weights) else 0.0,
                                            visible=k < len(weights)) for k in range(MAX_MODES)]
         self.gui_flip = gui.add_button("Flip weights", visible=len(weights) == 2,

@@ -84,12 +84,13 @@ class Session:
 
     def __init__(self, view: View, *, pretrained=None, train_fn=None, get_budget=None,
                  quick_episodes: int = QUICK_EPISODES, full_episodes: int = FULL_EPISODES,
-                 full_delay: float = FULL_DELAY_S, runs_dir=None, auto_budget: str = AUTO_BUDGET):
+                 full_delay: float = FULL_DELAY_S, runs_dir=None, auto_budget: str = AUTO_BUDGET,
+                 prefetch_step: float = 0.0):
         self.view = view
         self.backend = pretrained if pretrained is not None else pretrained_module
         self._train_fn, self._get_budget = train_fn, get_budget
         self.quick_episodes, self.full_episodes, self.full_delay = quick_episodes, full_episodes, full_delay
-        self.auto_budget = auto_budget
+        self.auto_budget, self.prefetch_step = auto_budget, prefetch_step
         self.settings: Settings | None = None
         """The last valid settings."""
         self.scenario: Scenario | None = None
@@ -364,7 +365,20 @@ class Session:
             return False
         if (allow_cancel and self.full_delay > 0 and task.cancel.wait(self.full_delay)) or stale():
             return False
-        return self._stage(task, scenario, "full", stale) is not None
+        if self._stage(task, scenario, "full", stale) is None:
+            return False
+        self._prefetch(scenario, stale)
+        return True
+
+    def _prefetch(self, scenario: Scenario, stale) -> None:
+        """Simulate (into the cache) the quick stage one weight step either side of a two-mode mixture,
+        so that the next arrow-key step of a weight slider only looks its rollouts up."""
+        w = scenario.noise.weights.tolist()
+        for w0 in (w[0] + self.prefetch_step, w[0] - self.prefetch_step):
+            if len(w) != 2 or self.prefetch_step <= 0 or not 0 < w0 < 1 or stale():
+                continue
+            near = scenario.with_weights([w0, w[1] * (1 - w0) / w[1]])
+            run_stage(self.evaluator, self._stage_input(near, False), self.quick_episodes, full=False, stale=stale)
 
 
 def _weights(scenario: Scenario) -> str:

@@ -379,7 +379,8 @@ def test_serve_prints_a_bracketed_ipv6_url(capsys, monkeypatch):
     server, d = server_mod.serve("::1", 0, "vdp-2mode", block=False)
     try:
         port = server.get_port()
-        assert f"http://[::1]:{port}/" in capsys.readouterr().out
+        printed = capsys.readouterr().out
+        assert f"http://[::1]:{port}/" in printed and "http://::1:" not in printed  # (viser's own banner has it)
         assert guard_mod.guard_for_port(port) is not None  # guarded before any dashboard exists
         with socket.create_connection(("::1", port), timeout=5) as s:
             s.sendall(f"GET / HTTP/1.1\r\nHost: [::1]:{port}\r\n\r\n".encode())

@@ -631,12 +631,16 @@ def serve(host: str = "127.0.0.1", port: int = 8080, scenario: str = DEFAULT_SCE
     ``allow_remote`` raises ValueError before anything binds. ``allow_origins`` (``http://host:port``)
     are web origins allowed besides the dashboard's own.
     """
+    import contextlib
+    import io
+
     from .guard import check_bind_host, display_url, normalize_origin, protect
 
     check_bind_host(host, allow_remote=allow_remote)
     allow_origins = [normalize_origin(o) for o in allow_origins]
     set_torch_threads(1)
-    server = viser.ViserServer(host=host, port=port, verbose=False)
+    with contextlib.redirect_stdout(io.StringIO()):  # viser's banner prints http://::1:PORT for IPv6; ours is below
+        server = viser.ViserServer(host=host, port=port, verbose=False)
     protect(server, allow_origins=allow_origins)  # before the dashboard: guarded from the start
     try:
         dash = Dashboard(server, scenario, **kw)

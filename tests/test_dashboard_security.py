@@ -9,7 +9,6 @@ from __future__ import annotations
 
 import base64
 import collections
-import math
 import os
 import socket
 import threading
@@ -595,6 +594,8 @@ def test_a_real_browser_passes_the_guard(dash):
     """The page the dashboard serves connects (its Origin and Host are accepted) and its controls'
     messages pass validation: a button, a slider key press and a dropdown reach the dashboard."""
     if not os.path.exists(CHROMIUM):
+        if os.environ.get("CALM_VIZ_REQUIRE_BROWSER"):
+            pytest.fail("CALM_VIZ_REQUIRE_BROWSER is set but /usr/bin/chromium is missing")
         pytest.skip("no /usr/bin/chromium (apt-get install chromium)")
     sync_api = pytest.importorskip("playwright.sync_api")
     port = dash.server.get_port()

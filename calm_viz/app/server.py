@@ -650,6 +650,12 @@ def serve(host: str = "127.0.0.1", port: int = 8080, scenario: str = DEFAULT_SCE
     url = display_url(host, server.get_port())
     print(f"calm-viz dashboard: {url}", flush=True)
     if block:
+        import signal
+
+        def on_term(signum, frame):
+            raise KeyboardInterrupt  # SIGTERM stops the dashboard as Ctrl-C does: the worker first
+
+        previous = signal.signal(signal.SIGTERM, on_term) if threading.current_thread() is threading.main_thread() else None
         try:
             while True:
                 time.sleep(3600)
@@ -658,4 +664,6 @@ def serve(host: str = "127.0.0.1", port: int = 8080, scenario: str = DEFAULT_SCE
         finally:
             dash.close()
             server.stop()
+            if previous is not None:
+                signal.signal(signal.SIGTERM, previous)
     return server, dash

@@ -244,6 +244,23 @@ def test_the_table_and_the_status_equal_metrics_evaluate_at_any_lambda(vdp_index
     assert session.evaluator.cache.misses == misses  # only re-priced
 
 
+def test_a_weight_step_next_to_the_last_one_is_prefetched(vdp_index):
+    from calm_viz.app.server import rebalance
+    view = RecordingView()
+    session = Session(view, pretrained=vdp_index, prefetch_step=0.01, **FAST)
+    run(session, "evaluate", Settings.preset("vdp-2mode"))
+    for w0 in (0.31, 0.29):  # the slider's next value either way, as the GUI rebalances it
+        misses = session.evaluator.cache.misses
+        session.full_delay = -1.0  # quick stage only
+        session._stage(Task(SimpleNamespace(has_pending=lambda: False), Request("evaluate", None)),
+                       Settings("vdp-2mode", "vdp", 0.7, tuple(rebalance([0.3, 0.7], 0, w0))).scenario(), "quick",
+                       lambda: False)
+        assert session.evaluator.cache.misses == misses, w0
+    session.full_delay = 0.0
+    run(session, "evaluate", Settings("vdp-2mode", "vdp", 0.7, (0.5, 0.5)))  # a jump: simulated
+    assert session.evaluator.cache.misses > misses
+
+
 def test_pretrained_matching_is_exact_and_nearest_is_nearest(vdp_index):
     entries = vdp_index.entries
     find = lambda s: (pretrained.find_pretrained(s, entries=entries) or {}).get("name")  # noqa: E731

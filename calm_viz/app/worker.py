@@ -208,6 +208,8 @@ class Session:
         if done and self.current.nearest and task.request.settings.auto_train and not task.superseded():
             from .training import run_training
             run_training(self, task, scenario, self.auto_budget, auto=True)
+        if done:  # with the pair that is shown now (auto-train may have replaced it)
+            self._prefetch(scenario, lambda: task.cancel.is_set() or task.superseded())
 
     def load(self, task: Task) -> None:
         """Load the pretrained pair matching the settings, replacing the current pair."""
@@ -365,10 +367,7 @@ class Session:
             return False
         if (allow_cancel and self.full_delay > 0 and task.cancel.wait(self.full_delay)) or stale():
             return False
-        if self._stage(task, scenario, "full", stale) is None:
-            return False
-        self._prefetch(scenario, stale)
-        return True
+        return self._stage(task, scenario, "full", stale) is not None
 
     def _prefetch(self, scenario: Scenario, stale) -> None:
         """Simulate (into the cache) the quick stage one weight step either side of a two-mode mixture,

@@ -461,6 +461,26 @@ def test_a_thousand_malformed_messages(dash, client):
     settle(dash)
 
 
+def test_oversized_invalid_values_do_not_grow_memory(dash, client):
+    """200 rejections of a 500 KB value (100 MB sent): what is kept is bounded (issue: +45 MB per 500)."""
+    g = d_guard(dash)
+    big = "w" * 500_000
+    start = g.counts["rejected"]
+    for _ in range(20):  # warm up the path
+        client.set(dash.gui_scenario, big)
+    wait_for(lambda: g.counts["rejected"] >= start + 20, timeout=20, what="warm-up rejections")
+    rss0, before = rss_mb(), g.counts["rejected"]
+    messages = len(dash.messages)
+    for _ in range(200):
+        client.set(dash.gui_scenario, big)
+    wait_for(lambda: g.counts["rejected"] >= before + 200, timeout=30, what="200 rejections")
+    grown = rss_mb() - rss0
+    assert grown < 20, f"RSS grew by {grown:.1f} MB"
+    assert len(g.rejections) <= REJECTION_LOG and all(len(t) <= guard_mod.MESSAGE_CHARS for _, t in g.rejections)
+    assert len(dash.messages) - messages <= 20  # shown at most every MESSAGE_INTERVAL_S
+    assert dash.gui_scenario.value == "vdp-2mode" and not client.closed.is_set()
+
+
 # ------------------------------------------------------------------------------------ five tabs
 SKIP_PRESS = ("Train", "Auto-train", "Save run", "Use run", "Stop")
 """Controls the every-control check leaves alone: they would start (or need) a training run."""
@@ -503,7 +523,10 @@ def test_five_tabs_two_hundred_changes_then_everything_works(dash):
     g = d_guard(dash)
     clients = [Client(port) for _ in range(5)]
     wait_for(lambda: len(dash.server.get_clients()) >= 5, what="five tabs")
-    settle(dash)
+    for system in ("vdp-literal", "vdp"):  # warm up: the first evaluation of each system fills caches
+        clients[0].set(dash.gui_system, system)
+        wait_for(lambda: dash.gui_system.value == system)
+        settle(dash)
     rss0 = rss_mb()
     big = "z" * 200_000  # an oversized invalid value, sent again and again
     last = {}

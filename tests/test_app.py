@@ -6,6 +6,7 @@ from __future__ import annotations
 import math
 import threading
 import time
+from dataclasses import replace
 from types import SimpleNamespace
 
 import numpy as np
@@ -468,6 +469,8 @@ def test_auto_train_replaces_the_nearest_pair_only_when_better(vdp_index):
     run(session2, "evaluate", off_grid)
     assert session2.current.name == "vdp-2mode-flipped" and session2.current.nearest
     assert "did not beat the nearest pair" in view2.texts("info")[-1] and len(session2.runs.all()) == 1
+    run(session2, "evaluate", replace(off_grid, auto_train=False))  # the losing run is listed, never chosen
+    assert session2.current.name == "vdp-2mode-flipped" and not session2.runs.all()[0].adopted
     run(session2, "evaluate", Settings("vdp-2mode", "vdp", 0.7, (0.7, 0.3), auto_train=True))  # exact: no training
     assert len(worse.calls) == 1
 

@@ -79,12 +79,14 @@ class Progress:
     eta_s: float | None = None
     J: float | None = None
     steps_per_s: float = 0.0
+    auto: bool = False
+    """An auto-train run (its Training plot is drawn when it ends, sparing the browser)."""
 
     @classmethod
-    def of(cls, report: dict, state: str = "running") -> "Progress":
+    def of(cls, report: dict, state: str = "running", auto: bool = False) -> "Progress":
         return cls(state, str(report.get("phase", "")), int(report.get("outer", 0)), int(report.get("done_iterations", 0)),
                    int(report.get("total_iterations", 0)), float(report.get("fraction") or 0.0), report.get("eta_s"),
-                   report.get("J"), float(report.get("steps_per_s") or 0.0))
+                   report.get("J"), float(report.get("steps_per_s") or 0.0), auto)
 
 
 @dataclass

@@ -49,6 +49,9 @@ class Run:
     auto: bool = False
     """Started by auto-train (from the nearest pair) rather than by Train."""
     saved_to: Path | None = None
+    adopted: bool = True
+    """False for an auto-train run that did not beat the pair it started from: listed, but never chosen
+    on its own."""
 
     @property
     def label(self) -> str:
@@ -80,6 +83,10 @@ class RunLibrary:
         with self._lock:
             return list(self._runs)
 
+    def candidates(self) -> list[Run]:
+        """Runs the session may choose on its own (not failed, not a rejected auto-train run)."""
+        return [r for r in self.all() if r.status != "failed" and r.adopted]
+
     def get(self, run_id: int) -> Run:
         for run in self.all():
             if run.id == run_id:
@@ -88,7 +95,7 @@ class RunLibrary:
 
     def matching(self, scenario: Scenario) -> Run | None:
         """The best (lowest validation J) run trained for exactly ``scenario``; the latest on a tie."""
-        fits = [r for r in self.all() if r.scenario.matches(scenario) and r.status != "failed"]
+        fits = [r for r in self.all() if r.scenario.matches(scenario) and r.status != "failed" and r.adopted]
         key = lambda r: (r.J if r.J is not None and math.isfinite(r.J) else math.inf, -r.id)  # noqa: E731
         return min(fits, key=key) if fits else None
 

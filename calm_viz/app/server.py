@@ -526,7 +526,8 @@ class Dashboard:
     def show_progress(self, progress: Progress, history: list[dict]) -> None:
         now = time.monotonic()
         ended = progress.state != "running"
-        redraw = ended or progress.phase == "start" or now - self._last_training_plot >= 1.0 / TRAINING_PLOT_HZ
+        redraw = ended or (not progress.auto and (progress.phase == "start"
+                                                  or now - self._last_training_plot >= 1.0 / TRAINING_PLOT_HZ))
         self._history = history
         with self.server.atomic():
             self.gui_progress.value = max(0.0, min(100.0, 100.0 * progress.fraction))

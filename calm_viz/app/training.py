@@ -19,7 +19,7 @@ from .jobs import Task
 from ..scenarios import Scenario
 
 
-def _callback(session: Session):
+def _callback(session: Session, auto: bool):
     last_sent = [0.0]
 
     def callback(report: dict) -> None:
@@ -27,7 +27,7 @@ def _callback(session: Session):
         now = time.monotonic()
         if report.get("phase") in ("start", "done") or now - last_sent[0] >= 1.0 / PROGRESS_HZ:
             last_sent[0] = now
-            session.view.show_progress(Progress.of(report), list(session.history))
+            session.view.show_progress(Progress.of(report, auto=auto), list(session.history))
     return callback
 
 
@@ -40,6 +40,7 @@ def _outcome(session: Session, run, result, auto: bool, start_J: float | None, s
         if run.J is not None and start_J is not None and run.J < start_J:
             session.current = Current(run.pair, SOURCE_TRAINED, f"run #{run.id}")
             return "info", f"auto-train: run #{run.id} beats the nearest pair on validation ({run.J:.4g} < {start_J:.4g}); using it"
+        run.adopted = False
         return "info", f"auto-train: run #{run.id} did not beat the nearest pair on validation; kept the nearest pair"
     session.current = Current(run.pair, SOURCE_TRAINED, f"run #{run.id}")
     if result.status == "stopped":
@@ -65,13 +66,13 @@ def run_training(session: Session, task: Task, scenario: Scenario, budget: str, 
     start = f"warm-started from {cur.name or cur.source}" if init is not None else "from scratch"
     what = "auto-train from the nearest pair" if auto else "training"
     session.view.show_message(f"{what} on {describe(scenario)} ({config.budget} budget, {start})", "info")
-    result = session._train_fn(scenario, config, seed=seed, init=init, callback=_callback(session), stop=task.cancel)
+    result = session._train_fn(scenario, config, seed=seed, init=init, callback=_callback(session, auto), stop=task.cancel)
     if task.cancelled_at is not None:
         session.stop_latency_s = time.perf_counter() - task.cancelled_at
     if result.history:
         session.history = list(result.history)
     last = session.history[-1] if session.history else {"phase": "done", "fraction": 1.0}
-    session.view.show_progress(Progress.of(dict(last, phase="done"), result.status), list(session.history))
+    session.view.show_progress(Progress.of(dict(last, phase="done"), result.status, auto), list(session.history))
     start_J = next((h.get("J") for h in session.history if h.get("J") is not None), None)
     J = (result.pair.meta or {}).get("validation_J") if result.pair is not None else None
     J = J if J is not None and math.isfinite(J) else min((h["J"] for h in session.history if h.get("J") is not None),

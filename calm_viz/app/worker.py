@@ -186,8 +186,7 @@ class Session:
         near = pretrained_module.nearest_pretrained(scenario, entries=entries)
         d_entry = math.inf if near is None else pretrained_module.scenario_distance(
             scenario, pretrained_module.entry_scenario(near))
-        d_runs = [(pretrained_module.scenario_distance(scenario, r.scenario), -r.id, r) for r in self.runs.all()
-                  if r.status != "failed"]
+        d_runs = [(pretrained_module.scenario_distance(scenario, r.scenario), -r.id, r) for r in self.runs.candidates()]
         best_run = min(d_runs, key=lambda t: t[:2]) if d_runs else None
         if best_run is not None and best_run[0] < math.inf and best_run[0] <= d_entry:
             self.current = Current(best_run[2].pair, SOURCE_TRAINED, f"run #{best_run[2].id}", True)
@@ -377,7 +376,12 @@ class Session:
             if len(w) != 2 or self.prefetch_step <= 0 or not 0 < w0 < 1 or stale():
                 continue
             near = scenario.with_weights([w0, w[1] * (1 - w0) / w[1]])
-            run_stage(self.evaluator, self._stage_input(near, False), self.quick_episodes, full=False, stale=stale)
+            shown = self.current
+            self._select_pair(near)  # the pair that step would show
+            try:
+                run_stage(self.evaluator, self._stage_input(near, False), self.quick_episodes, full=False, stale=stale)
+            finally:
+                self.current = shown
 
 
 def _weights(scenario: Scenario) -> str:

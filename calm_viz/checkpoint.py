@@ -26,7 +26,7 @@ from safetensors.torch import load_file, safe_open, save_file
 
 from .policies import ESTIMATOR_INPUTS, LearnedScheduler, ResidualEstimator
 from .scenarios import Scenario
-from .systems import MAX_DIM
+from .systems import MAX_DIM, TRUSTED_ENV, function_is_trusted
 
 FORMAT_VERSION = 2
 """2: system definition inline, estimator inputs and a tensor checksum. 1 (read only): named systems."""
@@ -149,6 +149,8 @@ def _open_checked(path: Path) -> None:
     if not os.path.lexists(path):
         raise CheckpointError(f"checkpoint {str(path)!r} does not exist")
     target = Path(os.path.realpath(path))
+    if not target.exists():
+        raise CheckpointError(f"checkpoint {str(path)!r} is a symbolic link to a missing file")
     kind = _kind(target)
     if kind is not None:
         raise CheckpointError(f"checkpoint {str(path)!r} is {kind}, not a regular file")
@@ -217,8 +219,15 @@ def load_pair(path: str | os.PathLike, scenario: Scenario | None = None) -> Pair
     """Load a pair; with ``scenario``, it must be for the same system (dimension and definition)."""
     path = Path(path)
     doc = read_meta(path)
+    spec = doc["scenario"].get("system_spec")
+    given = scenario is not None and json.dumps(spec, sort_keys=True) == scenario.system.spec_key()
+    if not given and not function_is_trusted(spec):
+        raise CheckpointError(
+            f"checkpoint {str(path)!r} names the step function {str(spec.get('function'))[:80]!r} outside calm_viz; "
+            f"loading it would run that code. Give the scenario that defines it (--scenario-file), or trust its "
+            f"module with {TRUSTED_ENV}=module.prefix")
     try:
-        saved = Scenario.from_dict(doc["scenario"])
+        saved = Scenario.from_dict(doc["scenario"]) if not given else _with_system(doc["scenario"], scenario)
     except (ValueError, TypeError, KeyError, RecursionError) as exc:
         raise CheckpointError(f"checkpoint {str(path)!r} has an invalid scenario record ({_short(exc)})") from None
     net = doc["networks"]
@@ -249,6 +258,13 @@ def load_pair(path: str | os.PathLike, scenario: Scenario | None = None) -> Pair
     pair.scheduler.eval()
     pair.estimator.eval()
     return pair
+
+
+def _with_system(record: dict, scenario: Scenario) -> Scenario:
+    """The saved scenario, on the given scenario's (identical) system: nothing is imported from the file."""
+    from .noise import GaussianMixture
+    return Scenario(str(record["name"]), scenario.system, GaussianMixture.from_dict(record["noise"]), record["lam"],
+                    system_name=scenario.system_name)
 
 
 def _load_part(path: Path, prefix: str, module: torch.nn.Module, tensors: dict) -> None:

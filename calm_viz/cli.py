@@ -202,8 +202,8 @@ def cmd_evaluate(args) -> int:
 
     scenario = scenario_from_args(args)
     try:
+        estimator = parse_estimator(args.estimator, scenario)  # first: a bad spec fails before a fit
         scheduler = parse_scheduler(args.scheduler, scenario)
-        estimator = parse_estimator(args.estimator, scenario)
     except SpecError as exc:
         raise CliError(str(exc)) from None
     if args.episodes * args.horizon > EPISODE_STEPS_MAX:

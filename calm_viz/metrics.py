@@ -157,7 +157,7 @@ def summarize(record: Record, lam: float, discount: float = EVAL_DISCOUNT) -> di
 
 
 def _check_eval(horizon, discount) -> None:
-    if not (isinstance(discount, (int, float)) and 0.0 < discount <= 1.0):
+    if isinstance(discount, bool) or not (isinstance(discount, (int, float)) and 0.0 < discount <= 1.0):
         raise ValueError(f"discount must be a number in (0, 1], got {discount!r}")
 
 

@@ -33,6 +33,9 @@ WEIGHT_GRID = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 sliders load one at once)."""
 WEIGHT_PRESETS = ("pendulum-2mode", "vdp-2mode", "boeing747-2mode")
 """The 2-mode presets with a weight grid (vdp-2mode-flipped is vdp-2mode at w1 = 0.7)."""
+WEIGHT_SKIP = {"vdp-2mode": (0.1, 0.8, 0.9)}
+"""Grid points left out: there the mixture's mean drives the Van der Pol state away within 500 steps in
+most episodes, whatever the scheduler (always-transmit's J is not finite without clamping)."""
 TRACKING_LAMS = (5.0, 10.0, 15.0, 30.0, 40.0, 70.0, 150.0, 300.0)
 """lambda sweep of the tracking mixture (15, 30, 40 and 70 are the paper's presets)."""
 
@@ -68,7 +71,7 @@ def specs() -> list[Spec]:
                  if get_scenario(n).with_lam(get_scenario(preset).lam).same_system(get_scenario(preset))
                  and get_scenario(n).noise.n_modes == 2}
         out += [Spec(f"{preset}-w{w:g}", preset, weights=(w, round(1.0 - w, 6))) for w in WEIGHT_GRID
-                if round(w, 6) not in taken]
+                if round(w, 6) not in taken and w not in WEIGHT_SKIP.get(preset, ())]
     # the paper's stage-one baseline: PPO against the fixed linear estimator, no estimator training
     out += [Spec(f"{name}-ppo-linear", name, kind="ppo-linear",
                  overrides={"outer_iters": 0, "pretrain_iters": 60, "starts": "paper"}) for name in PRESET_NAMES]

@@ -295,9 +295,45 @@ def _check_spec(spec) -> dict:
     if not isinstance(name, str) or not 1 <= len(name) <= 64:
         raise SystemError_(f"system.name must be a string of 1..64 characters, got {name!r}")
     labels = spec.get("state_labels", [])
-    if not isinstance(labels, list) or not all(isinstance(v, str) for v in labels):
-        raise SystemError_("system.state_labels must be a list of strings")
+    if not isinstance(labels, list) or not all(isinstance(v, str) and len(v) <= 64 for v in labels):
+        raise SystemError_("system.state_labels must be a list of strings (at most 64 characters each)")
+    args = spec.get("args", {})
+    if not isinstance(args, dict) or len(args) > 64:
+        raise SystemError_("system.args must be a table/object of at most 64 keyword arguments")
+    for key, value in args.items():
+        _check_arg(key, value)
     return spec
+
+
+ARG_MAX = 1e12
+"""Numeric keyword arguments of a nonlinear step must be finite with magnitude <= ARG_MAX."""
+
+
+def _check_arg(key, value) -> None:
+    """A keyword argument of a nonlinear step: a finite number, a boolean or a short string."""
+    if not isinstance(key, str) or not key.isidentifier():
+        raise SystemError_(f"system.args: {str(key)[:40]!r} is not a valid argument name")
+    if isinstance(value, bool) or (isinstance(value, str) and len(value) <= 200):
+        return
+    if isinstance(value, (int, float)) and math.isfinite(value) and abs(value) <= ARG_MAX:
+        return
+    raise SystemError_(f"system.args.{key} must be a finite number of magnitude <= {ARG_MAX:g}, a boolean or a "
+                       f"short string, got {str(value)[:40]!r}")
+
+
+TRUSTED_ENV = "CALM_VIZ_TRUSTED_MODULES"
+"""Comma-separated module prefixes whose step functions a checkpoint may name (besides calm_viz)."""
+
+
+def function_is_trusted(spec: dict) -> bool:
+    """A definition that imports nothing outside calm_viz and the modules in $CALM_VIZ_TRUSTED_MODULES.
+    Loading a checkpoint runs its step function: an untrusted one is code from the file's author."""
+    import os
+    if not isinstance(spec, dict) or spec.get("kind") != "nonlinear":
+        return True
+    module = str(spec.get("function", "")).partition(":")[0]
+    prefixes = ["calm_viz"] + [p.strip() for p in os.environ.get(TRUSTED_ENV, "").split(",") if p.strip()]
+    return any(module == p or module.startswith(p + ".") for p in prefixes)
 
 
 @functools.lru_cache(maxsize=256)
@@ -376,11 +412,13 @@ def van_der_pol(mu: float = 0.025, eps: float = EPS, literal: bool = False) -> S
 
     Standard form (default): ``x2+ = x2 + eps [mu (1 - x1^2) x2 - x1 + w2]``.
     ``literal=True``: the paper's printed ``- x2`` in place of ``- x1`` (diverges; clamped).
+    Both are clamped and count diverged episodes: the standard form runs away too when the noise's
+    mean is large (weights (0.1, 0.9), (0.8, 0.2) or (0.9, 0.1) of the paper's mixture).
     """
     form = "literal (paper's -x2)" if literal else "standard (-x1)"
     return function_system("vdp-literal" if literal else "vdp", 2, "calm_viz.systems:van_der_pol_step",
                            args={"mu": mu, "eps": eps, "literal": literal}, noise_gain=(eps * np.eye(2)).tolist(),
-                           state_labels=("x1", "x2"), may_diverge=literal,
+                           state_labels=("x1", "x2"), may_diverge=True,
                            description=f"Van der Pol oscillator, {form} form")
 
 

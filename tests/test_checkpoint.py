@@ -191,3 +191,24 @@ def test_train_cli_writes_a_checkpoint_with_metrics(tmp_path):
     doc = read_meta(out)
     assert doc["seed"] == 4 and doc["config"]["budget"] == "tiny" and doc["metrics"]["episodes"] == 20
     assert doc["scenario"]["system"] == "vdp" and doc["scenario"]["lam"] == 0.7
+
+
+def test_a_foreign_step_function_runs_only_when_trusted(tmp_path, monkeypatch):
+    """A checkpoint naming a step outside calm_viz is refused (loading would run the file author's code),
+    unless the user gives the scenario that defines it, or trusts its module."""
+    import sys as _sys
+    (tmp_path / "mydyn.py").write_text("def step(x, w, a=0.5):\n    return a * x + w\n")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    from calm_viz.scenarios import scenario_from_doc
+    s = scenario_from_doc({"name": "mine", "lam": 2.0, "system": {"kind": "nonlinear", "dim": 1,
+                                                                  "function": "mydyn:step", "args": {"a": 0.8}},
+                           "noise": {"weights": [1.0], "means": [[0.0]], "covs": [[[1.0]]]}})
+    path = save_pair(new_pair(s, hidden=8, layers=1), tmp_path / "mine.safetensors")
+    _sys.modules.pop("mydyn", None)
+    with pytest.raises(CheckpointError, match="outside calm_viz; loading it would run that code"):
+        load_pair(path)
+    assert "mydyn" not in _sys.modules  # refused before importing anything
+    assert load_pair(path, scenario=s).scenario.system is s.system
+    monkeypatch.setenv("CALM_VIZ_TRUSTED_MODULES", "mydyn")
+    back = load_pair(path)
+    assert back.scenario.system.step(torch.ones(1, 1), torch.zeros(1, 1)).item() == pytest.approx(0.8)

@@ -602,8 +602,7 @@ def test_scenario_fuzz(n):
     for i in range(n):
         r = rng.random()
         if r < 0.4:
-            # (a nonlinear system's args: test_a_scenario_record_with_non_finite_system_args_is_refused, xfail)
-            record = _mutate(rng, rng.choice(records), skip=("args",))
+            record = _mutate(rng, rng.choice(records))
             fn = lambda: Scenario.from_dict(record)  # noqa: E731
             case = ("from_dict", str(record)[:200])
         else:
@@ -639,11 +638,8 @@ CHECKPOINT_KINDS = ("flip", "truncate", "header_size", "header_json", "meta_not_
                     "hidden_bad", "layers_huge", "dim_bad", "format_bad", "checksum_bad", "scenario_bad",
                     "tensor_nan", "tensor_shape", "tensor_dtype", "tensor_extra", "zero_scale", "empty", "directory",
                     "symlink_missing", "symlink_good", "fifo", "huge_sparse", "foreign_function")
-XFAIL = {
-    "foreign_function": "a checkpoint can name any importable function as its system's step",
-    "symlink_missing": "a dangling symlink raises FileNotFoundError from _open_checked (realpath + stat)",
-}
-"""Checkpoint cases that fail today: checkpoint hardening by lead (calm_viz/checkpoint.py, systems.py)."""
+XFAIL: dict[str, str] = {}
+"""Checkpoint cases known to fail (none: a foreign step function and a dangling symlink are refused)."""
 
 
 def _raw(path):
@@ -844,8 +840,6 @@ def test_the_good_checkpoint_loads(good_pair):
     assert check_loaded(load_pair(good)) is None
 
 
-@pytest.mark.xfail(reason="system validation by lead: nonlinear system args are not checked (found by the slow "
-                          "scenario fuzz: eps = 1e300 or NaN gives non-finite rollouts)", strict=False)
 @pytest.mark.parametrize("eps", [float("nan"), float("inf"), 1e300])
 def test_a_scenario_record_with_non_finite_system_args_is_refused(eps):
     record = get_scenario("vdp-2mode").to_dict()

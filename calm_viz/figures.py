@@ -207,8 +207,11 @@ def landscape_figure(land: Mapping, visited: Mapping | None = None, *, labels: S
                 data.append(dict(type="scattergl", x=e[part, i], y=e[part, j], mode="markers",
                                  name=f"mode {k + 1}{weight} {what} (projected)",
                                  marker=dict(size=4, opacity=0.6, color=color, symbol=symbol)))
-    top = 48 + 18 * title.count("<br>")
-    layout = dict(title=dict(text=title or "Scheduling landscape"), legend=LEGEND_BELOW,
+    extra = title.count("<br>")
+    top = 48 + 18 * extra
+    # plotly anchors a multi-line title by its first line: push it down by the lines above the last
+    layout = dict(title=dict(text=title or "Scheduling landscape", y=1.0, yanchor="top", pad=dict(t=4 + 16 * extra)),
+                  legend=LEGEND_BELOW,
                   margin=dict(l=60, r=20, t=top, b=110),
                   xaxis=dict(AXIS, title=dict(text=name_i), range=[float(e1[0]), float(e1[-1])]),
                   yaxis=dict(AXIS, title=dict(text=name_j), range=[float(e2[0]), float(e2[-1])]))

@@ -253,14 +253,16 @@ def test_interleaved_presses_leave_every_tab_equal_to_the_server(browser, pendul
     a, b = Page(browser, pendulum), Page(browser, pendulum)
     try:
         d = pendulum
-        w_slider, l_slider = a.slider(d.gui_weights[0]), a.slider(d.gui_lambda)
+        js = """async ([w, l, key]) => {
+            const thumb = id => document.querySelector(`[id="${id}"] [role=slider]`);
+            const press = el => { el.focus(); el.dispatchEvent(new KeyboardEvent('keydown', {key, bubbles: true})); };
+            press(thumb(w));
+            await new Promise(r => setTimeout(r, 5));
+            press(thumb(l)); }"""
         for i in range(20):
             key = "ArrowRight" if i % 2 == 0 else "ArrowLeft"
-            w_slider.focus()
-            w_slider.press(key)
-            time.sleep(0.005)
-            l_slider.focus()
-            l_slider.press(key)
+            a.page.evaluate(js, [d.gui_weights[0]._impl.uuid, d.gui_lambda._impl.uuid, key])
+            time.sleep(0.03 * (i % 4))  # the next pair arrives while this one is in flight, or just after
         time.sleep(0.5)
         assert d.worker.wait_idle(60)
         time.sleep(0.5)
@@ -371,6 +373,7 @@ def test_flip_on_pendulum_loads_the_flipped_pair_at_once_and_the_shares_swap(bro
         server.stop()
 
 
+@pytest.mark.slow
 def test_train_shows_progress_and_stop_stops_it(browser, pendulum):
     page = Page(browser, pendulum)
     try:

@@ -65,6 +65,7 @@ def style(kind: str, **extra) -> dict:
 
 GRID_COLOR = "#e5e5e5"
 LAYOUT = dict(paper_bgcolor="white", plot_bgcolor="white", font=dict(size=11),
+              modebar=dict(remove=["sendChartToCloud"]),  # the camera (PNG) stays; no upload button
               margin=dict(l=55, r=20, t=85, b=45),
               legend=dict(orientation="h", yanchor="bottom", y=1.03, x=0, font=dict(size=10)))
 TITLE = dict(x=0.01, xanchor="left", y=0.99, yanchor="top", font=dict(size=13))

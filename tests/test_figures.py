@@ -34,6 +34,7 @@ def test_trajectory_figure_plots_each_coordinate_the_transmissions_and_the_error
     x, xhat, delta = episode
     fig = valid(figures.trajectory_figure(x, xhat, delta, labels=("theta", "theta_dot"), title="ep"))
     assert fig.layout.title.text == "ep"
+    assert "sendChartToCloud" in fig.layout.modebar.remove  # no upload button in the toolbar (PNG stays)
     true = traces(fig, name="true state")
     est = traces(fig, name="estimate")
     tx = traces(fig, name="transmission")

@@ -262,6 +262,28 @@ def test_a_weight_step_next_to_the_last_one_is_prefetched(vdp_index):
     assert session.evaluator.cache.misses > misses
 
 
+def test_the_offset_threshold_baseline_joins_the_full_stage_when_asked(vdp_index, monkeypatch):
+    import calm_viz.app.worker as worker
+    from calm_viz.policies import LinearEstimator, ThresholdScheduler
+    fitted = []
+
+    def fake_hook(scenario):
+        fitted.append(scenario.lam)
+        return ThresholdScheduler(2.0), LinearEstimator(scenario.system, scenario.noise)
+    monkeypatch.setattr(worker, "offset_threshold_hook", fake_hook)
+    view = RecordingView()
+    session = Session(view, pretrained=vdp_index, **FAST)
+    run(session, "evaluate", Settings.preset("vdp-2mode"))
+    assert fitted == [] and "offset + threshold" not in [r["method"] for r in view.evaluations[-1].table]
+    run(session, "evaluate", Settings.preset("vdp-2mode", offset=True))
+    quick, full = view.evaluations[-2:]
+    assert fitted == [0.7] and "offset + threshold" not in [r["method"] for r in quick.table]  # full stage only
+    row = next(r for r in full.table if r["method"] == "offset + threshold")
+    s = get_scenario("vdp-2mode")
+    ref = metrics.evaluate(s, ThresholdScheduler(2.0), LinearEstimator(s.system, s.noise), episodes=16, seed=0)
+    assert row["J_500"] == pytest.approx(ref["cost_mean"], rel=1e-6) and row["diff_vs_pair"] is not None
+
+
 def test_pretrained_matching_is_exact_and_nearest_is_nearest(vdp_index):
     entries = vdp_index.entries
     find = lambda s: (pretrained.find_pretrained(s, entries=entries) or {}).get("name")  # noqa: E731

@@ -171,3 +171,26 @@ def test_pendulum_lambda_sweep_at_or_below_every_baseline(lam):
     off, lin, always, _ = baselines(s, episodes=200)
     for other in (off, lin, always):
         assert at_or_below(calm, other, lam), calm.paired(lam, other)
+
+
+def test_a_scenario_file_is_served_next_to_the_presets(tmp_path):
+    """`calm-viz serve --scenario-file`: the dashboard lists the user scenario after the presets, opens
+    on it, and evaluates it (a 1-D system: the landscape is a line, the scene a moving point)."""
+    viser = pytest.importorskip("viser")
+    from calm_viz.app.server import Dashboard
+    from calm_viz.scenarios import PRESET_NAMES, register_scenario, scenario_names
+    s = case("scalar-bimodal")
+    register_scenario(s)
+    assert scenario_names()[:len(PRESET_NAMES)] == PRESET_NAMES and "scalar-bimodal" in scenario_names()
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        dash = Dashboard(server, "scalar-bimodal", autoplay=False, auto_train=False,
+                         session_kw=dict(quick_episodes=8, full_episodes=16, full_delay=0.0))
+        assert dash.worker.wait_idle(60)
+        assert "scalar-bimodal" in dash.gui_scenario.options
+        ev = dash.session.last_evaluation
+        assert ev is not None and ev.scenario.name == "scalar-bimodal" and ev.landscape["prob"].shape[0] == 1
+        assert np.isfinite(ev.status.J) and dash.scene.frames == 500
+        dash.close()
+    finally:
+        server.stop()

@@ -17,16 +17,25 @@ def _port(text: str) -> int:
 def cmd_serve(args) -> int:
     import sys
 
-    from ..scenarios import PRESET_NAMES
     from .guard import check_bind_host, normalize_origin
-    from .server import serve
+    from .server import DEFAULT_SCENARIO, serve
 
     def fail(text: str) -> int:
         print(f"calm-viz serve: error: {text}", file=sys.stderr)
         return 2
 
-    if args.scenario not in PRESET_NAMES:
-        return fail(f"unknown scenario {args.scenario!r}; valid: {', '.join(PRESET_NAMES)}")
+    from ..scenarios import load_scenario_file, register_scenario, scenario_names
+    scenario = args.scenario
+    for path in args.scenario_file or ():
+        try:
+            user = load_scenario_file(path)
+            register_scenario(user)
+        except ValueError as exc:
+            return fail(str(exc))
+        scenario = scenario or user.name
+    scenario = scenario or DEFAULT_SCENARIO
+    if scenario not in scenario_names():
+        return fail(f"unknown scenario {scenario!r}; valid: {', '.join(scenario_names())} (or --scenario-file PATH)")
     try:
         origins = [normalize_origin(o) for o in args.allow_origin or ()]
         bind = check_bind_host(args.host, allow_remote=args.allow_remote)
@@ -36,7 +45,7 @@ def cmd_serve(args) -> int:
         print(f"warning: binding {args.host!r} ({', '.join(bind.addresses)}): the dashboard has no "
               "authentication; anyone who can reach this address can use it", flush=True)
     try:
-        serve(args.host, args.port, args.scenario, allow_remote=args.allow_remote, allow_origins=origins)
+        serve(args.host, args.port, scenario, allow_remote=args.allow_remote, allow_origins=origins)
     except (ValueError, OSError) as exc:
         return fail(str(exc))
     return 0
@@ -57,6 +66,9 @@ def register_cli(subparsers) -> None:
                         "by default only the dashboard's own page may connect")
     p.add_argument("--port", type=_port, default=8080,
                    help="port (default 8080; a busy port is replaced by the next free one; 0 picks any)")
-    p.add_argument("--scenario", default=DEFAULT_SCENARIO, metavar="NAME",
-                   help=f"preset to open on (default {DEFAULT_SCENARIO}): {', '.join(PRESET_NAMES)}")
+    p.add_argument("--scenario", default=None, metavar="NAME",
+                   help=f"scenario to open on (default {DEFAULT_SCENARIO}, or the first --scenario-file): "
+                        f"{', '.join(PRESET_NAMES)}")
+    p.add_argument("--scenario-file", action="append", metavar="PATH",
+                   help="your own scenario (docs/scenario-files.md), listed next to the presets; repeatable")
     p.set_defaults(func=cmd_serve)

@@ -71,9 +71,10 @@ def poses(system: str, x: np.ndarray, scale: np.ndarray) -> tuple[np.ndarray, np
     elif system == "boeing747":
         pos[:, 2] = 1.5 - u[:, 1] * MAX_LIFT * 0.5
         wxyz = np.stack([quat_axis_angle((0, 1, 0), -a) for a in u[:, 3] * MAX_PITCH]) if T else wxyz
-    else:  # vdp: a point in the phase plane
+    else:  # vdp and user systems: a point in the plane of the first two coordinates (a line for 1-D)
         pos[:, 0] = u[:, 0] * PHASE_RADIUS
-        pos[:, 1] = u[:, 1] * PHASE_RADIUS
+        if u.shape[1] > 1:
+            pos[:, 1] = u[:, 1] * PHASE_RADIUS
         pos[:, 2] = 0.15
     return pos, wxyz
 

@@ -28,7 +28,7 @@ import viser
 from viser._messages import GuiUpdateMessage
 
 from .. import figures
-from ..scenarios import PRESET_NAMES
+from ..scenarios import scenario_names
 from ..systems import SYSTEMS
 from .evaluation import Evaluation, Progress, Status
 from .jobs import Request, Worker
@@ -106,8 +106,8 @@ class Dashboard:
 
     def __init__(self, server: viser.ViserServer, scenario_name: str = DEFAULT_SCENARIO, *,
                  autoplay: bool = True, auto_train: bool = True, session_kw: dict | None = None):
-        if scenario_name not in PRESET_NAMES:
-            raise ValueError(f"unknown scenario {scenario_name!r}; valid: {', '.join(PRESET_NAMES)}")
+        if scenario_name not in scenario_names():
+            raise ValueError(f"unknown scenario {scenario_name!r}; valid: {', '.join(scenario_names())}")
         self.server = server
         self._lock = threading.RLock()
         """The session's one lock: every control update runs under it."""
@@ -152,7 +152,7 @@ class Dashboard:
         gui = self.server.gui
         lam_max, lam_step = lambda_range(preset.lam)
         weights = preset.noise.weights.tolist()
-        self.gui_scenario = gui.add_dropdown("Scenario", PRESET_NAMES, initial_value=scenario_name)
+        self.gui_scenario = gui.add_dropdown("Scenario", scenario_names(), initial_value=scenario_name)
         systems = compatible_systems(scenario_name)
         self.gui_system = gui.add_dropdown("System", systems, initial_value=systems[0])
         self.gui_lambda = gui.add_slider("lambda", 0.0, lam_max, lam_step, preset.lam,
@@ -194,7 +194,8 @@ class Dashboard:
         labels = list(preset.system.state_labels)
         many = len(labels) > 2
         self.gui_dim_x = gui.add_dropdown("Landscape x", labels, initial_value=labels[0], visible=many)
-        self.gui_dim_y = gui.add_dropdown("Landscape y", labels, initial_value=labels[1], visible=many)
+        self.gui_dim_y = gui.add_dropdown("Landscape y", labels, initial_value=labels[min(1, len(labels) - 1)],
+                                          visible=many)
         options = slice_options(preset.noise.n_modes)
         likely = int(np.argmax(preset.noise.weights.numpy()))
         self.gui_slice = gui.add_dropdown("Slice", options, initial_value=options[1 + likely], visible=many,
@@ -316,7 +317,7 @@ class Dashboard:
             self._write_weights(preset.noise.weights.tolist())
             labels = list(preset.system.state_labels)
             self.gui_dim_x.options, self.gui_dim_y.options = labels, labels
-            self.gui_dim_x.value, self.gui_dim_y.value = labels[0], labels[1]
+            self.gui_dim_x.value, self.gui_dim_y.value = labels[0], labels[min(1, len(labels) - 1)]
             options = slice_options(preset.noise.n_modes)
             self.gui_slice.options = options
             self.gui_slice.value = options[1 + int(np.argmax(preset.noise.weights.numpy()))]

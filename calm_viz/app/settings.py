@@ -45,7 +45,9 @@ class Settings:
         scenario = base if lam is None else base.with_lam(lam)
         scenario = scenario if self.weights is None else scenario.with_weights(self.weights)
         n = scenario.system.dim
-        if len(self.dims) != 2 or self.dims[0] == self.dims[1] or not all(0 <= d < n for d in self.dims):
+        if n == 1 and tuple(self.dims) == (0, 0):
+            pass  # a 1-D system: the landscape is a line
+        elif len(self.dims) != 2 or self.dims[0] == self.dims[1] or not all(0 <= d < n for d in self.dims):
             raise ValueError(f"landscape coordinates must be two different ones in 0..{n - 1}, got {self.dims}")
         return scenario
 

@@ -145,7 +145,7 @@ def scenario_distance(a: Scenario, b: Scenario) -> float:
     LAMBDA_DISTANCE_WEIGHT x the log-ratio of (1 + lambda); inf unless the system, the number of modes
     and the mode shapes (means, covariances) agree."""
     na, nb = a.noise, b.noise
-    if a.system_name != b.system_name or na.n_modes != nb.n_modes:
+    if not a.same_system(b) or na.n_modes != nb.n_modes or na.dim != nb.dim:
         return math.inf
     if (na.means - nb.means).abs().max() > 1e-6 or (na.covs - nb.covs).abs().max() > 1e-6:
         return math.inf

@@ -391,6 +391,7 @@ class Trainer:
                         raise _Stopped()
                     if phase == "estimator":
                         extra = self.estimator_iteration()
+                        diag = dict.fromkeys(diag)  # PPO diagnostics are measured in PPO phases only
                     else:
                         extra = self.ppo_iteration()
                         diag = {k: extra[k] for k in diag}

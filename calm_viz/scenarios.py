@@ -58,8 +58,8 @@ class Scenario:
 
     def to_dict(self) -> dict:
         """JSON-ready; ``system_spec`` is the full system definition (rebuilt by :meth:`from_dict`)."""
-        return {"name": self.name, "system": self.system_name, "system_spec": self.system.spec, "lam": self.lam,
-                "noise": self.noise.to_dict()}
+        return {"name": self.name, "system": self.system_name, "system_spec": json.loads(self.system.spec_key()),
+                "lam": self.lam, "noise": self.noise.to_dict()}
 
     @classmethod
     def from_dict(cls, d: dict) -> "Scenario":

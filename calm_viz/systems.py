@@ -88,6 +88,7 @@ class System:
             raise ValueError(f"System.dim must be an integer in 1..{MAX_DIM}, got {self.dim!r}")
         if not self.state_labels:
             object.__setattr__(self, "state_labels", tuple(f"x{i + 1}" for i in range(self.dim)))
+        object.__setattr__(self, "spec", json.loads(json.dumps(self.spec)))  # a private copy: never shared
         if self.noise_gain is None:
             object.__setattr__(self, "noise_gain", torch.eye(self.dim))
 
@@ -108,7 +109,8 @@ class System:
         return self.closed_loop is not None
 
     def spec_key(self) -> str:
-        """The definition as canonical JSON (two systems with equal keys are the same system)."""
+        """The definition as canonical JSON (two systems with equal keys are the same system). Read the
+        definition through :meth:`Scenario.to_dict` or this key: ``spec`` itself must not be mutated."""
         return json.dumps(self.spec, sort_keys=True)
 
 

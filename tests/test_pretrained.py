@@ -29,7 +29,7 @@ def test_index_lists_every_pair_and_the_folder_is_small():
 def test_entry_matches_its_preset_and_its_recorded_metrics(entry):
     assert REQUIRED <= entry.keys()
     assert (ROOT / entry["checkpoint"]).is_file() and not Path(entry["checkpoint"]).is_absolute()
-    preset = get_scenario(entry["scenario"], lam=entry["lam"])
+    preset = get_scenario(entry["scenario"], lam=entry["lam"], weights=entry.get("weights"))
     pair = load_entry(entry)
     assert pair.scenario.matches(preset), entry["name"]
     assert pair.meta["seed"] == entry["seed"] and pair.meta["metrics"] == entry["metrics"]

@@ -33,13 +33,19 @@ def test_reproduce_writes_json_and_markdown(tmp_path):
     doc = json.loads((tmp_path / "reproduce.json").read_text())
     res = doc["results"][0]
     assert doc["meta"]["episodes"] == 30 and res["scenario"] == "pendulum-2mode"
-    assert set(res["rows"]) == {"calm", "threshold_linear", "periodic_linear", "ppo_linear",
+    assert set(res["rows"]) == {"calm", "offset_threshold", "threshold_linear", "periodic_linear", "ppo_linear",
                                 "threshold_calm_estimator", "periodic_calm_estimator"}
+    # every row carries the paired difference to CALM over the same episodes
+    assert res["rows"]["calm"]["minus_calm"]["diff_mean"] == 0.0
+    assert all(row["minus_calm"]["diff_ci95"] > 0 for key, row in res["rows"].items() if key != "calm")
+    assert res["rows"]["threshold_linear"]["minus_calm"]["diff_mean"] > 0
+    assert res["rows"]["threshold_linear"]["minus_calm"]["diff_mean"] == pytest.approx(
+        res["rows"]["threshold_linear"]["cost_mean"] - res["rows"]["calm"]["cost_mean"])
     assert res["paper"]["calm"] == {"transmissions": 168, "cost": 8355.16}
     # the CALM estimator held fixed makes the threshold family better than with the linear estimator
     assert res["rows"]["threshold_calm_estimator"]["cost_mean"] < res["rows"]["threshold_linear"]["cost_mean"]
     md = (tmp_path / "reproduce.md").read_text()
-    assert "| pendulum-2mode | 45 | **CALM (pretrained pair)** |" in md and "8355.16" in md
+    assert "| pendulum-2mode | 45 | **CALM (the pair)** |" in md and "8355.16" in md
     assert md == markdown(results, doc["meta"])
 
 

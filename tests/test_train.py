@@ -13,7 +13,7 @@ from calm_viz.scenarios import get_scenario
 from calm_viz.train import VALIDATION_SEED, Trainer, gae, get_budget, train
 
 SMALL = dict(pretrain_iters=10, outer_iters=2, ppo_iters=5, est_iters=25, n_envs=64, est_batch=128,
-             val_episodes=64, val_horizon=300, hidden=32)
+             val_episodes=64, val_horizon=320, hidden=32)
 
 
 @pytest.fixture(scope="module")

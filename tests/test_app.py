@@ -3,6 +3,7 @@ pretrained matching, the session's tasks, and the viser GUI driven by assigning 
 
 from __future__ import annotations
 
+import json
 import math
 import threading
 import time
@@ -783,3 +784,27 @@ def test_serve_binds_localhost_and_prints_the_url(capsys):
     finally:
         dash.close()
         server.stop()
+
+
+def test_a_sweep_directory_adds_its_own_calm_front(tmp_path, vdp_index):
+    """`serve --sweep DIR`: the finished runs of a sweep on the current mixture form an extra CALM front
+    in the full stage (each pair evaluated at the current lambda); other mixtures and failed runs are left out."""
+    sweep_dir = tmp_path / "study"
+    (sweep_dir / "checkpoints").mkdir(parents=True)
+    rows = []
+    for i, (lam, weights, status) in enumerate(((0.5, None, "finished"), (2.0, None, "finished"),
+                                                (1.0, (0.5, 0.5), "finished"), (3.0, None, "failed"))):
+        s = get_scenario("vdp-2mode", lam=lam, weights=weights)
+        rel = f"checkpoints/run{i}.safetensors"
+        save_pair(new_pair(s, hidden=8, layers=1), sweep_dir / rel)
+        rows.append({"name": f"run{i}", "status": status, "checkpoint": rel, "scenario": s.to_dict(), "seed": 0})
+    (sweep_dir / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
+    view = RecordingView()
+    session = Session(view, pretrained=vdp_index, sweep_dir=sweep_dir, **FAST)
+    run(session, "evaluate", Settings.preset("vdp-2mode"))
+    full = view.evaluations[-1]
+    study = [c for c in full.curves if c["name"] == "CALM runs of the sweep directory"]
+    assert len(study) == 1 and len(study[0]["transmissions"]) == 2
+    assert [str(v) for v in study[0]["labels"]] == ["trained at lambda=0.5", "trained at lambda=2"]
+    quick = view.evaluations[-2]
+    assert not [c for c in quick.curves if c["name"] == "CALM runs of the sweep directory"]

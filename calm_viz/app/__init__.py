@@ -45,7 +45,12 @@ def cmd_serve(args) -> int:
         print(f"warning: binding {args.host!r} ({', '.join(bind.addresses)}): the dashboard has no "
               "authentication; anyone who can reach this address can use it", flush=True)
     try:
-        serve(args.host, args.port, scenario, allow_remote=args.allow_remote, allow_origins=origins)
+        if args.sweep is not None:
+            from pathlib import Path
+            if not (Path(args.sweep) / "results.jsonl").is_file():
+                return fail(f"--sweep {args.sweep!r} is not a sweep directory (no results.jsonl)")
+        serve(args.host, args.port, scenario, allow_remote=args.allow_remote, allow_origins=origins,
+              session_kw={"sweep_dir": args.sweep} if args.sweep else None)
     except (ValueError, OSError) as exc:
         return fail(str(exc))
     return 0
@@ -69,6 +74,8 @@ def register_cli(subparsers) -> None:
     p.add_argument("--scenario", default=None, metavar="NAME",
                    help=f"scenario to open on (default {DEFAULT_SCENARIO}, or the first --scenario-file): "
                         f"{', '.join(PRESET_NAMES)}")
+    p.add_argument("--sweep", default=None, metavar="DIR",
+                   help="a calm-viz sweep directory: its runs on the current mixture show as an extra CALM front")
     p.add_argument("--scenario-file", action="append", metavar="PATH",
                    help="your own scenario (docs/scenario-files.md), listed next to the presets; repeatable")
     p.set_defaults(func=cmd_serve)

@@ -273,6 +273,8 @@ class StageInput:
     """(scheduler, estimator) of offset + threshold, or None."""
     sweep: list = field(default_factory=list)
     """(pair, lambda it was trained at) of CALM's pretrained lambda sweep (full stage only)."""
+    study: list = field(default_factory=list)
+    """(pair, lambda it was trained at) of a ``calm-viz sweep`` directory's runs (``serve --sweep``)."""
 
 
 @dataclass
@@ -319,9 +321,11 @@ def run_stage(ev: Evaluator, inp: StageInput, episodes: int, *, full: bool, stal
         fam = ev.baselines(s, inp.taus, seed, episodes, estimator=inp.pair.estimator, singles=False)
         curves += [curve("threshold + CALM estimator", fam.threshold, lam, "tau", **figures.style("threshold", dash="dash")),
                    curve("periodic + CALM estimator", fam.periodic, lam, "k", **figures.style("periodic", dash="dash"))]
-    if full and inp.sweep and not stale():
-        front = ev.pairs_front(s, [p for p, _ in inp.sweep], [lam_ for _, lam_ in inp.sweep], seed, episodes)
-        curves.append(curve("CALM lambda sweep (pretrained)", front, lam, "trained at lambda", **figures.style("sweep")))
+    for label, pairs, dash in (("CALM lambda sweep (pretrained)", inp.sweep, "dot"),
+                               ("CALM runs of the sweep directory", inp.study, "dashdot")):
+        if full and pairs and not stale():
+            front = ev.pairs_front(s, [p for p, _ in pairs], [lam_ for _, lam_ in pairs], seed, episodes)
+            curves.append(curve(label, front, lam, "trained at lambda", **figures.style("sweep", dash=dash)))
     if stale():
         return None
     tx_hi = max(float(np.max(c["transmissions"])) for c in curves)

@@ -85,12 +85,14 @@ class Session:
     def __init__(self, view: View, *, pretrained=None, train_fn=None, get_budget=None,
                  quick_episodes: int = QUICK_EPISODES, full_episodes: int = FULL_EPISODES,
                  full_delay: float = FULL_DELAY_S, runs_dir=None, auto_budget: str = AUTO_BUDGET,
-                 prefetch_step: float = 0.0):
+                 prefetch_step: float = 0.0, sweep_dir=None):
         self.view = view
         self.backend = pretrained if pretrained is not None else pretrained_module
         self._train_fn, self._get_budget = train_fn, get_budget
         self.quick_episodes, self.full_episodes, self.full_delay = quick_episodes, full_episodes, full_delay
         self.auto_budget, self.prefetch_step = auto_budget, prefetch_step
+        self.sweep_dir = sweep_dir
+        """A ``calm-viz sweep`` directory whose runs on the current mixture form an extra CALM front."""
         self.settings: Settings | None = None
         """The last valid settings."""
         self.scenario: Scenario | None = None
@@ -319,11 +321,28 @@ class Session:
                     sweep.append((self._load_entry(entry), pretrained_module.entry_scenario(entry).lam))
                 except (ValueError, OSError):
                     continue
+        study = self._study(scenario) if full and self.sweep_dir is not None else []
         preset = base_scenario(self.settings.scenario_name, self.settings.system)
         taus = metrics.default_taus(preset, QUICK_TAUS).astype(np.float32)  # per preset: a lambda move re-uses them
         offset = offset_threshold_hook(scenario) if full and self.settings.offset else None
         return StageInput(scenario, self.settings.seed, taus, self.current.pair, self.pair_label(), ppo, ppo_label,
-                          offset, sweep)
+                          offset, sweep, study)
+
+    def _study(self, scenario: Scenario) -> list:
+        """(pair, lambda) of the sweep directory's finished runs on this system and mixture."""
+        from ..sweep import front_entries
+        out = []
+        try:
+            entries = front_entries(self.sweep_dir, scenario)
+        except (ValueError, OSError) as exc:
+            self.view.show_message(f"sweep directory {str(self.sweep_dir)!r} could not be read: {exc}", "error")
+            return out
+        for entry in entries:
+            try:
+                out.append((self._load_entry(entry), entry["lam"]))
+            except (ValueError, OSError):
+                continue
+        return out
 
     def _stage(self, task: Task, scenario: Scenario, stage: str, stale) -> Evaluation | None:
         """Run one stage and send it to the view (None if it went stale)."""

@@ -16,6 +16,8 @@ means. That is exactly the baseline CALM improves on by learning the residual ``
 
 from __future__ import annotations
 
+from typing import Protocol, runtime_checkable
+
 import torch
 from torch import nn
 
@@ -26,6 +28,20 @@ AOI_ONEHOT = 8
 """The learned estimator sees aoi one-hot for aoi < AOI_ONEHOT ..."""
 AOI_CAP = 64
 """... and min(aoi, AOI_CAP) / AOI_CAP, so any horizon (e.g. 500 > training 80) is in range."""
+
+
+@runtime_checkable
+class Scheduler(Protocol):
+    """When to transmit: ``transmit_prob(e (N, n), t, aoi (N,)) -> (N,)`` probabilities in [0, 1]."""
+
+    def transmit_prob(self, e: torch.Tensor, t: int, aoi: torch.Tensor) -> torch.Tensor: ...
+
+
+@runtime_checkable
+class Estimator(Protocol):
+    """How to predict on silence: ``estimator(xhat (N, n), aoi (N,)) -> xhat_next (N, n)``."""
+
+    def __call__(self, xhat: torch.Tensor, aoi: torch.Tensor) -> torch.Tensor: ...
 
 
 # ----------------------------------------------------------------------------------------- schedulers

@@ -22,6 +22,7 @@ from typing import Callable
 
 import torch
 from torch import nn
+from torch.distributions import Bernoulli
 
 from .checkpoint import Pair, new_pair
 from .metrics import discounted_cost, evaluate
@@ -37,9 +38,10 @@ VALIDATION_FACTOR = 4
 """The validation horizon is at least this many training horizons (a residual that drifts shows)."""
 
 
-@dataclass
+@dataclass(frozen=True)
 class TrainConfig:
-    """Every hyperparameter of a CALM run; recorded in each checkpoint."""
+    """Every hyperparameter of a CALM run; recorded in each checkpoint. Frozen and validated on
+    construction (ValueError naming the field): derive variants with ``dataclasses.replace``."""
 
     budget: str = "fast"
     """Name of the budget these numbers came from (informational)."""
@@ -97,6 +99,9 @@ class TrainConfig:
     """What the residual net reads besides the age: age, paper (xhat, as in the paper), bounded, or auto (age for linear systems, bounded otherwise)."""
     starts: str = "all"
     """all: the baseline starts compete and the paper's start and the best baseline start are trained; paper: only Algorithm 1's start (linear estimator, PPO from scratch)."""
+
+    def __post_init__(self):
+        self.validate()
 
     def validate(self) -> None:
         ints = ("pretrain_iters", "outer_iters", "ppo_iters", "est_iters")
@@ -198,15 +203,6 @@ def gae(rewards, values, v_last, gamma, gae_lambda):
     return adv, adv + values
 
 
-def _bernoulli_logp(logits, d):
-    return -nn.functional.binary_cross_entropy_with_logits(logits, d, reduction="none")
-
-
-def _bernoulli_entropy(logits):
-    p = torch.sigmoid(logits)
-    return nn.functional.binary_cross_entropy_with_logits(logits, p, reduction="none")
-
-
 def _finite(module: nn.Module) -> bool:
     return all(torch.isfinite(p).all() for p in module.parameters())
 
@@ -251,16 +247,17 @@ class Trainer:
         self.x_seen = torch.zeros(sys.dim)
 
     # ------------------------------------------------------------------------------------- phases
-    def ppo_iteration(self) -> dict:
+    def collect(self) -> tuple[dict, Record]:
+        """One rollout with sampled decisions: rewards, values and GAE advantages, flattened for PPO."""
         cfg, sched = self.config, self.pair.scheduler
         draws = draw(self.scenario, cfg.n_envs, cfg.horizon, generator=self.gen)
         rec = simulate(self.scenario, sched, self.pair.estimator, draws, sample=True)
         self.steps += cfg.n_envs * cfg.horizon
         self._seen(rec)
         aoi_b, aoi_last = _aoi_before(rec)
-        rewards = -rec.cost(self.scenario.lam) / self.r_scale
+        rewards = -rec.cost(self.scenario.lam) / self.r_scale  # minus the step cost, in units of lambda
         with torch.no_grad():
-            logp_old = _bernoulli_logp(sched.logits(rec.e), rec.delta)
+            logp_old = Bernoulli(logits=sched.logits(rec.e)).log_prob(rec.delta)
             if self.ret_scale is None:  # fixed once: the critic predicts returns / ret_scale
                 _, ret0 = gae(rewards, torch.zeros_like(rewards), torch.zeros(cfg.n_envs), cfg.gamma, 1.0)
                 self.ret_scale = max(ret0.std().item(), 1e-3)
@@ -268,25 +265,29 @@ class Trainer:
             v_last = self.value(rec.e_next, aoi_last) * self.ret_scale
             adv, ret = gae(rewards, values, v_last, cfg.gamma, cfg.gae_lambda)
         n = sched.dim
-        flat = dict(e=rec.e.reshape(-1, n), aoi=aoi_b.reshape(-1), d=rec.delta.reshape(-1),
-                    logp=logp_old.reshape(-1), adv=adv.reshape(-1), ret=ret.reshape(-1) / self.ret_scale)
-        M = flat["d"].shape[0]
+        batch = dict(e=rec.e.reshape(-1, n), aoi=aoi_b.reshape(-1), d=rec.delta.reshape(-1),
+                     logp=logp_old.reshape(-1), adv=adv.reshape(-1), ret=ret.reshape(-1) / self.ret_scale,
+                     values=values.reshape(-1) / self.ret_scale)
+        return batch, rec
+
+    def ppo_update(self, batch: dict) -> dict:
+        """``ppo_epochs`` passes of clipped-surrogate minibatch updates over one collected batch."""
+        cfg, sched = self.config, self.pair.scheduler
+        M = batch["d"].shape[0]
         mb = M // cfg.minibatches
         kls, clips, ents, losses = [], [], [], []
         for _ in range(cfg.ppo_epochs):
             perm = torch.randperm(M, generator=self.gen)
             for k in range(cfg.minibatches):
                 idx = perm[k * mb:(k + 1) * mb]
-                e, d, a = flat["e"][idx], flat["d"][idx], flat["adv"][idx]
-                a = (a - a.mean()) / (a.std() + 1e-8)
-                logits = sched.logits(e)
-                logp = _bernoulli_logp(logits, d)
-                log_ratio = logp - flat["logp"][idx]
+                e, d, a = batch["e"][idx], batch["d"][idx], batch["adv"][idx]
+                a = (a - a.mean()) / (a.std() + 1e-8)  # per-minibatch advantage normalisation
+                dist = Bernoulli(logits=sched.logits(e))
+                log_ratio = dist.log_prob(d) - batch["logp"][idx]
                 ratio = log_ratio.exp()
                 pg = -torch.min(ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a).mean()
-                v = self.value(e, flat["aoi"][idx])
-                v_loss = 0.5 * ((v - flat["ret"][idx]) ** 2).mean()
-                ent = _bernoulli_entropy(logits).mean()
+                v_loss = 0.5 * ((self.value(e, batch["aoi"][idx]) - batch["ret"][idx]) ** 2).mean()
+                ent = dist.entropy().mean()
                 loss = pg + cfg.vf_coef * v_loss - cfg.ent_coef * ent
                 if not torch.isfinite(loss):
                     raise TrainingDiverged("PPO loss is NaN or inf")
@@ -301,12 +302,16 @@ class Trainer:
                 losses.append(loss.item())
         if not (_finite(sched) and _finite(self.value)):
             raise TrainingDiverged("scheduler parameters became NaN or inf")
-        with torch.no_grad():
-            resid = ret - values
-            explained = 1.0 - (resid.var() / ret.var().clamp(min=1e-12)).item()
         return {"approx_kl": sum(kls) / len(kls), "clip_frac": sum(clips) / len(clips),
-                "entropy": sum(ents) / len(ents), "explained_var": explained, "loss": sum(losses) / len(losses),
-                "train_transmission_rate": rec.delta.mean().item()}
+                "entropy": sum(ents) / len(ents), "loss": sum(losses) / len(losses)}
+
+    def ppo_iteration(self) -> dict:
+        batch, rec = self.collect()
+        stats = self.ppo_update(batch)
+        with torch.no_grad():
+            ret, values = batch["ret"], batch["values"]
+            explained = 1.0 - ((ret - values).var() / ret.var().clamp(min=1e-12)).item()
+        return {**stats, "explained_var": explained, "train_transmission_rate": rec.delta.mean().item()}
 
     def estimator_iteration(self) -> dict:
         cfg = self.config

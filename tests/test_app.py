@@ -584,7 +584,7 @@ def test_parsing_typed_numbers_never_changes_them_silently():
 # ------------------------------------------------------------------------------------ the viser GUI
 @pytest.fixture
 def dashboard(vdp_index):
-    viser = pytest.importorskip("viser")
+    import viser
     from calm_viz.app.server import Dashboard
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     dash = Dashboard(server, "vdp-2mode", autoplay=False, auto_train=False,
@@ -722,7 +722,7 @@ def test_dashboard_system_variant(dashboard):
 
 
 def test_scene_draws_every_system_and_replays():
-    viser = pytest.importorskip("viser")
+    import viser
     from calm_viz.app.scene import MAX_SWING, SystemScene, poses
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     scene = SystemScene(server, autoplay=False)

@@ -16,9 +16,9 @@ import time
 
 import pytest
 
-viser = pytest.importorskip("viser")
-msgspec = pytest.importorskip("msgspec")
-zstandard = pytest.importorskip("zstandard")
+import msgspec  # viser depends on msgspec and zstandard: hard dependencies, not skips
+import viser
+import zstandard
 from websockets.sync.client import connect  # noqa: E402
 
 from calm_viz.app import guard as guard_mod  # noqa: E402

@@ -176,7 +176,7 @@ def test_pendulum_lambda_sweep_at_or_below_every_baseline(lam):
 def test_a_scenario_file_is_served_next_to_the_presets(tmp_path):
     """`calm-viz serve --scenario-file`: the dashboard lists the user scenario after the presets, opens
     on it, and evaluates it (a 1-D system: the landscape is a line, the scene a moving point)."""
-    viser = pytest.importorskip("viser")
+    import viser
     from calm_viz.app.server import Dashboard
     from calm_viz.scenarios import PRESET_NAMES, register_scenario, scenario_names
     s = case("scalar-bimodal")

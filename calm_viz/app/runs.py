@@ -4,7 +4,7 @@ A :class:`Run` records what it was trained for (the scenario, so the system, lam
 budget and seed, how far it got (iterations done of total, finished / stopped / failed) and its best
 validation J. :class:`RunLibrary` keeps them all for the whole session (switching scenario or system
 never drops one) and saves one as a checkpoint (:func:`calm_viz.checkpoint.save_pair`) that
-``calm-viz evaluate --scheduler learned:PATH --estimator learned:PATH`` loads.
+``calm-viz evaluate --scheduler checkpoint:PATH --estimator checkpoint:PATH`` loads.
 """
 
 from __future__ import annotations

@@ -416,8 +416,8 @@ class Dashboard:
             return None
         if client is not None and hasattr(client, "send_file_download"):
             client.send_file_download(path.name, path.read_bytes())
-        self.show_message(f"saved {value.split(' · ')[0]} to {path} (calm-viz evaluate --scheduler learned:{path} "
-                          f"--estimator learned:{path})", "info")
+        self.show_message(f"saved {value.split(' · ')[0]} to {path} (calm-viz evaluate --scheduler checkpoint:{path} "
+                          f"--estimator checkpoint:{path})", "info")
         self.show_runs(self.session.runs.all())
         return path
 

@@ -154,12 +154,17 @@ def family(scenario: Scenario, fitted: OffsetFit, *, episodes: int, seed: int, h
 def offset_threshold(scenario: Scenario, *, seed: int = 0, episodes: int = FIT_EPISODES,
                      lam: float | None = None) -> OffsetThreshold:
     """The best (start, tau) at ``lam`` (default the scenario's), chosen on the fit's own episodes."""
-    fitted = _cached_fit(_key(scenario), seed, episodes)
+    fitted = fitted_for(scenario, seed, episodes)
     costs, chosen = family(scenario, fitted, episodes=episodes, seed=seed + FIT_SEED, lam=lam)
     k = costs.best(scenario.lam if lam is None else lam)
     s = chosen[k]
     tau = float(fitted.taus[k])
     return OffsetThreshold(ThresholdScheduler(tau), fitted.estimator(scenario, s, k), tau, fitted.starts[s], fitted)
+
+
+def fitted_for(scenario: Scenario, seed: int = 0, episodes: int = FIT_EPISODES) -> OffsetFit:
+    """:func:`fit` with its defaults, cached per scenario, seed and episode count (it is deterministic)."""
+    return _cached_fit(_key(scenario), seed, episodes)
 
 
 _SCENARIOS: dict[str, Scenario] = {}

@@ -257,7 +257,7 @@ class Trainer:
         aoi_b, aoi_last = _aoi_before(rec)
         rewards = -rec.cost(self.scenario.lam) / self.r_scale  # minus the step cost, in units of lambda
         with torch.no_grad():
-            logp_old = Bernoulli(logits=sched.logits(rec.e)).log_prob(rec.delta)
+            logp_old = Bernoulli(logits=sched.logits(rec.e), validate_args=False).log_prob(rec.delta)
             if self.ret_scale is None:  # fixed once: the critic predicts returns / ret_scale
                 _, ret0 = gae(rewards, torch.zeros_like(rewards), torch.zeros(cfg.n_envs), cfg.gamma, 1.0)
                 self.ret_scale = max(ret0.std().item(), 1e-3)
@@ -282,7 +282,7 @@ class Trainer:
                 idx = perm[k * mb:(k + 1) * mb]
                 e, d, a = batch["e"][idx], batch["d"][idx], batch["adv"][idx]
                 a = (a - a.mean()) / (a.std() + 1e-8)  # per-minibatch advantage normalisation
-                dist = Bernoulli(logits=sched.logits(e))
+                dist = Bernoulli(logits=sched.logits(e), validate_args=False)  # a NaN raises TrainingDiverged below
                 log_ratio = dist.log_prob(d) - batch["logp"][idx]
                 ratio = log_ratio.exp()
                 pg = -torch.min(ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a).mean()
@@ -431,7 +431,7 @@ def start_pairs(trainer: Trainer) -> list[tuple[str, Pair]]:
     """The baseline starting points, each a pair of the learned class that *is* the baseline: always
     transmit; the best threshold with the linear estimator; the fitted offset + threshold from each of
     its starts (the mixture mean and each mode's mean). Fitted on their own episodes (seed-derived)."""
-    from .baselines import FIT_EPISODES, FIT_SEED, OffsetFit, family, fit
+    from .baselines import FIT_EPISODES, FIT_SEED, OffsetFit, family, fitted_for
     from .metrics import threshold_front
     from .policies import LinearEstimator
 
@@ -448,7 +448,7 @@ def start_pairs(trainer: Trainer) -> list[tuple[str, Pair]]:
     out = [("always transmit", make(0.0))]
     lin = threshold_front(s, LinearEstimator(s.system, s.noise), episodes=FIT_EPISODES, seed=seed + FIT_SEED)
     out.append(("threshold + linear", make(float(lin.values[lin.best(s.lam)]))))
-    fitted = fit(s, seed=seed)
+    fitted = fitted_for(s, seed)  # deterministic, so cached: a second run on the same settings skips it
     for i, name in enumerate(fitted.starts):
         one = OffsetFit(fitted.taus, fitted.starts[i:i + 1], fitted.offsets[i:i + 1])
         costs, _ = family(s, one, episodes=FIT_EPISODES, seed=seed + FIT_SEED)

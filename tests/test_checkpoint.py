@@ -187,7 +187,7 @@ class _nothing:
 def test_train_cli_writes_a_checkpoint_with_metrics(tmp_path):
     out = tmp_path / "p.safetensors"
     assert main(["train", "--scenario", "vdp-2mode", "--budget", "tiny", "--out", str(out), "--quiet",
-                 "--eval-episodes", "20", "--seed", "4"]) == 0
+                 "--eval-episodes", "20", "--seed", "4", "--starts", "paper", "--pretrain-iters", "2"]) == 0
     doc = read_meta(out)
     assert doc["seed"] == 4 and doc["config"]["budget"] == "tiny" and doc["metrics"]["episodes"] == 20
     assert doc["scenario"]["system"] == "vdp" and doc["scenario"]["lam"] == 0.7

@@ -36,10 +36,13 @@ def test_evaluate_table_and_overrides(capsys):
     (["--scenario", "pendulum-2mode", "--scheduler", "always", "--estimator", "linear", "--episodes", "0"], "--episodes must be"),
     (["--scenario", "pendulum-2mode", "--scheduler", "always", "--estimator", "linear", "--weights", "1"], "has 2 modes"),
 ])
-def test_bad_arguments_exit_nonzero_with_valid_forms(argv, message):
-    proc = subprocess.run([sys.executable, "-m", "calm_viz.cli", "evaluate", *argv], capture_output=True, text=True)
-    assert proc.returncode != 0
-    assert message in proc.stderr
+def test_bad_arguments_exit_nonzero_with_valid_forms(argv, message, capsys):
+    try:
+        rc = main(["evaluate", *argv])
+    except SystemExit as exc:  # argparse's own errors
+        rc = exc.code
+    assert rc != 0
+    assert message in capsys.readouterr().err
 
 
 def test_noise_override_replaces_the_mixture(capsys):

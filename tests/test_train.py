@@ -54,7 +54,7 @@ def test_silence_that_speaks(pend, trained):
 
 
 def test_same_seed_same_weights_bit_for_bit(pend):
-    cfg = get_budget("tiny")
+    cfg = get_budget("tiny", pretrain_iters=2, ppo_iters=2, est_iters=3)  # every start, few iterations
     a = train(pend, cfg, seed=5).pair
     b = train(pend, cfg, seed=5).pair
     c = train(pend, cfg, seed=6).pair

@@ -121,17 +121,6 @@ def _reject_constant(name: str):
     raise ValueError(f"{name} is not a number --noise accepts (use finite numbers)")
 
 
-def _strict_bool(name):
-    def parse(text):
-        low = text.lower()
-        if low in ("1", "true", "yes", "on"):
-            return True
-        if low in ("0", "false", "no", "off"):
-            return False
-        raise argparse.ArgumentTypeError(f"{name} must be true or false (1/0, yes/no), got {text!r}")
-    return parse
-
-
 def add_scenario_args(p: argparse.ArgumentParser, required: bool = True) -> None:
     """--scenario NAME or --scenario-file PATH (one is required when ``required``), and overrides."""
     p.add_argument("--scenario", default=None, metavar="NAME",
@@ -469,7 +458,7 @@ def build_parser() -> argparse.ArgumentParser:
     for f in fields(TrainConfig):
         if f.name == "budget":
             continue
-        kind = {"int": int, "float": float, "bool": _strict_bool(f"--{f.name.replace('_', '-')}"), "str": str}[f.type]
+        kind = {"int": int, "float": float, "bool": _boolean(f"--{f.name.replace('_', '-')}"), "str": str}[f.type]
         hp.add_argument(f"--{f.name.replace('_', '-')}", dest=f.name, type=kind, default=None, help=docs.get(f.name, ""))
     p.set_defaults(func=cmd_train)
 

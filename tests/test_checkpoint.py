@@ -84,7 +84,7 @@ def test_checksum_catches_flipped_weight_bytes(saved, tmp_path):
             load_pair(p)
 
 
-def _with_meta(path, tmp_path, edit) -> "Path":
+def _with_meta(path, tmp_path, edit):
     """A copy of the checkpoint at ``path`` with its metadata document changed by ``edit``."""
     from safetensors.torch import load_file, save_file
     doc = read_meta(path)

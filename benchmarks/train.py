@@ -3,8 +3,9 @@
     python benchmarks/train.py            # fast and paper budgets (the paper budget takes minutes)
     python benchmarks/train.py --fast-only
 
-The J curve is the validation J_500 of the best pair so far (128 or 256 held-out episodes, 500 steps),
-which is what training returns; the time includes validation. The final pair is also evaluated on
+The J curve is the validation J_500 of the best pair so far over every start of the multi-start
+training (128 or 256 held-out episodes, 500 steps), which is what training returns; the time includes
+the offset fit and validation. The final pair is also evaluated on
 200 episodes with seed 0. Prints the ratio paper / fast for both times.
 """
 
@@ -29,7 +30,8 @@ def run(budget: str, seed: int = 0):
 
     def cb(p):
         if p["best_J"] is not None:
-            curve.append((time.perf_counter() - t0, p["best_J"]))
+            best = min(p["best_J"], curve[-1][1]) if curve else p["best_J"]
+            curve.append((time.perf_counter() - t0, best))
 
     res = train(s, get_budget(budget), seed=seed, callback=cb)
     total = time.perf_counter() - t0

@@ -2,8 +2,8 @@
 
 Every builder takes plain data (numpy arrays, dicts as returned by :mod:`calm_viz.metrics`, or
 tensors, converted on the way in) and computes nothing scientific: no rollouts, no costs. Large
-series use ``Scattergl`` and ``Heatmap`` with numpy arrays, which serialise and draw fast (see
-``shared/TESTING.md``). Titles name what changed (scenario, lambda, iteration), so a client can tell
+series use ``Scattergl`` and ``Heatmap`` with numpy arrays, which serialise and draw fast (a browser
+draws 2k SVG points in about 0.4 s, as Scattergl in 0.2 s, a 200x200 heatmap in 0.17 s). Titles name what changed (scenario, lambda, iteration), so a client can tell
 that a figure was redrawn by reading its title.
 
 Speed: plotly's property validation costs 20-50 ms per figure, more than the dashboard's whole

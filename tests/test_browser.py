@@ -1,4 +1,5 @@
-"""Real-browser tests of the dashboard: Playwright driving Debian's Chromium (see shared/TESTING.md).
+"""Real-browser tests of the dashboard: Playwright driving Debian's Chromium (/usr/bin/chromium, never
+`playwright install`).
 
 Without /usr/bin/chromium or playwright these skip, unless CALM_VIZ_REQUIRE_BROWSER=1 (set by
 .ci/run), where a missing browser is a failure. Screenshots go to tests/screenshots/.

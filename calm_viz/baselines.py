@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import functools
 import json
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -146,9 +146,7 @@ def family(scenario: Scenario, fitted: OffsetFit, *, episodes: int, seed: int, h
     J = costs.costs(lam).mean(1).reshape(S, K)
     chosen = J.argmin(0).tolist()
     rows = np.array([chosen[k] * K + k for k in range(K)])
-    part = costs[rows]
-    return Costs(part.error, part.sent, part.transmissions, part.error_per_step, part.transmission_rate,
-                 part.diverged, fitted.taus, seed, horizon, part.discount), chosen
+    return replace(costs[rows], values=fitted.taus), chosen
 
 
 def offset_threshold(scenario: Scenario, *, seed: int = 0, episodes: int = FIT_EPISODES,

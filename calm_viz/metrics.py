@@ -14,7 +14,7 @@ difference).
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 import torch
@@ -156,7 +156,7 @@ def summarize(record: Record, lam: float, discount: float = EVAL_DISCOUNT) -> di
     return Costs.of(record, discount=discount).summary(lam)
 
 
-def _check_eval(horizon, discount) -> None:
+def _check_discount(discount) -> None:
     if isinstance(discount, bool) or not (isinstance(discount, (int, float)) and 0.0 < discount <= 1.0):
         raise ValueError(f"discount must be a number in (0, 1], got {discount!r}")
 
@@ -165,7 +165,7 @@ def measure(scenario: Scenario, scheduler, estimator, *, episodes: int = 200, se
             horizon: int = EVAL_HORIZON, discount: float = EVAL_DISCOUNT, sample: bool = False,
             draws: Draws | None = None) -> tuple[Costs, Record]:
     """Simulate seeded episodes; their :class:`Costs` (price them at any lambda) and the record."""
-    _check_eval(horizon, discount)
+    _check_discount(discount)
     draws = draws if draws is not None else draw(scenario, episodes, horizon, seed)
     with torch.inference_mode():
         record = simulate(scenario, scheduler, estimator, draws, sample=sample)
@@ -298,9 +298,7 @@ def sweep(scenario: Scenario, families, estimator, *, episodes: int = 100, seed:
     whole = Costs.of(record, sum(sizes), discount=discount, seed=seed)
     out, a = [], 0
     for v, k in zip(values, sizes):
-        part = whole[a:a + k]
-        out.append(Costs(part.error, part.sent, part.transmissions, part.error_per_step, part.transmission_rate,
-                         part.diverged, v, seed, horizon, discount))
+        out.append(replace(whole[a:a + k], values=v))
         a += k
     return out
 

@@ -24,13 +24,14 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, safe_open, save_file
 
-from .policies import ESTIMATOR_INPUTS, LearnedScheduler, ResidualEstimator
+from .config import ESTIMATOR_INPUTS, HIDDEN, LAYERS, Bound
+from .policies import LearnedScheduler, ResidualEstimator
 from .scenarios import Scenario
 from .systems import MAX_DIM, TRUSTED_ENV, function_is_trusted
 
 FORMAT_VERSION = 2
 """2: system definition inline, estimator inputs and a tensor checksum. 1 (read only): named systems."""
-LIMITS = {"hidden": (1, 4096), "layers": (1, 16), "dim": (1, MAX_DIM)}
+LIMITS = {"hidden": HIDDEN, "layers": LAYERS, "dim": Bound(int, 1, MAX_DIM)}
 """Allowed ranges of the network sizes in checkpoint metadata (checked before allocating)."""
 MAX_FILE_BYTES = 256 << 20
 """Checkpoints larger than this are refused."""
@@ -183,10 +184,10 @@ def _short(exc: BaseException) -> str:
 
 
 def _int_in(value, name: str, where: str) -> int:
-    lo, hi = LIMITS[name.rsplit(".", 1)[-1]]
-    if not isinstance(value, int) or isinstance(value, bool) or not lo <= value <= hi:
-        raise CheckpointError(f"checkpoint {where!r}: networks.{name} must be an integer in {lo}..{hi}, got {value!r}"[:300])
-    return value
+    try:
+        return LIMITS[name.rsplit(".", 1)[-1]].check(f"networks.{name}", value)
+    except ValueError as exc:
+        raise CheckpointError(f"checkpoint {where!r}: {exc}"[:300]) from None
 
 
 def validate_meta(doc, where: str = "checkpoint") -> None:

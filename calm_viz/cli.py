@@ -10,7 +10,11 @@ import sys
 import threading
 import time
 
-from .scenarios import PRESET_NAMES, describe_scenarios, get_scenario
+from .config import INT_MAX, Bound
+from .presets import PRESET_NAMES, PRESETS
+
+# Every module imported above is torch-free: ``--help`` and argument errors come at once; each command
+# imports what it runs.
 
 
 class CliError(Exception):
@@ -27,60 +31,39 @@ EPISODE_STEPS_MAX = 2_000_000
 """--episodes x --horizon: at most this many simulated steps in one evaluation (memory)."""
 LAM_MAX = 1e12
 """--lam (and any other non-negative number flag, e.g. --weights): finite and at most LAM_MAX."""
-INT_MAX = 2 ** 31 - 1
-"""Any other integer flag: at most INT_MAX."""
 NOISE_JSON_MAX_CHARS = 100_000
 """--noise: at most this many characters ..."""
 NOISE_JSON_MAX_DEPTH = 8
 """... nested at most this deep (a mixture needs 3 levels of lists inside the object)."""
 _INT_LIMITS = {"--seed": SEED_MAX, "--episodes": EPISODES_MAX, "--eval-episodes": EPISODES_MAX,
                "--horizon": HORIZON_MAX, "--threads": 256, "--jobs": 64}
-
-
-def _int_in(name: str, lo: int, hi: int):
-    """An argparse type: an integer in lo..hi; the error names the flag and the range."""
-    def parse(text):
-        try:
-            v = int(str(text).strip())
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be an integer in {lo}..{hi}, got {str(text)[:40]!r}") from None
-        if not lo <= v <= hi:
-            shown = v if len(str(text)) <= 40 else f"a {len(str(text).strip())}-digit number"
-            raise argparse.ArgumentTypeError(f"{name} must be an integer in {lo}..{hi}, got {shown}")
-        return v
-    return parse
+"""Upper bounds of integer flags; any other integer flag takes at most INT_MAX."""
 
 
 def _positive_int(name, maximum: int | None = None):
-    return _int_in(name, 1, maximum or _INT_LIMITS.get(name, INT_MAX))
+    """An argparse type: an integer in 1..maximum (the flag's limit); the error names the flag and range."""
+    return Bound(int, 1, maximum or _INT_LIMITS.get(name, INT_MAX)).argtype(name)
 
 
 def _nonneg_int(name, maximum: int | None = None):
-    return _int_in(name, 0, maximum or _INT_LIMITS.get(name, INT_MAX))
+    return Bound(int, 0, maximum or _INT_LIMITS.get(name, INT_MAX)).argtype(name)
 
 
 def _nonneg_float(name, maximum: float = LAM_MAX):
-    def parse(text):
-        try:
-            v = float(str(text).strip())
-        except ValueError:
-            raise argparse.ArgumentTypeError(f"{name} must be a number in 0..{maximum:g}, got {str(text)[:40]!r}") from None
-        if not 0 <= v <= maximum:  # NaN fails here too
-            raise argparse.ArgumentTypeError(f"{name} must be a finite number in 0..{maximum:g}, got {str(text)[:40]}")
-        return v
-    return parse
+    return Bound(float, 0.0, maximum).argtype(name)
 
 
 def _boolean(name):
     """An argparse type for true/false flags: 1/true/yes/on or 0/false/no/off, anything else an error."""
-    def parse(text):
-        t = str(text).strip().lower()
-        if t in ("1", "true", "yes", "on"):
-            return True
-        if t in ("0", "false", "no", "off"):
-            return False
-        raise argparse.ArgumentTypeError(f"{name} must be true or false (1/0, yes/no, on/off), got {str(text)[:40]!r}")
-    return parse
+    return Bound(bool).argtype(name)
+
+
+def _lazy(module: str, name: str):
+    """A command handler imported only when the command runs (so ``--help`` never loads torch)."""
+    def run(args):
+        import importlib
+        return getattr(importlib.import_module(module), name)(args)
+    return run
 
 
 def parse_noise_json(text: str) -> dict:
@@ -140,7 +123,7 @@ def scenario_from_args(args):
     """The scenario the arguments name (a preset or a file) with its overrides; CliError on bad input."""
     import warnings
 
-    from .scenarios import load_scenario_file
+    from .scenarios import get_scenario, load_scenario_file
     if args.scenario is not None and args.scenario_file is not None:
         raise CliError("give --scenario or --scenario-file, not both")
     if args.scenario is None and args.scenario_file is None:
@@ -175,8 +158,9 @@ def scenario_from_args(args):
 
 
 def cmd_scenarios(args) -> int:
-    rows = describe_scenarios()
+    rows = [(name, p.description) for name, p in PRESETS.items()]
     if args.json:
+        from .scenarios import get_scenario
         print(json.dumps([{"name": n, "description": d, **get_scenario(n).to_dict()} for n, d in rows]))
         return 0
     width = max(len(n) for n, _ in rows)
@@ -288,12 +272,9 @@ def _check_writable(path: str) -> None:
 
 
 def _train_config(args):
-    from dataclasses import fields
+    from .config import TrainConfig, get_budget
 
-    from .train import TrainConfig, get_budget
-
-    overrides = {f.name: getattr(args, f.name) for f in fields(TrainConfig)
-                 if f.name != "budget" and getattr(args, f.name, None) is not None}
+    overrides = {name: getattr(args, name) for name, _, _ in TrainConfig.knobs() if getattr(args, name) is not None}
     try:
         return get_budget(args.budget, **overrides)
     except ValueError as exc:
@@ -423,7 +404,7 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True)
 
     p = sub.add_parser("scenarios", help="list the paper presets")
-    p.add_argument("--json", action="store_true")
+    p.add_argument("--json", action="store_true", help="one JSON list with each preset's system, noise and lambda")
     p.set_defaults(func=cmd_scenarios)
 
     from .specs import ESTIMATOR_FORMS, SCHEDULER_FORMS
@@ -438,7 +419,17 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--json", action="store_true", help="print exactly one JSON object")
     p.set_defaults(func=cmd_evaluate)
 
-    from .train import BUDGETS, TrainConfig, field_docs
+    _add_train(sub)
+    _add_reproduce(sub)
+    from . import app, sweep  # torch-free modules: their commands live with their subsystems
+    app.register_cli(sub)
+    sweep.register_cli(sub)
+    return parser
+
+
+def _add_train(sub) -> None:
+    from .config import BUDGETS, TrainConfig
+
     p = sub.add_parser("train", help="train a CALM pair (or rebuild every pretrained pair with --all)")
     add_scenario_args(p, required=False)
     p.add_argument("--seed", type=_nonneg_int("--seed"), default=0)
@@ -452,27 +443,30 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--all", action="store_true", help="retrain every pretrained pair into pretrained/")
     p.add_argument("--jobs", type=_positive_int("--jobs"), default=2, help="processes for --all")
     p.add_argument("--only", nargs="+", metavar="NAME", help="with --all: only these pretrained entries")
-    docs = field_docs()
-    hp = p.add_argument_group("hyperparameters (override the budget)")
-    from dataclasses import fields
-    for f in fields(TrainConfig):
-        if f.name == "budget":
-            continue
-        kind = {"int": int, "float": float, "bool": _boolean(f"--{f.name.replace('_', '-')}"), "str": str}[f.type]
-        hp.add_argument(f"--{f.name.replace('_', '-')}", dest=f.name, type=kind, default=None, help=docs.get(f.name, ""))
+    hp = p.add_argument_group("hyperparameters (each overrides the budget's value; generated from TrainConfig)")
+    for name, bound, doc in TrainConfig.knobs():
+        flag = f"--{name.replace('_', '-')}"
+        metavar = "{" + ",".join(bound.choices) + "}" if bound.choices else bound.kind.__name__.upper()
+        hp.add_argument(flag, dest=name, type=bound.argtype(flag), default=None, metavar=metavar,
+                        help=f"{doc} [{bound.describe()}; fast: {getattr(BUDGETS['fast'], name)}]")
     p.set_defaults(func=cmd_train)
 
-    import importlib
-    for module in ("calm_viz.reproduce", "calm_viz.app", "calm_viz.sweep"):  # sub-commands that live with their subsystems
-        try:
-            mod = importlib.import_module(module)
-        except ModuleNotFoundError as exc:
-            if exc.name != module:
-                raise
-            continue
-        if hasattr(mod, "register_cli"):
-            mod.register_cli(sub)
-    return parser
+
+def _add_reproduce(sub) -> None:
+    from pathlib import Path
+
+    p = sub.add_parser("reproduce", help="evaluate the pretrained pairs against every baseline, beside the paper")
+    p.add_argument("--scenario", nargs="+", default=list(PRESET_NAMES), choices=list(PRESET_NAMES), metavar="NAME")
+    p.add_argument("--scenario-file", type=Path, default=None, metavar="PATH",
+                   help="your own scenario (docs/scenario-files.md) instead of the presets; needs --pair")
+    p.add_argument("--pair", type=Path, default=None, metavar="PATH", help="with --scenario-file: the trained pair")
+    p.add_argument("--episodes", type=Bound(int, 2, EPISODES_MAX).argtype("--episodes"), default=200)
+    p.add_argument("--seed", type=_nonneg_int("--seed"), default=0)
+    p.add_argument("--out", type=Path, default=Path("artifacts"), help="folder for reproduce.json and reproduce.md")
+    p.add_argument("--figures", type=Path, default=None, metavar="DIR", help="also export figures as HTML here")
+    p.add_argument("--sweep", type=Path, default=None, metavar="DIR",
+                   help="a calm-viz sweep directory: its pairs on each scenario's mixture as an extra CALM front")
+    p.set_defaults(func=_lazy("calm_viz.reproduce", "cmd_reproduce"))
 
 
 def main(argv=None) -> int:

@@ -21,6 +21,7 @@ from typing import Protocol, runtime_checkable
 import torch
 from torch import nn
 
+from .config import ESTIMATOR_INPUTS
 from .noise import GaussianMixture
 from .systems import System
 
@@ -233,7 +234,6 @@ def aoi_features(aoi: torch.Tensor) -> torch.Tensor:
     return torch.cat((onehot, ramp), dim=-1)
 
 
-ESTIMATOR_INPUTS = ("auto", "age", "paper", "bounded")
 """What the residual network reads besides the age of information:
 
 * ``age``: the age only. For linear systems the error dynamics do not depend on xhat, so the optimal

@@ -16,7 +16,8 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from .scenarios import PRESET_NAMES, Scenario, get_scenario
+from .presets import PRESET_NAMES
+from .scenarios import Scenario, get_scenario
 
 ROOT = Path(__file__).resolve().parent.parent
 PRETRAINED_DIR = Path(os.environ.get("CALM_VIZ_PRETRAINED", ROOT / "pretrained"))

@@ -25,7 +25,8 @@ from .metrics import (EVAL_HORIZON, PERIODS, Costs, default_taus, error_extent, 
 from .policies import LinearEstimator, PeriodicScheduler, ThresholdScheduler
 from .baselines import family, offset_threshold
 from .pretrained import find_pretrained, lambda_family, load_entry, load_index
-from .scenarios import PAPER_RESULTS, PRESET_NAMES, get_scenario
+from .presets import PAPER_RESULTS, PRESET_NAMES
+from .scenarios import get_scenario
 
 TAU_POINTS = 60
 """Thresholds in each tau sweep (log grid, see metrics.default_taus)."""
@@ -265,26 +266,10 @@ def _console_block(res: dict) -> str:
     return "\n".join(lines)
 
 
-def register_cli(sub) -> None:
-    p = sub.add_parser("reproduce", help="evaluate the pretrained pairs against every baseline, beside the paper")
-    p.add_argument("--scenario", nargs="+", default=list(PRESET_NAMES), choices=list(PRESET_NAMES), metavar="NAME")
-    p.add_argument("--scenario-file", type=Path, default=None, metavar="PATH",
-                   help="your own scenario (docs/scenario-files.md) instead of the presets; needs --pair")
-    p.add_argument("--pair", type=Path, default=None, metavar="PATH", help="with --scenario-file: the trained pair")
-    p.add_argument("--episodes", type=int, default=200)
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--out", type=Path, default=Path("artifacts"), help="folder for reproduce.json and reproduce.md")
-    p.add_argument("--figures", type=Path, default=None, metavar="DIR", help="also export figures as HTML here")
-    p.add_argument("--sweep", type=Path, default=None, metavar="DIR",
-                   help="a calm-viz sweep directory: its pairs on each scenario's mixture as an extra CALM front")
-    p.set_defaults(func=_cmd)
-
-
-def _cmd(args) -> int:
+def cmd_reproduce(args) -> int:
+    """``calm-viz reproduce`` (its flags are in :mod:`calm_viz.cli`)."""
     from .cli import CliError
 
-    if args.episodes < 2 or args.seed < 0:
-        raise CliError("--episodes must be >= 2 and --seed >= 0")
     if args.sweep is not None and not (args.sweep / "results.jsonl").is_file():
         raise CliError(f"--sweep {str(args.sweep)!r} is not a sweep directory (no results.jsonl)")
     try:
@@ -294,7 +279,6 @@ def _cmd(args) -> int:
     except ValueError as exc:
         raise CliError(str(exc)) from None
     return 0
-
 
 
 def _cmd_file(args) -> int:

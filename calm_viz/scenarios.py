@@ -15,7 +15,8 @@ import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 
-from .noise import GaussianMixture, diag
+from .noise import GaussianMixture
+from .presets import PAPER_RESULTS, PRESET_NAMES, PRESETS, Preset  # noqa: F401 - re-exported
 from .systems import System, SystemError_, get_system, system_from_spec
 
 LAM_MAX = 1e12
@@ -92,55 +93,6 @@ class Scenario:
                     and (a.means - b.means).abs().max() <= tol and (a.covs - b.covs).abs().max() <= tol)
 
 
-C_CORR = [[1.0, 0.8], [0.8, 1.0]]
-C_ANTI = [[0.6, -0.3], [-0.3, 0.5]]
-C_SMALL = [[0.3, 0.1], [0.1, 0.4]]
-
-@dataclass(frozen=True)
-class Preset:
-    """A named paper configuration: system name, mixture and lambda."""
-
-    system: str
-    weights: tuple
-    means: tuple
-    covs: tuple
-    lam: float
-    description: str
-
-
-_PRESETS = {
-    "pendulum-2mode": Preset("pendulum", (0.3, 0.7), ((-3, -3), (3, 3)), (diag(0.5, 0.5),) * 2, 45.0,
-                             "inverted pendulum, 2-mode GMM (0.3, 0.7), lambda 45"),
-    "pendulum-3mode": Preset("pendulum", (0.6, 0.3, 0.1), ((-3, -3), (-5, 4), (4, 4)),
-                             (diag(0.5, 0.5), C_CORR, C_ANTI), 45.0,
-                             "inverted pendulum, 3-mode GMM (0.6, 0.3, 0.1), lambda 45"),
-    "vdp-2mode": Preset("vdp", (0.3, 0.7), ((-5, -4), (4, 5)), (diag(0.5, 0.5),) * 2, 0.7,
-                        "Van der Pol (standard form), 2-mode GMM (0.3, 0.7), lambda 0.7"),
-    "vdp-2mode-flipped": Preset("vdp", (0.7, 0.3), ((-5, -4), (4, 5)), (diag(0.5, 0.5),) * 2, 0.7,
-                                "Van der Pol (standard form), weights flipped (0.7, 0.3), lambda 0.7"),
-    "boeing747-2mode": Preset("boeing747", (0.3, 0.7), ((-5, -4, -3, -2), (4, 5, 3, 2)),
-                              (diag(0.1, 0.2, 0.3, 0.4), diag(0.4, 0.1, 0.3, 0.2)), 45.0,
-                              "Boeing 747 (4-D), 2-mode GMM (0.3, 0.7), lambda 45"),
-}
-for _lam in (15, 30, 40, 70):
-    _PRESETS[f"tracking-4mode-lam{_lam}"] = Preset(
-        "tracking", (0.4, 0.3, 0.2, 0.1), ((-3, -3), (-5, 4), (2, -2), (4, 4)),
-        (diag(0.5, 0.5), C_CORR, C_ANTI, C_SMALL), float(_lam),
-        f"robot trajectory tracking, 4-mode GMM (0.4, 0.3, 0.2, 0.1), lambda {_lam}")
-
-PRESET_NAMES = tuple(_PRESETS)
-
-PAPER_RESULTS = {
-    "pendulum-2mode": {"calm": (168, 8355.16), "linear": (256, 13386.55)},
-    "pendulum-3mode": {"calm": (199, 10385.45), "linear": (174, 11174.44)},
-    "tracking-4mode-lam15": {"calm": (499, 7301.67)},
-    "tracking-4mode-lam30": {"calm": (386, 11683.64)},
-    "tracking-4mode-lam40": {"calm": (374, 16160.71)},
-    "tracking-4mode-lam70": {"calm": (249, 19002.01)},
-}
-"""The paper's reported (transmissions, J_500) per scenario and method (single trajectories)."""
-
-
 _USER: dict[str, Scenario] = {}
 """Scenarios registered in this process (:func:`register_scenario`), listed after the presets."""
 
@@ -148,7 +100,7 @@ _USER: dict[str, Scenario] = {}
 def register_scenario(scenario: Scenario) -> None:
     """Make a user scenario (e.g. from a file) available by name to :func:`get_scenario` and the
     dashboard's scenario list. A preset's name cannot be taken."""
-    if scenario.name in _PRESETS:
+    if scenario.name in PRESETS:
         raise ValueError(f"scenario name {scenario.name!r} is a preset; rename the scenario file's 'name'")
     _USER[scenario.name] = scenario
 
@@ -166,17 +118,13 @@ def get_scenario(name: str, *, lam: float | None = None, weights=None, system: s
             raise ValueError(f"scenario {name!r} defines its own system; it cannot be replaced by {system!r}")
         scenario = _USER[name] if lam is None else _USER[name].with_lam(lam)
         return scenario if weights is None else scenario.with_weights(weights)
-    if name not in _PRESETS:
+    if name not in PRESETS:
         raise ValueError(f"unknown scenario {name!r}; valid: {', '.join(scenario_names())} (or a scenario file)")
-    p = _PRESETS[name]
+    p = PRESETS[name]
     sys_name = system or p.system
     scenario = Scenario(name, get_system(sys_name), GaussianMixture(p.weights, p.means, p.covs),
                         p.lam if lam is None else lam, p.description, system_name=sys_name)
     return scenario if weights is None else scenario.with_weights(weights)
-
-
-def describe_scenarios() -> list[tuple[str, str]]:
-    return [(name, p.description) for name, p in _PRESETS.items()] + [(n, s.description) for n, s in _USER.items()]
 
 
 SCENARIO_FILE_MAX_BYTES = 1 << 20

@@ -10,9 +10,10 @@ a saved pair).
 
 from __future__ import annotations
 
-from .policies import (AlwaysScheduler, LinearEstimator, NeverScheduler, PeriodicScheduler,
-                       ThresholdScheduler, ZeroMeanEstimator)
-from .scenarios import Scenario
+from typing import TYPE_CHECKING
+
+if TYPE_CHECKING:  # the forms below are read by every --help: the policies (torch) load on first parse
+    from .scenarios import Scenario
 
 SCHEDULER_FORMS = ("always, never, periodic:K (integer K >= 1), threshold:TAU (number TAU >= 0), threshold:fit, "
                    "checkpoint:PATH")
@@ -24,6 +25,8 @@ class SpecError(ValueError):
 
 
 def parse_scheduler(spec: str, scenario: Scenario):
+    from .policies import AlwaysScheduler, NeverScheduler, PeriodicScheduler, ThresholdScheduler
+
     kind, _, arg = spec.partition(":")
     try:
         if kind == "always" and not arg:
@@ -47,6 +50,8 @@ def parse_scheduler(spec: str, scenario: Scenario):
 
 
 def parse_estimator(spec: str, scenario: Scenario):
+    from .policies import LinearEstimator, ZeroMeanEstimator
+
     kind, _, arg = spec.partition(":")
     try:
         if kind == "linear" and not arg:

@@ -17,7 +17,7 @@ import copy
 import math
 import threading
 import time
-from dataclasses import asdict, dataclass, replace
+from dataclasses import asdict, dataclass
 from typing import Callable
 
 import torch
@@ -25,140 +25,11 @@ from torch import nn
 from torch.distributions import Bernoulli
 
 from .checkpoint import Pair, new_pair
+from .config import VALIDATION_SEED, TrainConfig, get_budget  # noqa: F401 - get_budget re-exported
 from .metrics import discounted_cost, evaluate
 from .policies import AOI_ONEHOT, AlwaysScheduler, ZeroMeanEstimator, aoi_features, forward_linears, mlp
 from .rollout import Record, draw, make_generator, simulate
 from .scenarios import Scenario
-
-VALIDATION_SEED = 1_000_003
-"""Validation episodes use seed + VALIDATION_SEED, never the evaluation seeds."""
-STARTS = ("all", "paper")
-"""Values of TrainConfig.starts."""
-VALIDATION_FACTOR = 4
-"""The validation horizon is at least this many training horizons (a residual that drifts shows)."""
-
-
-@dataclass(frozen=True)
-class TrainConfig:
-    """Every hyperparameter of a CALM run; recorded in each checkpoint. Frozen and validated on
-    construction (ValueError naming the field): derive variants with ``dataclasses.replace``."""
-
-    budget: str = "fast"
-    """Name of the budget these numbers came from (informational)."""
-    pretrain_iters: int = 20
-    """PPO iterations of scheduler pre-training against the fixed initial estimator (paper: 1000)."""
-    outer_iters: int = 3
-    """Outer iterations of the alternation (paper: 10)."""
-    ppo_iters: int = 10
-    """PPO iterations (rollout + update) per outer iteration (paper: 80)."""
-    est_iters: int = 40
-    """Estimator gradient steps per outer iteration, one batched rollout each (paper: 150)."""
-    horizon: int = 80
-    """Training rollout length; a truncation, bootstrapped (paper: 80)."""
-    n_envs: int = 128
-    """Episodes per PPO rollout."""
-    est_batch: int = 256
-    """Episodes per estimator gradient step."""
-    ppo_epochs: int = 4
-    """Passes over each PPO rollout."""
-    minibatches: int = 4
-    """Minibatches per PPO pass."""
-    gamma: float = 0.97
-    """Discount of the PPO returns (the paper does not give one)."""
-    gae_lambda: float = 0.9
-    """GAE lambda (paper: 0.9)."""
-    clip: float = 0.2
-    """PPO clipping epsilon (paper: 0.2)."""
-    ent_coef: float = 0.003
-    """Entropy bonus weight."""
-    vf_coef: float = 0.5
-    """Value-loss weight."""
-    max_grad_norm: float = 1.0
-    """Gradient-norm clip, applied before every optimizer step."""
-    lr: float = 1e-3
-    """Adam learning rate of the scheduler and value networks (paper: 1e-3)."""
-    est_lr: float = 3e-3
-    """Adam learning rate of the estimator (paper: 1e-3; ``paper`` budget uses it)."""
-    est_weight_decay: float = 1e-5
-    """Weight decay of the estimator's AdamW (paper: Adam with weight decay)."""
-    est_discount: float = 0.9999
-    """Discount of the estimator's rollout loss (the paper's metric discount)."""
-    est_sample: bool = False
-    """Estimator rollouts use sampled (True) or greedy (False) scheduler decisions."""
-    hidden: int = 64
-    """Width of every network."""
-    layers: int = 2
-    """Hidden layers of every network."""
-    val_episodes: int = 128
-    """Validation episodes (greedy, val_horizon steps) after each phase."""
-    val_horizon: int = 500
-    """Validation horizon."""
-    val_every: int = 10
-    """Also validate every this many iterations inside a phase (for the live curve)."""
-    est_inputs: str = "auto"
-    """What the residual net reads besides the age: age, paper (xhat, as in the paper), bounded, or auto (age for linear systems, bounded otherwise)."""
-    starts: str = "all"
-    """all: the baseline starts compete and the paper's start and the best baseline start are trained; paper: only Algorithm 1's start (linear estimator, PPO from scratch)."""
-
-    def __post_init__(self):
-        self.validate()
-
-    def validate(self) -> None:
-        ints = ("pretrain_iters", "outer_iters", "ppo_iters", "est_iters")
-        for name in ints:
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 0:
-                raise ValueError(f"TrainConfig.{name} must be an integer >= 0, got {v!r}")
-        for name in ("horizon", "n_envs", "est_batch", "ppo_epochs", "minibatches", "hidden", "layers",
-                     "val_episodes", "val_horizon", "val_every"):
-            v = getattr(self, name)
-            if not isinstance(v, int) or v < 1:
-                raise ValueError(f"TrainConfig.{name} must be an integer >= 1, got {v!r}")
-        for name in ("gamma", "gae_lambda", "est_discount"):
-            v = getattr(self, name)
-            if not 0.0 < v <= 1.0:
-                raise ValueError(f"TrainConfig.{name} must be in (0, 1], got {v!r}")
-        for name in ("clip", "lr", "est_lr", "max_grad_norm"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v > 0):
-                raise ValueError(f"TrainConfig.{name} must be a finite number > 0, got {v!r}")
-        for name in ("ent_coef", "vf_coef", "est_weight_decay"):
-            v = getattr(self, name)
-            if not (isinstance(v, (int, float)) and math.isfinite(v) and v >= 0):
-                raise ValueError(f"TrainConfig.{name} must be a finite number >= 0, got {v!r}")
-        if self.n_envs * self.horizon < self.minibatches:
-            raise ValueError("TrainConfig.minibatches must not exceed n_envs * horizon")
-        if self.val_horizon < VALIDATION_FACTOR * self.horizon:
-            raise ValueError(f"TrainConfig.val_horizon must be >= {VALIDATION_FACTOR} x horizon "
-                             f"({VALIDATION_FACTOR * self.horizon}), got {self.val_horizon}")
-        from .policies import ESTIMATOR_INPUTS
-        if self.est_inputs not in ESTIMATOR_INPUTS:
-            raise ValueError(f"TrainConfig.est_inputs must be one of {', '.join(ESTIMATOR_INPUTS)}, got {self.est_inputs!r}")
-        if self.starts not in STARTS:
-            raise ValueError(f"TrainConfig.starts must be one of {', '.join(STARTS)}, got {self.starts!r}")
-
-    @property
-    def total_iterations(self) -> int:
-        return self.pretrain_iters + self.outer_iters * (self.ppo_iters + self.est_iters)
-
-
-BUDGETS = {
-    "tiny": TrainConfig(budget="tiny", pretrain_iters=6, outer_iters=1, ppo_iters=4, est_iters=6, n_envs=64,
-                        est_batch=64, val_episodes=64, val_horizon=320, hidden=32),
-    "fast": TrainConfig(),
-    "paper": TrainConfig(budget="paper", pretrain_iters=1000, outer_iters=10, ppo_iters=80, est_iters=150,
-                          n_envs=256, est_lr=1e-3),
-}
-"""Named budgets: ``paper`` is Algorithm 1's schedule; ``fast`` our default; ``tiny`` for tests."""
-
-
-def get_budget(name: str, **overrides) -> TrainConfig:
-    if name not in BUDGETS:
-        raise ValueError(f"unknown budget {name!r}; valid: {', '.join(BUDGETS)}")
-    cfg = replace(BUDGETS[name], **overrides)
-    cfg.validate()
-    return cfg
-
 
 @dataclass
 class TrainResult:
@@ -211,7 +82,6 @@ class Trainer:
     """Holds the networks, optimizers and generator of one run; ``run()`` executes the budget."""
 
     def __init__(self, scenario: Scenario, config: TrainConfig, seed: int = 0, init: Pair | None = None):
-        config.validate()
         self.scenario, self.config, self.seed = scenario, config, seed
         self.gen = make_generator(seed)
         sys = scenario.system
@@ -511,21 +381,6 @@ def train(scenario: Scenario, config: TrainConfig | None = None, *, seed: int = 
 def _validation_J(trainer: Trainer, pair: Pair) -> float:
     res = evaluate(trainer.scenario, pair.scheduler, pair.estimator, draws=trainer.val_draws)
     return res["cost_mean"] if math.isfinite(res["cost_mean"]) else math.inf
-
-
-def field_docs() -> dict[str, str]:
-    """The docstring under each TrainConfig field (for CLI help and the README)."""
-    import ast
-    import inspect
-    import textwrap
-
-    tree = ast.parse(textwrap.dedent(inspect.getsource(TrainConfig)))
-    body = tree.body[0].body
-    docs = {}
-    for node, nxt in zip(body, body[1:]):
-        if isinstance(node, ast.AnnAssign) and isinstance(nxt, ast.Expr) and isinstance(nxt.value, ast.Constant):
-            docs[node.target.id] = " ".join(str(nxt.value.value).split())
-    return docs
 
 
 def train_and_save(scenario: Scenario, config: TrainConfig, out, *, seed: int = 0, eval_episodes: int = 200,

@@ -162,12 +162,13 @@ def test_cli_mixes_a_learned_half_with_a_baseline_half(saved, capsys):
     (["--scenario", "vdp-2mode", "--weights", "1", "2", "3", "--out", "X"], "has 2 modes, got 3"),
     (["--scenario", "vdp-2mode", "--lam", "-2", "--out", "X"], "--lam must be"),
     (["--scenario", "vdp-2mode", "--out", "/proc/forbidden/pair.safetensors"], "not writable"),
-    (["--scenario", "vdp-2mode", "--out", "X", "--horizon", "0"], "TrainConfig.horizon"),
+    (["--scenario", "vdp-2mode", "--out", "X", "--horizon", "0"], "--horizon must be an integer in 1..10000, got 0"),
+    (["--scenario", "vdp-2mode", "--out", "X", "--val-horizon", "100"], "TrainConfig.val_horizon must be >= 4 x horizon"),
     (["--scenario", "vdp-2mode", "--out", "X", "--init", "/nonexistent.safetensors"], "does not exist"),
 ])
 def test_train_rejects_bad_input_before_training(argv, message, tmp_path, capsys):
     argv = [a.replace("X", str(tmp_path / "out.safetensors")) for a in argv]
-    with pytest.raises(SystemExit) if "--lam" in argv else _nothing():
+    with pytest.raises(SystemExit) if {"--lam", "--horizon"} & set(argv) else _nothing():  # flag errors: argparse
         rc = main(["train", *argv, "--quiet"])
         assert rc != 0
     err = capsys.readouterr().err

@@ -18,7 +18,8 @@ def cmd_serve(args) -> int:
     import sys
 
     from .guard import check_bind_host, normalize_origin
-    from .server import DEFAULT_SCENARIO, serve
+    from ..presets import DEFAULT_SCENARIO
+    from .server import serve
 
     def fail(text: str) -> int:
         print(f"calm-viz serve: error: {text}", file=sys.stderr)
@@ -58,8 +59,7 @@ def cmd_serve(args) -> int:
 
 def register_cli(subparsers) -> None:
     """Add ``calm-viz serve [--host 127.0.0.1] [--port 8080] [--scenario NAME]``."""
-    from ..scenarios import PRESET_NAMES
-    from .server import DEFAULT_SCENARIO
+    from ..presets import DEFAULT_SCENARIO, PRESET_NAMES
 
     p = subparsers.add_parser("serve", help="start the interactive dashboard (a viser server)")
     p.add_argument("--host", default="127.0.0.1",

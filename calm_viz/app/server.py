@@ -28,6 +28,7 @@ import viser
 from viser._messages import GuiUpdateMessage
 
 from .. import figures
+from ..presets import DEFAULT_SCENARIO
 from ..scenarios import scenario_names
 from ..systems import SYSTEMS
 from .evaluation import Evaluation, Progress, Status
@@ -37,7 +38,6 @@ from .views import (format_progress, format_runs, format_status, landscape_title
                     weights_label)
 from .worker import Session, Settings, base_scenario, set_torch_threads
 
-DEFAULT_SCENARIO = "pendulum-2mode"
 MAX_MODES = 4
 """Weight sliders created (the presets have at most four modes); unused ones are hidden."""
 LAMBDA_RANGE = 10.0

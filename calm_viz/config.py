@@ -1,0 +1,216 @@
+"""Training hyperparameters and the named budgets, with the one range checker behind every field and flag.
+
+A :class:`Bound` says what a value may be (an integer in 1..4096, a number in (0, 1], one of a few
+words) and turns a bad value into one error message that names the field and the range. The same
+bound checks a :class:`TrainConfig` field on construction, parses the ``calm-viz train`` flag
+generated from it, and checks checkpoint metadata and the other command-line flags.
+
+This module imports neither torch nor numpy: ``calm-viz --help`` and the parsers load it at once.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass, field, fields, replace
+
+INT_MAX = 2 ** 31 - 1
+"""The largest integer any field or flag accepts unless its bound says less."""
+TRUE_WORDS = ("1", "true", "yes", "on")
+FALSE_WORDS = ("0", "false", "no", "off")
+SHOWN_CHARS = 40
+"""A rejected value is shown up to this many characters."""
+
+
+@dataclass(frozen=True)
+class Bound:
+    """The values a field or flag takes: ``kind`` (int, float, bool or str) and a range or choices.
+
+    ``lo``/``hi`` are inclusive; ``lo_open`` excludes ``lo``. Floats must be finite."""
+
+    kind: type
+    lo: float | None = None
+    hi: float | None = None
+    lo_open: bool = False
+    choices: tuple[str, ...] = ()
+
+    def describe(self) -> str:
+        if self.choices:
+            return f"one of {', '.join(self.choices)}"
+        if self.kind is bool:
+            return "true or false (1/0, yes/no, on/off)"
+        if self.kind is str:
+            return "a string"
+        noun = "an integer" if self.kind is int else "a finite number"
+        lo, hi = self.lo, self.hi
+        if lo is not None and hi is not None:
+            if self.lo_open:
+                return f"{noun} in ({lo:g}, {hi:g}]"
+            return f"{noun} in {lo}..{hi}" if self.kind is int else f"{noun} in {lo:g}..{hi:g}"
+        if lo is not None:
+            return f"{noun} {'>' if self.lo_open else '>='} {lo:g}"
+        return noun
+
+    def fail(self, name: str, shown) -> ValueError:
+        return ValueError(f"{name} must be {self.describe()}, got {shown}")
+
+    def check(self, name: str, value):
+        """``value`` if it is in bounds (ints accepted for floats, as floats); ValueError naming ``name``."""
+        shown = repr(value)[:SHOWN_CHARS]
+        if self.kind is bool:
+            if not isinstance(value, bool):
+                raise self.fail(name, shown)
+            return value
+        if self.kind is str:
+            if not isinstance(value, str) or (self.choices and value not in self.choices):
+                raise self.fail(name, shown)
+            return value
+        if isinstance(value, bool) or not isinstance(value, (int, float) if self.kind is float else int):
+            raise self.fail(name, shown)
+        if self.kind is float:
+            value = float(value)
+            if not math.isfinite(value):
+                raise self.fail(name, shown)
+        low_ok = self.lo is None or (value > self.lo if self.lo_open else value >= self.lo)
+        if not (low_ok and (self.hi is None or value <= self.hi)):
+            if self.kind is int and len(shown) >= SHOWN_CHARS:
+                shown = f"a {len(str(value))}-digit number"
+            raise self.fail(name, shown)
+        return value
+
+    def parse(self, name: str, text: str):
+        """The value typed as ``text`` (a flag, a form field), checked."""
+        t = str(text).strip()
+        shown = repr(t[:SHOWN_CHARS])
+        if self.kind is bool:
+            if t.lower() not in TRUE_WORDS + FALSE_WORDS:
+                raise self.fail(name, shown)
+            return t.lower() in TRUE_WORDS
+        if self.kind is str:
+            return self.check(name, t)
+        try:
+            value = int(t) if self.kind is int else float(t)
+        except ValueError:
+            raise self.fail(name, shown) from None
+        return self.check(name, value)
+
+    def argtype(self, flag: str):
+        """An argparse ``type=``: the parsed value, or argparse's error with this bound's message."""
+        import argparse
+
+        def parse(text):
+            try:
+                return self.parse(flag, text)
+            except ValueError as exc:
+                raise argparse.ArgumentTypeError(str(exc)) from None
+        parse.__name__ = self.kind.__name__  # argparse names the type in some messages
+        return parse
+
+
+def knob(default, bound: Bound, doc: str):
+    """A TrainConfig field: its default, its bound and its one-line description (CLI help, README)."""
+    return field(default=default, metadata={"bound": bound, "doc": doc})
+
+
+ITERATIONS = Bound(int, 0, 1_000_000)
+EPISODES = Bound(int, 1, 65_536)
+STEPS = Bound(int, 1, 10_000)
+UNIT = Bound(float, 0.0, 1.0, lo_open=True)
+POSITIVE = Bound(float, 0.0, lo_open=True)
+NONNEG = Bound(float, 0.0)
+HIDDEN = Bound(int, 1, 4096)
+"""Network width; checkpoints are refused outside it too."""
+LAYERS = Bound(int, 1, 16)
+"""Hidden layers; checkpoints are refused outside it too."""
+
+ESTIMATOR_INPUTS = ("auto", "age", "paper", "bounded")
+"""What the residual estimator reads besides the age (:class:`calm_viz.policies.ResidualEstimator`)."""
+STARTS = ("all", "paper")
+"""Values of TrainConfig.starts."""
+VALIDATION_FACTOR = 4
+"""The validation horizon is at least this many training horizons (a residual that drifts shows)."""
+VALIDATION_SEED = 1_000_003
+"""Validation episodes use seed + VALIDATION_SEED, never the evaluation seeds."""
+
+
+@dataclass(frozen=True)
+class TrainConfig:
+    """Every hyperparameter of a CALM run; recorded in each checkpoint. Frozen and validated on
+    construction (ValueError naming the field): derive variants with ``dataclasses.replace``."""
+
+    budget: str = knob("fast", Bound(str), "Name of the budget these numbers came from (informational).")
+    pretrain_iters: int = knob(20, ITERATIONS, "PPO iterations of scheduler pre-training against the fixed "
+                               "initial estimator (paper: 1000).")
+    outer_iters: int = knob(3, ITERATIONS, "Outer iterations of the alternation (paper: 10).")
+    ppo_iters: int = knob(10, ITERATIONS, "PPO iterations (rollout + update) per outer iteration (paper: 80).")
+    est_iters: int = knob(40, ITERATIONS, "Estimator gradient steps per outer iteration, one batched rollout "
+                          "each (paper: 150).")
+    horizon: int = knob(80, STEPS, "Training rollout length; a truncation, bootstrapped (paper: 80).")
+    n_envs: int = knob(128, EPISODES, "Episodes per PPO rollout.")
+    est_batch: int = knob(256, EPISODES, "Episodes per estimator gradient step.")
+    ppo_epochs: int = knob(4, Bound(int, 1, 1000), "Passes over each PPO rollout.")
+    minibatches: int = knob(4, Bound(int, 1, INT_MAX), "Minibatches per PPO pass.")
+    gamma: float = knob(0.97, UNIT, "Discount of the PPO returns (the paper does not give one).")
+    gae_lambda: float = knob(0.9, UNIT, "GAE lambda (paper: 0.9).")
+    clip: float = knob(0.2, POSITIVE, "PPO clipping epsilon (paper: 0.2).")
+    ent_coef: float = knob(0.003, NONNEG, "Entropy bonus weight.")
+    vf_coef: float = knob(0.5, NONNEG, "Value-loss weight.")
+    max_grad_norm: float = knob(1.0, POSITIVE, "Gradient-norm clip, applied before every optimizer step.")
+    lr: float = knob(1e-3, POSITIVE, "Adam learning rate of the scheduler and value networks (paper: 1e-3).")
+    est_lr: float = knob(3e-3, POSITIVE, "Adam learning rate of the estimator (paper: 1e-3; the paper "
+                         "budget uses it).")
+    est_weight_decay: float = knob(1e-5, NONNEG, "Weight decay of the estimator's AdamW (paper: Adam with "
+                                   "weight decay).")
+    est_discount: float = knob(0.9999, UNIT, "Discount of the estimator's rollout loss (the paper's metric "
+                               "discount).")
+    est_sample: bool = knob(False, Bound(bool), "Estimator rollouts use sampled (true) or greedy (false) "
+                            "scheduler decisions.")
+    hidden: int = knob(64, HIDDEN, "Width of every network.")
+    layers: int = knob(2, LAYERS, "Hidden layers of every network.")
+    val_episodes: int = knob(128, EPISODES, "Validation episodes (greedy, val_horizon steps) after each phase.")
+    val_horizon: int = knob(500, STEPS, "Validation horizon.")
+    val_every: int = knob(10, Bound(int, 1, INT_MAX), "Also validate every this many iterations inside a "
+                          "phase (for the live curve).")
+    est_inputs: str = knob("auto", Bound(str, choices=ESTIMATOR_INPUTS),
+                           "What the residual net reads besides the age: age, paper (xhat, as in the paper), "
+                           "bounded, or auto (age for linear systems, bounded otherwise).")
+    starts: str = knob("all", Bound(str, choices=STARTS),
+                       "all: the baseline starts compete and the paper's start and the best baseline start "
+                       "are trained; paper: only Algorithm 1's start (linear estimator, PPO from scratch).")
+
+    def __post_init__(self):
+        for f in fields(self):
+            object.__setattr__(self, f.name, f.metadata["bound"].check(f"TrainConfig.{f.name}", getattr(self, f.name)))
+        if self.n_envs * self.horizon < self.minibatches:
+            raise ValueError("TrainConfig.minibatches must not exceed n_envs * horizon")
+        if self.val_horizon < VALIDATION_FACTOR * self.horizon:
+            raise ValueError(f"TrainConfig.val_horizon must be >= {VALIDATION_FACTOR} x horizon "
+                             f"({VALIDATION_FACTOR * self.horizon}), got {self.val_horizon}")
+
+    @property
+    def total_iterations(self) -> int:
+        return self.pretrain_iters + self.outer_iters * (self.ppo_iters + self.est_iters)
+
+    @classmethod
+    def knobs(cls):
+        """``(name, bound, doc)`` of every hyperparameter (every field but ``budget``)."""
+        return [(f.name, f.metadata["bound"], f.metadata["doc"]) for f in fields(cls) if f.name != "budget"]
+
+
+BUDGETS = {
+    "tiny": TrainConfig(budget="tiny", pretrain_iters=6, outer_iters=1, ppo_iters=4, est_iters=6, n_envs=64,
+                        est_batch=64, val_episodes=64, val_horizon=320, hidden=32),
+    "fast": TrainConfig(),
+    "paper": TrainConfig(budget="paper", pretrain_iters=1000, outer_iters=10, ppo_iters=80, est_iters=150,
+                          n_envs=256, est_lr=1e-3),
+}
+"""Named budgets: ``paper`` is Algorithm 1's schedule; ``fast`` our default; ``tiny`` for tests."""
+
+
+def get_budget(name: str, **overrides) -> TrainConfig:
+    """A named budget with some fields replaced (checked: ValueError naming the field)."""
+    if name not in BUDGETS:
+        raise ValueError(f"unknown budget {name!r}; valid: {', '.join(BUDGETS)}")
+    unknown = sorted(set(overrides) - {f.name for f in fields(TrainConfig)})
+    if unknown:
+        raise ValueError(f"unknown TrainConfig field {unknown[0]!r}; valid: {', '.join(n for n, _, _ in TrainConfig.knobs())}")
+    return replace(BUDGETS[name], **overrides)

@@ -182,8 +182,9 @@ def load_entry(entry: dict):
 
 
 # ------------------------------------------------------------------------------------------ rebuild
-def build_one(spec: Spec) -> dict:
-    """Train, evaluate and save one pair; returns its index entry (runs in a worker process)."""
+def build_one(spec: Spec, directory: Path | None = None) -> dict:
+    """Train, evaluate and save one pair into ``directory`` (default ``pretrained/``); returns its index
+    entry (runs in a worker process)."""
     import torch
 
     from .train import get_budget, train_and_save
@@ -192,7 +193,8 @@ def build_one(spec: Spec) -> dict:
     scenario = spec.scenario()
     cfg = get_budget(spec.budget, **spec.overrides)
     t0 = time.perf_counter()
-    result, metrics = train_and_save(scenario, cfg, PRETRAINED_DIR / f"{spec.name}.safetensors", seed=SEED,
+    out = Path(directory or PRETRAINED_DIR) / f"{spec.name}.safetensors"
+    result, metrics = train_and_save(scenario, cfg, out, seed=SEED,
                                      eval_episodes=EVAL_EPISODES,
                                      meta={"scenario_name": spec.preset, "kind": spec.kind, "source": "pretrained"})
     rel = Path("pretrained") / f"{spec.name}.safetensors"

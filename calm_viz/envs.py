@@ -268,6 +268,76 @@ def as_scheduler(agent, aoi: bool = False) -> AgentScheduler:
 
 
 # ---------------------------------------------------------------------------------------- SB3 adapter
+class _SB3Methods:
+    """The body of :func:`sb3_vec_env`'s ``VecEnv``: one :class:`SchedulingBatch` as ``num_envs`` SB3
+    envs. Mixed into SB3's ``VecEnv`` by :func:`_sb3_vec_env_class`, so this module imports
+    stable-baselines3 only when an SB3 env is asked for."""
+
+    def __init__(self, batch: SchedulingBatch, num_envs: int, seed: int):
+        self.batch = batch
+        self.render_mode = None
+        super().__init__(num_envs, self.batch.space(), spaces.Discrete(2))  # VecEnv.__init__, next in the MRO
+        self._gen = make_generator(seed)
+        self._actions = None
+
+    def _new_batch(self):
+        return self.batch.start(draw(self.batch.scenario, self.num_envs, self.batch.horizon,
+                                     generator=self._gen)).numpy()
+
+    def reset(self):
+        if self._seeds[0] is not None:  # VecEnv.seed(s), e.g. from PPO(..., seed=s): the batch's seed
+            self._gen = make_generator(int(self._seeds[0]))
+        self._reset_seeds()
+        return self._new_batch()
+
+    def step_async(self, actions):
+        self._actions = actions
+
+    def step_wait(self):
+        d = torch.as_tensor(np.asarray(self._actions).reshape(self.num_envs) != 0)
+        obs, cost, _ = self.batch.step(d)
+        obs = obs.numpy()
+        rewards = self.batch.reward(cost).astype(np.float32)
+        done = self.batch.t >= self.batch.horizon
+        dones = np.full(self.num_envs, done)
+        if done:
+            infos = [{"terminal_observation": o, "TimeLimit.truncated": True} for o in obs]
+            obs = self._new_batch()
+        else:
+            infos = [{} for _ in range(self.num_envs)]
+        return obs, rewards, dones, infos
+
+    def close(self):
+        pass
+
+    def get_attr(self, attr_name, indices=None):
+        return [getattr(self, attr_name)] * len(self._get_indices(indices))
+
+    def set_attr(self, attr_name, value, indices=None):
+        setattr(self, attr_name, value)
+
+    def env_method(self, method_name, *args, indices=None, **kwargs):
+        return [getattr(self, method_name)(*args, **kwargs)] * len(self._get_indices(indices))
+
+    def env_is_wrapped(self, wrapper_class, indices=None):
+        return [False] * len(self._get_indices(indices))
+
+    def _get_indices(self, indices):
+        if indices is None:
+            return range(self.num_envs)
+        return [indices] if isinstance(indices, int) else indices
+
+
+def _sb3_vec_env_class() -> type:
+    """SB3's ``VecEnv`` with :class:`_SB3Methods` (imports stable-baselines3)."""
+    from stable_baselines3.common.vec_env import VecEnv
+
+    class _SB3SchedulingVecEnv(_SB3Methods, VecEnv):
+        pass
+
+    return _SB3SchedulingVecEnv
+
+
 def sb3_vec_env(scenario="pendulum-2mode", estimator="linear", num_envs: int = 64, *, seed: int = 0,
                 horizon: int = DEFAULT_HORIZON, aoi: bool = False, reward_scale: float | None = None):
     """The batch as a Stable-Baselines3 ``VecEnv`` (one rollout core step per SB3 step). SB3's own
@@ -275,64 +345,9 @@ def sb3_vec_env(scenario="pendulum-2mode", estimator="linear", num_envs: int = 6
     ``e_T`` and ``"TimeLimit.truncated"`` is True (SB3's PPO bootstraps there), and the returned
     observation starts the next batch. The first batch is ``draw(scenario, num_envs, horizon, seed)``;
     ``VecEnv.seed(s)`` (which ``PPO(..., seed=s)`` calls) makes the next reset start from seed ``s``."""
-    from stable_baselines3.common.vec_env import VecEnv
-
-    class _SB3SchedulingVecEnv(VecEnv):
-        def __init__(self):
-            self.batch = SchedulingBatch(scenario, estimator, horizon=horizon, aoi=aoi, reward_scale=reward_scale)
-            self.render_mode = None
-            super().__init__(num_envs, self.batch.space(), spaces.Discrete(2))
-            self._gen = make_generator(seed)
-            self._actions = None
-
-        def _new_batch(self):
-            return self.batch.start(draw(self.batch.scenario, self.num_envs, self.batch.horizon,
-                                         generator=self._gen)).numpy()
-
-        def reset(self):
-            if self._seeds[0] is not None:  # VecEnv.seed(s), e.g. from PPO(..., seed=s): the batch's seed
-                self._gen = make_generator(int(self._seeds[0]))
-            self._reset_seeds()
-            return self._new_batch()
-
-        def step_async(self, actions):
-            self._actions = actions
-
-        def step_wait(self):
-            d = torch.as_tensor(np.asarray(self._actions).reshape(self.num_envs) != 0)
-            obs, cost, _ = self.batch.step(d)
-            obs = obs.numpy()
-            rewards = self.batch.reward(cost).astype(np.float32)
-            done = self.batch.t >= self.batch.horizon
-            dones = np.full(self.num_envs, done)
-            if done:
-                infos = [{"terminal_observation": o, "TimeLimit.truncated": True} for o in obs]
-                obs = self._new_batch()
-            else:
-                infos = [{} for _ in range(self.num_envs)]
-            return obs, rewards, dones, infos
-
-        def close(self):
-            pass
-
-        def get_attr(self, attr_name, indices=None):
-            return [getattr(self, attr_name)] * len(self._get_indices(indices))
-
-        def set_attr(self, attr_name, value, indices=None):
-            setattr(self, attr_name, value)
-
-        def env_method(self, method_name, *args, indices=None, **kwargs):
-            return [getattr(self, method_name)(*args, **kwargs)] * len(self._get_indices(indices))
-
-        def env_is_wrapped(self, wrapper_class, indices=None):
-            return [False] * len(self._get_indices(indices))
-
-        def _get_indices(self, indices):
-            if indices is None:
-                return range(self.num_envs)
-            return [indices] if isinstance(indices, int) else indices
-
-    return _SB3SchedulingVecEnv()
+    cls = _sb3_vec_env_class()
+    batch = SchedulingBatch(scenario, estimator, horizon=horizon, aoi=aoi, reward_scale=reward_scale)
+    return cls(batch, num_envs, seed)
 
 
 # ---------------------------------------------------------------------------------------- registration

@@ -416,6 +416,102 @@ class _TermAsInterrupt:
         return False
 
 
+class _TaskLoop:
+    """The submit loop of one :func:`run_tasks` call: the handles in flight, the retries of runs whose
+    worker died, and what each finished handle becomes (a row appended to ``results``, a summary entry,
+    a progress-bar update)."""
+
+    def __init__(self, fn: Callable[[Any], dict], pool, todo: list[tuple[str, Any, dict]], results: Path,
+                 summary: Summary, bar, *, desc: str, postfix: Callable[[dict], str] | None,
+                 on_result: Callable[[dict], dict] | None):
+        self.fn, self.pool, self.todo, self.results, self.summary, self.bar = fn, pool, todo, results, summary, bar
+        self.desc, self.postfix, self.on_result = desc, postfix, on_result
+        self.handles: dict = {}
+        """Each submitted handle: (name, row)."""
+        self.payloads = {name: payload for name, payload, _ in todo}
+        self.tries = dict.fromkeys(self.payloads, 1)
+        self.alone: list = []
+        """Runs that were running when a worker died: retried one at a time."""
+        self.solo: set = set()
+        """Runs submitted alone: a worker that dies now is theirs."""
+
+    def _submit(self, name: str, row: dict) -> None:
+        self.handles[self.pool.submit(self.fn, self.payloads[name])] = (name, row)
+
+    def run(self) -> None:
+        for name, _, row in self.todo:  # one submit path for every backend
+            self._submit(name, row)
+        while self.handles or self.alone:
+            if self.alone and not self.handles:
+                name, row = self.alone.pop(0)
+                self.solo.add(name)
+                self._submit(name, row)
+            for h in self.pool.wait(list(self.handles), timeout=0.5):
+                self.finish(h)
+
+    def finish(self, handle) -> None:
+        """One handle has ended: retry its run if its worker died (see :func:`run_tasks`), else record it."""
+        name, row = self.handles.pop(handle)
+        out = self.pool.result(handle)
+        if self._retried(name, row, out.pop("worker_died", None)):
+            return
+        record = self._record(name, row, out)
+        _append(self.results, record)
+        (self.summary.finished if record["status"] == "finished" else self.summary.failed).append(record)
+        if record["status"] == "failed":
+            self.bar.write(f"{self.desc}: {name} failed: {record.get('error')}")
+        elif self.postfix is not None:
+            self.bar.set_postfix_str(self.postfix(record), refresh=False)
+        self.bar.update()
+
+    def _retried(self, name: str, row: dict, died: str | None) -> bool:
+        """A run whose worker died ("suspect": it was running; "queued": it was not) is tried again,
+        three times in all: a queued one at once (its second try), a suspect one (or a third try) alone.
+        A run that was alone when its worker died is not retried."""
+        if not died or name in self.solo or self.tries[name] >= 3:
+            return False
+        self.tries[name] += 1
+        if died == "suspect" or self.tries[name] > 2:
+            self.alone.append((name, row))
+        else:
+            self._submit(name, row)
+        return True
+
+    def _record(self, name: str, row: dict, out: dict) -> dict:
+        record = {"name": name, "status": out.pop("status"), **row, **out}
+        if self.on_result is not None and record["status"] == "finished":
+            try:
+                record = self.on_result(record)
+            except Exception as exc:  # noqa: BLE001 - e.g. the checkpoint cannot be written
+                record.pop("checkpoint_bytes", None)
+                record.update(status="failed", error=f"{type(exc).__name__}: {exc}",
+                              traceback=traceback.format_exc(limit=20))
+        return record
+
+    def interrupt(self) -> None:
+        """Ctrl-C (or SIGTERM): end the workers; every finished row is already in ``results``."""
+        self.summary.interrupted = True
+        if isinstance(self.pool, RayBackend):
+            self.pool.shutdown(cancel=True, handles=list(self.handles))
+        else:
+            self.pool.shutdown(cancel=True)
+        done = self.summary.finished
+        self.bar.write(f"{self.desc}: interrupted; {len(done)} finished now "
+                       f"({len(done) + len(self.summary.skipped)} in all) kept in {self.results}")
+
+
+def _todo(tasks: list[tuple[str, Any, dict]], results: Path, summary: Summary) -> list[tuple[str, Any, dict]]:
+    """The tasks not finished in ``results`` yet; the others are listed in ``summary.skipped``."""
+    done_names = {r["name"] for r in _read_rows(results) if r.get("status") == "finished"}
+    todo = []
+    for name, payload, row in tasks:
+        if name in done_names:
+            summary.skipped.append(name)
+        else:
+            todo.append((name, payload, row))
+    return todo
+
+
 def run_tasks(fn: Callable[[Any], dict], tasks: list[tuple[str, Any, dict]], results: Path, *,
               backend: "str | LocalBackend | RayBackend" = "local", jobs: int = 2, address: str | None = None, desc: str = "sweep",
               unit: str = "run", quiet: bool = False, postfix: Callable[[dict], str] | None = None,
@@ -439,68 +535,20 @@ def run_tasks(fn: Callable[[Any], dict], tasks: list[tuple[str, Any, dict]], res
     t0 = time.perf_counter()
     summary = Summary()
     try:
-        done_names = {r["name"] for r in _read_rows(results) if r.get("status") == "finished"}
-        todo = []
-        for name, payload, row in tasks:
-            if name in done_names:
-                summary.skipped.append(name)
-            else:
-                todo.append((name, payload, row))
+        todo = _todo(tasks, results, summary)
         if not todo:
             return summary
         own = isinstance(backend, str)
         pool = make_backend(backend, jobs, address) if own else backend
-        handles: dict = {}
         bar = tqdm(total=len(todo), desc=desc, unit=unit, disable=quiet, dynamic_ncols=True)
+        loop = _TaskLoop(fn, pool, todo, results, summary, bar, desc=desc, postfix=postfix, on_result=on_result)
         term = _TermAsInterrupt().__enter__()
         try:
-            payloads = {name: payload for name, payload, _ in todo}
-            tries = dict.fromkeys(payloads, 1)
-            alone: list = []  # runs that were running when a worker died: retried one at a time
-            solo: set = set()
-            for name, payload, row in todo:  # one submit path for every backend
-                handles[pool.submit(fn, payload)] = (name, row)
-            while handles or alone:
-                if alone and not handles:
-                    name, row = alone.pop(0)
-                    solo.add(name)
-                    handles[pool.submit(fn, payloads[name])] = (name, row)
-                for h in pool.wait(list(handles), timeout=0.5):
-                    name, row = handles.pop(h)
-                    out = pool.result(h)
-                    died = out.pop("worker_died", None)
-                    if died and name not in solo and tries[name] < 3:
-                        tries[name] += 1
-                        if died == "suspect" or tries[name] > 2:
-                            alone.append((name, row))
-                        else:
-                            handles[pool.submit(fn, payloads[name])] = (name, row)
-                        continue
-                    record = {"name": name, "status": out.pop("status"), **row, **out}
-                    if on_result is not None and record["status"] == "finished":
-                        try:
-                            record = on_result(record)
-                        except Exception as exc:  # noqa: BLE001 - e.g. the checkpoint cannot be written
-                            record.pop("checkpoint_bytes", None)
-                            record.update(status="failed", error=f"{type(exc).__name__}: {exc}",
-                                          traceback=traceback.format_exc(limit=20))
-                    _append(results, record)
-                    (summary.finished if record["status"] == "finished" else summary.failed).append(record)
-                    if record["status"] == "failed":
-                        bar.write(f"{desc}: {name} failed: {record.get('error')}")
-                    elif postfix is not None:
-                        bar.set_postfix_str(postfix(record), refresh=False)
-                    bar.update()
+            loop.run()
             if own:
                 pool.shutdown()
         except KeyboardInterrupt:
-            summary.interrupted = True
-            if isinstance(pool, RayBackend):
-                pool.shutdown(cancel=True, handles=list(handles))
-            else:
-                pool.shutdown(cancel=True)
-            bar.write(f"{desc}: interrupted; {len(summary.finished)} finished now "
-                      f"({len(summary.finished) + len(summary.skipped)} in all) kept in {results}")
+            loop.interrupt()
         finally:
             term.__exit__()
             bar.close()

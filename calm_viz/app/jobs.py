@@ -30,6 +30,12 @@ class Request:
     """A request's own argument (the run to select)."""
     posted_at: float = field(default_factory=time.perf_counter)
 
+    def timings(self, started: float, computed: float, sent: float) -> dict:
+        """Where the time went from posting to ``sent`` (``time.perf_counter`` readings): in the queue
+        until ``started``, computing until ``computed``, then sending."""
+        return {"queued_s": started - self.posted_at, "compute_s": computed - started, "send_s": sent - computed,
+                "total_s": sent - self.posted_at, "posted_at": self.posted_at, "sent_at": sent}
+
 
 class Task:
     """What a running request may ask of the worker."""
@@ -43,6 +49,15 @@ class Task:
     def superseded(self) -> bool:
         """A newer request is waiting."""
         return self.worker.has_pending()
+
+    def stale(self) -> bool:
+        """Asked to end (a newer request was posted, or Stop) or a newer request is waiting."""
+        return self.cancel.is_set() or self.superseded()
+
+    def settle(self, delay: float) -> bool:
+        """Wait up to ``delay`` seconds (not at all if ``delay <= 0``) for a newer request or Stop:
+        True if none came and none waits (the task is still wanted), else False, as soon as one comes."""
+        return not (delay > 0 and self.cancel.wait(delay)) and not self.stale()
 
 
 class Worker:

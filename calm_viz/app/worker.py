@@ -32,7 +32,7 @@ from .. import pretrained as pretrained_module
 from ..scenarios import Scenario
 from .evaluation import (FULL_EPISODES, QUICK_EPISODES, QUICK_TAUS, Evaluation, Evaluator, Progress, StageInput,
                          Status, landscape, offset_threshold_hook, run_stage)
-from .jobs import Request, Task, Worker  # noqa: F401 - re-exported for the server and the tests
+from .jobs import Request, Task
 from .runs import RunLibrary, describe
 from .settings import SEED_MAX, Settings, base_scenario  # noqa: F401 - SEED_MAX re-exported
 
@@ -44,7 +44,6 @@ INDEX_TTL_S = 1.0
 AUTO_BUDGET = "tiny"
 """Budget of an auto-train run from the nearest pair."""
 SOURCE_PRETRAINED, SOURCE_TRAINED, SOURCE_NONE = "pretrained", "trained now", "none"
-describe_scenario = describe
 
 
 class View(Protocol):
@@ -116,11 +115,18 @@ class Session:
 
     # ------------------------------------------------------------------------------------ dispatch
     def handle(self, task: Task) -> None:
+        """Run one request: another episode as it is, any other on its settings, validated first
+        (:meth:`_accept`: invalid settings are reported and run nothing)."""
+        kind = task.request.kind
+        if kind == "episode":
+            return self.next_episode(task)
         tasks = {"evaluate": self.evaluate, "load": self.load, "train": self.train, "select": self.select,
-                 "episode": self.next_episode, "landscape": self.redraw_landscape}
-        if task.request.kind not in tasks:
-            raise ValueError(f"unknown request kind {task.request.kind!r}")
-        tasks[task.request.kind](task)
+                 "landscape": self.redraw_landscape}
+        if kind not in tasks:
+            raise ValueError(f"unknown request kind {kind!r}")
+        scenario = self._accept(task.request.settings)
+        if scenario is not None:
+            tasks[kind](task, scenario)
 
     def on_error(self, request: Request, exc: BaseException) -> None:
         traceback.print_exc()
@@ -200,23 +206,18 @@ class Session:
             self.current = replace(cur, nearest=True)
 
     # ------------------------------------------------------------------------------------- tasks
-    def evaluate(self, task: Task) -> None:
-        scenario = self._accept(task.request.settings)
-        if scenario is None:
-            return
+    def evaluate(self, task: Task, scenario: Scenario) -> None:
+        """Show the pair for the settings (see the module docstring) and evaluate it."""
         self._select_pair(scenario)
         done = self._evaluate(task, scenario)
         if done and self.current.nearest and task.request.settings.auto_train and not task.superseded():
             from .training import run_training
             run_training(self, task, scenario, self.auto_budget, auto=True)
         if done:  # with the pair that is shown now (auto-train may have replaced it)
-            self._prefetch(scenario, lambda: task.cancel.is_set() or task.superseded())
+            self._prefetch(scenario, task.stale)
 
-    def load(self, task: Task) -> None:
+    def load(self, task: Task, scenario: Scenario) -> None:
         """Load the pretrained pair matching the settings, replacing the current pair."""
-        scenario = self._accept(task.request.settings)
-        if scenario is None:
-            return
         entry = pretrained_module.find_pretrained(scenario, entries=self._entries())
         if entry is None:
             self.view.show_message(f"no pretrained pair for {describe(scenario)}; press Train to train one", "warning")
@@ -224,18 +225,13 @@ class Session:
             self.view.show_message(f"loaded pretrained pair {entry.get('name')!r}", "info")
         self._evaluate(task, scenario)
 
-    def train(self, task: Task) -> None:
+    def train(self, task: Task, scenario: Scenario) -> None:
         """Train on the settings, warm-started from the current pair if it is for this system."""
-        scenario = self._accept(task.request.settings)
-        if scenario is not None:
-            from .training import run_training
-            run_training(self, task, scenario, task.request.settings.budget)
+        from .training import run_training
+        run_training(self, task, scenario, task.request.settings.budget)
 
-    def select(self, task: Task) -> None:
+    def select(self, task: Task, scenario: Scenario) -> None:
         """Show run ``task.request.arg`` (on the current settings, labelled if trained for others)."""
-        scenario = self._accept(task.request.settings)
-        if scenario is None:
-            return
         try:
             run = self.runs.get(int(task.request.arg))
         except (KeyError, TypeError, ValueError) as exc:
@@ -252,10 +248,9 @@ class Session:
         self.episode_index = (self.episode_index + 1) % self.record.episodes
         self.view.show_episode(self._episode(self.scenario))
 
-    def redraw_landscape(self, task: Task) -> None:
+    def redraw_landscape(self, task: Task, scenario: Scenario) -> None:
         """New landscape coordinates or slice: recompute only the landscape."""
-        scenario = self._accept(task.request.settings)
-        if scenario is None or self.last_evaluation is None or self.record is None:
+        if self.last_evaluation is None or self.record is None:
             return
         ev = replace(self.last_evaluation, settings=self.settings)
         ev.landscape, ev.visited = self._landscape(scenario)
@@ -311,16 +306,12 @@ class Session:
                 ppo = self._load_entry(ppo_entry).scheduler
                 ref = pretrained_module.entry_scenario(ppo_entry)
                 if not ref.matches(scenario):
-                    ppo_label = f"PPO + linear (trained for lambda {ref.lam:g}, {_weights(ref)})"
+                    weights = ", ".join(f"{w:.2f}" for w in ref.noise.weights.tolist())
+                    ppo_label = f"PPO + linear (trained for lambda {ref.lam:g}, weights ({weights}))"
             except (ValueError, OSError) as exc:
                 self.view.show_message(f"baseline {ppo_entry.get('name')!r} could not be loaded: {exc}", "error")
-        sweep = []
-        if full:
-            for entry in pretrained_module.lambda_family(scenario, entries=entries):
-                try:
-                    sweep.append((self._load_entry(entry), pretrained_module.entry_scenario(entry).lam))
-                except (ValueError, OSError):
-                    continue
+        sweep = self._loadable(pretrained_module.lambda_family(scenario, entries=entries),
+                               lambda entry: pretrained_module.entry_scenario(entry).lam) if full else []
         study = self._study(scenario) if full and self.sweep_dir is not None else []
         preset = base_scenario(self.settings.scenario_name, self.settings.system)
         taus = metrics.default_taus(preset, QUICK_TAUS).astype(np.float32)  # per preset: a lambda move re-uses them
@@ -331,15 +322,19 @@ class Session:
     def _study(self, scenario: Scenario) -> list:
         """(pair, lambda) of the sweep directory's finished runs on this system and mixture."""
         from ..sweep import front_entries
-        out = []
         try:
             entries = front_entries(self.sweep_dir, scenario)
         except (ValueError, OSError) as exc:
             self.view.show_message(f"sweep directory {str(self.sweep_dir)!r} could not be read: {exc}", "error")
-            return out
+            return []
+        return self._loadable(entries, lambda entry: entry["lam"])
+
+    def _loadable(self, entries, lam) -> list:
+        """(pair, ``lam(entry)``) of each entry whose pair loads; the others are left out."""
+        out = []
         for entry in entries:
             try:
-                out.append((self._load_entry(entry), entry["lam"]))
+                out.append((self._load_entry(entry), lam(entry)))
             except (ValueError, OSError):
                 continue
         return out
@@ -369,23 +364,18 @@ class Session:
         self.view.show_evaluation(ev)
         self.last_evaluation = ev
         t2 = time.perf_counter()
-        ev.timings = {"stage": stage, "lam": scenario.lam, "queued_s": t0 - task.request.posted_at,
-                      "compute_s": t1 - t0, "send_s": t2 - t1, "total_s": t2 - task.request.posted_at,
-                      "posted_at": task.request.posted_at, "sent_at": t2}
+        ev.timings = {"stage": stage, "lam": scenario.lam, **task.request.timings(t0, t1, t2)}
         self.timings.append(ev.timings)
         return ev
 
     def _evaluate(self, task: Task, scenario: Scenario, *, allow_cancel: bool = True) -> bool:
         """Quick stage, sent at once; then, after ``full_delay`` without a newer request, the full
         stage. True if both were sent."""
-        def stale() -> bool:
-            return allow_cancel and (task.cancel.is_set() or task.superseded())
-
         if self._stage(task, scenario, "quick", lambda: False) is None:
             return False
-        if (allow_cancel and self.full_delay > 0 and task.cancel.wait(self.full_delay)) or stale():
+        if allow_cancel and not task.settle(self.full_delay):
             return False
-        return self._stage(task, scenario, "full", stale) is not None
+        return self._stage(task, scenario, "full", task.stale if allow_cancel else (lambda: False)) is not None
 
     def _prefetch(self, scenario: Scenario, stale) -> None:
         """Simulate (into the cache) the quick stage one weight step either side of a two-mode mixture,
@@ -401,10 +391,6 @@ class Session:
                 run_stage(self.evaluator, self._stage_input(near, False), self.quick_episodes, full=False, stale=stale)
             finally:
                 self.current = shown
-
-
-def _weights(scenario: Scenario) -> str:
-    return "weights (" + ", ".join(f"{w:.2f}" for w in scenario.noise.weights.tolist()) + ")"
 
 
 def set_torch_threads(n: int = 1) -> None:

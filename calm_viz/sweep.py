@@ -86,8 +86,8 @@ def make_run(scenario, *, budget: str = "tiny", overrides: dict | None = None, s
     overrides = dict(overrides or {})
     try:
         cfg = get_budget(budget, **overrides)
-    except TypeError as exc:
-        raise ValueError(f"bad config override ({exc})") from None
+    except ValueError as exc:  # an unknown budget says so; a field's error names the field
+        raise ValueError(f"bad config override ({exc})" if "TrainConfig" in str(exc) else str(exc)) from None
     if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
         raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
     if not isinstance(eval_episodes, int) or eval_episodes < 2:

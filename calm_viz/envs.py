@@ -144,7 +144,19 @@ def _obs_space(dim: int, aoi: bool = False, horizon: int = DEFAULT_HORIZON) -> s
     return spaces.Box(low, high, dtype=np.float32)
 
 
-class SchedulingVectorEnv(gym.vector.VectorEnv):
+class _OnBatch:
+    """What both Gymnasium wrappers read from their :class:`SchedulingBatch`."""
+
+    @property
+    def scenario(self) -> Scenario:
+        return self.batch.scenario
+
+    @property
+    def reward_scale(self) -> float:
+        return self.batch.reward_scale
+
+
+class SchedulingVectorEnv(_OnBatch, gym.vector.VectorEnv):
     """N episodes stepping as one batch (see the module docstring). Autoreset: next step (Gymnasium's
     default): the step after the batch's truncation starts a new batch of episodes from the env's
     generator, returns its first observation with reward 0, and ignores the action."""
@@ -164,14 +176,6 @@ class SchedulingVectorEnv(gym.vector.VectorEnv):
         self.render_mode = None
         self._gen: torch.Generator | None = None
         self._autoreset = False
-
-    @property
-    def scenario(self) -> Scenario:
-        return self.batch.scenario
-
-    @property
-    def reward_scale(self) -> float:
-        return self.batch.reward_scale
 
     def _new_batch(self) -> np.ndarray:
         if self._gen is None:
@@ -203,7 +207,7 @@ class SchedulingVectorEnv(gym.vector.VectorEnv):
                 {"error": error.double().numpy(), "_error": np.ones(n, dtype=bool)})
 
 
-class SchedulingEnv(gym.Env):
+class SchedulingEnv(_OnBatch, gym.Env):
     """One episode of the scheduler's MDP (see the module docstring). ``reset(seed=s)`` runs the
     episode ``draw(scenario, 1, horizon, seed=s)``; a reset without a seed continues the generator."""
 
@@ -215,14 +219,6 @@ class SchedulingEnv(gym.Env):
         self.observation_space = self.batch.space()
         self.action_space = spaces.Discrete(2)
         self._gen: torch.Generator | None = None
-
-    @property
-    def scenario(self) -> Scenario:
-        return self.batch.scenario
-
-    @property
-    def reward_scale(self) -> float:
-        return self.batch.reward_scale
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
         super().reset(seed=seed)

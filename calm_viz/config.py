@@ -111,6 +111,8 @@ def knob(default, bound: Bound, doc: str):
     return field(default=default, metadata={"bound": bound, "doc": doc})
 
 
+NONNEG_INT = Bound(int, 0)
+POSITIVE_INT = Bound(int, 1)
 ITERATIONS = Bound(int, 0, 1_000_000)
 EPISODES = Bound(int, 1, 65_536)
 STEPS = Bound(int, 1, 10_000)

@@ -44,6 +44,7 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
+from .config import POSITIVE, POSITIVE_INT
 from .rollout import Draws, advance, draw, make_generator, transmit
 from .scenarios import PRESET_NAMES, Scenario, get_scenario
 from .systems import STATE_LIMIT
@@ -85,13 +86,9 @@ class SchedulingBatch:
                  reward_scale: float | None = None):
         self.scenario = _scenario(scenario)
         self.estimator = _estimator(estimator, self.scenario)
-        if not isinstance(horizon, int) or horizon < 1:
-            raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
-        self.horizon, self.observe_aoi = horizon, bool(aoi)
+        self.horizon, self.observe_aoi = POSITIVE_INT.check("horizon", horizon), bool(aoi)
         self.lam = self.scenario.lam
-        self.reward_scale = float(max(self.lam, 1e-3) if reward_scale is None else reward_scale)
-        if not (np.isfinite(self.reward_scale) and self.reward_scale > 0):
-            raise ValueError(f"reward_scale must be a finite number > 0, got {reward_scale!r}")
+        self.reward_scale = POSITIVE.check("reward_scale", max(self.lam, 1e-3) if reward_scale is None else reward_scale)
         self.dim = self.scenario.system.dim
         self.obs_dim = self.dim + int(self.observe_aoi)
         self.draws: Draws | None = None
@@ -165,8 +162,7 @@ class SchedulingVectorEnv(_OnBatch, gym.vector.VectorEnv):
 
     def __init__(self, scenario="pendulum-2mode", estimator="linear", num_envs: int = 64, *,
                  horizon: int = DEFAULT_HORIZON, aoi: bool = False, reward_scale: float | None = None):
-        if not isinstance(num_envs, int) or num_envs < 1:
-            raise ValueError(f"num_envs must be an integer >= 1, got {num_envs!r}")
+        POSITIVE_INT.check("num_envs", num_envs)
         self.batch = SchedulingBatch(scenario, estimator, horizon=horizon, aoi=aoi, reward_scale=reward_scale)
         self.num_envs = num_envs
         self.single_observation_space = self.batch.space()

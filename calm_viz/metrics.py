@@ -20,6 +20,7 @@ import numpy as np
 import torch
 from scipy.special import stdtrit
 
+from .config import POSITIVE_INT
 from .policies import PeriodicScheduler, ThresholdScheduler
 from .rollout import Draws, Record, draw, simulate
 from .scenarios import Scenario
@@ -197,8 +198,7 @@ def landscape(scheduler, *, extent: float | tuple[float, float, float, float] = 
     own = getattr(scheduler, "dim", None)
     if own is not None and own != dim:
         raise ValueError(f"landscape: the scheduler is for a {own}-D system, dim={dim} was given")
-    if not isinstance(dim, int) or dim < 1:
-        raise ValueError(f"landscape: dim must be an integer >= 1, got {dim!r}")
+    POSITIVE_INT.check("landscape: dim", dim)
     if isinstance(extent, (int, float)):
         extent = (-extent, extent, -extent, extent)
     x_lo, x_hi, y_lo, y_hi = extent

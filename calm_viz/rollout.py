@@ -22,6 +22,7 @@ from dataclasses import dataclass, fields
 
 import torch
 
+from .config import NONNEG_INT, POSITIVE_INT
 from .scenarios import X0_RANGE, Scenario
 from .systems import STATE_LIMIT
 
@@ -55,18 +56,14 @@ class Draws:
 
 
 def make_generator(seed: int) -> torch.Generator:
-    if not isinstance(seed, int) or seed < 0:
-        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
-    return torch.Generator().manual_seed(seed)
+    return torch.Generator().manual_seed(NONNEG_INT.check("seed", seed))
 
 
 def draw(scenario: Scenario, episodes: int, horizon: int, seed: int | None = None,
          generator: torch.Generator | None = None) -> Draws:
     """Draw x0, noise, modes and uniforms in a fixed order from ``seed`` (or ``generator``)."""
-    if not isinstance(episodes, int) or episodes < 1:
-        raise ValueError(f"episodes must be an integer >= 1, got {episodes!r}")
-    if not isinstance(horizon, int) or horizon < 1:
-        raise ValueError(f"horizon must be an integer >= 1, got {horizon!r}")
+    POSITIVE_INT.check("episodes", episodes)
+    POSITIVE_INT.check("horizon", horizon)
     if generator is None:
         generator = make_generator(0 if seed is None else seed)
     n = scenario.system.dim

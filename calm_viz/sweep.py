@@ -81,17 +81,15 @@ def make_run(scenario, *, budget: str = "tiny", overrides: dict | None = None, s
     """One run as a JSON-ready dict (validated here, before anything is submitted)."""
     from dataclasses import asdict
 
-    from .train import get_budget
+    from .config import NONNEG_INT, Bound, get_budget
 
     overrides = dict(overrides or {})
     try:
         cfg = get_budget(budget, **overrides)
     except ValueError as exc:  # an unknown budget says so; a field's error names the field
         raise ValueError(f"bad config override ({exc})" if "TrainConfig" in str(exc) else str(exc)) from None
-    if not isinstance(seed, int) or isinstance(seed, bool) or seed < 0:
-        raise ValueError(f"seed must be an integer >= 0, got {seed!r}")
-    if not isinstance(eval_episodes, int) or eval_episodes < 2:
-        raise ValueError(f"eval_episodes must be an integer >= 2, got {eval_episodes!r}")
+    NONNEG_INT.check("seed", seed)
+    Bound(int, 2).check("eval_episodes", eval_episodes)
     record = scenario.to_dict()
     body = {"scenario": record, "budget": budget, "overrides": overrides, "seed": seed, "eval_episodes": eval_episodes}
     weights = "_".join(f"{w:.4g}" for w in scenario.noise.weights.tolist())

@@ -3,9 +3,9 @@
 from __future__ import annotations
 
 import functools
-import math
 from dataclasses import dataclass
 
+from ..config import Bound
 from ..scenarios import Scenario, get_scenario
 
 SEED_MAX = 2 ** 32 - 1
@@ -36,11 +36,8 @@ class Settings:
     """Include the offset + threshold baseline in the full stage (its fit takes seconds)."""
 
     def scenario(self) -> Scenario:
-        lam = self.lam
-        if lam is not None and not (isinstance(lam, (int, float)) and math.isfinite(lam) and lam >= 0):
-            raise ValueError(f"lambda must be a finite number >= 0, got {lam!r}")
-        if not isinstance(self.seed, int) or isinstance(self.seed, bool) or not 0 <= self.seed <= SEED_MAX:
-            raise ValueError(f"seed must be an integer in 0..{SEED_MAX} (2**32 - 1), got {self.seed!r}")
+        lam = self.lam if self.lam is None else Bound(float, 0.0).check("lambda", self.lam)
+        Bound(int, 0, SEED_MAX).check("seed", self.seed)
         base = base_scenario(self.scenario_name, self.system)
         scenario = base if lam is None else base.with_lam(lam)
         scenario = scenario if self.weights is None else scenario.with_weights(self.weights)

@@ -345,9 +345,11 @@ def flipped_backend(tmp_path_factory):
     return SimpleNamespace(load_index=lambda: pretrained.load_index() + [extra], load_entry=pretrained.load_entry)
 
 
-def test_flip_on_pendulum_loads_the_flipped_pair_at_once_and_the_shares_swap(browser, flipped_backend):
-    kw = {} if flipped_backend is None else {"session_kw": {"pretrained": flipped_backend}}
-    server, dash = start("pendulum-2mode", **kw)
+def test_flip_on_pendulum_loads_the_flipped_pair_at_once_and_the_shares_swap(browser, flipped_backend, request):
+    if flipped_backend is None:  # the shipped index has the flipped pair: the shared server, at the preset
+        server, dash = None, request.getfixturevalue("pendulum")
+    else:  # a server of its own, on the backend with the pair trained now
+        server, dash = start("pendulum-2mode", session_kw={"pretrained": flipped_backend})
     page = Page(browser, dash)
     try:
         page.tab("Landscape")
@@ -370,8 +372,9 @@ def test_flip_on_pendulum_loads_the_flipped_pair_at_once_and_the_shares_swap(bro
         assert quick["total_s"] < 1.0 and elapsed < 2.0
     finally:
         page.close()
-        dash.close()
-        server.stop()
+        if server is not None:
+            dash.close()
+            server.stop()
 
 
 @pytest.mark.slow

@@ -188,9 +188,11 @@ class _nothing:
 def test_train_cli_writes_a_checkpoint_with_metrics(tmp_path):
     out = tmp_path / "p.safetensors"
     assert main(["train", "--scenario", "vdp-2mode", "--budget", "tiny", "--out", str(out), "--quiet",
-                 "--eval-episodes", "20", "--seed", "4", "--starts", "paper", "--pretrain-iters", "2"]) == 0
+                 "--eval-episodes", "20", "--seed", "4", "--starts", "paper", "--pretrain-iters", "2",
+                 "--n-envs", "16", "--val-episodes", "16", "--horizon", "20", "--val-horizon", "80", "--hidden", "8"]) == 0
     doc = read_meta(out)
     assert doc["seed"] == 4 and doc["config"]["budget"] == "tiny" and doc["metrics"]["episodes"] == 20
+    assert doc["config"]["n_envs"] == 16 and doc["config"]["val_horizon"] == 80  # the flags reach the run
     assert doc["scenario"]["system"] == "vdp" and doc["scenario"]["lam"] == 0.7
 
 

@@ -27,6 +27,10 @@ from calm_viz.train import get_budget, train
 
 CASES = Path(__file__).resolve().parent.parent / "examples" / "cases"
 EPISODES = 100
+SHORT = dict(n_envs=16, est_batch=16, horizon=20, val_episodes=16, val_horizon=80, hidden=8)
+"""Overrides of the tiny budget (shorter rollouts, a narrower net: about 1.5 s a run instead of 4) for
+the cases whose checks give the same numbers at either size; the scalar Gaussian keeps the plain tiny
+budget (its 1% margin to threshold + linear needs the larger validation batch)."""
 
 
 def case(name: str):
@@ -78,7 +82,7 @@ def test_scalar_gaussian_silence_says_nothing(gauss_pair):
 
 def test_scalar_bimodal_beats_threshold_linear_and_matches_offset_threshold():
     s = case("scalar-bimodal")
-    pair = train(s, get_budget("tiny"), seed=0).pair
+    pair = train(s, get_budget("tiny", **SHORT), seed=0).pair
     calm, _ = measure(s, pair.scheduler, pair.estimator, episodes=EPISODES, seed=0)
     off, lin, _, _ = baselines(s)
     J, J_off, J_lin = (c.summary(s.lam)["cost_mean"] for c in (calm, off, lin))
@@ -101,7 +105,7 @@ def test_random_walk_cost_stays_flat_over_2000_steps():
     """A drifting random walk: the residual reads the age only (linear system), so the per-step cost in
     the last 500-step window is within 5% of the second's (no drift of the learned offset)."""
     s = case("random-walk")
-    result = train(s, get_budget("tiny"), seed=0)
+    result = train(s, get_budget("tiny", **SHORT), seed=0)
     pair = result.pair
     assert pair.estimator.inputs == "age" and pair.meta["estimator_inputs"] == "age"
     _, rec = measure(s, pair.scheduler, pair.estimator, episodes=64, seed=0, horizon=2000)
@@ -113,7 +117,7 @@ def test_random_walk_cost_stays_flat_over_2000_steps():
 
 def test_paper_inputs_stay_selectable_and_are_recorded(tmp_path):
     s = case("random-walk")
-    res = train(s, get_budget("tiny", est_inputs="paper", starts="paper"), seed=0)
+    res = train(s, get_budget("tiny", est_inputs="paper", starts="paper", **SHORT), seed=0)
     assert res.pair.estimator.inputs == "paper"
     path = tmp_path / "rw.safetensors"
     from calm_viz.checkpoint import save_pair
@@ -129,7 +133,8 @@ def test_scenario_file_trains_and_evaluates_in_a_new_process(tmp_path):
     out = tmp_path / "bimodal.safetensors"
     src = CASES / "scalar-bimodal.toml"
     assert main(["train", "--scenario-file", str(src), "--budget", "tiny", "--out", str(out), "--quiet",
-                 "--eval-episodes", "16"]) == 0
+                 "--eval-episodes", "16", "--starts", "paper", "--pretrain-iters", "2",  # plumbing: a short run
+                 *(a for k, v in SHORT.items() for a in (f"--{k.replace('_', '-')}", str(v)))]) == 0
     assert main(["train", "--scenario-file", str(src), "--budget", "tiny", "--out", str(out), "--quiet"]) == 2
     copy = tmp_path / "elsewhere" / "pair.safetensors"
     copy.parent.mkdir()

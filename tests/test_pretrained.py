@@ -25,6 +25,18 @@ def test_index_lists_every_pair_and_the_folder_is_small():
     assert total < 5 * 2 ** 20
 
 
+def _first_of_each_system_and_kind(entries) -> set[str]:
+    seen = {}
+    for e in entries:
+        seen.setdefault((e["system"], e["kind"]), e["name"])
+    return set(seen.values())
+
+
+REEVALUATED = _first_of_each_system_and_kind(INDEX)
+"""Entries whose metrics are re-evaluated by default: the first of each (system, kind); ``-m slow``
+re-evaluates every other entry too (the metadata of every entry is checked by default)."""
+
+
 @pytest.mark.parametrize("entry", INDEX, ids=lambda e: e["name"])
 def test_entry_matches_its_preset_and_its_recorded_metrics(entry):
     assert REQUIRED <= entry.keys()
@@ -34,7 +46,14 @@ def test_entry_matches_its_preset_and_its_recorded_metrics(entry):
     assert pair.scenario.matches(preset), entry["name"]
     assert pair.meta["seed"] == entry["seed"] and pair.meta["metrics"] == entry["metrics"]
     assert pair.meta["config"]["budget"] == entry["budget"]
-    # re-evaluate fresh episodes: the recorded mean must hold within sampling error
+
+
+@pytest.mark.parametrize("entry", [e if e["name"] in REEVALUATED else pytest.param(e, marks=pytest.mark.slow)
+                                   for e in INDEX], ids=lambda e: e["name"])
+def test_entry_metrics_hold_on_fresh_episodes(entry):
+    """Re-evaluate fresh episodes: the recorded mean must hold within sampling error."""
+    preset = get_scenario(entry["scenario"], lam=entry["lam"], weights=entry.get("weights"))
+    pair = load_entry(entry)
     rec = entry["metrics"]
     fresh = evaluate(preset, pair.scheduler, pair.estimator, episodes=40, seed=11)
     sd = math.hypot(rec["cost_ci95"], fresh["cost_ci95"]) / 1.96

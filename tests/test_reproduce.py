@@ -15,7 +15,13 @@ GOALS = {"pendulum-2mode": 0.91, "pendulum-3mode": 0.87, "tracking-4mode-lam15":
          "tracking-4mode-lam30": 0.78, "tracking-4mode-lam40": 0.71, "tracking-4mode-lam70": 0.97}
 
 
-@pytest.mark.parametrize("name", PRESET_NAMES)
+DEFAULT_PRESETS = ("pendulum-2mode", "vdp-2mode")
+"""Checked by default: a paper preset (its paper goal too) and the nonlinear system; the other presets
+run with ``-m slow`` (about a second each)."""
+
+
+@pytest.mark.parametrize("name", [n if n in DEFAULT_PRESETS else pytest.param(n, marks=pytest.mark.slow)
+                                  for n in PRESET_NAMES])
 def test_calm_beats_the_paper_and_the_best_threshold_linear_baseline(name):
     s = get_scenario(name)
     pair = load_entry(find_pretrained(s, entries=INDEX))

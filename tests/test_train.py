@@ -12,8 +12,13 @@ from calm_viz.rollout import draw
 from calm_viz.scenarios import get_scenario
 from calm_viz.train import VALIDATION_SEED, Trainer, gae, get_budget, train
 
-SMALL = dict(pretrain_iters=10, outer_iters=2, ppo_iters=5, est_iters=25, n_envs=64, est_batch=128,
-             val_episodes=64, val_horizon=320, hidden=32)
+SMALL = dict(pretrain_iters=10, outer_iters=1, ppo_iters=5, est_iters=30, n_envs=64, est_batch=128,
+             val_episodes=64, val_horizon=320, hidden=32, starts="paper")
+"""Algorithm 1's start alone: what the pair knows, it learned. (With every start, the fitted offset +
+threshold start wins here untrained, and these checks would pass with learning broken;
+test_multi_start_keeps_the_best_start_and_records_it checks the choice among starts.)"""
+TINIER = dict(n_envs=16, est_batch=16, horizon=20, val_episodes=16, val_horizon=80, hidden=8)
+"""Overrides that keep a tiny run near a second (for checks of plumbing, not of learning)."""
 
 
 @pytest.fixture(scope="module")
@@ -27,7 +32,7 @@ def trained(pend):
 
 
 def test_trained_pair_beats_untrained_and_best_threshold_baseline(pend, trained):
-    assert trained.status == "finished"
+    assert trained.status == "finished" and trained.pair.meta["start"] == "linear (paper)"
     pair = trained.pair
     ours = evaluate(pend, pair.scheduler, pair.estimator, episodes=100, seed=0)
     untrained = Trainer(pend, get_budget("fast", **SMALL), seed=0).pair  # the same run before any update
@@ -54,7 +59,7 @@ def test_silence_that_speaks(pend, trained):
 
 
 def test_same_seed_same_weights_bit_for_bit(pend):
-    cfg = get_budget("tiny", pretrain_iters=2, ppo_iters=2, est_iters=3)  # every start, few iterations
+    cfg = get_budget("tiny", pretrain_iters=2, ppo_iters=2, est_iters=3, **TINIER)  # every start, few iterations
     a = train(pend, cfg, seed=5).pair
     b = train(pend, cfg, seed=5).pair
     c = train(pend, cfg, seed=6).pair
@@ -137,7 +142,7 @@ def test_bad_config_names_the_field(bad, field):
 def test_multi_start_keeps_the_best_start_and_records_it(pend):
     """At lambda 2 the paper's start stays always-transmit; the offset starts find the silent mode and win."""
     low = pend.with_lam(2.0)
-    res = train(low, get_budget("tiny"), seed=0)
+    res = train(low, get_budget("tiny", **TINIER), seed=0)
     meta = res.pair.meta
     assert meta["start"].startswith("offset + threshold")
     assert meta["validation_J"] == min(v for v in meta["starts"].values() if v is not None)

@@ -48,10 +48,6 @@ def browser():
         b.close()
 
 
-PLAIN_TABS: dict[int, list] = {}
-"""Per server (by id): tabs about to connect that will not look at the 3-D scene (see SHRINK_SCENE)."""
-
-
 def start(scenario: str, **kw):
     import viser
 
@@ -59,14 +55,6 @@ def start(scenario: str, **kw):
     from calm_viz.app.worker import set_torch_threads
     set_torch_threads(1)
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    plain = PLAIN_TABS.setdefault(id(server), [])
-
-    @server.on_client_connect
-    def _plain_scene(client) -> None:
-        if plain:  # this tab only: the others, and every tab that looks at the scene, keep the default
-            plain.pop()
-            client.scene.configure_environment_map(hdri=None)
-
     dash = Dashboard(server, scenario, autoplay=False, **{"auto_train": False, **kw})
     assert dash.worker.wait_idle(60)
     return server, dash
@@ -96,9 +84,7 @@ def pendulum(_pendulum_server):
 
 SHRINK_SCENE = "canvas { width: 1px !important; height: 1px !important; }"
 """Software WebGL redraws the 3-D scene continuously, a full core per tab; tests that do not look at
-the scene shrink its canvas so the plots get the CPU. Their tab also gets no environment map (sent to
-that client alone, as it connects): prefiltering viser's default one costs about 9 CPU-seconds in
-software WebGL (4 s on 2 cores) at every page load, before the first click goes through."""
+the scene shrink its canvas so the plots get the CPU."""
 
 
 class Page:
@@ -119,10 +105,6 @@ class Page:
 
         self.context.route("**/*", route)
         self.page = self.context.new_page()
-        plain = PLAIN_TABS.get(id(dash.server), [])
-        plain.clear()  # nothing left over from a tab that never connected
-        if not scene:
-            plain.append(True)
         self.page.goto(f"http://127.0.0.1:{port}/")
         self.page.wait_for_function("() => !document.body.innerText.includes('Connecting...')", timeout=30000)
         self.page.wait_for_function("() => window.Plotly && document.querySelector('.js-plotly-plot .main-svg')",

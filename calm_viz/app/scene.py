@@ -79,6 +79,10 @@ def poses(system: str, x: np.ndarray, scale: np.ndarray) -> tuple[np.ndarray, np
     return pos, wxyz
 
 
+FILL_LIGHT = 2.5
+"""Intensity of the hemisphere light that stands in for the environment map."""
+
+
 class SystemScene:
     """Draw a system, load an episode, replay it at ``FPS`` frames per second."""
 
@@ -102,6 +106,11 @@ class SystemScene:
         self._orbit = None
         server.scene.set_up_direction("+z")
         server.scene.configure_default_lights(True, cast_shadow=False)  # shadow passes are costly without a GPU
+        # no environment map: prefiltering viser's default HDRI takes seconds of software WebGL at every
+        # page load on a machine without a GPU; a hemisphere light gives the fill it would have given
+        server.scene.configure_environment_map(hdri=None)
+        server.scene.add_light_hemisphere("/fill", sky_color=(255, 255, 255), ground_color=(110, 110, 120),
+                                          intensity=FILL_LIGHT)
         server.scene.add_grid("/ground", width=8, height=8, cell_size=0.5, position=(0, 0, -0.01))
         self._thread = threading.Thread(target=self._play_loop, name="calm-viz-replay", daemon=True)
         self._thread.start()

@@ -587,8 +587,10 @@ def dashboard(vdp_index):
     import viser
     from calm_viz.app.server import Dashboard
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    # no prefetch of the neighbouring weight steps (a second of rollouts after every evaluation here;
+    # test_a_weight_step_next_to_the_last_one_is_prefetched checks it)
     dash = Dashboard(server, "vdp-2mode", autoplay=False, auto_train=False,
-                     session_kw=dict(pretrained=vdp_index, **FAST))
+                     session_kw=dict(pretrained=vdp_index, prefetch_step=0.0, **FAST))
     assert dash.worker.wait_idle(60)
     yield dash
     dash.close()

@@ -616,11 +616,15 @@ ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-f
 def test_a_real_browser_passes_the_guard(dash):
     """The page the dashboard serves connects (its Origin and Host are accepted) and its controls'
     messages pass validation: a button, a slider key press and a dropdown reach the dashboard."""
-    if not os.path.exists(CHROMIUM):
+    try:
+        from playwright import sync_api
+    except ImportError:
+        sync_api = None
+    missing = "/usr/bin/chromium" if not os.path.exists(CHROMIUM) else "playwright" if sync_api is None else None
+    if missing:
         if os.environ.get("CALM_VIZ_REQUIRE_BROWSER"):
-            pytest.fail("CALM_VIZ_REQUIRE_BROWSER is set but /usr/bin/chromium is missing")
-        pytest.skip("no /usr/bin/chromium (apt-get install chromium)")
-    sync_api = pytest.importorskip("playwright.sync_api")
+            pytest.fail(f"CALM_VIZ_REQUIRE_BROWSER is set but {missing} is missing")
+        pytest.skip(f"no {missing} (apt-get install chromium; pip install -e '.[test]')")
     port = dash.server.get_port()
     g = d_guard(dash)
     rejected = g.counts["rejected"] + g.counts["refused"] + g.counts["malformed"]

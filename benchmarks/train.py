@@ -17,7 +17,8 @@ import time
 import torch
 
 from calm_viz.metrics import evaluate
-from calm_viz.scenarios import PAPER_RESULTS, get_scenario
+from calm_viz.presets import PAPER_RESULTS
+from calm_viz.scenarios import get_scenario
 from calm_viz.train import get_budget, train
 
 SCENARIO = "pendulum-2mode"

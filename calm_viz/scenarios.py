@@ -1,10 +1,10 @@
-"""A scenario is a system, its noise and the communication price lambda; the paper's presets; user
-scenario files.
+"""A scenario is a system, its noise and the communication price lambda, built from one of the
+paper's presets or from a user's scenario file.
 
-The presets follow ``docs/paper-notes.md`` (section "Noise"). Paper numbers for comparison live in
-``PAPER_RESULTS``: (transmissions, J_500) of the paper's single reported trajectory. A user's own
-system and noise come as a scenario file (JSON, or TOML on Python >= 3.11), see
-``docs/scenario-files.md`` and :func:`load_scenario_file`; ``examples/`` has one per paper system.
+The presets' data (and the paper's numbers, ``PAPER_RESULTS``) live in :mod:`calm_viz.presets`,
+following ``docs/paper-notes.md`` (section "Noise"). A user's own system and noise come as a scenario
+file (JSON, or TOML on Python >= 3.11), see ``docs/scenario-files.md`` and :func:`load_scenario_file`;
+``examples/`` has one per paper system.
 """
 
 from __future__ import annotations
@@ -16,7 +16,7 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 
 from .noise import GaussianMixture
-from .presets import PAPER_RESULTS, PRESET_NAMES, PRESETS, Preset  # noqa: F401 - re-exported
+from .presets import PRESET_NAMES, PRESETS
 from .systems import System, SystemError_, get_system, system_from_spec
 
 LAM_MAX = 1e12

@@ -8,7 +8,8 @@ from calm_viz.metrics import best_of, default_taus, evaluate, threshold_front
 from calm_viz.policies import LinearEstimator
 from calm_viz.pretrained import find_pretrained, load_entry, load_index
 from calm_viz.reproduce import markdown, run
-from calm_viz.scenarios import PAPER_RESULTS, PRESET_NAMES, get_scenario
+from calm_viz.presets import PAPER_RESULTS, PRESET_NAMES
+from calm_viz.scenarios import get_scenario
 
 INDEX = load_index()
 GOALS = {"pendulum-2mode": 0.91, "pendulum-3mode": 0.87, "tracking-4mode-lam15": 0.67,

@@ -128,7 +128,9 @@ def test_checkpoint_estimator_spec(tmp_path):
     from calm_viz.checkpoint import load_pair, new_pair, save_pair
 
     s = get_scenario("pendulum-2mode")
-    pair = new_pair(s, hidden=16, layers=1)
+    with torch.random.fork_rng():  # the network's initial weights must not depend on the tests before
+        torch.manual_seed(0)
+        pair = new_pair(s, hidden=16, layers=1)
     with torch.no_grad():  # a residual that is not zero, so the checkpoint estimator is not the linear one
         torch.nn.init.normal_(pair.estimator.net[-1].weight, std=0.5, generator=torch.Generator().manual_seed(0))
     path = save_pair(pair, tmp_path / "pair.safetensors")

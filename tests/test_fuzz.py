@@ -335,20 +335,28 @@ def _wait_started(stop_after: float, started: threading.Event):
     os.kill(os.getpid(), signal.SIGTERM)
 
 
-def test_sigterm_during_training_saves_the_best_pair_as_stopped(tmp_path, monkeypatch):
+def _flag_training(monkeypatch, pause: float = 0.0) -> threading.Event:
+    """Patch ``calm_viz.train.train`` so that the returned event is set at its first progress report;
+    each report then waits ``pause`` seconds (so that signals arrive while training runs)."""
     import calm_viz.train as train_mod
-    from calm_viz.checkpoint import read_meta
     started = threading.Event()
     real_train = train_mod.train
 
     def train(*a, callback=None, **kw):
         def cb(p):
             started.set()
+            time.sleep(pause)
             if callback:
                 callback(p)
         return real_train(*a, callback=cb, **kw)
 
     monkeypatch.setattr(train_mod, "train", train)
+    return started
+
+
+def test_sigterm_during_training_saves_the_best_pair_as_stopped(tmp_path, monkeypatch):
+    from calm_viz.checkpoint import read_meta
+    started = _flag_training(monkeypatch)
     out = tmp_path / "pair.safetensors"
     threading.Thread(target=_wait_started, args=(0.3, started), daemon=True).start()
     previous = signal.getsignal(signal.SIGTERM)
@@ -363,18 +371,7 @@ def test_sigterm_during_training_saves_the_best_pair_as_stopped(tmp_path, monkey
 
 
 def test_a_second_ctrl_c_aborts_without_a_traceback(tmp_path, monkeypatch):
-    import calm_viz.train as train_mod
-    started = threading.Event()
-    real_train = train_mod.train
-
-    def train(*a, callback=None, **kw):
-        def cb(p):
-            started.set()
-            time.sleep(0.05)  # the signals arrive while training runs
-            if callback:
-                callback(p)
-        return real_train(*a, callback=cb, **kw)
-
+    started = _flag_training(monkeypatch, pause=0.05)  # the signals arrive while training runs
     import calm_viz.cli as cli
     handled = threading.Event()
     real_handle = cli._stop_on_signals._handle
@@ -392,7 +389,6 @@ def test_a_second_ctrl_c_aborts_without_a_traceback(tmp_path, monkeypatch):
         os.kill(os.getpid(), signal.SIGINT)
 
     monkeypatch.setattr(cli._stop_on_signals, "_handle", handle)
-    monkeypatch.setattr(train_mod, "train", train)
     out = tmp_path / "pair.safetensors"
     threading.Thread(target=twice, daemon=True).start()
     previous = signal.getsignal(signal.SIGINT)

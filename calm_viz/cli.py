@@ -10,7 +10,7 @@ import sys
 import threading
 import time
 
-from .config import INT_MAX, Bound
+from .config import INT_MAX, LAM_MAX, SEED_MAX, Bound
 from .presets import PRESET_NAMES, PRESETS
 
 # Every module imported above is torch-free: ``--help`` and argument errors come at once; each command
@@ -21,16 +21,12 @@ class CliError(Exception):
     """A user error: printed as one message, exit status 2."""
 
 
-SEED_MAX = 2 ** 32 - 1
-"""--seed: an integer in 0..SEED_MAX."""
 EPISODES_MAX = 10_000
 """--episodes, --eval-episodes: at most this many episodes."""
 HORIZON_MAX = 10_000
 """--horizon: at most this many steps."""
 EPISODE_STEPS_MAX = 2_000_000
 """--episodes x --horizon: at most this many simulated steps in one evaluation (memory)."""
-LAM_MAX = 1e12
-"""--lam (and any other non-negative number flag, e.g. --weights): finite and at most LAM_MAX."""
 NOISE_JSON_MAX_CHARS = 100_000
 """--noise: at most this many characters ..."""
 NOISE_JSON_MAX_DEPTH = 8

@@ -15,6 +15,10 @@ from dataclasses import dataclass, field, fields, replace
 
 INT_MAX = 2 ** 31 - 1
 """The largest integer any field or flag accepts unless its bound says less."""
+SEED_MAX = 2 ** 32 - 1
+"""Seeds are integers in 0..SEED_MAX (numpy's and torch's common range, exact in a browser's numbers)."""
+LAM_MAX = 1e12
+"""Largest accepted lambda (a price beyond it overflows float32 costs)."""
 TRUE_WORDS = ("1", "true", "yes", "on")
 FALSE_WORDS = ("0", "false", "no", "off")
 SHOWN_CHARS = 40

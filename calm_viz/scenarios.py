@@ -15,12 +15,11 @@ import warnings
 from dataclasses import dataclass, replace
 from pathlib import Path
 
+from .config import LAM_MAX
 from .noise import GaussianMixture
 from .presets import PRESET_NAMES, PRESETS
 from .systems import System, SystemError_, get_system, system_from_spec
 
-LAM_MAX = 1e12
-"""Largest accepted lambda (a price beyond it overflows float32 costs)."""
 
 X0_RANGE = 1.0
 """x0 ~ U[-X0_RANGE, X0_RANGE]^n and xhat_0 = E[x0] = 0 (paper, Algorithm 1)."""

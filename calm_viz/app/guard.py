@@ -51,8 +51,8 @@ from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable
 from urllib.parse import urlsplit
 
-SEED_MAX = 2 ** 32 - 1
-"""Seeds are integers in 0..SEED_MAX (numpy's and torch's common range)."""
+from ..config import SEED_MAX
+
 INT_LIMIT = 2 ** 53 - 1
 """Any integer control without a tighter bound: |value| <= 2**53 - 1 (exact in JavaScript and
 encodable by msgpack; viser drops every client when it cannot encode a stored value)."""

@@ -5,11 +5,9 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass
 
-from ..config import Bound
+from ..config import SEED_MAX, Bound
 from ..scenarios import Scenario, get_scenario
 
-SEED_MAX = 2 ** 32 - 1
-"""Seeds are 0 .. SEED_MAX (exact in a browser's numbers, and any torch generator takes them)."""
 
 
 @functools.lru_cache(maxsize=32)

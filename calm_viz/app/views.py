@@ -13,8 +13,9 @@ from __future__ import annotations
 import math
 
 from .. import figures
+from ..config import SEED_MAX
 from .evaluation import Progress, Status
-from .worker import SEED_MAX, SOURCE_NONE, SOURCE_PRETRAINED
+from .worker import SOURCE_NONE, SOURCE_PRETRAINED
 
 TITLE_MODES_PER_LINE = 2
 """Landscape title: this many modes' transmit shares per line."""

@@ -34,7 +34,7 @@ from .evaluation import (FULL_EPISODES, QUICK_EPISODES, QUICK_TAUS, Evaluation, 
                          Status, landscape, offset_threshold_hook, run_stage)
 from .jobs import Request, Task
 from .runs import RunLibrary, describe
-from .settings import SEED_MAX, Settings, base_scenario  # noqa: F401 - SEED_MAX re-exported
+from .settings import Settings, base_scenario
 
 FULL_DELAY_S = 0.4
 """The full stage starts after this long without a newer request (so a drag does not start it)."""

@@ -84,10 +84,11 @@ def make_run(scenario, *, budget: str = "tiny", overrides: dict | None = None, s
     from .config import NONNEG_INT, Bound, get_budget
 
     overrides = dict(overrides or {})
+    get_budget(budget)  # an unknown budget is reported as itself, not as an override
     try:
         cfg = get_budget(budget, **overrides)
-    except ValueError as exc:  # an unknown budget says so; a field's error names the field
-        raise ValueError(f"bad config override ({exc})" if "TrainConfig" in str(exc) else str(exc)) from None
+    except ValueError as exc:  # the field's error, named
+        raise ValueError(f"bad config override ({exc})") from None
     NONNEG_INT.check("seed", seed)
     Bound(int, 2).check("eval_episodes", eval_episodes)
     record = scenario.to_dict()

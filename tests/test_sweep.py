@@ -66,6 +66,11 @@ def test_grid_names_flips_and_sweep_files(tmp_path):
                      ({"scenario": "pendulum-2mode", "weights": [[1, 1, 1]]}, "weights")):
         with pytest.raises(ValueError, match=msg):
             sweep.runs_from_doc(bad)
+    pend = get_scenario("pendulum-2mode")  # make_run: a budget error is not labelled as an override's
+    with pytest.raises(ValueError, match=r"^unknown budget 'huge'"):
+        sweep.make_run(pend, budget="huge", overrides={"hidden": 8})
+    with pytest.raises(ValueError, match=r"^bad config override \(TrainConfig.hidden must be an integer in 1..4096"):
+        sweep.make_run(pend, overrides={"hidden": 0})
 
 
 @pytest.fixture(scope="module")

@@ -106,7 +106,6 @@ class Bound:
                 return self.parse(flag, text)
             except ValueError as exc:
                 raise argparse.ArgumentTypeError(str(exc)) from None
-        parse.__name__ = self.kind.__name__  # argparse names the type in some messages
         return parse
 
 

@@ -19,8 +19,6 @@ spec (``offset:fit``, with ``threshold:fit`` for its threshold) and a family in 
 
 from __future__ import annotations
 
-import functools
-import json
 from dataclasses import dataclass, replace
 
 import numpy as np
@@ -29,7 +27,7 @@ import torch
 from .metrics import EVAL_HORIZON, Costs, default_taus
 from .policies import AOI_CAP, OffsetEstimator, ThresholdScheduler
 from .rollout import draw, simulate
-from .scenarios import Scenario
+from .scenarios import Scenario, ScenarioCache
 
 FIT_ITERS = 4
 """Fixed-point iterations of the offset fit (rollout, refit) per start and tau."""
@@ -161,19 +159,9 @@ def offset_threshold(scenario: Scenario, *, seed: int = 0, episodes: int = FIT_E
 
 
 def fitted_for(scenario: Scenario, seed: int = 0, episodes: int = FIT_EPISODES) -> OffsetFit:
-    """:func:`fit` with its defaults, cached per scenario, seed and episode count (it is deterministic)."""
-    return _cached_fit(_key(scenario), seed, episodes)
+    """:func:`fit` with its defaults, cached by the scenario's identity with lambda (the fit's grid of
+    thresholds depends on lambda), the seed and the episode count (the fit is deterministic)."""
+    return _FITS.get(scenario, (seed, episodes), lambda: fit(scenario, seed=seed, episodes=episodes))
 
 
-_SCENARIOS: dict[str, Scenario] = {}
-
-
-def _key(scenario: Scenario) -> str:
-    key = json.dumps({**scenario.to_dict(), "name": ""}, sort_keys=True)
-    _SCENARIOS[key] = scenario
-    return key
-
-
-@functools.lru_cache(maxsize=32)
-def _cached_fit(key: str, seed: int, episodes: int) -> OffsetFit:
-    return fit(_SCENARIOS[key], seed=seed, episodes=episodes)
+_FITS = ScenarioCache(32, lam=True)

@@ -130,7 +130,7 @@ def _of_kind(entries: list[dict] | None, kind: str) -> list[tuple[dict, Scenario
 
 
 def find_pretrained(scenario: Scenario, kind: str = "calm", entries: list[dict] | None = None) -> dict | None:
-    """The entry trained on exactly this system, lambda and mixture (:meth:`Scenario.matches`), if any."""
+    """The entry trained on exactly this scenario (the same :meth:`Scenario.key` with lambda), if any."""
     for entry, ref in _of_kind(entries, kind):
         if ref.matches(scenario):
             return entry
@@ -168,7 +168,7 @@ def nearest_pretrained(scenario: Scenario, entries: list[dict] | None = None, ki
 
 def lambda_family(scenario: Scenario, entries: list[dict] | None = None, kind: str = "calm") -> list[dict]:
     """Entries trained on this system and mixture at any lambda, sorted by lambda."""
-    out = [(ref.lam, entry) for entry, ref in _of_kind(entries, kind) if ref.with_lam(scenario.lam).matches(scenario)]
+    out = [(ref.lam, entry) for entry, ref in _of_kind(entries, kind) if ref.matches(scenario, lam=False)]
     return [entry for _, entry in sorted(out, key=lambda le: le[0])]
 
 

@@ -12,8 +12,10 @@ from __future__ import annotations
 import json
 import math
 import warnings
+from collections import OrderedDict
 from dataclasses import dataclass, replace
 from pathlib import Path
+from typing import Any, Callable
 
 from .config import LAM_MAX
 from .noise import GaussianMixture
@@ -23,6 +25,16 @@ from .systems import System, SystemError_, get_system, system_from_spec
 
 X0_RANGE = 1.0
 """x0 ~ U[-X0_RANGE, X0_RANGE]^n and xhat_0 = E[x0] = 0 (paper, Algorithm 1)."""
+KEY_DIGITS = 12
+"""Significant digits of the mixture's numbers and lambda in :meth:`Scenario.key` (so the weights
+0.69 and 0.6899999999999999 a slider's rebalancing leaves are one scenario)."""
+
+
+def _rounded(value):
+    """Nested lists of numbers with every number rounded to KEY_DIGITS significant digits."""
+    if isinstance(value, list):
+        return [_rounded(v) for v in value]
+    return float(f"{value:.{KEY_DIGITS}g}") + 0.0  # + 0.0: -0.0 and 0.0 are one number
 
 
 @dataclass(frozen=True, eq=False)
@@ -46,6 +58,28 @@ class Scenario:
         if not self.system_name:
             object.__setattr__(self, "system_name", self.system.name)
         object.__setattr__(self, "lam", float(self.lam))
+        object.__setattr__(self, "_keys", {})
+
+    def key(self, *, lam: bool = False) -> str:
+        """The scenario's identity: one canonical JSON string, equal for two scenarios exactly when they
+        define the same rollouts (and, with ``lam=True``, the same price).
+
+        It holds the system (its name and full definition, :attr:`System.spec`) and the mixture
+        (weights, means, covariances); with ``lam=True`` also lambda. Numbers are rounded to
+        KEY_DIGITS significant digits. The scenario's own name and description are not part of it
+        (two scenario files that differ only there are one scenario). The string is the same in every
+        process, so it can key caches, files and indexes. Every cache of results computed from a
+        scenario is keyed by it: lambda-free rollouts by ``key()``, anything that depends on lambda by
+        ``key(lam=True)``; :meth:`matches` compares ``key(lam=True)``.
+        """
+        if lam not in self._keys:
+            noise = self.noise.to_dict()
+            doc = {"system": {"name": self.system_name, "spec": self.system.spec},
+                   "noise": {k: _rounded(noise[k]) for k in ("weights", "means", "covs")}}
+            if lam:
+                doc["lam"] = _rounded(self.lam)
+            self._keys[lam] = json.dumps(doc, sort_keys=True)
+        return self._keys[lam]
 
     def with_lam(self, lam: float) -> "Scenario":
         return replace(self, lam=lam)
@@ -83,13 +117,33 @@ class Scenario:
         a, b = self.system.spec, other.system.spec
         return not (a and b) or self.system.spec_key() == other.system.spec_key()
 
-    def matches(self, other: "Scenario", tol: float = 1e-6) -> bool:
-        """Same system, lambda and mixture (within tol)."""
-        if not self.same_system(other) or abs(self.lam - other.lam) > tol:
-            return False
-        a, b = self.noise, other.noise
-        return bool(a.n_modes == b.n_modes and a.dim == b.dim and (a.weights - b.weights).abs().max() <= tol
-                    and (a.means - b.means).abs().max() <= tol and (a.covs - b.covs).abs().max() <= tol)
+    def matches(self, other: "Scenario", *, lam: bool = True) -> bool:
+        """The same scenario: the same :meth:`key` (with ``lam=False``: at any lambda)."""
+        return self.key(lam=lam) == other.key(lam=lam)
+
+
+class ScenarioCache:
+    """Values computed from scenarios, keyed by the scenario's identity (:meth:`Scenario.key`, with
+    lambda when ``lam``) and ``parts`` (whatever else the value depends on: seed, episodes,
+    policies); the least recently used is dropped beyond ``size``."""
+
+    def __init__(self, size: int, *, lam: bool = False):
+        self.size, self.lam = size, lam
+        self._items: OrderedDict = OrderedDict()
+        self.hits = self.misses = 0
+
+    def get(self, scenario: Scenario, parts: tuple, compute: Callable[[], Any]):
+        """The cached value for ``(scenario, *parts)``, computed by ``compute()`` on a miss."""
+        key = (scenario.key(lam=self.lam), *parts)
+        if key in self._items:
+            self.hits += 1
+            self._items.move_to_end(key)
+            return self._items[key]
+        self.misses += 1
+        value = self._items[key] = compute()
+        while len(self._items) > self.size:
+            self._items.popitem(last=False)
+        return value
 
 
 _USER: dict[str, Scenario] = {}

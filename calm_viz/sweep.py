@@ -618,7 +618,7 @@ def front_entries(directory, scenario) -> list[dict]:
         if row.get("status") != "finished" or "checkpoint" not in row:
             continue
         ref = entry_scenario({"scenario_record": row.get("scenario")})
-        if ref is None or not ref.with_lam(scenario.lam).matches(scenario):
+        if ref is None or not ref.matches(scenario, lam=False):
             continue
         path = directory / row["checkpoint"]
         if not path.is_file():

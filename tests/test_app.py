@@ -247,7 +247,7 @@ def test_the_table_and_the_status_equal_metrics_evaluate_at_any_lambda(vdp_index
 
 
 def test_a_weight_step_next_to_the_last_one_is_prefetched(vdp_index):
-    from calm_viz.app.server import rebalance
+    from calm_viz.app.settings import rebalance
     view = RecordingView()
     session = Session(view, pretrained=vdp_index, prefetch_step=0.01, **FAST)
     run(session, "evaluate", Settings.preset("vdp-2mode"))
@@ -587,10 +587,8 @@ def dashboard(vdp_index):
     import viser
     from calm_viz.app.server import Dashboard
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    # no prefetch of the neighbouring weight steps (a second of rollouts after every evaluation here;
-    # test_a_weight_step_next_to_the_last_one_is_prefetched checks it)
     dash = Dashboard(server, "vdp-2mode", autoplay=False, auto_train=False,
-                     session_kw=dict(pretrained=vdp_index, prefetch_step=0.0, **FAST))
+                     session_kw=dict(pretrained=vdp_index, **FAST))  # the default prefetch step
     assert dash.worker.wait_idle(60)
     yield dash
     dash.close()
@@ -632,6 +630,25 @@ def test_dashboard_lambda_weights_and_flip(dashboard):
     settle(d)
     assert "pretrained `vdp-2mode`, trained for these settings" in d.gui_status.content
     assert "| CALM (vdp-2mode) |" in d.gui_table.content and "| always + linear |" in d.gui_table.content
+
+
+def test_dashboard_weights_reach_the_simplex_corners(dashboard):
+    """Weights (1, 0) and (0, 1) are evaluated, and the weight step back from each corner is
+    prefetched. Fails with the old prefetch (``w[1] * (1 - w0) / w[1]``: ZeroDivisionError at (1, 0),
+    reported as "evaluate failed ... kept the last good settings")."""
+    d = dashboard
+    for k, corner, back in ((0, [1.0, 0.0], (0.99, 0.01)), (1, [0.0, 1.0], (0.01, 0.99))):
+        d.gui_weights[k].value = 1.0
+        settle(d)
+        assert [h.value for h in d.gui_weights[:2]] == corner
+        assert d.session.last_evaluation.scenario.noise.weights.tolist() == corner
+        assert not [t for level, t in d.messages if level == "error"], d.messages
+        misses = d.session.evaluator.cache.misses
+        d.session.full_delay = -1.0  # quick stage only
+        d.session._stage(Task(SimpleNamespace(has_pending=lambda: False), Request("evaluate", None)),
+                         Settings("vdp-2mode", "vdp", 0.7, back).scenario(), "quick", lambda: False)
+        d.session.full_delay = 0.0
+        assert d.session.evaluator.cache.misses == misses, back  # prefetched
 
 
 def test_dashboard_typed_lambda_and_seed_are_parsed_or_refused(dashboard):

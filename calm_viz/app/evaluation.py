@@ -9,22 +9,22 @@ rollout (:func:`metrics.sweep`); every method sees the same episodes, so the res
 paired intervals against the pair (:meth:`metrics.Costs.paired`).
 
 Lambda is a price: every rollout is cached as lambda-free :class:`metrics.Costs` (and its record),
-keyed by what it depends on (policies, mixture, seed, episodes), and priced at the current lambda.
+keyed by what it depends on (the scenario's identity without lambda, :meth:`Scenario.key`; the
+policies, seed, episodes), and priced at the current lambda.
 """
 
 from __future__ import annotations
 
 import importlib
-from collections import OrderedDict
 from dataclasses import dataclass, field
-from typing import Any, Callable
+from typing import Any
 
 import numpy as np
 import torch
 
 from .. import figures, metrics
 from ..policies import AlwaysScheduler, LinearEstimator, NeverScheduler, PeriodicScheduler, ThresholdScheduler
-from ..scenarios import Scenario
+from ..scenarios import Scenario, ScenarioCache
 
 QUICK_EPISODES = 32
 """Episodes of the pair and of every baseline in the interactive (quick) stage."""
@@ -109,26 +109,6 @@ class Evaluation:
     timings: dict = field(default_factory=dict)
 
 
-class RolloutCache:
-    """Least-recently-used lambda-free results, keyed by what the rollouts depend on, never by lambda."""
-
-    def __init__(self, size: int = 96):
-        self.size = size
-        self._items: OrderedDict = OrderedDict()
-        self.hits = self.misses = 0
-
-    def get(self, key, compute: Callable[[], Any]):
-        if key in self._items:
-            self.hits += 1
-            self._items.move_to_end(key)
-            return self._items[key]
-        self.misses += 1
-        value = self._items[key] = compute()
-        while len(self._items) > self.size:
-            self._items.popitem(last=False)
-        return value
-
-
 def offset_threshold_hook(scenario: Scenario):
     """(scheduler, estimator) of the "offset + threshold" baseline fitted on ``scenario``, or None while
     :data:`OFFSET_BASELINE_MODULE` does not exist. Its fit takes seconds per new scenario, so the
@@ -188,28 +168,30 @@ class Baselines:
     """always, never, PPO + linear, offset + threshold (those that exist), one policy each."""
 
 
+ROLLOUT_CACHE_SIZE = 96
+"""Lambda-free results the dashboard keeps (least recently used dropped first)."""
+
+
 class Evaluator:
-    """Lambda-free rollouts of the pair and the baselines, cached; see the module docstring."""
+    """Lambda-free rollouts of the pair and the baselines, cached by the scenario's identity without
+    lambda (:meth:`Scenario.key`: system, weights, means, covariances) and what else they depend on."""
 
-    def __init__(self, cache: RolloutCache | None = None):
-        self.cache = cache or RolloutCache()
-
-    @staticmethod
-    def key(scenario: Scenario, seed: int, *parts) -> tuple:
-        return (scenario.system_name, tuple(round(w, 12) for w in scenario.noise.weights.tolist()), seed, *parts)
+    def __init__(self, cache: ScenarioCache | None = None):
+        self.cache = cache or ScenarioCache(ROLLOUT_CACHE_SIZE)
 
     def pair(self, scenario: Scenario, scheduler, estimator, seed: int, episodes: int,
              ident=None) -> tuple[metrics.Costs, Any]:
         """(Costs, Record) of one policy pair; ``ident`` names it in the cache (default: the objects)."""
-        key = self.key(scenario, seed, "pair", ident if ident is not None else (scheduler, estimator), episodes)
-        return self.cache.get(key, lambda: metrics.measure(scenario, scheduler, estimator, episodes=episodes, seed=seed))
+        parts = (seed, "pair", ident if ident is not None else (scheduler, estimator), episodes)
+        return self.cache.get(scenario, parts,
+                              lambda: metrics.measure(scenario, scheduler, estimator, episodes=episodes, seed=seed))
 
     def baselines(self, scenario: Scenario, taus: np.ndarray, seed: int, episodes: int, *, estimator=None,
                   ppo=None, singles: bool = True) -> Baselines:
         """The threshold and periodic families and (with ``singles``) always, never and the PPO
         scheduler ``ppo`` (if given), all with one estimator (default: linear) in one rollout."""
-        key = self.key(scenario, seed, "baselines", tuple(taus.tolist()), estimator if estimator is not None else "linear",
-                       ppo, singles, episodes)
+        parts = (seed, "baselines", tuple(taus.tolist()), estimator if estimator is not None else "linear", ppo, singles,
+                 episodes)
 
         def compute() -> Baselines:
             est = estimator if estimator is not None else LinearEstimator(scenario.system, scenario.noise)
@@ -218,7 +200,7 @@ class Evaluator:
             fams += [(_const(s), np.zeros(1)) for s in extra.values()]
             out = metrics.sweep(scenario, fams, est, episodes=episodes, seed=seed)
             return Baselines(out[0], out[1], dict(zip(extra, out[2:])))
-        return self.cache.get(key, compute)
+        return self.cache.get(scenario, parts, compute)
 
     @staticmethod
     def single_baselines(ppo=None) -> dict:
@@ -229,8 +211,9 @@ class Evaluator:
         return out
 
     def pairs_front(self, scenario: Scenario, pairs: list, values: list, seed: int, episodes: int) -> metrics.Costs:
-        key = self.key(scenario, seed, "pairs", tuple((p.scheduler, p.estimator) for p in pairs), episodes)
-        return self.cache.get(key, lambda: metrics.pairs_front(scenario, pairs, values, episodes=episodes, seed=seed))
+        parts = (seed, "pairs", tuple((p.scheduler, p.estimator) for p in pairs), episodes)
+        return self.cache.get(scenario, parts,
+                              lambda: metrics.pairs_front(scenario, pairs, values, episodes=episodes, seed=seed))
 
 
 def iso_line(costs: metrics.Costs, lam: float, tx_range: tuple[float, float]) -> dict:

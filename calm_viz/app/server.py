@@ -36,6 +36,7 @@ from .jobs import Request, Worker
 from .scene import SystemScene
 from .views import (format_progress, format_runs, format_status, landscape_title, parse_lambda, parse_seed,
                     weights_label)
+from .settings import rebalance
 from .worker import Session, Settings, base_scenario, set_torch_threads
 
 MAX_MODES = 4
@@ -72,23 +73,6 @@ def lambda_range(preset_lam: float) -> tuple[float, float]:
     mag = 10 ** math.floor(math.log10(top))
     top = math.ceil(top / mag) * mag
     return float(top), float(top / 1000)
-
-
-def rebalance(weights: list[float], k: int, value: float) -> list[float] | None:
-    """Weights with mode ``k`` set to ``value`` and the others rescaled to sum to 1 - value.
-
-    Others at zero share 1 - value equally. None if that would leave every weight at zero.
-    """
-    value = min(max(float(value), 0.0), 1.0)
-    others = [w for i, w in enumerate(weights) if i != k]
-    rest = sum(others)
-    if value == 0.0 and rest == 0.0:
-        return None
-    if rest > 0:
-        scaled = [w * (1.0 - value) / rest for w in others]
-    else:
-        scaled = [(1.0 - value) / len(others)] * len(others) if others else []
-    return scaled[:k] + [value] + scaled[k:]
 
 
 def compatible_systems(scenario_name: str) -> list[str]:

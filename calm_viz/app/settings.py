@@ -1,4 +1,5 @@
-"""What the dashboard's controls say, validated: :class:`Settings` and the presets it starts from."""
+"""What the dashboard's controls say, validated: :class:`Settings`, the presets it starts from, and
+how the weight sliders keep the weights normalised (:func:`rebalance`, :func:`weight_steps`)."""
 
 from __future__ import annotations
 
@@ -7,7 +8,6 @@ from dataclasses import dataclass
 
 from ..config import SEED_MAX, Bound
 from ..scenarios import Scenario, get_scenario
-
 
 
 @functools.lru_cache(maxsize=32)
@@ -51,3 +51,33 @@ class Settings:
         """The settings of a named preset (its system, lambda and weights)."""
         s = get_scenario(name)
         return cls(name, s.system_name, s.lam, tuple(s.noise.weights.tolist()), **kw)
+
+
+def rebalance(weights: list[float], k: int, value: float) -> list[float] | None:
+    """Weights with mode ``k`` set to ``value`` and the others rescaled to sum to 1 - value.
+
+    Others at zero share 1 - value equally. None if that would leave every weight at zero.
+    """
+    value = min(max(float(value), 0.0), 1.0)
+    others = [w for i, w in enumerate(weights) if i != k]
+    rest = sum(others)
+    if value == 0.0 and rest == 0.0:
+        return None
+    if rest > 0:
+        scaled = [w * (1.0 - value) / rest for w in others]
+    else:
+        scaled = [(1.0 - value) / len(others)] * len(others) if others else []
+    return scaled[:k] + [value] + scaled[k:]
+
+
+def weight_steps(weights: list[float], step: float) -> list[list[float]]:
+    """The weights one slider step either side of each weight, as :func:`rebalance` leaves them
+    (from the corner (1, 0) one step gives (0.99, 0.01)); steps beyond [0, 1] are left out. Two modes
+    have two: moving either slider gives the same ones."""
+    out: list[list[float]] = []
+    for k in range(1 if len(weights) == 2 else len(weights)):
+        for value in (weights[k] + step, weights[k] - step):
+            new = rebalance(weights, k, value) if 0.0 <= value <= 1.0 else None
+            if new is not None and new not in out:
+                out.append(new)
+    return out

@@ -34,7 +34,7 @@ from .evaluation import (FULL_EPISODES, QUICK_EPISODES, QUICK_TAUS, Evaluation, 
                          Status, landscape, offset_threshold_hook, run_stage)
 from .jobs import Request, Task
 from .runs import RunLibrary, describe
-from .settings import Settings, base_scenario
+from .settings import Settings, base_scenario, weight_steps
 
 FULL_DELAY_S = 0.4
 """The full stage starts after this long without a newer request (so a drag does not start it)."""
@@ -378,13 +378,15 @@ class Session:
         return self._stage(task, scenario, "full", task.stale if allow_cancel else (lambda: False)) is not None
 
     def _prefetch(self, scenario: Scenario, stale) -> None:
-        """Simulate (into the cache) the quick stage one weight step either side of a two-mode mixture,
-        so that the next arrow-key step of a weight slider only looks its rollouts up."""
-        w = scenario.noise.weights.tolist()
-        for w0 in (w[0] + self.prefetch_step, w[0] - self.prefetch_step):
-            if len(w) != 2 or self.prefetch_step <= 0 or not 0 < w0 < 1 or stale():
-                continue
-            near = scenario.with_weights([w0, w[1] * (1 - w0) / w[1]])
+        """Simulate (into the cache) the quick stage one weight-slider step either side of each weight
+        (:func:`~calm_viz.app.settings.weight_steps`), so that the next arrow-key step of a weight
+        slider only looks its rollouts up."""
+        if self.prefetch_step <= 0 or scenario.noise.n_modes < 2:
+            return
+        for weights in weight_steps(scenario.noise.weights.tolist(), self.prefetch_step):
+            if stale():
+                return
+            near = scenario.with_weights(weights)
             shown = self.current
             self._select_pair(near)  # the pair that step would show
             try:

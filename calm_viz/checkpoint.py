@@ -33,6 +33,8 @@ FORMAT_VERSION = 2
 """2: system definition inline, estimator inputs and a tensor checksum. 1 (read only): named systems."""
 LIMITS = {"hidden": HIDDEN, "layers": LAYERS, "dim": Bound(int, 1, MAX_DIM)}
 """Allowed ranges of the network sizes in checkpoint metadata (checked before allocating)."""
+MAX_EXPERTS = 70
+"""A conditioned pair's gate chooses among at most this many experts (2 + modes)."""
 MAX_FILE_BYTES = 256 << 20
 """Checkpoints larger than this are refused."""
 OPTIONAL_TENSORS = ("scheduler.quad", "estimator.age_offset", "estimator.x_seen")
@@ -105,16 +107,7 @@ def save_pair(pair: Pair, path: str | os.PathLike, *, overwrite: bool = True) ->
 
     ``overwrite=False`` refuses an existing file. Symlinks and other non-regular paths are refused.
     """
-    path = Path(path)
-    kind = _kind(path)
-    if kind is not None:
-        raise CheckpointError(f"checkpoint {str(path)!r} is {kind}; give a regular file path")
-    if path.exists() and not overwrite:
-        raise CheckpointError(f"checkpoint {str(path)!r} exists; pass --force (overwrite=True) to replace it")
     tensors = _tensors(pair)
-    for name, t in tensors.items():
-        if not torch.isfinite(t).all():
-            raise CheckpointError(f"refusing to save {str(path)!r}: tensor {name} contains NaN or inf")
     doc = {
         "format": FORMAT_VERSION,
         "scenario": pair.scenario.to_dict(),
@@ -126,8 +119,28 @@ def save_pair(pair: Pair, path: str | os.PathLike, *, overwrite: bool = True) ->
         },
         "checksum": checksum(tensors),
         "versions": _versions(),
-        **{k: v for k, v in pair.meta.items() if k not in ("scenario", "networks", "format", "versions", "checksum")},
+        **{k: v for k, v in pair.meta.items() if k not in RESERVED},
     }
+    return write_checkpoint(tensors, doc, path, overwrite=overwrite)
+
+
+RESERVED = ("scenario", "networks", "format", "versions", "checksum", "kind", "box", "experts")
+"""Metadata keys the checkpoint itself writes (a pair's ``meta`` cannot override them)."""
+
+
+def write_checkpoint(tensors: dict[str, torch.Tensor], doc: dict, path: str | os.PathLike, *,
+                     overwrite: bool = True) -> Path:
+    """Write ``tensors`` with the JSON ``doc`` (its checksum already set) to ``path`` as
+    :func:`save_pair` describes."""
+    path = Path(path)
+    kind = _kind(path)
+    if kind is not None:
+        raise CheckpointError(f"checkpoint {str(path)!r} is {kind}; give a regular file path")
+    if path.exists() and not overwrite:
+        raise CheckpointError(f"checkpoint {str(path)!r} exists; pass --force (overwrite=True) to replace it")
+    for name, t in tensors.items():
+        if not torch.isfinite(t).all():
+            raise CheckpointError(f"refusing to save {str(path)!r}: tensor {name} contains NaN or inf")
     try:
         meta = json.dumps(doc, allow_nan=False)
     except ValueError as exc:
@@ -212,14 +225,57 @@ def validate_meta(doc, where: str = "checkpoint") -> None:
                               f"got {str(inputs)[:40]!r}")
     if not isinstance(doc.get("scenario"), dict):
         raise CheckpointError(f"checkpoint {where!r}: metadata field 'scenario' must be an object")
+    if doc.get("kind") == "conditioned":
+        heads, experts = net.get("heads"), net.get("experts")
+        if not isinstance(heads, dict):
+            raise CheckpointError(f"checkpoint {where!r}: metadata field 'networks.heads' must be an object")
+        _int_in(heads.get("hidden"), "heads.hidden", where)
+        if not (isinstance(experts, list) and 1 <= len(experts) <= MAX_EXPERTS and all(isinstance(e, str) for e in experts)):
+            raise CheckpointError(f"checkpoint {where!r}: networks.experts must be a list of 1..{MAX_EXPERTS} names")
+        if not isinstance(doc.get("box"), dict):
+            raise CheckpointError(f"checkpoint {where!r}: metadata field 'box' must be an object")
     if doc["format"] == FORMAT_VERSION and not isinstance(doc.get("checksum"), str):
         raise CheckpointError(f"checkpoint {where!r}: metadata field 'checksum' is missing")
 
 
 def load_pair(path: str | os.PathLike, scenario: Scenario | None = None) -> Pair:
-    """Load a pair; with ``scenario``, it must be for the same system (dimension and definition)."""
+    """Load a pair; with ``scenario``, it must be for the same system (dimension and definition).
+
+    A conditioned pair (:mod:`calm_viz.conditioned`) is bound at the scenario's lambda and weights
+    (without a scenario, at those it was saved with); a setting outside its box is refused."""
     path = Path(path)
     doc = read_meta(path)
+    saved = _saved_scenario(path, doc, scenario)
+    tensors = read_tensors(path, doc)
+    if doc.get("kind") == "conditioned":
+        from .conditioned import from_checkpoint
+        return from_checkpoint(path, doc, saved, tensors).at_scenario(scenario or saved, where=str(path))
+    net = doc["networks"]
+    dim = net["dim"]
+    sched_cfg, est_cfg = net["scheduler"], net["estimator"]
+    pair = Pair(LearnedScheduler(dim, sched_cfg["hidden"], sched_cfg["layers"]),
+                ResidualEstimator(saved.system, saved.noise, est_cfg["hidden"], est_cfg["layers"],
+                                  inputs=est_cfg.get("inputs", "paper")),
+                saved, {k: v for k, v in doc.items() if k not in ("format", "scenario", "networks", "checksum")})
+    for prefix, module in (("scheduler.", pair.scheduler), ("estimator.", pair.estimator)):
+        load_part(path, prefix, module, tensors)
+    pair.scheduler.eval()
+    pair.estimator.eval()
+    return pair
+
+
+def load_conditioned(path: str | os.PathLike, scenario: Scenario | None = None):
+    """A conditioned pair's networks (:class:`calm_viz.conditioned.ConditionedPair`), unbound."""
+    path = Path(path)
+    doc = read_meta(path)
+    if doc.get("kind") != "conditioned":
+        raise CheckpointError(f"checkpoint {str(path)!r} holds a pair for one setting, not a conditioned pair")
+    from .conditioned import from_checkpoint
+    return from_checkpoint(path, doc, _saved_scenario(path, doc, scenario), read_tensors(path, doc))
+
+
+def _saved_scenario(path: Path, doc: dict, scenario: Scenario | None) -> Scenario:
+    """The checkpoint's scenario record as a Scenario, checked against ``scenario``'s system."""
     spec = doc["scenario"].get("system_spec")
     given = scenario is not None and json.dumps(spec, sort_keys=True) == scenario.system.spec_key()
     if not given and not function_is_trusted(spec):
@@ -243,22 +299,18 @@ def load_pair(path: str | os.PathLike, scenario: Scenario | None = None) -> Pair
         what = (f"system {saved.system_name!r}, not {scenario.system_name!r}" if saved.system_name != scenario.system_name
                 else f"another definition of system {saved.system_name!r}")
         raise CheckpointError(f"checkpoint {str(path)!r} was trained on {what}")
+    return saved
+
+
+def read_tensors(path: Path, doc: dict) -> dict[str, torch.Tensor]:
+    """The checkpoint's tensors, verified against the checksum in its metadata."""
     try:
         tensors = load_file(str(path))
     except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
         raise CheckpointError(f"checkpoint {str(path)!r} has corrupt weights ({_short(exc)})") from None
     if "checksum" in doc and checksum(tensors) != doc["checksum"]:
         raise CheckpointError(f"checkpoint {str(path)!r} fails its checksum: the weights were changed or corrupted")
-    sched_cfg, est_cfg = net["scheduler"], net["estimator"]
-    pair = Pair(LearnedScheduler(dim, sched_cfg["hidden"], sched_cfg["layers"]),
-                ResidualEstimator(saved.system, saved.noise, est_cfg["hidden"], est_cfg["layers"],
-                                  inputs=est_cfg.get("inputs", "paper")),
-                saved, {k: v for k, v in doc.items() if k not in ("format", "scenario", "networks", "checksum")})
-    for prefix, module in (("scheduler.", pair.scheduler), ("estimator.", pair.estimator)):
-        _load_part(path, prefix, module, tensors)
-    pair.scheduler.eval()
-    pair.estimator.eval()
-    return pair
+    return tensors
 
 
 def _with_system(record: dict, scenario: Scenario) -> Scenario:
@@ -268,7 +320,8 @@ def _with_system(record: dict, scenario: Scenario) -> Scenario:
                     system_name=scenario.system_name)
 
 
-def _load_part(path: Path, prefix: str, module: torch.nn.Module, tensors: dict) -> None:
+def load_part(path: Path, prefix: str, module: torch.nn.Module, tensors: dict) -> None:
+    """Load ``module``'s state from the tensors named ``prefix...``, checking names, shapes, dtypes and values."""
     part = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
     expected = module.state_dict()
     missing = sorted(k for k in set(expected) - set(part) if prefix + k not in OPTIONAL_TENSORS)

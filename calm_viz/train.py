@@ -74,6 +74,42 @@ def gae(rewards, values, v_last, gamma, gae_lambda):
     return adv, adv + values
 
 
+def ppo_update(cfg: TrainConfig, gen: torch.Generator, batch: dict, logits: Callable, values: Callable,
+               params: list, opt: torch.optim.Optimizer) -> dict:
+    """``cfg.ppo_epochs`` passes of clipped-surrogate minibatch updates over one collected ``batch``
+    (``d`` decisions, ``logp`` their old log-probabilities, ``adv``, ``ret``); ``logits(idx)`` and
+    ``values(idx)`` give the policy's logits and the critic's values at the samples ``idx``."""
+    M = batch["d"].shape[0]
+    mb = M // cfg.minibatches
+    kls, clips, ents, losses = [], [], [], []
+    for _ in range(cfg.ppo_epochs):
+        perm = torch.randperm(M, generator=gen)
+        for k in range(cfg.minibatches):
+            idx = perm[k * mb:(k + 1) * mb]
+            d, a = batch["d"][idx], batch["adv"][idx]
+            a = (a - a.mean()) / (a.std() + 1e-8)  # per-minibatch advantage normalisation
+            dist = Bernoulli(logits=logits(idx), validate_args=False)  # a NaN raises TrainingDiverged below
+            log_ratio = dist.log_prob(d) - batch["logp"][idx]
+            ratio = log_ratio.exp()
+            pg = -torch.min(ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a).mean()
+            v_loss = 0.5 * ((values(idx) - batch["ret"][idx]) ** 2).mean()
+            ent = dist.entropy().mean()
+            loss = pg + cfg.vf_coef * v_loss - cfg.ent_coef * ent
+            if not torch.isfinite(loss):
+                raise TrainingDiverged("PPO loss is NaN or inf")
+            opt.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+            opt.step()
+            with torch.no_grad():
+                kls.append(((ratio - 1) - log_ratio).mean().item())
+                clips.append(((ratio - 1).abs() > cfg.clip).float().mean().item())
+            ents.append(ent.item())
+            losses.append(loss.item())
+    return {"approx_kl": sum(kls) / len(kls), "clip_frac": sum(clips) / len(clips),
+            "entropy": sum(ents) / len(ents), "loss": sum(losses) / len(losses)}
+
+
 def _finite(module: nn.Module) -> bool:
     return all(torch.isfinite(p).all() for p in module.parameters())
 
@@ -142,38 +178,13 @@ class Trainer:
 
     def ppo_update(self, batch: dict) -> dict:
         """``ppo_epochs`` passes of clipped-surrogate minibatch updates over one collected batch."""
-        cfg, sched = self.config, self.pair.scheduler
-        M = batch["d"].shape[0]
-        mb = M // cfg.minibatches
-        kls, clips, ents, losses = [], [], [], []
-        for _ in range(cfg.ppo_epochs):
-            perm = torch.randperm(M, generator=self.gen)
-            for k in range(cfg.minibatches):
-                idx = perm[k * mb:(k + 1) * mb]
-                e, d, a = batch["e"][idx], batch["d"][idx], batch["adv"][idx]
-                a = (a - a.mean()) / (a.std() + 1e-8)  # per-minibatch advantage normalisation
-                dist = Bernoulli(logits=sched.logits(e), validate_args=False)  # a NaN raises TrainingDiverged below
-                log_ratio = dist.log_prob(d) - batch["logp"][idx]
-                ratio = log_ratio.exp()
-                pg = -torch.min(ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a).mean()
-                v_loss = 0.5 * ((self.value(e, batch["aoi"][idx]) - batch["ret"][idx]) ** 2).mean()
-                ent = dist.entropy().mean()
-                loss = pg + cfg.vf_coef * v_loss - cfg.ent_coef * ent
-                if not torch.isfinite(loss):
-                    raise TrainingDiverged("PPO loss is NaN or inf")
-                self.opt_ppo.zero_grad()
-                loss.backward()
-                nn.utils.clip_grad_norm_(list(sched.parameters()) + list(self.value.parameters()), cfg.max_grad_norm)
-                self.opt_ppo.step()
-                with torch.no_grad():
-                    kls.append(((ratio - 1) - log_ratio).mean().item())
-                    clips.append(((ratio - 1).abs() > cfg.clip).float().mean().item())
-                ents.append(ent.item())
-                losses.append(loss.item())
+        sched = self.pair.scheduler
+        stats = ppo_update(self.config, self.gen, batch, lambda idx: sched.logits(batch["e"][idx]),
+                           lambda idx: self.value(batch["e"][idx], batch["aoi"][idx]),
+                           list(sched.parameters()) + list(self.value.parameters()), self.opt_ppo)
         if not (_finite(sched) and _finite(self.value)):
             raise TrainingDiverged("scheduler parameters became NaN or inf")
-        return {"approx_kl": sum(kls) / len(kls), "clip_frac": sum(clips) / len(clips),
-                "entropy": sum(ents) / len(ents), "loss": sum(losses) / len(losses)}
+        return stats
 
     def ppo_iteration(self) -> dict:
         batch, rec = self.collect()

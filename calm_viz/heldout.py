@@ -1,0 +1,85 @@
+"""The held-out check of a conditioned pair: its J at settings it never saw, against the best simple
+answer there.
+
+Held-out settings are drawn from the pair's box with :data:`HELDOUT_SEED` (fixed before any pair was
+trained; training draws its settings from the run's own generator and validates on seed +
+``VALIDATION_SEED``), plus the setting of every shipped dedicated pair inside the box. At each, the
+reference is the better of offset + threshold fitted at that setting (:func:`calm_viz.baselines.offset_threshold`)
+and the dedicated pair where one ships; all methods run on the same episodes (seed 0), so the
+interval is that of the paired difference.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from .baselines import offset_threshold
+from .metrics import measure
+from .rollout import draw, make_generator
+from .scenarios import Scenario
+
+HELDOUT_SEED = 20_261_216
+"""Seed of the held-out settings (never used in training or validation)."""
+HELDOUT_SETTINGS = 25
+"""Held-out settings drawn per system (besides the dedicated pairs' settings)."""
+
+
+@dataclass(frozen=True)
+class Row:
+    """One setting: the conditioned pair's J, the references' and the paired difference to the best."""
+
+    lam: float
+    weights: tuple[float, ...]
+    source: str
+    """``held-out`` or the dedicated pair's name."""
+    expert: str
+    J: float
+    J_offset: float
+    J_dedicated: float | None
+    diff_mean: float
+    diff_ci95: float
+
+    @property
+    def reference(self) -> float:
+        return self.J_offset if self.J_dedicated is None else min(self.J_offset, self.J_dedicated)
+
+    @property
+    def ratio(self) -> float:
+        return self.J / self.reference
+
+
+def heldout_settings(box, count: int = HELDOUT_SETTINGS) -> list[tuple[float, tuple[float, ...]]]:
+    lam, w = box.sample(count, make_generator(HELDOUT_SEED))
+    return [(float(a), tuple(float(v) for v in b)) for a, b in zip(lam, w)]
+
+
+def check(pair, settings: list[tuple[float, tuple[float, ...], str, object]], *, episodes: int = 1000,
+          seed: int = 0) -> list[Row]:
+    """``settings``: (lambda, weights, source, dedicated pair or None). One row each."""
+    rows = []
+    for lam, weights, source, dedicated in settings:
+        bound = pair.at(lam, weights)
+        s: Scenario = bound.scenario
+        draws = draw(s, episodes, 500, seed)
+        ours = measure(s, bound.scheduler, bound.estimator, draws=draws)[0]
+        ot = offset_threshold(s)
+        base = measure(s, ot.scheduler, ot.estimator, draws=draws)[0]
+        refs = [base]
+        J_ded = None
+        if dedicated is not None:
+            ded = measure(s, dedicated.scheduler, dedicated.estimator, draws=draws)[0]
+            J_ded = ded.summary(lam)["cost_mean"]
+            refs.append(ded)
+        best = min(refs, key=lambda c: c.summary(lam)["cost_mean"])
+        diff = ours.paired(lam, best)
+        rows.append(Row(lam, tuple(weights), source, bound.meta["expert"], ours.summary(lam)["cost_mean"],
+                        base.summary(lam)["cost_mean"], J_ded, diff["diff_mean"], diff["diff_ci95"]))
+    return rows
+
+
+def summary(rows: list[Row]) -> dict:
+    ratios = np.array([r.ratio for r in rows])
+    return {"settings": len(rows), "ratio_worst": float(ratios.max()), "ratio_median": float(np.median(ratios)),
+            "ratio_best": float(ratios.min())}

@@ -1,0 +1,534 @@
+"""Training a conditioned pair (:mod:`calm_viz.conditioned`): the closed form first, then CALM.
+
+1. **Anchors.** At a lattice of weights inside the box, the offset + threshold baseline is fitted
+   (:func:`calm_viz.baselines.fit`, one tau grid that covers the box's lambdas). The fit does not
+   depend on lambda (lambda only picks the threshold), so each anchor gives, for every lambda of a log
+   grid and every start s, the best threshold ``tau_s``, its per-age offsets and its J.
+2. **Distillation.** The gate learns which start is best (minimising the expected relative regret),
+   the quad head ``log tau_s`` and the table head the offsets, by regression on the anchors.
+3. **CALM's alternation on the box.** PPO on the scheduler (estimator fixed) and gradient steps on
+   the estimator through batched rollouts (scheduler fixed), every episode block with its own
+   setting drawn from the box and its reward in units of its own lambda. A fixed set of validation
+   settings (their own seed; the held-out test settings of ``benchmarks/conditioned.py`` use another)
+   scores each phase by the mean ratio of the pair's J to offset + threshold fitted there; the best
+   pair seen is kept.
+"""
+
+from __future__ import annotations
+
+import copy
+import math
+import threading
+import time
+from dataclasses import asdict, dataclass, fields
+from typing import Callable
+
+import numpy as np
+import torch
+from torch import nn
+from torch.distributions import Bernoulli
+
+from .baselines import FIT_EPISODES, FIT_SEED, fit, offset_threshold, refit, start_offsets
+from .conditioned import Batch, Box, ConditionedPair
+from .metrics import EVAL_HORIZON, Costs, discounted_cost, measure
+from .policies import AOI_CAP, AOI_ONEHOT, AlwaysScheduler, OffsetEstimator, ThresholdScheduler, ZeroMeanEstimator, \
+    aoi_features, forward_linears, mlp
+from .config import EPISODES, HIDDEN, ITERATIONS, VALIDATION_SEED, Bound, TrainConfig, knob
+from .rollout import Draws, draw, make_generator, simulate
+from .scenarios import Scenario
+from .train import TrainingDiverged, gae, ppo_update
+
+ANCHOR_TAUS = 56
+"""Thresholds in the anchors' common grid (log-spaced from 0.05 to 50 x the box's largest lambda)."""
+ANCHOR_LAMS = 17
+"""Lambdas per anchor (log grid over the box)."""
+
+
+@dataclass
+class Targets:
+    """Distillation targets, one row per setting: ``lam`` (R,), ``weights`` (R, M); per expert s:
+    ``log_J`` (R, S) its log J at its best threshold, ``log_tau`` (R, S) its best threshold,
+    ``tables`` (R, S, AOI_CAP + 1, n) its per-age offsets (the whole offset, as an OffsetEstimator's)
+    and ``share`` (R, S, AOI_CAP + 1) of the silent predictions made at each age (the table's weights)."""
+
+    lam: torch.Tensor
+    weights: torch.Tensor
+    log_J: torch.Tensor
+    log_tau: torch.Tensor
+    tables: torch.Tensor
+    share: torch.Tensor
+
+    def __len__(self) -> int:
+        return self.lam.shape[0]
+
+    @classmethod
+    def cat(cls, parts: list["Targets"]) -> "Targets":
+        return cls(*(torch.cat([getattr(p, f) for p in parts]) for f in
+                     ("lam", "weights", "log_J", "log_tau", "tables", "share")))
+
+    @property
+    def regret(self) -> torch.Tensor:
+        """(R, S) each expert's relative excess J over the best one at the row's setting."""
+        return torch.exp(self.log_J - self.log_J.min(1, keepdim=True).values) - 1
+
+    def last(self, count: int) -> "Targets":
+        return Targets(*(getattr(self, f)[-count:] for f in ("lam", "weights", "log_J", "log_tau", "tables", "share")))
+
+
+def simplex_lattice(box: Box, steps: int) -> list[tuple[float, ...]]:
+    """Weights on the lattice ``k / steps`` of the simplex that lie inside the box's bounds."""
+    M = box.modes
+    out = []
+
+    def rec(prefix, left):
+        if len(prefix) == M - 1:
+            out.append(prefix + (left,))
+            return
+        for k in range(left + 1):
+            rec(prefix + (k,), left - k)
+    rec((), steps)
+    pts = [tuple(k / steps for k in p) for p in out]
+    return [p for p in pts if all(a - 1e-9 <= v <= b + 1e-9 for v, a, b in zip(p, box.weight_lo, box.weight_hi))]
+
+
+def anchor_taus(box: Box, count: int = ANCHOR_TAUS) -> np.ndarray:
+    return np.geomspace(0.05, 50.0 * max(box.lam[1], 1.0), count).astype(np.float32)
+
+
+ANCHOR_EVAL_EPISODES = 64
+"""Episodes (seed + ANCHOR_EVAL_SEED, not the fit's) on which each anchor's starts and thresholds are scored."""
+ANCHOR_EVAL_SEED = 3_000_017
+
+
+def fit_anchor(scenario: Scenario, taus: np.ndarray, lams: np.ndarray, seed: int = 0):
+    """One anchor at the lambdas ``lams``: J (L, S) of each start at its best threshold, log tau (L, S)
+    (the vertex of a parabola in log tau through the best grid point and its neighbours), the offsets
+    (L, S, A, n) and the share of silent predictions made at each age (L, S, A)."""
+    f = fit(scenario, taus, seed=seed)
+    S, K = f.offsets.shape[:2]
+    blocks, N = S * K, ANCHOR_EVAL_EPISODES
+    draws = draw(scenario, N, EVAL_HORIZON, seed + ANCHOR_EVAL_SEED).repeat(blocks)
+    est = OffsetEstimator(scenario.system, f.offsets.reshape(blocks, AOI_CAP + 1, -1).repeat_interleave(N, dim=0))
+    sched = ThresholdScheduler(torch.as_tensor(np.tile(taus, S)).repeat_interleave(N))
+    with torch.inference_mode():
+        record = simulate(scenario, sched, est, draws)
+        costs = Costs.of(record, blocks)
+        used = (record.delta[1:] < 0.5).double()
+        cell = (torch.arange(blocks * N) // N) * (AOI_CAP + 1) + record.aoi[:-1].clamp(max=AOI_CAP)
+        visits = torch.zeros(blocks * (AOI_CAP + 1), dtype=torch.float64).index_add_(0, cell.reshape(-1), used.reshape(-1))
+    visits = visits.reshape(S, K, AOI_CAP + 1)
+    J = torch.as_tensor(np.stack([costs.costs(lam).mean(1).reshape(S, K) for lam in lams]))  # (L, S, K)
+    k = J.argmin(-1)                                                                           # (L, S)
+    Jbest = J.min(-1).values
+    vertex = _vertex(J, torch.log(torch.as_tensor(taus, dtype=torch.float64)))
+    ss = torch.arange(S)[None, :]
+    share = visits[ss, k]
+    share = share / share.sum(-1, keepdim=True).clamp(min=1.0)
+    return Jbest, vertex, f.offsets[ss, k], share.float()
+
+
+def make_anchors(scenario: Scenario, box: Box, steps: int, lams: int = ANCHOR_LAMS, seed: int = 0,
+                 progress: Callable[[int, int], None] | None = None, taus: int = ANCHOR_TAUS) -> Targets:
+    """Offset + threshold fitted at the weights of :func:`simplex_lattice` (``steps``), read at ``lams``
+    lambdas of a log grid over the box."""
+    taus = anchor_taus(box, taus)
+    lam_grid = np.geomspace(box.lam[0], box.lam[1], lams)
+    rows = {k: [] for k in ("lam", "weights", "J", "log_tau", "tables", "share")}
+    lattice = simplex_lattice(box, steps)
+    for i, w in enumerate(lattice):
+        J, lt, tab, share = fit_anchor(scenario.with_weights(w), taus, lam_grid, seed)
+        rows["share"].append(share)
+        rows["lam"].append(torch.as_tensor(lam_grid))
+        rows["weights"].append(torch.tensor(w, dtype=torch.float64).expand(lams, -1))
+        rows["J"].append(J)
+        rows["log_tau"].append(lt)
+        rows["tables"].append(tab)
+        if progress is not None:
+            progress(i + 1, len(lattice))
+    cat = {k: torch.cat(v) for k, v in rows.items()}
+    return Targets(cat["lam"], cat["weights"], torch.log(cat["J"]).float(), cat["log_tau"].float(),
+                   cat["tables"].float(), cat["share"])
+
+
+def distill(pair: ConditionedPair, targets: Targets, steps: int = 1500, batch: int = 256, lr: float = 3e-3,
+            generator: torch.Generator | None = None, anneal: bool = True) -> dict:
+    """Fit the gate (each expert's log J relative to the others at the setting: the gate picks the
+    lowest), the quad head (log tau) and the table head (share-weighted offsets) to ``targets``; the
+    threshold and offsets of an expert count where it is near the best (RELEVANCE); the two nets are
+    left as they are."""
+    gen = generator if generator is not None else make_generator(0)
+    phi = pair.box.features(targets.lam, targets.weights)
+    rel_J = targets.log_J - targets.log_J.mean(1, keepdim=True)
+    relevance = torch.exp(-targets.regret / RELEVANCE)                                    # (R, S)
+    scale = pair.e_scale
+    # the table head holds the offsets beyond the linear estimator's G E_c[w] (added in both forms)
+    offsets = targets.tables - pair.mean_offset(targets.weights)[:, None, None, :]
+    params = list(pair.gate.parameters()) + list(pair.quad_head.parameters()) + list(pair.table_head.parameters())
+    opt = torch.optim.Adam(params, lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps) if anneal else None
+    R, S = len(targets), len(pair.experts)
+    losses = {}
+    for step in range(steps):
+        idx = torch.randint(R, (min(batch, R),), generator=gen)
+        ctx = torch.cat((phi[idx], torch.zeros(len(idx), S)), dim=-1)
+        pred = forward_linears(pair.gate, phi[idx])
+        w = relevance[idx]
+        gate_loss = ((w + GATE_FLOOR) * (pred - pred.mean(1, keepdim=True) - rel_J[idx]) ** 2).mean() / GATE_SCALE ** 2
+        tau_loss = (w * (pair.log_tau(ctx) - targets.log_tau[idx]) ** 2).sum() / w.sum()
+        sq = (((pair.tables(ctx, targets.weights[idx]) - offsets[idx]) / scale) ** 2).mean(-1)   # (B, S, A)
+        table_loss = (w * ((targets.share[idx] + 1e-3) * sq).sum(-1)).sum() / w.sum()
+        loss = gate_loss + tau_loss + table_loss
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        if sched is not None:
+            sched.step()
+        losses = {"gate": gate_loss.item(), "log_tau": tau_loss.item(), "table": table_loss.item()}
+    with torch.no_grad():
+        _, expert = pair.context(targets.lam, targets.weights)
+        chosen = targets.regret.gather(1, expert[:, None]).squeeze(1)
+    return {**losses, "gate_regret_mean": float(chosen.mean()), "gate_regret_max": float(chosen.max())}
+
+
+RELEVANCE = 0.05
+"""An expert's threshold and offsets are fitted with weight exp(-regret / RELEVANCE) at a setting."""
+GATE_SCALE = 0.01
+"""The gate's log-J regression is scaled so that an error of 1% counts as 1 ..."""
+GATE_FLOOR = 0.02
+"""... weighted by relevance + GATE_FLOOR: the order of the experts near the best matters most."""
+
+AMBIGUOUS_POOL = 16
+"""Candidates per ambiguous setting a refinement round draws (it keeps the least sure)."""
+
+TAU_PROBES = (-0.6, -0.4, -0.2, 0.0, 0.2, 0.4, 0.6)
+"""Shifts of log tau probed around each expert's threshold in a refinement round."""
+
+
+def probe(pair: ConditionedPair, scenario: Scenario, lam: torch.Tensor, weights: torch.Tensor, episodes: int,
+          generator: torch.Generator) -> Targets:
+    """One round of the closed form, amortised over the box: at B settings, every expert with its
+    threshold moved by each of TAU_PROBES (common episodes within a setting, greedy, 500 steps). New
+    targets: each expert's regret, the parabola vertex of J over the probes (log tau) and the offsets
+    refitted by least squares on its unshifted block (:func:`calm_viz.baselines.refit`)."""
+    B, S, P, E = len(lam), len(pair.experts), len(TAU_PROBES), episodes
+    per_setting = S * P
+    draws = draw_settings(scenario, weights, E, EVAL_HORIZON, generator, repeat=per_setting)
+    block_lam = lam.repeat_interleave(per_setting)
+    block_w = weights.repeat_interleave(per_setting, dim=0)
+    block_expert = torch.arange(S).repeat_interleave(P).repeat(B)
+    block_shift = torch.tensor(TAU_PROBES, dtype=torch.float32).repeat(B * S)
+    ep = lambda v: v.repeat_interleave(E, dim=0)  # noqa: E731
+    with torch.inference_mode():
+        batch = Batch(pair, ep(block_lam), ep(block_w), ep(block_expert), ep(block_shift))
+        record = simulate(scenario, batch.scheduler, batch.estimator, draws)
+        costs = Costs.of(record, B * per_setting)
+        J = torch.as_tensor(costs.error + block_lam.numpy()[:, None] * costs.sent).mean(1).reshape(B, S, P)
+        ctx, _ = pair.context(lam, weights)
+        log_tau = pair.log_tau(ctx)                                                 # (B, S)
+        full = batch.estimator.table.reshape(B * per_setting, E, AOI_CAP + 1, -1)[:, 0] \
+            + batch.estimator.offset.reshape(B * per_setting, E, -1)[:, 0, None, :]
+        refitted = refit(scenario.system, record, full, B * per_setting).reshape(B, S, P, AOI_CAP + 1, -1)
+        used = (record.delta[1:] < 0.5).double()
+        cell = (torch.arange(record.episodes) // E) * (AOI_CAP + 1) + record.aoi[:-1].clamp(max=AOI_CAP)
+        visits = torch.zeros(B * per_setting * (AOI_CAP + 1), dtype=torch.float64).index_add_(
+            0, cell.reshape(-1), used.reshape(-1)).reshape(B, S, P, AOI_CAP + 1)
+    centre = TAU_PROBES.index(0.0)
+    log_J = torch.log(J.min(-1).values).float()
+    vertex = _vertex(J, torch.tensor(TAU_PROBES, dtype=torch.float64))
+    share = visits[:, :, centre]
+    share = (share / share.sum(-1, keepdim=True).clamp(min=1.0)).float()
+    return Targets(lam.double(), weights.double(), log_J, (log_tau.double() + vertex).float(),
+                   refitted[:, :, centre].float(), share)
+
+
+def _vertex(J: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Per row of J (..., P) on the uniform grid x (P,): the vertex of the parabola through the best
+    point and its neighbours (the best point itself at the ends or where the curve is not convex)."""
+    k = J.argmin(-1)
+    kk = k.clamp(1, len(x) - 2)
+    y0, y1, y2 = (J.gather(-1, (kk + d)[..., None]).squeeze(-1) for d in (-1, 0, 1))
+    h = float(x[1] - x[0])
+    curv = y0 - 2 * y1 + y2
+    shift = torch.where(curv > 0, 0.5 * h * (y0 - y2) / torch.where(curv > 0, curv, torch.ones_like(curv)),
+                        torch.zeros_like(curv))
+    return torch.where(k == kk, x[kk] + shift.clamp(-h, h), x[k])
+
+
+# ---------------------------------------------------------------------------------- CALM on the box
+def draw_settings(scenario: Scenario, weights: torch.Tensor, episodes: int, horizon: int,
+                  generator: torch.Generator, repeat: int = 1) -> Draws:
+    """``episodes`` episodes per setting (each with its own mixture weights), every setting's block
+    repeated ``repeat`` times (common random numbers within a setting), concatenated along N."""
+    parts = [draw(scenario.with_weights(w.tolist()), episodes, horizon, generator=generator).repeat(repeat)
+             for w in weights]
+    return Draws(*(torch.cat([getattr(d, f) for d in parts], dim=0 if f == "x0" else 1)
+                   for f in ("x0", "w", "mode", "u")))
+
+
+class ConditionedValue(nn.Module):
+    """Critic on (e, aoi, setting)."""
+
+    def __init__(self, pair: ConditionedPair, hidden: int, layers: int):
+        super().__init__()
+        self.net = mlp(pair.dim + AOI_ONEHOT + 1 + pair.n_ctx, 1, hidden, layers)
+        self.register_buffer("e_scale", pair.e_scale.clone())
+
+    def forward(self, e, aoi, ctx):
+        return forward_linears(self.net, torch.cat((e / self.e_scale, aoi_features(aoi), ctx), -1)).squeeze(-1)
+
+
+@dataclass(frozen=True)
+class ConditionedConfig:
+    """The closed-form stages of a conditioned run (the CALM stage reads a :class:`TrainConfig`:
+    ``outer_iters``, ``ppo_iters``, ``est_iters``, ``n_envs``, ``est_batch``, ``horizon``, the PPO and
+    estimator settings). Frozen and validated like TrainConfig."""
+
+    anchor_steps: int = knob(10, Bound(int, 1, 64), "Anchor weights on the simplex lattice k / anchor_steps.")
+    anchor_lams: int = knob(ANCHOR_LAMS, Bound(int, 2, 256), "Lambdas per anchor (log grid over the box).")
+    anchor_taus: int = knob(ANCHOR_TAUS, Bound(int, 3, 1024), "Thresholds in the anchors' common grid.")
+    distill_steps: int = knob(1500, ITERATIONS, "Gradient steps of the first distillation (anchors).")
+    refine_rounds: int = knob(40, ITERATIONS, "Rounds of the closed form amortised over the box (probe + distil).")
+    refine_settings: int = knob(16, Bound(int, 1, 4096), "Settings drawn per refinement round.")
+    refine_episodes: int = knob(32, EPISODES, "Episodes per setting, expert and threshold probe in a round.")
+    refine_steps: int = knob(150, ITERATIONS, "Distillation steps per refinement round.")
+    refine_memory: int = knob(16, Bound(int, 1, 100_000), "Refinement rounds whose targets are kept.")
+    block: int = knob(8, EPISODES, "Episodes per setting in CALM's rollouts (a setting per block).")
+    val_settings: int = knob(12, Bound(int, 1, 4096), "Validation settings (their own seed).")
+    val_episodes: int = knob(64, EPISODES, "Validation episodes per setting (500 steps).")
+    head_hidden: int = knob(64, HIDDEN, "Width of the gate, quad and table heads.")
+
+    def __post_init__(self):
+        for f in fields(self):
+            object.__setattr__(self, f.name, f.metadata["bound"].check(f"ConditionedConfig.{f.name}", getattr(self, f.name)))
+
+
+@dataclass
+class ConditionedResult:
+    pair: ConditionedPair
+    history: list
+    status: str
+    message: str = ""
+
+
+class _Stopped(Exception):
+    pass
+
+
+class ConditionedTrainer:
+    """One conditioned run: the closed-form stages, then CALM's alternation on the box."""
+
+    def __init__(self, scenario: Scenario, box: Box, cconfig: ConditionedConfig, config: TrainConfig,
+                 seed: int = 0, init: ConditionedPair | None = None):
+        self.scenario, self.box, self.cconfig, self.config, self.seed = scenario, box, cconfig, config, seed
+        self.gen = make_generator(seed)
+        sys = scenario.system
+        with torch.random.fork_rng(devices=[]):
+            torch.manual_seed(seed)
+            e_scale = torch.sqrt(torch.diagonal(scenario.noise.covariance()) + scenario.noise.mean() ** 2).float()
+            e_scale = e_scale * sys.noise_gain.diagonal().abs()
+            probe_draws = draw(scenario, 64, 200, generator=self.gen)
+            x = simulate(scenario, AlwaysScheduler(), ZeroMeanEstimator(sys), probe_draws).x
+            x_scale = x.reshape(-1, sys.dim).std(0).clamp(min=1e-3)
+            self.pair = ConditionedPair(scenario, box, start_offsets(scenario)[0], config.hidden, config.layers,
+                                        cconfig.head_hidden, e_scale, x_scale, config.est_inputs)
+            if init is not None:  # a warm start skips the closed-form stages
+                if init.box != box or init.scenario.system.dim != sys.dim or init.experts != self.pair.experts:
+                    raise ValueError("init: a conditioned pair for another box, system or mixture")
+                self.pair = copy.deepcopy(init)
+            self.value = ConditionedValue(self.pair, config.hidden, config.layers)
+        self.warm = init is not None
+        p = self.pair
+        self.opt_ppo = torch.optim.Adam(list(p.sched_net.parameters()) + list(p.quad_head.parameters())
+                                        + list(self.value.parameters()), lr=config.lr)
+        self.opt_est = torch.optim.AdamW(list(p.table_head.parameters()) + list(p.est_net.parameters()),
+                                         lr=config.est_lr, weight_decay=config.est_weight_decay)
+        self._validation_set()
+        self.ret_scale: float | None = None
+        self.best_score, self.best_state, self.last = math.inf, None, {}
+        self.anchors: dict = {}
+        self.steps = 0
+
+    # ---------------------------------------------------------------------------------- validation
+    def _validation_set(self) -> None:
+        """Fixed validation settings and episodes (seed + VALIDATION_SEED), with offset + threshold
+        fitted at each setting as the reference."""
+        gen = make_generator(self.seed + VALIDATION_SEED)
+        self.val_lam, self.val_w = self.box.sample(self.cconfig.val_settings, gen)
+        E, T = self.cconfig.val_episodes, self.config.val_horizon
+        self.val_draws = draw_settings(self.scenario, self.val_w, E, T, gen)
+        ref = []
+        for i, (lam, w) in enumerate(zip(self.val_lam.tolist(), self.val_w)):
+            s = self.scenario.with_lam(lam).with_weights(w.tolist())
+            ot = offset_threshold(s, seed=self.seed)
+            d = Draws(*(v[i * E:(i + 1) * E] if f == "x0" else v[:, i * E:(i + 1) * E]
+                        for f, v in zip(("x0", "w", "mode", "u"), (self.val_draws.x0, self.val_draws.w,
+                                                                   self.val_draws.mode, self.val_draws.u))))
+            costs, _ = measure(s, ot.scheduler, ot.estimator, draws=d)
+            ref.append(costs.summary(lam)["cost_mean"])
+        self.val_ref = torch.tensor(ref, dtype=torch.float64)
+
+    def validate(self) -> dict:
+        """The pair's J over the box's validation settings relative to offset + threshold there."""
+        E = self.cconfig.val_episodes
+        ep = lambda v: v.repeat_interleave(E, dim=0)  # noqa: E731
+        with torch.inference_mode():
+            b = self.pair.batch(ep(self.val_lam), ep(self.val_w))
+            rec = simulate(self.scenario, b.scheduler, b.estimator, self.val_draws)
+            costs = Costs.of(rec, len(self.val_lam))
+        J = torch.as_tensor(costs.error + self.val_lam.numpy()[:, None] * costs.sent).mean(1)
+        if not torch.isfinite(J).all():
+            raise TrainingDiverged("validation cost is NaN or inf")
+        ratio = J / self.val_ref
+        out = {"ratio_mean": float(ratio.mean()), "ratio_max": float(ratio.max()),
+               "transmission_rate": float(costs.transmission_rate.mean())}
+        self.last = out
+        if out["ratio_mean"] < self.best_score:
+            self.best_score = out["ratio_mean"]
+            self.best_state = (copy.deepcopy(self.pair.state_dict()), copy.deepcopy(self.value.state_dict()))
+        return out
+
+    # ------------------------------------------------------------------------------ closed form
+    def closed_form(self, report: Callable[[str, int, int, dict], None], stop) -> None:
+        cc = self.cconfig
+        anchors = make_anchors(self.scenario, self.box, cc.anchor_steps, cc.anchor_lams, self.seed,
+                               progress=lambda i, n: report("anchors", i, n, {}), taus=cc.anchor_taus)
+        self.anchors = {"weights": simplex_lattice(self.box, cc.anchor_steps),
+                        "lams": np.geomspace(*self.box.lam, cc.anchor_lams).tolist(),
+                        "taus": anchor_taus(self.box, cc.anchor_taus).tolist(), "seed": self.seed}
+        info = distill(self.pair, anchors, steps=cc.distill_steps, generator=self.gen)
+        report("distill", 1, 1, {**info, **self.validate()})
+        memory: list[Targets] = []
+        for r in range(1, cc.refine_rounds + 1):
+            if stop is not None and stop.is_set():
+                raise _Stopped()
+            lam, w = self.refine_settings(cc.refine_settings)
+            memory = (memory + [probe(self.pair, self.scenario, lam, w, cc.refine_episodes, self.gen)])[-cc.refine_memory:]
+            info = distill(self.pair, Targets.cat([anchors] + memory), steps=cc.refine_steps, lr=1e-3,
+                           generator=self.gen, anneal=False)
+            extra = self.validate() if r % 5 == 0 or r == cc.refine_rounds else {}
+            report("refine", r, cc.refine_rounds, {**info, **extra})
+
+    def refine_settings(self, count: int) -> tuple[torch.Tensor, torch.Tensor]:
+        """Half of a round's settings uniform on the box, half where the gate is least sure (the two
+        lowest predicted costs closest: the switch between experts must be placed well)."""
+        lam, w = self.box.sample(count - count // 2, self.gen)
+        pool_lam, pool_w = self.box.sample(AMBIGUOUS_POOL * count, self.gen)
+        with torch.no_grad():
+            pred = forward_linears(self.pair.gate, self.box.features(pool_lam, pool_w))
+            two = pred.topk(2, dim=-1, largest=False).values
+            pick = (two[:, 1] - two[:, 0]).argsort()[:count // 2]
+        return torch.cat((lam, pool_lam[pick])), torch.cat((w, pool_w[pick]))
+
+    # -------------------------------------------------------------------------------------- CALM
+    def _settings(self, episodes: int) -> tuple[torch.Tensor, torch.Tensor, Draws]:
+        blocks = max(1, episodes // self.cconfig.block)
+        lam, w = self.box.sample(blocks, self.gen)
+        draws = draw_settings(self.scenario, w, self.cconfig.block, self.config.horizon, self.gen)
+        E = self.cconfig.block
+        return lam.repeat_interleave(E), w.repeat_interleave(E, dim=0), draws
+
+    def collect(self) -> dict:
+        cfg = self.config
+        lam, w, draws = self._settings(cfg.n_envs)
+        N = lam.shape[0]
+        b = self.pair.batch(lam, w)
+        rec = simulate(self.scenario, b.scheduler, b.estimator, draws, sample=True)
+        self.steps += N * cfg.horizon
+        lam_f = lam.float()
+        rewards = -(rec.error + lam_f * rec.delta) / lam_f  # each episode in units of its own lambda
+        aoi_b = torch.cat((torch.zeros_like(rec.aoi[:1]), rec.aoi[:-1] + 1))
+        aoi_last = rec.aoi[-1] + 1
+        T = rec.horizon
+        rows = torch.arange(T * N) % N
+        ctx_t = b.ctx.expand(T, N, -1)
+        with torch.no_grad():
+            logp_old = Bernoulli(logits=b.logits(rec.e.reshape(-1, self.pair.dim), rows).reshape(T, N),
+                                 validate_args=False).log_prob(rec.delta)
+            if self.ret_scale is None:
+                _, ret0 = gae(rewards, torch.zeros_like(rewards), torch.zeros(N), cfg.gamma, 1.0)
+                self.ret_scale = max(ret0.std().item(), 1e-3)
+            values = self.value(rec.e, aoi_b, ctx_t) * self.ret_scale
+            v_last = self.value(rec.e_next, aoi_last, b.ctx) * self.ret_scale
+            adv, ret = gae(rewards, values, v_last, cfg.gamma, cfg.gae_lambda)
+        n = self.pair.dim
+        return dict(batch=b, rows=rows, e=rec.e.reshape(-1, n), aoi=aoi_b.reshape(-1), d=rec.delta.reshape(-1),
+                    logp=logp_old.reshape(-1), adv=adv.reshape(-1), ret=ret.reshape(-1) / self.ret_scale,
+                    values=values.reshape(-1) / self.ret_scale, rate=rec.delta.mean().item())
+
+    def ppo_iteration(self) -> dict:
+        data = self.collect()
+        b, rows = data["batch"], data["rows"]
+        p = self.pair
+        params = list(p.sched_net.parameters()) + list(p.quad_head.parameters()) + list(self.value.parameters())
+        stats = ppo_update(self.config, self.gen, data, lambda idx: b.logits(data["e"][idx], rows[idx]),
+                           lambda idx: self.value(data["e"][idx], data["aoi"][idx], b.ctx[rows[idx]]),
+                           params, self.opt_ppo)
+        if not all(torch.isfinite(q).all() for q in params):
+            raise TrainingDiverged("scheduler parameters became NaN or inf")
+        return {**stats, "train_transmission_rate": data["rate"]}
+
+    def estimator_iteration(self) -> dict:
+        cfg = self.config
+        lam, w, draws = self._settings(cfg.est_batch)
+        b = self.pair.batch(lam, w)
+        rec = simulate(self.scenario, b.scheduler, b.estimator, draws, sample=cfg.est_sample, grad=True)
+        self.steps += lam.shape[0] * cfg.horizon
+        weights = cfg.est_discount ** torch.arange(rec.horizon, dtype=torch.float32)
+        per_episode = (weights[:, None] * (rec.error + lam.float() * rec.delta)).sum(0) / lam.float()
+        loss = per_episode.mean() / cfg.horizon
+        if not torch.isfinite(loss):
+            raise TrainingDiverged("estimator loss is NaN or inf")
+        params = list(self.pair.table_head.parameters()) + list(self.pair.est_net.parameters())
+        self.opt_est.zero_grad()
+        loss.backward()
+        nn.utils.clip_grad_norm_(params, cfg.max_grad_norm)
+        self.opt_est.step()
+        if not all(torch.isfinite(q).all() for q in params):
+            raise TrainingDiverged("estimator parameters became NaN or inf")
+        return {"loss": loss.item(), "train_transmission_rate": rec.delta.mean().item()}
+
+    # --------------------------------------------------------------------------------------- run
+    def run(self, callback: Callable[[dict], None] | None = None, stop: threading.Event | None = None
+            ) -> ConditionedResult:
+        cfg = self.config
+        history: list[dict] = []
+        t0 = time.perf_counter()
+
+        def report(phase, it, total, extra):
+            prog = {"phase": phase, "iteration": it, "total": total, "elapsed_s": time.perf_counter() - t0,
+                    "best_ratio": self.best_score if math.isfinite(self.best_score) else None, **self.last, **extra}
+            history.append({k: v for k, v in prog.items() if isinstance(v, (int, float, str, type(None)))})
+            if callback is not None:
+                callback(prog)
+
+        status, message = "finished", ""
+        try:
+            if self.warm:
+                report("start", 0, 0, self.validate())
+            else:
+                self.closed_form(report, stop)
+            for outer in range(1, cfg.outer_iters + 1):
+                for phase, iters, step in (("scheduler", cfg.ppo_iters, self.ppo_iteration),
+                                           ("estimator", cfg.est_iters, self.estimator_iteration)):
+                    for it in range(1, iters + 1):
+                        if stop is not None and stop.is_set():
+                            raise _Stopped()
+                        extra = step()
+                        if it == iters or it % cfg.val_every == 0:
+                            extra = {**extra, **self.validate()}
+                        report(phase, it, iters, {"outer": outer, **extra})
+        except _Stopped:
+            status, message = "stopped", "stopped; kept the best pair so far"
+        except TrainingDiverged as exc:
+            status, message = "failed", f"training stopped: {exc}; kept the last good pair"
+        if self.best_state is not None:
+            self.pair.load_state_dict(self.best_state[0])
+        self.pair.eval()
+        self.pair.meta = {"config": asdict(cfg), "conditioned_config": asdict(self.cconfig), "seed": self.seed,
+                          "warm_start": self.warm,
+                          "status": status, "validation_ratio": self.best_score if math.isfinite(self.best_score) else None,
+                          "validation_settings": {"lam": self.val_lam.tolist(), "weights": self.val_w.tolist()},
+                          "anchors": self.anchors, "box": self.box.to_dict(),
+                          "train_seconds": time.perf_counter() - t0, "history": history}
+        report("done", 0, 0, {"status": status, "message": message})
+        return ConditionedResult(self.pair, history, status, message)

@@ -1,0 +1,206 @@
+"""The conditioned pair: its box, exact binding to an ordinary pair, checkpoints, and learning (tiny budgets)."""
+
+import copy
+import math
+import threading
+
+import pytest
+import torch
+
+from calm_viz.checkpoint import CheckpointError, load_conditioned, load_pair
+from calm_viz.conditioned import Box, ConditionedPair, save_conditioned
+from calm_viz.baselines import offset_threshold, start_offsets
+from calm_viz.config import get_budget
+from calm_viz.metrics import measure
+from calm_viz.rollout import draw, make_generator, simulate
+from calm_viz.scenarios import get_scenario, load_scenario_file
+from calm_viz.train_conditioned import ConditionedConfig, ConditionedTrainer, distill, make_anchors, simplex_lattice
+
+ROOT = __import__("pathlib").Path(__file__).resolve().parent.parent
+
+
+def _perturbed(scenario, box, inputs="auto", seed=1) -> ConditionedPair:
+    """A pair whose every parameter is random (the zero-initialised last layers too), so binding is
+    checked on all of them."""
+    torch.manual_seed(seed)
+    pair = ConditionedPair(scenario, box, start_offsets(scenario)[0], hidden=16, layers=2, head_hidden=16,
+                           inputs=inputs)
+    with torch.no_grad():
+        for p in pair.parameters():
+            p.add_(0.3 * torch.randn_like(p))
+    return pair
+
+
+def test_box_samples_inside_its_bounds_and_refuses_bad_bounds():
+    box = Box((0.5, 50.0), (0.1, 0.0, 0.0), (0.7, 1.0, 0.5))
+    lam, w = box.sample(500, make_generator(0))
+    assert ((lam >= 0.5) & (lam <= 50.0)).all() and torch.allclose(w.sum(1), torch.ones(500, dtype=w.dtype))
+    assert (w[:, 0] >= 0.1).all() and (w[:, 0] <= 0.7).all() and (w[:, 2] <= 0.5).all()
+    assert all(box.contains(a, b) for a, b in zip(lam.tolist(), w.tolist()))
+    assert not box.contains(0.4, [0.3, 0.3, 0.4]) and not box.contains(5.0, [0.05, 0.5, 0.45])
+    phi = box.features(lam, w)
+    assert phi.abs().max() <= 1.0 + 1e-6 and phi[:, 0].min() < -0.9 and phi[:, 0].max() > 0.9
+    with pytest.raises(ValueError, match="lam"):
+        Box((0.0, 1.0), (0.0, 0.0), (1.0, 1.0))
+    with pytest.raises(ValueError, match="mode 2"):
+        Box((0.1, 1.0), (0.0, 0.5), (1.0, 0.4))
+    with pytest.raises(ValueError, match="no point of the simplex"):
+        Box((0.1, 1.0), (0.6, 0.6), (1.0, 1.0))
+    assert Box.from_dict(box.to_dict()) == box
+
+
+def test_simplex_lattice_respects_the_bounds():
+    pts = simplex_lattice(Box((1.0, 2.0), (0.2, 0.0), (0.7, 1.0)), 10)
+    assert [round(p[0], 6) for p in pts] == [0.2, 0.3, 0.4, 0.5, 0.6, 0.7]
+    assert len(simplex_lattice(Box.full((1.0, 2.0), 3), 4)) == 15
+
+
+@pytest.mark.parametrize("name, inputs", [("pendulum-3mode", "auto"), ("vdp-2mode", "auto"),
+                                          ("pendulum-2mode", "paper")])
+def test_a_bound_pair_is_exactly_the_batched_pair_at_its_setting(name, inputs):
+    """Binding folds the setting into first-layer biases, the quad head and the age table: the ordinary
+    pair it returns decides and predicts as the batched conditioned networks do (mutation: fold the
+    context columns into the bias with the wrong sign: this fails)."""
+    s = get_scenario(name)
+    box = Box.full((0.5, 50.0), s.noise.n_modes)
+    pair = _perturbed(s, box, inputs)
+    lam, w = box.sample(3, make_generator(3))
+    for i in range(3):
+        bound = pair.at(float(lam[i]), w[i].tolist())
+        draws = draw(bound.scenario, 8, 60, seed=i)
+        batch = pair.batch(lam[i].expand(8), w[i].expand(8, -1))
+        with torch.no_grad():
+            ref = simulate(bound.scenario, bound.scheduler, bound.estimator, draws)
+            got = simulate(bound.scenario, batch.scheduler, batch.estimator, draws)
+        assert torch.allclose(ref.prob, got.prob, atol=1e-5) and torch.equal(ref.delta, got.delta)
+        assert torch.allclose(ref.xhat, got.xhat, atol=1e-4, rtol=1e-4)
+        assert bound.meta["expert"] == pair.experts[int(batch.expert[0])]
+
+
+def test_the_linear_expert_is_exactly_threshold_plus_linear():
+    s = get_scenario("pendulum-2mode")
+    pair = _perturbed(s, Box.full((0.5, 50.0), 2))
+    ctx, _ = pair.context(torch.tensor([3.0]), torch.tensor([[0.4, 0.6]]))
+    table = pair.tables(ctx, torch.tensor([[0.4, 0.6]], dtype=torch.float64))[0]
+    assert pair.experts[0].startswith("linear") and table[0].abs().max() == 0
+    assert table[1:].abs().max() > 0.01
+
+
+def test_checkpoint_round_trip_binds_at_the_scenario_and_refuses_outside_the_box(tmp_path):
+    s = get_scenario("pendulum-2mode")
+    pair = _perturbed(s, Box.full((0.5, 50.0), 2))
+    pair.meta = {"note": "kept"}
+    path = save_conditioned(pair, tmp_path / "c.safetensors")
+    target = s.with_lam(7.0).with_weights([0.65, 0.35])
+    loaded = load_pair(path, target)
+    direct = pair.at(7.0, [0.65, 0.35])
+    e = torch.randn(50, 2) * 3
+    aoi = torch.randint(0, 30, (50,))
+    with torch.no_grad():
+        assert torch.equal(loaded.scheduler.transmit_prob(e), direct.scheduler.transmit_prob(e))
+        assert torch.equal(loaded.estimator(e, aoi), direct.estimator(e, aoi))
+    assert loaded.scenario.lam == 7.0 and loaded.meta["note"] == "kept" and loaded.meta["kind"] == "conditioned"
+    assert load_conditioned(path).box == pair.box
+    with pytest.raises(CheckpointError, match="outside the pair's box"):
+        load_pair(path, s.with_lam(80.0))
+    other = get_scenario("pendulum-3mode")
+    with pytest.raises(CheckpointError, match="other mixture modes"):
+        load_pair(path, other.with_lam(7.0))
+    with pytest.raises(CheckpointError, match="not a conditioned pair"):
+        load_conditioned(ROOT / "pretrained" / "pendulum-2mode.safetensors")
+    raw = bytearray(path.read_bytes())
+    raw[-3] ^= 0xFF  # a weight byte
+    (tmp_path / "bad.safetensors").write_bytes(bytes(raw))
+    with pytest.raises(CheckpointError, match="checksum"):
+        load_pair(tmp_path / "bad.safetensors", target)
+
+
+SCALAR = ROOT / "examples" / "cases" / "scalar-bimodal.toml"
+
+
+def test_distilling_the_anchors_learns_the_closed_form_at_them():
+    """The first stage alone: at the anchors' settings the bound pair comes near the best offset +
+    threshold start found there, far better than the untrained networks (mutation: drop the table
+    loss, or make the gate pick the highest predicted cost: this fails)."""
+    s = load_scenario_file(SCALAR)
+    box = Box.full((2.0, 30.0), 2)
+    anchors = make_anchors(s, box, steps=2, lams=3, taus=12)
+    torch.manual_seed(0)
+    pair = ConditionedPair(s, box, start_offsets(s)[0], 16, 1, 32)
+    untrained = copy.deepcopy(pair)
+    distill(pair, anchors, steps=400)
+    ours, raw = [], []
+    for lam, w, best in zip(anchors.lam.tolist(), anchors.weights.tolist(), anchors.log_J.min(1).values.exp().tolist()):
+        target = s.with_lam(lam).with_weights(w)
+        for out, p in ((ours, pair), (raw, untrained)):
+            bound = p.at(lam, w)
+            out.append(measure(target, bound.scheduler, bound.estimator, episodes=32, seed=3)[0].summary(lam)["cost_mean"]
+                       / best)
+    assert sorted(ours)[len(ours) // 2] < 1.03 and max(ours) < 1.1, ours
+    assert sum(raw) / len(raw) > sum(ours) / len(ours) + 0.3, (raw, ours)
+
+
+PLUMBING = ConditionedConfig(anchor_steps=1, anchor_lams=3, anchor_taus=8, distill_steps=20, refine_rounds=1,
+                             refine_settings=2, refine_episodes=4, refine_steps=5, val_settings=1, val_episodes=8,
+                             head_hidden=8)
+PLUMBING_CFG = dict(outer_iters=1, ppo_iters=1, est_iters=1, horizon=20, val_horizon=80, n_envs=16, est_batch=16,
+                    hidden=8)
+
+
+def _plumbing_run(**kw):
+    s = load_scenario_file(SCALAR)
+    box = Box.full((2.0, 30.0), 2)
+    return ConditionedTrainer(s, box, PLUMBING, get_budget("tiny", **PLUMBING_CFG), seed=0).run(**kw)
+
+
+def test_a_conditioned_run_goes_through_every_stage_and_records_them():
+    seen = []
+    result = _plumbing_run(callback=lambda p: seen.append(p["phase"]))
+    assert result.status == "finished" and math.isfinite(result.pair.meta["validation_ratio"])
+    assert seen[0] == "anchors" and seen[-1] == "done"
+    assert {"anchors", "distill", "refine", "scheduler", "estimator"} <= set(seen)
+    meta = result.pair.meta
+    assert meta["conditioned_config"]["anchor_steps"] == 1 and meta["seed"] == 0 and meta["warm_start"] is False
+    assert len(meta["validation_settings"]["lam"]) == 1 and len(meta["anchors"]["weights"]) == 2
+    assert meta["box"] == {"lam": [2.0, 30.0], "weight_lo": [0.0, 0.0], "weight_hi": [1.0, 1.0]}
+    assert len(meta["anchors"]["taus"]) == 8 and [h["phase"] for h in meta["history"]] == seen
+
+
+def test_a_stopped_run_keeps_its_best_pair():
+    stop = threading.Event()
+
+    def callback(p):
+        if p["phase"] == "refine":
+            stop.set()
+    result = _plumbing_run(callback=callback, stop=stop)
+    assert result.status == "stopped" and result.pair.meta["validation_ratio"] is not None
+    assert not any(h["phase"] in ("scheduler", "estimator") for h in result.history)
+
+
+TINY = ConditionedConfig(anchor_steps=4, anchor_lams=5, anchor_taus=28, distill_steps=300, refine_rounds=3,
+                         refine_settings=6, refine_episodes=12, refine_steps=60, val_settings=2, val_episodes=24,
+                         head_hidden=32)
+
+
+@pytest.mark.slow
+def test_a_tiny_run_learns_the_closed_form_across_the_box():
+    """On held-out settings (their own seed) the trained pair is near offset + threshold fitted at each
+    setting and far better than the untrained pair (threshold + linear with random thresholds)."""
+    s = load_scenario_file(SCALAR)
+    box = Box.full((1.0, 40.0), 2)
+    cfg = get_budget("tiny", outer_iters=1, ppo_iters=2, est_iters=3, horizon=40, val_horizon=160)
+    result = ConditionedTrainer(s, box, TINY, cfg, seed=0).run()
+    assert result.status == "finished"
+    torch.manual_seed(0)
+    untrained = ConditionedPair(s, box, start_offsets(s)[0], 32, 1, 32)
+    lam, w = box.sample(5, make_generator(424242))
+    ours, raw = [], []
+    for a, b in zip(lam.tolist(), w.tolist()):
+        target = s.with_lam(a).with_weights(b)
+        ot = offset_threshold(target)
+        ref = measure(target, ot.scheduler, ot.estimator, episodes=64, seed=5)[0].summary(a)["cost_mean"]
+        for out, pair in ((ours, result.pair), (raw, untrained)):
+            p = pair.at(a, b)
+            out.append(measure(target, p.scheduler, p.estimator, episodes=64, seed=5)[0].summary(a)["cost_mean"] / ref)
+    assert sorted(ours)[2] < 1.03 and max(ours) < 1.15, ours
+    assert sum(raw) / len(raw) > sum(ours) / len(ours) + 0.2, (raw, ours)

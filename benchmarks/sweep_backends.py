@@ -17,7 +17,7 @@ import time
 from dataclasses import fields
 from pathlib import Path
 
-from calm_viz import sweep
+from calm_viz import sweep, tasks
 from calm_viz.train import TrainConfig
 
 
@@ -45,7 +45,7 @@ def main():
     rounds = 3
     with tempfile.TemporaryDirectory() as tmp:
         d = Path(tmp)
-        pool = sweep.LocalBackend(2)
+        pool = tasks.LocalBackend(2)
         local_cold = timed(lambda: sweep.run_sweep(runs(0), d / "l0", backend=pool, quiet=True))
         t0 = time.perf_counter()
         ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False, configure_logging=False)

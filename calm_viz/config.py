@@ -114,6 +114,10 @@ def knob(default, bound: Bound, doc: str):
     return field(default=default, metadata={"bound": bound, "doc": doc})
 
 
+SEED = Bound(int, 0, SEED_MAX)
+"""Every seed: the CLI's ``--seed``, the dashboard's Seed box, a sweep run, :class:`~calm_viz.app.settings.Settings`."""
+LAM = Bound(float, 0.0, LAM_MAX)
+"""Every lambda: :class:`~calm_viz.scenarios.Scenario`, the CLI's ``--lam``, the dashboard's lambda box."""
 NONNEG_INT = Bound(int, 0)
 POSITIVE_INT = Bound(int, 1)
 ITERATIONS = Bound(int, 0, 1_000_000)

@@ -213,18 +213,18 @@ def _build_entry(spec: Spec) -> dict:
 def rebuild_all(jobs: int = 2, only: list[str] | None = None) -> int:
     """Retrain every pretrained pair (or those named in ``only``) with ``jobs`` processes.
 
-    A sweep (:func:`calm_viz.sweep.run_tasks`, local process pool) of :func:`build_one` over
+    Tasks (:func:`calm_viz.tasks.run_tasks`, local process pool) of :func:`build_one` over
     :func:`specs`: a failed pair is reported and keeps its old entry, the others are still rebuilt;
     Ctrl-C keeps the pairs finished so far. The index is written in :func:`specs` order either way."""
     import tempfile
 
-    from .sweep import run_tasks
+    from .tasks import run_tasks
 
     todo = specs()
     if only:
         unknown = set(only) - {s.name for s in todo}
         if unknown:
-            raise SystemExit(f"unknown pretrained entries: {', '.join(sorted(unknown))}; "
+            raise ValueError(f"unknown pretrained entries: {', '.join(sorted(unknown))}; "
                              f"valid: {', '.join(s.name for s in todo)}")
         todo = [s for s in todo if s.name in only]
     # the slow (full CALM) pairs first, so the two processes finish together

@@ -233,7 +233,7 @@ def run(scenarios=PRESET_NAMES, episodes: int = 200, seed: int = 0, out: Path | 
             add_sweep_front(res, sweep, episodes, seed)
         results.append(res)
         if not quiet:
-            print(_console_block(res), flush=True)
+            print(console_block(res), flush=True)
     meta = {"episodes": episodes, "seed": seed, "seconds": round(time.perf_counter() - t0, 1)}
     if out is not None:
         out.mkdir(parents=True, exist_ok=True)
@@ -249,7 +249,7 @@ def run(scenarios=PRESET_NAMES, episodes: int = 200, seed: int = 0, out: Path | 
     return results
 
 
-def _console_block(res: dict) -> str:
+def console_block(res: dict) -> str:
     lines = [f"== {res['scenario']} (lambda {res['lam']:g}, {res['episodes']} episodes, seed {res['seed']})"]
     for key, label in ROW_LABELS.items():
         if key in res["rows"]:
@@ -266,38 +266,15 @@ def _console_block(res: dict) -> str:
     return "\n".join(lines)
 
 
-def cmd_reproduce(args) -> int:
-    """``calm-viz reproduce`` (its flags are in :mod:`calm_viz.cli`)."""
-    from .cli import CliError
-
-    if args.sweep is not None and not (args.sweep / "results.jsonl").is_file():
-        raise CliError(f"--sweep {str(args.sweep)!r} is not a sweep directory (no results.jsonl)")
-    try:
-        if args.scenario_file is not None:
-            return _cmd_file(args)
-        run(args.scenario, args.episodes, args.seed, args.out, args.figures, sweep=args.sweep)
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
-    return 0
-
-
-def _cmd_file(args) -> int:
-    """``reproduce --scenario-file F --pair P``: the table for a user scenario and its pair."""
-    from .checkpoint import load_pair
-    from .cli import CliError
-    from .scenarios import load_scenario_file
-
-    if args.pair is None:
-        raise CliError("--scenario-file needs --pair PATH (a pair trained with calm-viz train --scenario-file)")
-    scenario = load_scenario_file(args.scenario_file)
-    pair = load_pair(args.pair, scenario=scenario)
-    res = reproduce_scenario(scenario.name, args.episodes, args.seed, [], scenario=scenario, pair=pair,
-                             pair_name=str(args.pair))
-    print(_console_block(res), flush=True)
-    if args.out is not None:
-        args.out.mkdir(parents=True, exist_ok=True)
-        meta = {"episodes": args.episodes, "seed": args.seed}
-        (args.out / f"reproduce-{scenario.name}.md").write_text(markdown([res], meta))
-        with open(args.out / f"reproduce-{scenario.name}.json", "w") as f:
+def run_file(scenario, pair, pair_name: str, episodes: int = 200, seed: int = 0, out: Path | None = None) -> dict:
+    """The table for a user's scenario (not a preset) and its trained pair, printed and, with ``out``,
+    written as ``reproduce-NAME.md`` and ``reproduce-NAME.json``."""
+    res = reproduce_scenario(scenario.name, episodes, seed, [], scenario=scenario, pair=pair, pair_name=pair_name)
+    print(console_block(res), flush=True)
+    if out is not None:
+        out.mkdir(parents=True, exist_ok=True)
+        meta = {"episodes": episodes, "seed": seed}
+        (out / f"reproduce-{scenario.name}.md").write_text(markdown([res], meta))
+        with open(out / f"reproduce-{scenario.name}.json", "w") as f:
             json.dump({"meta": meta, "results": [res]}, f, indent=1)
-    return 0
+    return res

@@ -20,8 +20,8 @@ Output: one directory ::
 * **Ctrl-C** (or SIGTERM) stops the workers and keeps every finished row (rows are appended and fsynced one by one;
   a half-written last line from a killed process is ignored by :func:`load_results`).
 * **Backends**: ``local`` (default; a process pool, spawn context, no extra dependency) and ``ray``
-  (extra ``[ray]``; ``--address`` joins a cluster, default a local instance). Both go through
-  :func:`run_tasks`, the same submit loop; ``calm-viz train --all`` (pretrained.rebuild_all) uses it too.
+  (extra ``[ray]``; ``--address`` joins a cluster, default a local instance), both through
+  :func:`calm_viz.tasks.run_tasks`, the same submit loop ``calm-viz train --all`` uses.
 
 For the dashboard and ``calm-viz reproduce --sweep DIR``: :func:`load_results` and
 :func:`front_entries` (the finished runs on one system and mixture at any lambda, as index-like entries
@@ -32,19 +32,14 @@ This module imports neither torch nor the extras at import time.
 
 from __future__ import annotations
 
-import concurrent.futures as cf
 import hashlib
 import itertools
 import json
 import os
-import socket
-import sys
-import time
-import traceback
-from dataclasses import dataclass, field
-from datetime import datetime, timezone
 from pathlib import Path
-from typing import Any, Callable
+
+from .config import SEED, Bound
+from .tasks import BACKENDS, Summary, read_rows, run_tasks
 
 RESULTS_FILE = "results.jsonl"
 """The results table inside a sweep directory (JSON lines)."""
@@ -52,7 +47,6 @@ CHECKPOINT_DIR = "checkpoints"
 """Where each run's pair is saved, as NAME.safetensors."""
 MANIFEST_FILE = "sweep.json"
 """The study's runs as last submitted."""
-BACKENDS = ("local", "ray")
 DOC_KEYS = ("scenario", "lam", "weights", "flip", "seed", "budget", "overrides", "system", "eval_episodes", "runs")
 """Keys of a sweep file (and of each entry of its ``runs`` list, except ``runs``)."""
 DEFAULT_EVAL_EPISODES = 200
@@ -81,7 +75,7 @@ def make_run(scenario, *, budget: str = "tiny", overrides: dict | None = None, s
     """One run as a JSON-ready dict (validated here, before anything is submitted)."""
     from dataclasses import asdict
 
-    from .config import NONNEG_INT, Bound, get_budget
+    from .config import get_budget
 
     overrides = dict(overrides or {})
     get_budget(budget)  # an unknown budget is reported as itself, not as an override
@@ -89,7 +83,7 @@ def make_run(scenario, *, budget: str = "tiny", overrides: dict | None = None, s
         cfg = get_budget(budget, **overrides)
     except ValueError as exc:  # the field's error, named
         raise ValueError(f"bad config override ({exc})") from None
-    NONNEG_INT.check("seed", seed)
+    SEED.check("seed", seed)
     Bound(int, 2).check("eval_episodes", eval_episodes)
     record = scenario.to_dict()
     body = {"scenario": record, "budget": budget, "overrides": overrides, "seed": seed, "eval_episodes": eval_episodes}
@@ -233,335 +227,11 @@ def _write_checkpoint(directory: Path, record: dict) -> dict:
     return record
 
 
-# ------------------------------------------------------------------------------------------- runner
-def _call(fn: Callable[[Any], dict], payload) -> dict:
-    """Run one task in a worker; an exception becomes a ``failed`` result (never raised)."""
-    t0 = time.perf_counter()
-    try:
-        out = fn(payload)
-        status, extra = "finished", dict(out or {})
-    except Exception as exc:  # noqa: BLE001 - a failed run is recorded, the others go on
-        status = "failed"
-        extra = {"error": f"{type(exc).__name__}: {exc}", "traceback": traceback.format_exc(limit=20)}
-    return {"status": status, **extra, "wall_s": round(time.perf_counter() - t0, 3),
-            "finished_at": datetime.now(timezone.utc).isoformat(timespec="seconds"),
-            "worker": f"{socket.gethostname()}:{os.getpid()}"}
-
-
-def _ignore_sigint() -> None:
-    import signal
-
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and ends the workers
-
-
-class LocalBackend:
-    """A process pool (spawn context: a clean interpreter per worker, no inherited torch state)."""
-
-    name = "local"
-
-    def __init__(self, jobs: int):
-        self.jobs = jobs
-        self.pool = self._new_pool()
-        self.started: set = set()  # futures seen running: the suspects when a worker dies
-
-    def _new_pool(self):
-        import multiprocessing as mp
-
-        return cf.ProcessPoolExecutor(max_workers=self.jobs, mp_context=mp.get_context("spawn"),
-                                      initializer=_ignore_sigint)
-
-    def submit(self, fn, payload):
-        try:
-            return self.pool.submit(_call, fn, payload)
-        except cf.process.BrokenProcessPool:  # a worker died earlier: start a new pool
-            self.pool.shutdown(wait=False, cancel_futures=True)
-            self.pool = self._new_pool()
-            return self.pool.submit(_call, fn, payload)
-
-    def wait(self, handles, timeout: float):
-        done, _ = cf.wait(handles, timeout=timeout, return_when=cf.FIRST_COMPLETED)
-        self.started.update(h for h in handles if h.running())
-        return done
-
-    def result(self, handle) -> dict:
-        suspect = handle in self.started
-        self.started.discard(handle)
-        try:
-            return handle.result()
-        except cf.process.BrokenProcessPool as exc:  # a worker process died (killed, out of memory, crashed)
-            return {"status": "failed", "error": f"worker died: {exc}", "worker_died": "suspect" if suspect else "queued"}
-        except Exception as exc:  # noqa: BLE001
-            return {"status": "failed", "error": f"{type(exc).__name__}: {exc}"}
-
-    def shutdown(self, cancel: bool = False) -> None:
-        if cancel:
-            procs = list(getattr(self.pool, "_processes", {}).values())
-            self.pool.shutdown(wait=False, cancel_futures=True)
-            for p in procs:
-                if p.is_alive():
-                    p.terminate()
-            for p in procs:
-                p.join(timeout=5)
-        else:
-            self.pool.shutdown(wait=True)
-
-
-class RayBackend:
-    """Ray tasks (one CPU each): a local instance with ``jobs`` CPUs, or the cluster at ``address``."""
-
-    name = "ray"
-
-    def __init__(self, jobs: int, address: str | None = None):
-        try:
-            import ray
-        except ModuleNotFoundError:
-            raise ValueError("the ray backend needs the [ray] extra: pip install 'calm_viz[ray]'") from None
-        self.ray = ray
-        self.started = False
-        if not ray.is_initialized():
-            kw = {"num_cpus": jobs} if address is None else {"address": address}
-            ray.init(include_dashboard=False, log_to_driver=False, configure_logging=False, **kw)
-            self.started = True
-        self.remote = ray.remote(num_cpus=1, max_retries=0)(_call)
-
-    def submit(self, fn, payload):
-        return self.remote.remote(fn, payload)
-
-    def wait(self, handles, timeout: float):
-        done, _ = self.ray.wait(list(handles), num_returns=1, timeout=timeout)
-        return done
-
-    def result(self, handle) -> dict:
-        try:
-            return self.ray.get(handle)
-        except Exception as exc:  # noqa: BLE001 - the worker died or the task was lost
-            return {"status": "failed", "error": f"ray task failed: {type(exc).__name__}: {exc}"}
-
-    def shutdown(self, cancel: bool = False, handles=()) -> None:
-        if cancel:
-            for h in handles:
-                self.ray.cancel(h, force=True)
-        if self.started:
-            self.ray.shutdown()
-
-
-def make_backend(backend: str, jobs: int, address: str | None = None):
-    if backend == "local":
-        if address is not None:
-            raise ValueError("--address is for the ray backend")
-        return LocalBackend(jobs)
-    if backend == "ray":
-        return RayBackend(jobs, address)
-    raise ValueError(f"unknown backend {backend!r}; valid: {', '.join(BACKENDS)}")
-
-
-@dataclass
-class Summary:
-    """What a call of :func:`run_tasks` did."""
-
-    finished: list = field(default_factory=list)
-    failed: list = field(default_factory=list)
-    skipped: list = field(default_factory=list)
-    """Names of the tasks already finished in the results table."""
-    interrupted: bool = False
-    seconds: float = 0.0
-
-    @property
-    def exit_code(self) -> int:
-        return 130 if self.interrupted else (1 if self.failed else 0)
-
-
-def _append(path: Path, row: dict) -> None:
-    with open(path, "a", encoding="utf-8") as f:
-        f.write(json.dumps(row, default=str) + "\n")
-        f.flush()
-        os.fsync(f.fileno())
-
-
-def _lock(directory: Path):
-    import fcntl
-
-    f = open(directory / ".lock", "w")
-    try:
-        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-    except OSError:
-        f.close()
-        raise ValueError(f"another sweep is writing to {str(directory)!r}") from None
-    return f
-
-
-class _TermAsInterrupt:
-    """While active (in the main thread), SIGTERM is handled like Ctrl-C: the workers are ended and
-    every finished row is kept, instead of the workers outliving a killed sweep."""
-
-    def __enter__(self):
-        import signal
-        import threading
-
-        self.previous = None
-        if threading.current_thread() is threading.main_thread():
-            self.previous = signal.signal(signal.SIGTERM, self._raise)
-        return self
-
-    @staticmethod
-    def _raise(signum, frame):
-        raise KeyboardInterrupt
-
-    def __exit__(self, *exc):
-        import signal
-
-        if self.previous is not None:
-            signal.signal(signal.SIGTERM, self.previous)
-        return False
-
-
-class _TaskLoop:
-    """The submit loop of one :func:`run_tasks` call: the handles in flight, the retries of runs whose
-    worker died, and what each finished handle becomes (a row appended to ``results``, a summary entry,
-    a progress-bar update)."""
-
-    def __init__(self, fn: Callable[[Any], dict], pool, todo: list[tuple[str, Any, dict]], results: Path,
-                 summary: Summary, bar, *, desc: str, postfix: Callable[[dict], str] | None,
-                 on_result: Callable[[dict], dict] | None):
-        self.fn, self.pool, self.todo, self.results, self.summary, self.bar = fn, pool, todo, results, summary, bar
-        self.desc, self.postfix, self.on_result = desc, postfix, on_result
-        self.handles: dict = {}
-        """Each submitted handle: (name, row)."""
-        self.payloads = {name: payload for name, payload, _ in todo}
-        self.tries = dict.fromkeys(self.payloads, 1)
-        self.alone: list = []
-        """Runs that were running when a worker died: retried one at a time."""
-        self.solo: set = set()
-        """Runs submitted alone: a worker that dies now is theirs."""
-
-    def _submit(self, name: str, row: dict) -> None:
-        self.handles[self.pool.submit(self.fn, self.payloads[name])] = (name, row)
-
-    def run(self) -> None:
-        for name, _, row in self.todo:  # one submit path for every backend
-            self._submit(name, row)
-        while self.handles or self.alone:
-            if self.alone and not self.handles:
-                name, row = self.alone.pop(0)
-                self.solo.add(name)
-                self._submit(name, row)
-            for h in self.pool.wait(list(self.handles), timeout=0.5):
-                self.finish(h)
-
-    def finish(self, handle) -> None:
-        """One handle has ended: retry its run if its worker died (see :func:`run_tasks`), else record it."""
-        name, row = self.handles.pop(handle)
-        out = self.pool.result(handle)
-        if self._retried(name, row, out.pop("worker_died", None)):
-            return
-        record = self._record(name, row, out)
-        _append(self.results, record)
-        (self.summary.finished if record["status"] == "finished" else self.summary.failed).append(record)
-        if record["status"] == "failed":
-            self.bar.write(f"{self.desc}: {name} failed: {record.get('error')}")
-        elif self.postfix is not None:
-            self.bar.set_postfix_str(self.postfix(record), refresh=False)
-        self.bar.update()
-
-    def _retried(self, name: str, row: dict, died: str | None) -> bool:
-        """A run whose worker died ("suspect": it was running; "queued": it was not) is tried again,
-        three times in all: a queued one at once (its second try), a suspect one (or a third try) alone.
-        A run that was alone when its worker died is not retried."""
-        if not died or name in self.solo or self.tries[name] >= 3:
-            return False
-        self.tries[name] += 1
-        if died == "suspect" or self.tries[name] > 2:
-            self.alone.append((name, row))
-        else:
-            self._submit(name, row)
-        return True
-
-    def _record(self, name: str, row: dict, out: dict) -> dict:
-        record = {"name": name, "status": out.pop("status"), **row, **out}
-        if self.on_result is not None and record["status"] == "finished":
-            try:
-                record = self.on_result(record)
-            except Exception as exc:  # noqa: BLE001 - e.g. the checkpoint cannot be written
-                record.pop("checkpoint_bytes", None)
-                record.update(status="failed", error=f"{type(exc).__name__}: {exc}",
-                              traceback=traceback.format_exc(limit=20))
-        return record
-
-    def interrupt(self) -> None:
-        """Ctrl-C (or SIGTERM): end the workers; every finished row is already in ``results``."""
-        self.summary.interrupted = True
-        if isinstance(self.pool, RayBackend):
-            self.pool.shutdown(cancel=True, handles=list(self.handles))
-        else:
-            self.pool.shutdown(cancel=True)
-        done = self.summary.finished
-        self.bar.write(f"{self.desc}: interrupted; {len(done)} finished now "
-                       f"({len(done) + len(self.summary.skipped)} in all) kept in {self.results}")
-
-
-def _todo(tasks: list[tuple[str, Any, dict]], results: Path, summary: Summary) -> list[tuple[str, Any, dict]]:
-    """The tasks not finished in ``results`` yet; the others are listed in ``summary.skipped``."""
-    done_names = {r["name"] for r in _read_rows(results) if r.get("status") == "finished"}
-    todo = []
-    for name, payload, row in tasks:
-        if name in done_names:
-            summary.skipped.append(name)
-        else:
-            todo.append((name, payload, row))
-    return todo
-
-
-def run_tasks(fn: Callable[[Any], dict], tasks: list[tuple[str, Any, dict]], results: Path, *,
-              backend: "str | LocalBackend | RayBackend" = "local", jobs: int = 2, address: str | None = None, desc: str = "sweep",
-              unit: str = "run", quiet: bool = False, postfix: Callable[[dict], str] | None = None,
-              on_result: Callable[[dict], dict] | None = None) -> Summary:
-    """Run ``fn(payload)`` for each task ``(name, payload, row)`` not already finished in ``results``
-    (a JSON-lines table), on ``backend`` (a name, with ``jobs`` workers, or a backend object the caller
-    keeps and shuts down: its workers stay warm across calls); append ``{name, status, **row, **fn's
-    dict, wall_s, finished_at, worker}`` as each one ends. Ctrl-C ends the workers and returns with
-    ``interrupted`` set (so does SIGTERM). ``fn`` must be importable (a module-level function).
-    ``on_result(record) -> record`` runs in the driver on each finished record before it is written;
-    an exception there turns the record into a failure.
-
-    A worker process that dies (killed, out of memory) breaks the local pool and every run on it: the
-    runs that had not started are resubmitted to a new pool, the ones that were running are retried
-    one at a time, alone, so the run that kills its worker is recorded as failed and no other."""
-    from tqdm import tqdm
-
-    results = Path(results)
-    results.parent.mkdir(parents=True, exist_ok=True)
-    lock = _lock(results.parent)
-    t0 = time.perf_counter()
-    summary = Summary()
-    try:
-        todo = _todo(tasks, results, summary)
-        if not todo:
-            return summary
-        own = isinstance(backend, str)
-        pool = make_backend(backend, jobs, address) if own else backend
-        bar = tqdm(total=len(todo), desc=desc, unit=unit, disable=quiet, dynamic_ncols=True)
-        loop = _TaskLoop(fn, pool, todo, results, summary, bar, desc=desc, postfix=postfix, on_result=on_result)
-        term = _TermAsInterrupt().__enter__()
-        try:
-            loop.run()
-            if own:
-                pool.shutdown()
-        except KeyboardInterrupt:
-            loop.interrupt()
-        finally:
-            term.__exit__()
-            bar.close()
-    finally:
-        summary.seconds = time.perf_counter() - t0
-        lock.close()
-    return summary
-
-
 # ---------------------------------------------------------------------------------------- sweeps
 def run_sweep(runs: list[dict], directory, *, backend="local", jobs: int = 2, address: str | None = None,
               quiet: bool = False) -> Summary:
     """Run a study (runs from :func:`expand_grid` / :func:`runs_from_doc`) into ``directory``; see
-    :func:`run_tasks` for ``backend``."""
+    :func:`calm_viz.tasks.run_tasks` for ``backend``."""
     directory = Path(directory).resolve()
     (directory / CHECKPOINT_DIR).mkdir(parents=True, exist_ok=True)
     names = [r["name"] for r in runs]
@@ -579,29 +249,11 @@ def run_sweep(runs: list[dict], directory, *, backend="local", jobs: int = 2, ad
                      desc="sweep", quiet=quiet, postfix=postfix, on_result=lambda rec: _write_checkpoint(directory, rec))
 
 
-def _read_rows(path: Path) -> list[dict]:
-    rows = []
-    if not path.is_file():
-        return rows
-    with open(path, encoding="utf-8") as f:
-        for line in f:
-            line = line.strip()
-            if not line:
-                continue
-            try:
-                row = json.loads(line)
-            except ValueError:
-                continue  # a line cut short by a killed writer
-            if isinstance(row, dict) and isinstance(row.get("name"), str):
-                rows.append(row)
-    return rows
-
-
 def load_results(directory) -> list[dict]:
     """The results table of a sweep directory: one row per run (the latest, so a failed run that
     was retried shows its retry), in the order the runs first finished. [] when there is none."""
     latest: dict[str, dict] = {}
-    for row in _read_rows(Path(directory) / RESULTS_FILE):
+    for row in read_rows(Path(directory) / RESULTS_FILE):
         latest[row["name"]] = row
     return list(latest.values())
 
@@ -628,109 +280,3 @@ def front_entries(directory, scenario) -> list[dict]:
                     "budget": row.get("budget"), "metrics": row.get("metrics"), "scenario_record": row["scenario"],
                     "checkpoint": str(path), "wall_s": row.get("wall_s")})
     return sorted(out, key=lambda e: (e["lam"], e["seed"] if e["seed"] is not None else -1))
-
-
-# ------------------------------------------------------------------------------------------------ CLI
-def _weights_arg(text: str) -> list[float]:
-    import argparse
-
-    try:
-        w = [float(v) for v in text.split(",")]
-    except ValueError:
-        raise argparse.ArgumentTypeError(f"weights must be comma-separated numbers, e.g. 0.3,0.7; got {text!r}") from None
-    if any(not v >= 0 for v in w) or not any(v > 0 for v in w):
-        raise argparse.ArgumentTypeError(f"weights must be >= 0 with a positive sum, got {text!r}")
-    return w
-
-
-def _override_arg(text: str) -> tuple[str, Any]:
-    import argparse
-
-    key, sep, value = text.partition("=")
-    if not sep or not key:
-        raise argparse.ArgumentTypeError(f"--set takes KEY=VALUE (a TrainConfig field), got {text!r}")
-    try:
-        parsed = json.loads(value)
-    except ValueError:
-        parsed = value
-    return key.replace("-", "_"), parsed
-
-
-def register_cli(sub) -> None:
-    from .cli import _nonneg_float, _nonneg_int, _positive_int
-
-    p = sub.add_parser("sweep", help="train a study (lambda x weights x seeds x budgets) into one directory",
-                       description=__doc__.split("\n\n")[0])
-    p.add_argument("file", nargs="?", metavar="SWEEP_FILE", help="a sweep file (.json or .toml); flags override its keys")
-    p.add_argument("--out", required=True, metavar="DIR", help="the sweep directory (created; resumed if it exists)")
-    p.add_argument("--scenario", nargs="+", metavar="NAME|FILE", help="presets or scenario files")
-    p.add_argument("--lam", nargs="+", type=_nonneg_float("--lam"), metavar="LAM", help="lambdas (default: each scenario's)")
-    p.add_argument("--weights", nargs="+", type=_weights_arg, metavar="W1,W2,..",
-                   help="mixture weight vectors, e.g. 0.3,0.7 0.5,0.5 (default: each scenario's)")
-    p.add_argument("--flip", action="store_true", help="also run each weight vector reversed")
-    p.add_argument("--seed", nargs="+", type=_nonneg_int("--seed"), metavar="S", help="training seeds (default 0)")
-    p.add_argument("--budget", nargs="+", metavar="NAME", help="budgets: tiny, fast, paper (default tiny)")
-    p.add_argument("--system", default=None, help="system override for presets (e.g. vdp-literal)")
-    p.add_argument("--set", dest="overrides", action="append", type=_override_arg, default=[], metavar="KEY=VALUE",
-                   help="a TrainConfig override, e.g. --set outer_iters=0 (repeatable)")
-    p.add_argument("--eval-episodes", type=_positive_int("--eval-episodes"), default=None,
-                   help=f"episodes (seed 0) behind each run's metrics (default {DEFAULT_EVAL_EPISODES})")
-    p.add_argument("--backend", choices=BACKENDS, default="local", help="local process pool (default) or ray")
-    p.add_argument("--address", default=None, help="with --backend ray: the cluster to join (default: a local instance)")
-    p.add_argument("--jobs", type=_positive_int("--jobs"), default=2, help="workers (local) / CPUs of a local ray instance")
-    p.add_argument("--dry-run", action="store_true", help="list the runs (and which are done) and exit")
-    p.add_argument("--quiet", action="store_true", help="no progress bar")
-    p.set_defaults(func=_cmd)
-
-
-def _cmd(args) -> int:
-    from .cli import CliError
-
-    try:
-        doc = read_sweep_file(args.file) if args.file else {}
-        for key, value in (("scenario", args.scenario), ("lam", args.lam), ("weights", args.weights),
-                           ("seed", args.seed), ("budget", args.budget), ("system", args.system),
-                           ("eval_episodes", args.eval_episodes)):
-            if value is not None:
-                doc[key] = value
-        if args.flip:
-            doc["flip"] = True
-        if args.overrides:
-            doc["overrides"] = {**doc.get("overrides", {}), **dict(args.overrides)}
-        if "scenario" not in doc and not doc.get("runs"):
-            raise ValueError("give --scenario NAME|FILE or a sweep file")
-        runs = runs_from_doc(doc, f"sweep file {args.file!r}" if args.file else "sweep")
-        if args.dry_run:
-            done = {r["name"] for r in load_results(args.out) if r.get("status") == "finished"}
-            for r in runs:
-                print(f"{'done ' if r['name'] in done else 'todo '} {r['name']}")
-            print(f"{len(runs)} runs, {sum(r['name'] in done for r in runs)} done")
-            return 0
-        summary = run_sweep(runs, args.out, backend=args.backend, jobs=args.jobs, address=args.address,
-                            quiet=args.quiet)
-    except ValueError as exc:
-        raise CliError(str(exc)) from None
-    print(f"sweep {args.out}: {len(summary.finished)} finished, {len(summary.failed)} failed, "
-          f"{len(summary.skipped)} already done, in {summary.seconds:.1f} s ({args.backend})"
-          + ("; interrupted" if summary.interrupted else ""), file=sys.stderr)
-    return summary.exit_code
-
-
-def main(argv=None) -> int:
-    """``python -m calm_viz.sweep ...``: the same as ``calm-viz sweep ...``."""
-    import argparse
-
-    from .cli import CliError
-
-    parser = argparse.ArgumentParser(prog="calm-viz")
-    register_cli(parser.add_subparsers(dest="command", required=True))
-    args = parser.parse_args(["sweep", *(sys.argv[1:] if argv is None else argv)])
-    try:
-        return args.func(args)
-    except CliError as exc:
-        print(f"calm-viz sweep: error: {exc}", file=sys.stderr)
-        return 2
-
-
-if __name__ == "__main__":
-    sys.exit(main())

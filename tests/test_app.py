@@ -544,7 +544,7 @@ def test_stop_and_system_switch_end_training_within_a_second_and_keep_the_run(vd
 
 
 def test_training_progress_reaches_the_view_at_a_bounded_rate(vdp_index):
-    from calm_viz.app.worker import PROGRESS_HZ
+    from calm_viz.app.training import PROGRESS_HZ
     view = RecordingView()
     fake = FakeTrain(iterations=400, pause=0.002)
     session = Session(view, pretrained=vdp_index, train_fn=fake, get_budget=budget, **FAST)

@@ -78,7 +78,7 @@ def test_train_flags_are_generated_from_every_field():
     args = parser.parse_args(["train", "--scenario", "vdp-2mode", "--out", "x", "--gae-lambda", "0.5",
                               "--est-sample", "yes", "--hidden", "16", "--est-inputs", "bounded"])
     assert (args.gae_lambda, args.est_sample, args.hidden, args.est_inputs) == (0.5, True, 16, "bounded")
-    from calm_viz.cli import _train_config
+    from calm_viz.cli.train import _train_config
     cfg = _train_config(args)
     assert cfg == replace(BUDGETS["fast"], gae_lambda=0.5, est_sample=True, hidden=16, est_inputs="bounded")
 

@@ -372,7 +372,7 @@ def test_sigterm_during_training_saves_the_best_pair_as_stopped(tmp_path, monkey
 
 def test_a_second_ctrl_c_aborts_without_a_traceback(tmp_path, monkeypatch):
     started = _flag_training(monkeypatch, pause=0.05)  # the signals arrive while training runs
-    import calm_viz.cli as cli
+    import calm_viz.cli.train as cli
     handled = threading.Event()
     real_handle = cli._stop_on_signals._handle
 

@@ -12,7 +12,7 @@ from pathlib import Path
 
 import pytest
 
-from calm_viz import sweep
+from calm_viz import sweep, tasks
 from calm_viz.train import TrainConfig
 from calm_viz.scenarios import get_scenario
 
@@ -76,7 +76,7 @@ def test_grid_names_flips_and_sweep_files(tmp_path):
 @pytest.fixture(scope="module")
 def pool():
     """One local pool for the module: its spawned workers import torch once."""
-    backend = sweep.LocalBackend(2)
+    backend = tasks.LocalBackend(2)
     yield backend
     backend.shutdown(cancel=True)
 
@@ -169,7 +169,7 @@ def test_ctrl_c_keeps_finished_runs_and_resume_completes(tmp_path, pool):
     after its first finished run; the finished rows stay, and a second call runs only the rest."""
     lams = ["1", "2", "3", "4", "5"]
     sets = [a for k, v in SMALL.items() for a in ("--set", f"{k}={v}")]
-    cmd = [sys.executable, "-m", "calm_viz.sweep", "--out", str(tmp_path), "--scenario", "pendulum-2mode",
+    cmd = [sys.executable, "-m", "calm_viz.cli", "sweep", "--out", str(tmp_path), "--scenario", "pendulum-2mode",
            "--lam", *lams, "--eval-episodes", str(EVAL), "--jobs", "1", "--quiet", *sets]
     proc = subprocess.Popen(cmd, start_new_session=True, stderr=subprocess.PIPE, text=True)
     results = tmp_path / sweep.RESULTS_FILE
@@ -231,9 +231,9 @@ def test_runner_survives_a_dying_worker(tmp_path):
     sys.path.insert(0, str(Path(__file__).resolve().parent))
     from sweep_tasks import echo_or_crash
 
-    tasks = [("crash", {"crash": True}, {})] + [(f"ok{i}", {"value": i}, {"i": i}) for i in range(4)]
-    tasks.append(("raises", {"raise": "boom"}, {}))
-    summary = sweep.run_tasks(echo_or_crash, tasks, tmp_path / "results.jsonl", jobs=2, quiet=True)
+    todo = [("crash", {"crash": True}, {})] + [(f"ok{i}", {"value": i}, {"i": i}) for i in range(4)]
+    todo.append(("raises", {"raise": "boom"}, {}))
+    summary = tasks.run_tasks(echo_or_crash, todo, tmp_path / "results.jsonl", jobs=2, quiet=True)
     by_name = {r["name"]: r for r in sweep.load_results(tmp_path)}
     assert by_name["crash"]["status"] == "failed" and "worker died" in by_name["crash"]["error"]
     assert by_name["raises"]["status"] == "failed" and "boom" in by_name["raises"]["error"]

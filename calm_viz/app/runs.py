@@ -1,4 +1,5 @@
-"""Every pair trained in a dashboard session, kept: listed, re-selectable and savable.
+"""The pair a dashboard session shows (:class:`Current`), and every pair trained in it, kept: listed,
+re-selectable and savable.
 
 A :class:`Run` records what it was trained for (the scenario, so the system, lambda and mixture), the
 budget and seed, how far it got (iterations done of total, finished / stopped / failed) and its best
@@ -22,6 +23,22 @@ from ..scenarios import Scenario
 
 RUNS_DIR = Path(os.environ.get("CALM_VIZ_RUNS", "runs"))
 """Where saved runs go (override with the CALM_VIZ_RUNS environment variable)."""
+
+
+SOURCE_PRETRAINED, SOURCE_TRAINED, SOURCE_NONE = "pretrained", "trained now", "none"
+"""Where the shown pair came from."""
+
+
+@dataclass
+class Current:
+    """The pair the session shows (None: the best threshold + linear baseline stands in)."""
+
+    pair: Any = None
+    source: str = SOURCE_NONE
+    name: str = ""
+    """The pretrained entry, or ``run #k``."""
+    nearest: bool = False
+    """Chosen as the nearest pair: trained for other settings."""
 
 
 def describe(scenario: Scenario) -> str:

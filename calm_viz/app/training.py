@@ -12,11 +12,23 @@ from __future__ import annotations
 
 import math
 import time
+from typing import TYPE_CHECKING
 
-from .evaluation import Progress
-from .worker import PROGRESS_HZ, SOURCE_TRAINED, Current, Session, _train_backend, describe
-from .jobs import Task
 from ..scenarios import Scenario
+from .evaluation import Progress
+from .jobs import Task
+from .runs import SOURCE_TRAINED, Current, describe
+
+if TYPE_CHECKING:  # the session runs training; training only reports to it
+    from .worker import Session
+
+PROGRESS_HZ = 4.0
+"""Training progress reaches the view at most this often."""
+
+
+def _train_backend():
+    from .. import train
+    return train.train, train.get_budget
 
 
 def _callback(session: Session, auto: bool):

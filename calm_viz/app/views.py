@@ -15,7 +15,7 @@ import math
 from .. import figures
 from ..config import SEED_MAX
 from .evaluation import Progress, Status
-from .worker import SOURCE_NONE, SOURCE_PRETRAINED
+from .runs import SOURCE_NONE, SOURCE_PRETRAINED
 
 TITLE_MODES_PER_LINE = 2
 """Landscape title: this many modes' transmit shares per line."""

@@ -21,7 +21,7 @@ from __future__ import annotations
 import math
 import time
 import traceback
-from dataclasses import dataclass, replace
+from dataclasses import replace
 from typing import Any, Protocol
 
 import numpy as np
@@ -33,17 +33,15 @@ from ..scenarios import Scenario
 from .evaluation import (FULL_EPISODES, QUICK_EPISODES, QUICK_TAUS, Evaluation, Evaluator, Progress, StageInput,
                          Status, landscape, offset_threshold_hook, run_stage)
 from .jobs import Request, Task
-from .runs import RunLibrary, describe
+from .runs import SOURCE_PRETRAINED, SOURCE_TRAINED, Current, RunLibrary, describe
 from .settings import Settings, base_scenario, weight_steps
+from .training import run_training
 
 FULL_DELAY_S = 0.4
 """The full stage starts after this long without a newer request (so a drag does not start it)."""
-PROGRESS_HZ = 4.0
-"""Training progress reaches the view at most this often."""
 INDEX_TTL_S = 1.0
 AUTO_BUDGET = "tiny"
 """Budget of an auto-train run from the nearest pair."""
-SOURCE_PRETRAINED, SOURCE_TRAINED, SOURCE_NONE = "pretrained", "trained now", "none"
 
 
 class View(Protocol):
@@ -57,21 +55,6 @@ class View(Protocol):
     def show_message(self, text: str, level: str = "info") -> None: ...
     def show_runs(self, runs: list) -> None: ...
     def revert_settings(self, settings: Settings) -> None: ...
-
-
-@dataclass
-class Current:
-    pair: Any = None
-    source: str = SOURCE_NONE
-    name: str = ""
-    """The pretrained entry, or ``run #k``."""
-    nearest: bool = False
-    """Chosen as the nearest pair: trained for other settings."""
-
-
-def _train_backend():
-    from .. import train
-    return train.train, train.get_budget
 
 
 class Session:
@@ -211,7 +194,6 @@ class Session:
         self._select_pair(scenario)
         done = self._evaluate(task, scenario)
         if done and self.current.nearest and task.request.settings.auto_train and not task.superseded():
-            from .training import run_training
             run_training(self, task, scenario, self.auto_budget, auto=True)
         if done:  # with the pair that is shown now (auto-train may have replaced it)
             self._prefetch(scenario, task.stale)
@@ -227,7 +209,6 @@ class Session:
 
     def train(self, task: Task, scenario: Scenario) -> None:
         """Train on the settings, warm-started from the current pair if it is for this system."""
-        from .training import run_training
         run_training(self, task, scenario, task.request.settings.budget)
 
     def select(self, task: Task, scenario: Scenario) -> None:

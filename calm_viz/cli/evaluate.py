@@ -1,0 +1,127 @@
+"""``calm-viz scenarios`` (the presets, one line each) and ``calm-viz evaluate`` (a scheduler and an
+estimator, each given by its spec, on seeded episodes)."""
+
+from __future__ import annotations
+
+import json
+import math
+import sys
+
+from ..config import SEED
+from ..presets import PRESETS
+from .args import EPISODE_STEPS_MAX, CliError, add_scenario_args, positive_int, scenario_from_args
+
+
+def add(sub) -> None:
+    """Add ``calm-viz scenarios`` and ``calm-viz evaluate``."""
+    from ..specs import ESTIMATOR_FORMS, SCHEDULER_FORMS
+
+    p = sub.add_parser("scenarios", help="list the paper presets")
+    p.add_argument("--json", action="store_true", help="one JSON list with each preset's system, noise and lambda")
+    p.set_defaults(func=run_scenarios)
+
+    p = sub.add_parser("evaluate", help="evaluate a scheduler/estimator pair on seeded episodes")
+    add_scenario_args(p)
+    p.add_argument("--scheduler", required=True, metavar="SPEC", help=SCHEDULER_FORMS)
+    p.add_argument("--estimator", required=True, metavar="SPEC", help=ESTIMATOR_FORMS)
+    p.add_argument("--episodes", type=positive_int("--episodes"), default=200)
+    p.add_argument("--seed", type=SEED.argtype("--seed"), default=0)
+    p.add_argument("--horizon", type=positive_int("--horizon"), default=500)
+    p.add_argument("--sample", action="store_true", help="sample learned decisions instead of greedy p > 0.5")
+    p.add_argument("--json", action="store_true", help="print exactly one JSON object")
+    p.set_defaults(func=run_evaluate)
+
+
+def run_scenarios(args) -> int:
+    """Run ``calm-viz scenarios``."""
+    rows = [(name, p.description) for name, p in PRESETS.items()]
+    if args.json:
+        from ..scenarios import get_scenario
+        print(json.dumps([{"name": n, "description": d, **get_scenario(n).to_dict()} for n, d in rows]))
+        return 0
+    width = max(len(n) for n, _ in rows)
+    for name, desc in rows:
+        print(f"{name:<{width}}  {desc}")
+    return 0
+
+
+def run_evaluate(args) -> int:
+    """Run ``calm-viz evaluate``."""
+    from ..metrics import evaluate
+    from ..specs import SpecError, parse_estimator, parse_scheduler
+
+    scenario = scenario_from_args(args)
+    try:
+        estimator = parse_estimator(args.estimator, scenario)  # first: a bad spec fails before a fit
+        scheduler = parse_scheduler(args.scheduler, scenario)
+    except SpecError as exc:
+        raise CliError(str(exc)) from None
+    if args.episodes * args.horizon > EPISODE_STEPS_MAX:
+        raise CliError(f"--episodes x --horizon is {args.episodes * args.horizon:,} steps; at most "
+                       f"{EPISODE_STEPS_MAX:,} in one evaluation (e.g. 200 x 500)")
+    result, record = evaluate(scenario, scheduler, estimator, episodes=args.episodes, seed=args.seed,
+                              horizon=args.horizon, sample=args.sample, return_record=True)
+    out = {"scenario": scenario.name, "system": scenario.system_name, "scheduler": args.scheduler,
+           "estimator": args.estimator, **result, "noise": scenario.noise.to_dict()}
+    from ..metrics import beyond_training_range
+    out["beyond_training_range"] = beyond_training_range(record, estimator)
+    problem = _nonfinite_reason(out, record)
+    if args.json:
+        doc = _json_safe(out)
+        if problem:
+            doc["error"] = problem
+        print(json.dumps(doc, allow_nan=False))
+    else:
+        ci = lambda key: "n/a (one episode)" if out[key] is None or not math.isfinite(out[key]) else f"{out[key]:.2f}"  # noqa: E731
+        print(f"scenario   {scenario.name} ({scenario.system_name}, lambda {scenario.lam:g})")
+        print(f"scheduler  {args.scheduler}    estimator  {args.estimator}")
+        print(f"episodes   {out['episodes']} x {out['horizon']} steps, seed {out['seed']}, discount {out['discount']}")
+        print(f"J_{out['horizon']:<8} {out['cost_mean']:.2f} +- {ci('cost_ci95')} (95% CI)")
+        print(f"transmissions {out['transmissions_mean']:.2f} +- {ci('transmissions_ci95')}")
+        print(f"per step   error {out['error_per_step']:.4f}, transmission rate {out['transmission_rate']:.4f}")
+        if out["diverged_episodes"]:
+            print(f"warning    {out['diverged_episodes']} episodes diverged (states clamped)")
+        if out["beyond_training_range"]:
+            print(f"warning    on {100 * out['beyond_training_range']:.1f}% of steps the estimate left the range of "
+                  "states seen in training (the residual network extrapolates there)")
+    if problem:
+        print(f"calm-viz evaluate: error: {problem}", file=sys.stderr)
+        return 1
+    return 0
+
+
+def _nonfinite_reason(out: dict, record) -> str | None:
+    """Why a result is not a success: the non-finite numbers in it and the episodes behind them.
+    A 95% interval of a single episode is undefined (null), not an error."""
+    single = out.get("episodes") == 1
+    bad = [k for k, v in out.items() if isinstance(v, float) and not math.isfinite(v)
+           and not (single and k.endswith("_ci95"))]
+    if not bad:
+        return None
+    episodes = ""
+    try:
+        import torch
+        err = getattr(record, "error", None)
+        per = ~torch.isfinite(err.double().sum(0)) if err is not None else None
+        div = getattr(record, "diverged", None)
+        if div is not None:
+            per = div.bool() if per is None else per | div.bool()
+        idx = torch.nonzero(per).flatten().tolist() if per is not None else []
+        if idx:
+            shown = ", ".join(map(str, idx[:10])) + (", ..." if len(idx) > 10 else "")
+            episodes = f"; {len(idx)} of {out.get('episodes')} episodes diverged or overflowed float32 (episodes {shown})"
+    except Exception:  # noqa: BLE001 - the reason is best effort; the failure is reported anyway
+        pass
+    values = ", ".join(f"{k} = {out[k]}" for k in bad[:6])
+    return f"the result is not finite ({values}){episodes}"
+
+
+def _json_safe(value):
+    """``value`` with every non-finite float as null (so ``json.dumps(allow_nan=False)`` holds)."""
+    if isinstance(value, float):
+        return value if math.isfinite(value) else None
+    if isinstance(value, dict):
+        return {k: _json_safe(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_json_safe(v) for v in value]
+    return value

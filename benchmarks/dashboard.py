@@ -126,7 +126,7 @@ def run(args) -> list[tuple[str, dict]]:
     from playwright.sync_api import sync_playwright
 
     from calm_viz.app.server import Dashboard
-    from calm_viz.app.worker import set_torch_threads
+    from calm_viz.app.session import set_torch_threads
 
     set_torch_threads(1)
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)

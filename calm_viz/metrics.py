@@ -283,7 +283,7 @@ class Blocks:
         return torch.cat(out)
 
 
-def sweep(scenario: Scenario, families, estimator, *, episodes: int = 100, seed: int = 0,
+def measure_families(scenario: Scenario, families, estimator, *, episodes: int = 100, seed: int = 0,
           horizon: int = EVAL_HORIZON, discount: float = EVAL_DISCOUNT) -> list[Costs]:
     """Scheduler families ``[(make_scheduler, values), ...]`` with one estimator on common random
     numbers, all in one batched rollout. ``make_scheduler`` takes a (K * episodes,) tensor of parameter
@@ -310,12 +310,12 @@ PERIODS = tuple(range(1, 11))
 def threshold_front(scenario: Scenario, estimator, taus=None, **kw) -> Costs:
     """Event-triggered family ``||e||^2 >= tau`` over a log grid of tau."""
     taus = default_taus(scenario) if taus is None else taus
-    return sweep(scenario, [(ThresholdScheduler, np.asarray(taus, dtype=np.float32))], estimator, **kw)[0]
+    return measure_families(scenario, [(ThresholdScheduler, np.asarray(taus, dtype=np.float32))], estimator, **kw)[0]
 
 
 def periodic_front(scenario: Scenario, estimator, ks=PERIODS, **kw) -> Costs:
     """Periodic family k = 1..10 (open loop)."""
-    return sweep(scenario, [(PeriodicScheduler, np.asarray(list(ks)))], estimator, **kw)[0]
+    return measure_families(scenario, [(PeriodicScheduler, np.asarray(list(ks)))], estimator, **kw)[0]
 
 
 def pairs_front(scenario: Scenario, pairs, values, *, episodes: int = 100, seed: int = 0,

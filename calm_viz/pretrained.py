@@ -1,6 +1,6 @@
 """The shipped pretrained pairs: what they are, how to find and load them, how to rebuild them.
 
-``pretrained/index.json`` lists every pair: the nine paper scenarios, lambda sweeps of
+``pretrained/index.json`` lists every pair: the nine paper scenarios, lambda grids of
 ``pendulum-2mode`` and of the tracking mixture (CALM's own Pareto fronts), and, per paper scenario, the
 paper's stage-one baseline (a PPO scheduler trained against the fixed linear estimator, ``kind`` =
 ``ppo-linear``; its estimator half is the untrained residual, i.e. exactly the linear estimator).
@@ -28,7 +28,7 @@ EVAL_EPISODES = 200
 """Episodes (seed 0, 500 steps) behind each entry's recorded metrics."""
 
 PENDULUM_LAMS = (0.5, 1.0, 2.0, 3.0, 5.0, 10.0, 20.0, 45.0, 70.0, 150.0, 300.0)
-"""lambda sweep of pendulum-2mode: at 0.5 it transmits at nearly every step, at 300 rarely."""
+"""lambda grid of pendulum-2mode: at 0.5 it transmits at nearly every step, at 300 rarely."""
 WEIGHT_GRID = (0.1, 0.2, 0.3, 0.4, 0.5, 0.6, 0.7, 0.8, 0.9)
 """First-mode weights of the pairs shipped for every 2-mode preset (the dashboard's Flip and weight
 sliders load one at once)."""
@@ -38,12 +38,12 @@ WEIGHT_SKIP = {"vdp-2mode": (0.1, 0.8, 0.9)}
 """Grid points left out: there the mixture's mean drives the Van der Pol state away within 500 steps in
 most episodes, whatever the scheduler (always-transmit's J is not finite without clamping)."""
 TRACKING_LAMS = (5.0, 10.0, 15.0, 30.0, 40.0, 70.0, 150.0, 300.0)
-"""lambda sweep of the tracking mixture (15, 30, 40 and 70 are the paper's presets)."""
+"""lambda grid of the tracking mixture (15, 30, 40 and 70 are the paper's presets)."""
 
 
 @dataclass(frozen=True)
-class Spec:
-    """One pretrained pair to build: a preset, optionally at another lambda, and its budget."""
+class Recipe:
+    """How one pretrained pair is built: a preset, optionally at another lambda or weights, and its budget."""
 
     name: str
     preset: str
@@ -61,20 +61,20 @@ def _lam_name(preset_base: str, lam: float) -> str:
     return f"{preset_base}-lam{lam:g}"
 
 
-def specs() -> list[Spec]:
-    out = [Spec(name, name) for name in PRESET_NAMES]
-    out += [Spec(_lam_name("pendulum-2mode", lam), "pendulum-2mode", lam) for lam in PENDULUM_LAMS if lam != 45.0]
+def recipes() -> list[Recipe]:
+    out = [Recipe(name, name) for name in PRESET_NAMES]
+    out += [Recipe(_lam_name("pendulum-2mode", lam), "pendulum-2mode", lam) for lam in PENDULUM_LAMS if lam != 45.0]
     tracking_presets = {15.0, 30.0, 40.0, 70.0}
-    out += [Spec(f"tracking-4mode-lam{lam:g}", "tracking-4mode-lam15", lam) for lam in TRACKING_LAMS
+    out += [Recipe(f"tracking-4mode-lam{lam:g}", "tracking-4mode-lam15", lam) for lam in TRACKING_LAMS
             if lam not in tracking_presets]
     for preset in WEIGHT_PRESETS:
         taken = {round(float(get_scenario(n).noise.weights[0]), 6) for n in PRESET_NAMES
                  if get_scenario(n).with_lam(get_scenario(preset).lam).same_system(get_scenario(preset))
                  and get_scenario(n).noise.n_modes == 2}
-        out += [Spec(f"{preset}-w{w:g}", preset, weights=(w, round(1.0 - w, 6))) for w in WEIGHT_GRID
+        out += [Recipe(f"{preset}-w{w:g}", preset, weights=(w, round(1.0 - w, 6))) for w in WEIGHT_GRID
                 if round(w, 6) not in taken and w not in WEIGHT_SKIP.get(preset, ())]
     # the paper's stage-one baseline: PPO against the fixed linear estimator, no estimator training
-    out += [Spec(f"{name}-ppo-linear", name, kind="ppo-linear",
+    out += [Recipe(f"{name}-ppo-linear", name, kind="ppo-linear",
                  overrides={"outer_iters": 0, "pretrain_iters": 60, "starts": "paper"}) for name in PRESET_NAMES]
     return out
 
@@ -182,7 +182,7 @@ def load_entry(entry: dict):
 
 
 # ------------------------------------------------------------------------------------------ rebuild
-def build_one(spec: Spec, directory: Path | None = None) -> dict:
+def build_one(recipe: Recipe, directory: Path | None = None) -> dict:
     """Train, evaluate and save one pair into ``directory`` (default ``pretrained/``); returns its index
     entry (runs in a worker process)."""
     import torch
@@ -190,37 +190,37 @@ def build_one(spec: Spec, directory: Path | None = None) -> dict:
     from .train import get_budget, train_and_save
 
     torch.set_num_threads(1)
-    scenario = spec.scenario()
-    cfg = get_budget(spec.budget, **spec.overrides)
+    scenario = recipe.scenario()
+    cfg = get_budget(recipe.budget, **recipe.overrides)
     t0 = time.perf_counter()
-    out = Path(directory or PRETRAINED_DIR) / f"{spec.name}.safetensors"
+    out = Path(directory or PRETRAINED_DIR) / f"{recipe.name}.safetensors"
     result, metrics = train_and_save(scenario, cfg, out, seed=SEED,
                                      eval_episodes=EVAL_EPISODES,
-                                     meta={"scenario_name": spec.preset, "kind": spec.kind, "source": "pretrained"})
-    rel = Path("pretrained") / f"{spec.name}.safetensors"
-    return {"name": spec.name, "scenario": spec.preset, "kind": spec.kind, "lam": scenario.lam,
+                                     meta={"scenario_name": recipe.preset, "kind": recipe.kind, "source": "pretrained"})
+    rel = Path("pretrained") / f"{recipe.name}.safetensors"
+    return {"name": recipe.name, "scenario": recipe.preset, "kind": recipe.kind, "lam": scenario.lam,
             "weights": scenario.noise.weights.tolist(), "system": scenario.system_name,
-            "checkpoint": rel.as_posix(), "metrics": metrics, "seed": SEED, "budget": spec.budget,
-            "config_overrides": spec.overrides, "status": result.status,
+            "checkpoint": rel.as_posix(), "metrics": metrics, "seed": SEED, "budget": recipe.budget,
+            "config_overrides": recipe.overrides, "status": result.status,
             "train_seconds": round(time.perf_counter() - t0, 2), "scenario_record": scenario.to_dict()}
 
 
-def _build_entry(spec: Spec) -> dict:
-    """:func:`build_one` as a sweep task: its index entry under ``entry``."""
-    return {"entry": build_one(spec)}
+def _build_entry(recipe: Recipe) -> dict:
+    """:func:`build_one` as a task of :func:`calm_viz.tasks.run_tasks`: its index entry under ``entry``."""
+    return {"entry": build_one(recipe)}
 
 
 def rebuild_all(jobs: int = 2, only: list[str] | None = None) -> int:
     """Retrain every pretrained pair (or those named in ``only``) with ``jobs`` processes.
 
     Tasks (:func:`calm_viz.tasks.run_tasks`, local process pool) of :func:`build_one` over
-    :func:`specs`: a failed pair is reported and keeps its old entry, the others are still rebuilt;
-    Ctrl-C keeps the pairs finished so far. The index is written in :func:`specs` order either way."""
+    :func:`recipes`: a failed pair is reported and keeps its old entry, the others are still rebuilt;
+    Ctrl-C keeps the pairs finished so far. The index is written in :func:`recipes` order either way."""
     import tempfile
 
     from .tasks import run_tasks
 
-    todo = specs()
+    todo = recipes()
     if only:
         unknown = set(only) - {s.name for s in todo}
         if unknown:
@@ -244,7 +244,7 @@ def rebuild_all(jobs: int = 2, only: list[str] | None = None) -> int:
         for name in {s.name for s in todo} - {row["name"] for row in summary.finished}:
             if name in old:
                 keep[name] = old[name]
-    order = [s.name for s in specs()]
+    order = [s.name for s in recipes()]
     for name in set(keep) - set(order):  # entries that are no longer specified
         stale = PRETRAINED_DIR / f"{name}.safetensors"
         if stale.exists():

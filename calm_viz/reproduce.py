@@ -20,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from .metrics import (EVAL_HORIZON, PERIODS, Costs, default_taus, error_extent, landscape, measure, pairs_front, sweep,
+from .metrics import (EVAL_HORIZON, PERIODS, Costs, default_taus, error_extent, landscape, measure, pairs_front, measure_families,
                       visited_errors)
 from .policies import LinearEstimator, PeriodicScheduler, ThresholdScheduler
 from .baselines import family, offset_threshold
@@ -61,9 +61,9 @@ def reproduce_scenario(name: str, episodes: int = 200, seed: int = 0, entries=No
     taus = default_taus(s, TAU_POINTS)
     lam = s.lam
     fronts: dict[str, Costs] = {}
-    fronts["threshold_linear"], fronts["periodic_linear"] = sweep(
+    fronts["threshold_linear"], fronts["periodic_linear"] = measure_families(
         s, [(ThresholdScheduler, taus.astype(np.float32)), (PeriodicScheduler, np.asarray(PERIODS))], lin, **kw)
-    fronts["threshold_calm_estimator"], fronts["periodic_calm_estimator"] = sweep(
+    fronts["threshold_calm_estimator"], fronts["periodic_calm_estimator"] = measure_families(
         s, [(ThresholdScheduler, taus.astype(np.float32)), (PeriodicScheduler, np.asarray(PERIODS))],
         pair.estimator, **kw)
     calm, _ = measure(s, pair.scheduler, pair.estimator, **kw)

@@ -10,14 +10,13 @@ file (JSON, or TOML on Python >= 3.11), see ``docs/scenario-files.md`` and :func
 from __future__ import annotations
 
 import json
-import math
 import warnings
 from collections import OrderedDict
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
 
-from .config import LAM_MAX
+from .config import LAM
 from .noise import GaussianMixture
 from .presets import PRESET_NAMES, PRESETS
 from .systems import System, SystemError_, get_system, system_from_spec
@@ -49,15 +48,12 @@ class Scenario:
     system_name: str = ""
 
     def __post_init__(self):
-        if (not isinstance(self.lam, (int, float)) or isinstance(self.lam, bool) or not math.isfinite(self.lam)
-                or not 0 <= self.lam <= LAM_MAX):
-            raise ValueError(f"lam must be a number in [0, {LAM_MAX:g}], got {self.lam!r}")
+        object.__setattr__(self, "lam", LAM.check("lam", self.lam))
         if self.noise.dim != self.system.dim:
             raise ValueError(f"noise dimension {self.noise.dim} does not match system {self.system.name!r} "
                              f"dimension {self.system.dim}")
         if not self.system_name:
             object.__setattr__(self, "system_name", self.system.name)
-        object.__setattr__(self, "lam", float(self.lam))
         object.__setattr__(self, "_keys", {})
 
     def key(self, *, lam: bool = False) -> str:

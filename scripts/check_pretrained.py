@@ -1,4 +1,4 @@
-"""Retrain shipped pairs from their specs and compare them with the files in ``pretrained/``.
+"""Retrain shipped pairs from their recipes and compare them with the files in ``pretrained/``.
 
     python scripts/check_pretrained.py pendulum-2mode vdp-2mode-ppo-linear   # some entries
     python scripts/check_pretrained.py --all                                  # all 52 (about 40 min)
@@ -18,7 +18,7 @@ from pathlib import Path
 
 from safetensors.torch import load_file
 
-from calm_viz.pretrained import build_one, checkpoint_path, load_index, specs
+from calm_viz.pretrained import build_one, checkpoint_path, load_index, recipes
 
 
 def compare(name: str, fresh: Path, shipped: Path) -> list[str]:
@@ -34,7 +34,7 @@ def main() -> int:
     ap.add_argument("names", nargs="*", metavar="NAME")
     ap.add_argument("--all", action="store_true")
     args = ap.parse_args()
-    todo = {s.name: s for s in specs()}
+    todo = {s.name: s for s in recipes()}
     names = list(todo) if args.all else args.names
     unknown = [n for n in names if n not in todo]
     if not names or unknown:

@@ -14,8 +14,8 @@ import numpy as np
 import pytest
 
 from calm_viz import metrics, pretrained
-from calm_viz.app.jobs import Request, Task, Worker
-from calm_viz.app.worker import Session, Settings
+from calm_viz.app.session import Session, Settings
+from calm_viz.app.worker import Episode, Evaluate, Landscape, Load, Select, Task, Train, Worker
 from calm_viz.checkpoint import load_pair, new_pair, save_pair
 from calm_viz.scenarios import get_scenario
 
@@ -97,10 +97,10 @@ def vdp_index(tmp_path):
     return FakeIndex(entries)
 
 
-def run(session: Session, kind: str, settings: Settings, worker=None, arg=None):
+def run(session: Session, request, worker=None):
     """Run one request synchronously on the calling thread."""
     w = worker or SimpleNamespace(has_pending=lambda: False)
-    session.handle(Task(w, Request(kind, settings, arg)))
+    session.handle(Task(w, request))
 
 
 # ------------------------------------------------------------------------------------------- worker
@@ -117,10 +117,10 @@ def test_worker_latest_request_wins_and_interrupts_the_running_one():
 
     w = Worker(handler)
     try:
-        w.post(Request("evaluate", Settings("pendulum-2mode", lam=1)))
+        w.post(Evaluate(Settings("pendulum-2mode", lam=1)))
         assert started.wait(5)
         for lam in (2, 3, 4):  # stale ones are replaced while the first still runs
-            w.post(Request("evaluate", Settings("pendulum-2mode", lam=lam)))
+            w.post(Evaluate(Settings("pendulum-2mode", lam=lam)))
         assert w.has_pending()
         release.set()
         assert w.wait_idle(5)
@@ -143,12 +143,12 @@ def test_worker_light_requests_neither_interrupt_nor_replace_heavy_ones():
 
     w = Worker(handler)
     try:
-        w.post(Request("train", Settings("pendulum-2mode", seed=1)))
+        w.post(Train(Settings("pendulum-2mode", seed=1)))
         assert started.wait(5)
-        w.post(Request("episode", Settings("pendulum-2mode", seed=2)))
+        w.post(Episode(Settings("pendulum-2mode", seed=2)))
         assert not w.has_pending()  # a light request does not count as superseding
-        w.post(Request("evaluate", Settings("pendulum-2mode", seed=3)))
-        w.post(Request("landscape", Settings("pendulum-2mode", seed=4)))  # merged into the pending evaluate
+        w.post(Evaluate(Settings("pendulum-2mode", seed=3)))
+        w.post(Landscape(Settings("pendulum-2mode", seed=4)))  # merged into the pending evaluate
         release.set()
         assert w.wait_idle(5)
         assert seen == [("train", 1, False), ("cancelled?", True), ("evaluate", 4, False)]
@@ -169,10 +169,10 @@ def test_worker_stop_ends_the_running_task_and_drops_a_pending_train():
     w = Worker(handler)
     try:
         assert not w.stop()  # nothing runs
-        w.post(Request("train", Settings("pendulum-2mode")))
+        w.post(Train(Settings("pendulum-2mode")))
         while w.running is None:
             time.sleep(0.01)
-        w._pending = Request("train", Settings("pendulum-2mode"))  # a second Train pressed meanwhile
+        w._pending = Train(Settings("pendulum-2mode"))  # a second Train pressed meanwhile
         t0 = time.monotonic()
         assert w.stop()
         assert w.wait_idle(2)
@@ -191,14 +191,14 @@ def test_worker_survives_a_failing_request():
 
     w = Worker(handler, on_error=lambda req, exc: errors.append((req.kind, str(exc))))
     try:
-        w.post(Request("evaluate", Settings("pendulum-2mode")))
+        w.post(Evaluate(Settings("pendulum-2mode")))
         assert w.wait_idle(5)
-        w.post(Request("episode", Settings("pendulum-2mode")))
+        w.post(Episode(Settings("pendulum-2mode")))
         assert w.wait_idle(5)
         assert errors == [("evaluate", "boom")] and w.handled == ["evaluate", "episode"]
     finally:
         w.close()
-    w.post(Request("evaluate", Settings("pendulum-2mode")))  # ignored after close
+    w.post(Evaluate(Settings("pendulum-2mode")))  # ignored after close
     assert w.handled == ["evaluate", "episode"]
 
 
@@ -206,7 +206,7 @@ def test_worker_survives_a_failing_request():
 def test_session_without_pairs_shows_the_baselines_and_says_not_trained():
     view = RecordingView()
     session = Session(view, pretrained=FakeIndex([]), **FAST)
-    run(session, "evaluate", Settings.preset("pendulum-2mode"))
+    run(session, Evaluate(Settings.preset("pendulum-2mode")))
     quick, full = view.evaluations
     assert (quick.stage, full.stage) == ("quick", "full")
     assert quick.status.source == "none" and not quick.status.trained_for_settings
@@ -224,11 +224,11 @@ def test_the_table_and_the_status_equal_metrics_evaluate_at_any_lambda(vdp_index
     from calm_viz.policies import AlwaysScheduler, LinearEstimator
     view = RecordingView()
     session = Session(view, pretrained=vdp_index, **FAST)
-    run(session, "evaluate", Settings.preset("vdp-2mode", seed=3))
+    run(session, Evaluate(Settings.preset("vdp-2mode", seed=3)))
     pair = session.current.pair
     misses = session.evaluator.cache.misses
     for lam in (0.7, 0.75, 0.0, 0.3):  # the nearest pair stays vdp-2mode
-        run(session, "evaluate", Settings("vdp-2mode", "vdp", lam, (0.3, 0.7), seed=3))
+        run(session, Evaluate(Settings("vdp-2mode", "vdp", lam, (0.3, 0.7), seed=3)))
         full = view.evaluations[-1]
         s = get_scenario("vdp-2mode", lam=lam)
         ref = metrics.evaluate(s, pair.scheduler, pair.estimator, episodes=16, seed=3)
@@ -250,33 +250,33 @@ def test_a_weight_step_next_to_the_last_one_is_prefetched(vdp_index):
     from calm_viz.app.settings import rebalance
     view = RecordingView()
     session = Session(view, pretrained=vdp_index, prefetch_step=0.01, **FAST)
-    run(session, "evaluate", Settings.preset("vdp-2mode"))
+    run(session, Evaluate(Settings.preset("vdp-2mode")))
     for w0 in (0.31, 0.29):  # the slider's next value either way, as the GUI rebalances it
         misses = session.evaluator.cache.misses
         session.full_delay = -1.0  # quick stage only
-        session._stage(Task(SimpleNamespace(has_pending=lambda: False), Request("evaluate", None)),
+        session._stage(Task(SimpleNamespace(has_pending=lambda: False), Evaluate(None)),
                        Settings("vdp-2mode", "vdp", 0.7, tuple(rebalance([0.3, 0.7], 0, w0))).scenario(), "quick",
                        lambda: False)
         assert session.evaluator.cache.misses == misses, w0
     session.full_delay = 0.0
-    run(session, "evaluate", Settings("vdp-2mode", "vdp", 0.7, (0.5, 0.5)))  # a jump: simulated
+    run(session, Evaluate(Settings("vdp-2mode", "vdp", 0.7, (0.5, 0.5))))  # a jump: simulated
     assert session.evaluator.cache.misses > misses
 
 
 def test_the_offset_threshold_baseline_joins_the_full_stage_when_asked(vdp_index, monkeypatch):
-    import calm_viz.app.worker as worker
+    import calm_viz.app.session as session_module
     from calm_viz.policies import LinearEstimator, ThresholdScheduler
     fitted = []
 
     def fake_hook(scenario):
         fitted.append(scenario.lam)
         return ThresholdScheduler(2.0), LinearEstimator(scenario.system, scenario.noise)
-    monkeypatch.setattr(worker, "offset_threshold_hook", fake_hook)
+    monkeypatch.setattr(session_module, "offset_threshold_hook", fake_hook)
     view = RecordingView()
     session = Session(view, pretrained=vdp_index, **FAST)
-    run(session, "evaluate", Settings.preset("vdp-2mode"))
+    run(session, Evaluate(Settings.preset("vdp-2mode")))
     assert fitted == [] and "offset + threshold" not in [r["method"] for r in view.evaluations[-1].table]
-    run(session, "evaluate", Settings.preset("vdp-2mode", offset=True))
+    run(session, Evaluate(Settings.preset("vdp-2mode", offset=True)))
     quick, full = view.evaluations[-2:]
     assert fitted == [0.7] and "offset + threshold" not in [r["method"] for r in quick.table]  # full stage only
     row = next(r for r in full.table if r["method"] == "offset + threshold")
@@ -309,20 +309,20 @@ def test_pretrained_matching_is_exact_and_nearest_is_nearest(vdp_index):
 def test_session_loads_the_exact_match_and_labels_the_nearest(vdp_index):
     view = RecordingView()
     session = Session(view, pretrained=vdp_index, **FAST)
-    run(session, "evaluate", Settings.preset("vdp-2mode"))
+    run(session, Evaluate(Settings.preset("vdp-2mode")))
     st = view.evaluations[-1].status
     assert (st.source, st.name, st.trained_for_settings, st.nearest) == ("pretrained", "vdp-2mode", True, False)
     curves = [c["name"] for c in view.evaluations[-1].curves]
     assert "CALM lambda sweep (pretrained)" in curves and "threshold + CALM estimator" in curves
-    run(session, "evaluate", Settings("vdp-2mode", "vdp", 0.7, (0.6, 0.4)))  # off the grid: the nearest, labelled
+    run(session, Evaluate(Settings("vdp-2mode", "vdp", 0.7, (0.6, 0.4))))  # off the grid: the nearest, labelled
     st = view.evaluations[-1].status
     assert (st.name, st.trained_for_settings, st.nearest) == ("vdp-2mode-flipped", False, True)
     assert view.evaluations[-1].table[0]["method"] == "CALM (vdp-2mode-flipped, nearest)"
-    run(session, "evaluate", Settings("vdp-2mode", "vdp", 0.7, (0.7, 0.3)))  # on the grid: exact
+    run(session, Evaluate(Settings("vdp-2mode", "vdp", 0.7, (0.7, 0.3))))  # on the grid: exact
     st = view.evaluations[-1].status
     assert (st.name, st.trained_for_settings, st.nearest) == ("vdp-2mode-flipped", True, False)
     assert vdp_index.loads == 3  # each pair loaded once (vdp-2mode, its lambda-2 sibling, the flipped one)
-    run(session, "load", Settings("vdp-2mode", "vdp", 1.5, (0.7, 0.3)))
+    run(session, Load(Settings("vdp-2mode", "vdp", 1.5, (0.7, 0.3))))
     assert "no pretrained pair" in view.texts("warning")[-1]
 
 
@@ -330,7 +330,7 @@ def test_session_rejects_bad_settings_and_keeps_the_last_good_ones(vdp_index):
     view = RecordingView()
     session = Session(view, pretrained=vdp_index, **FAST)
     good = Settings.preset("vdp-2mode")
-    run(session, "evaluate", good)
+    run(session, Evaluate(good))
     pair = session.current.pair
     n_eval = len(view.evaluations)
     for bad, needle in ((Settings("vdp-2mode", "vdp", 0.7, (0.0, 0.0)), "all zero"),
@@ -340,7 +340,7 @@ def test_session_rejects_bad_settings_and_keeps_the_last_good_ones(vdp_index):
                         (Settings("vdp-2mode", "vdp", 0.7, (0.3, 0.7), seed=-3), "seed must be an integer"),
                         (Settings("vdp-2mode", "vdp", 0.7, (0.3, 0.7), seed=2 ** 64), "seed must be an integer"),
                         (Settings("vdp-2mode", "vdp", 0.7, (0.3, 0.7), dims=(0, 0)), "landscape coordinates")):
-        run(session, "evaluate", bad)
+        run(session, Evaluate(bad))
         assert needle in view.texts("warning")[-1], bad
         assert "kept vdp, lambda 0.7, weights (0.30, 0.70)" in view.texts("warning")[-1]
         assert view.reverted[-1] == good
@@ -351,20 +351,20 @@ def test_a_failed_evaluation_reverts_the_controls(vdp_index):
     view = RecordingView()
     session = Session(view, pretrained=vdp_index, **FAST)
     good = Settings.preset("vdp-2mode")
-    run(session, "evaluate", good)
-    session.on_error(Request("evaluate", Settings.preset("vdp-2mode", seed=5)), RuntimeError("boom"))
+    run(session, Evaluate(good))
+    session.on_error(Evaluate(Settings.preset("vdp-2mode", seed=5)), RuntimeError("boom"))
     assert "evaluate failed: RuntimeError: boom" in view.texts("error")[-1] and view.reverted[-1] == good
 
 
 def test_session_reports_a_corrupt_checkpoint_and_keeps_the_last_good_pair(vdp_index, tmp_path):
     view = RecordingView()
     session = Session(view, pretrained=vdp_index, **FAST)
-    run(session, "evaluate", Settings.preset("vdp-2mode"))
+    run(session, Evaluate(Settings.preset("vdp-2mode")))
     good = session.current.pair
     flipped = next(e for e in vdp_index.entries if e["name"] == "vdp-2mode-flipped")
     with open(flipped["checkpoint"], "r+b") as f:  # corrupt the header
         f.write(b"\xff" * 16)
-    run(session, "evaluate", Settings("vdp-2mode", "vdp", 0.7, (0.7, 0.3)))
+    run(session, Evaluate(Settings("vdp-2mode", "vdp", 0.7, (0.7, 0.3))))
     assert "could not be loaded" in view.texts("error")[-1] and "kept the current pair" in view.texts("error")[-1]
     assert session.current.pair is good
     st = view.evaluations[-1].status
@@ -375,16 +375,16 @@ def test_session_next_episode_and_landscape_slices(vdp_index):
     view = RecordingView()
     session = Session(view, pretrained=vdp_index, **FAST)
     base = Settings.preset("vdp-2mode")
-    run(session, "evaluate", base)
-    run(session, "episode", base)
-    run(session, "episode", base)
+    run(session, Evaluate(base))
+    run(session, Episode(base))
+    run(session, Episode(base))
     assert [e["index"] for e in view.episodes] == [1, 2]
     assert not np.allclose(view.episodes[0]["x"], view.episodes[1]["x"])
     boeing = Settings.preset("boeing747-2mode", dims=(1, 3))
-    run(session, "evaluate", boeing)
+    run(session, Evaluate(boeing))
     land = view.evaluations[-1].landscape
     assert land["dims"] == (1, 3) and land["through"] == -1 and land["fixed"] is None
-    run(session, "landscape", Settings.preset("boeing747-2mode", dims=(0, 2), through=1))
+    run(session, Landscape(Settings.preset("boeing747-2mode", dims=(0, 2), through=1)))
     land, visited = view.landscapes[-1].landscape, view.landscapes[-1].visited
     assert land["dims"] == (0, 2) and land["through"] == 1
     np.testing.assert_allclose(land["fixed"], visited["e"][visited["mode"] == 1].mean(0), rtol=1e-5)
@@ -430,10 +430,10 @@ def test_training_warm_starts_from_the_current_pair(vdp_index):
     view = RecordingView()
     fake = FakeTrain()
     session = Session(view, pretrained=vdp_index, train_fn=fake, get_budget=budget, **FAST)
-    run(session, "evaluate", Settings.preset("vdp-2mode"))
+    run(session, Evaluate(Settings.preset("vdp-2mode")))
     pretrained_pair = session.current.pair
     settings = Settings("vdp-2mode", "vdp", 1.5, (0.3, 0.7), seed=7, budget="tiny")
-    run(session, "train", settings)
+    run(session, Train(settings))
     (call,) = fake.calls
     assert call.init is pretrained_pair and call.seed == 7 and call.config.budget == "tiny"
     assert call.scenario.lam == 1.5
@@ -444,7 +444,7 @@ def test_training_warm_starts_from_the_current_pair(vdp_index):
     progress, history = view.progress[-1]
     assert (progress.state, progress.done, progress.total) == ("finished", 5, 5) and len(history) == 5
     # a pair on another system is not a warm start
-    run(session, "train", Settings.preset("pendulum-2mode", budget="tiny"))
+    run(session, Train(Settings.preset("pendulum-2mode", budget="tiny")))
     assert fake.calls[-1].init is None and any("from scratch" in t for t in view.texts("info"))
 
 
@@ -454,19 +454,19 @@ def test_every_run_is_kept_listed_and_preferred_over_pretrained_after_a_switch(v
     session = Session(view, pretrained=vdp_index, train_fn=FakeTrain(), get_budget=budget, runs_dir=tmp_path / "runs",
                       **FAST)
     preset = Settings.preset("vdp-2mode", seed=4, budget="tiny")
-    run(session, "train", preset)  # for exactly the pretrained pair's settings
+    run(session, Train(preset))  # for exactly the pretrained pair's settings
     (r1,) = session.runs.all()
     assert (r1.budget, r1.seed, r1.done, r1.total, r1.status) == ("tiny", 4, 5, 5, "finished")
     assert r1.J == pytest.approx(20.0) and "#1 vdp, lambda 0.7" in view.runs[-1].label
-    run(session, "evaluate", Settings.preset("pendulum-2mode"))
-    run(session, "evaluate", Settings.preset("vdp-2mode"))  # back: the run, not the pretrained pair
+    run(session, Evaluate(Settings.preset("pendulum-2mode")))
+    run(session, Evaluate(Settings.preset("vdp-2mode")))  # back: the run, not the pretrained pair
     st = view.evaluations[-1].status
     assert (st.source, st.name, st.trained_for_settings) == ("trained now", "run #1", True)
-    run(session, "load", Settings.preset("vdp-2mode"))
+    run(session, Load(Settings.preset("vdp-2mode")))
     assert session.current.name == "vdp-2mode"
-    run(session, "select", Settings.preset("vdp-2mode"), arg=1)  # re-selectable
+    run(session, Select(Settings.preset("vdp-2mode"), run_id=1))  # re-selectable
     assert session.current.pair is r1.pair
-    run(session, "select", Settings.preset("vdp-2mode"), arg=9)
+    run(session, Select(Settings.preset("vdp-2mode"), run_id=9))
     assert "no run #9" in view.texts("warning")[-1]
     path = session.runs.save(1)
     assert path.parent == tmp_path / "runs" and load_pair(path).meta["iterations_done"] == 5
@@ -479,7 +479,7 @@ def test_auto_train_replaces_the_nearest_pair_only_when_better(vdp_index):
     better = FakeTrain()  # J 100, 50, ... 20: better than where it started
     session = Session(view, pretrained=vdp_index, train_fn=better, get_budget=budget, **FAST)
     off_grid = Settings("vdp-2mode", "vdp", 0.7, (0.6, 0.4), auto_train=True)
-    run(session, "evaluate", off_grid)
+    run(session, Evaluate(off_grid))
     (call,) = better.calls
     assert call.config.budget == "tiny" and call.init is not None  # warm-started from the nearest pair
     assert session.runs.all()[0].auto and session.current.name == "run #1"
@@ -489,25 +489,25 @@ def test_auto_train_replaces_the_nearest_pair_only_when_better(vdp_index):
     view2 = RecordingView()
     worse = FakeTrain(iterations=1)  # one report: no better than the start
     session2 = Session(view2, pretrained=vdp_index, train_fn=worse, get_budget=budget, **FAST)
-    run(session2, "evaluate", off_grid)
+    run(session2, Evaluate(off_grid))
     assert session2.current.name == "vdp-2mode-flipped" and session2.current.nearest
     assert "did not beat the nearest pair" in view2.texts("info")[-1] and len(session2.runs.all()) == 1
-    run(session2, "evaluate", replace(off_grid, auto_train=False))  # the losing run is listed, never chosen
+    run(session2, Evaluate(replace(off_grid, auto_train=False)))  # the losing run is listed, never chosen
     assert session2.current.name == "vdp-2mode-flipped" and not session2.runs.all()[0].adopted
-    run(session2, "evaluate", Settings("vdp-2mode", "vdp", 0.7, (0.7, 0.3), auto_train=True))  # exact: no training
+    run(session2, Evaluate(Settings("vdp-2mode", "vdp", 0.7, (0.7, 0.3), auto_train=True)))  # exact: no training
     assert len(worse.calls) == 1
 
 
 def test_training_failure_keeps_the_last_good_pair_and_says_why(vdp_index):
     view = RecordingView()
     session = Session(view, pretrained=vdp_index, train_fn=FakeTrain(status="failed"), get_budget=budget, **FAST)
-    run(session, "evaluate", Settings.preset("vdp-2mode"))
-    run(session, "train", Settings.preset("vdp-2mode"))
+    run(session, Evaluate(Settings.preset("vdp-2mode")))
+    run(session, Train(Settings.preset("vdp-2mode")))
     assert "NaN in the estimator loss" in view.texts("error")[-1]
     assert session.current.name == "vdp-2mode" and session.runs.all()[0].status == "failed"
     assert view.progress[-1][0].state == "failed"
     session._get_budget = __import__("calm_viz.train", fromlist=["get_budget"]).get_budget
-    run(session, "train", Settings.preset("vdp-2mode", budget="huge"))
+    run(session, Train(Settings.preset("vdp-2mode", budget="huge")))
     assert "unknown budget 'huge'" in view.texts("warning")[-1]
 
 
@@ -518,7 +518,7 @@ def test_stop_and_system_switch_end_training_within_a_second_and_keep_the_run(vd
     session = Session(view, pretrained=vdp_index, train_fn=fake, get_budget=budget, **FAST)
     worker = Worker(session.handle, on_error=session.on_error)
     try:
-        worker.post(Request("train", Settings.preset("vdp-2mode")))
+        worker.post(Train(Settings.preset("vdp-2mode")))
         while not view.progress:
             time.sleep(0.01)
         t0 = time.monotonic()
@@ -531,10 +531,10 @@ def test_stop_and_system_switch_end_training_within_a_second_and_keep_the_run(vd
         assert progress.state == "stopped" and "**stopped** after" in format_progress(progress)
         assert "ETA" not in format_progress(progress)
         n = len(view.progress)
-        worker.post(Request("train", Settings.preset("vdp-2mode")))
+        worker.post(Train(Settings.preset("vdp-2mode")))
         while len(view.progress) == n:
             time.sleep(0.01)
-        worker.post(Request("evaluate", Settings.preset("pendulum-2mode")))  # a system switch mid-training
+        worker.post(Evaluate(Settings.preset("pendulum-2mode")))  # a system switch mid-training
         assert worker.wait_idle(30)
         assert any("training settings changed" in t for t in view.texts("warning"))
         assert view.evaluations[-1].scenario.system_name == "pendulum"
@@ -549,7 +549,7 @@ def test_training_progress_reaches_the_view_at_a_bounded_rate(vdp_index):
     fake = FakeTrain(iterations=400, pause=0.002)
     session = Session(view, pretrained=vdp_index, train_fn=fake, get_budget=budget, **FAST)
     t0 = time.monotonic()
-    run(session, "train", Settings.preset("vdp-2mode"))
+    run(session, Train(Settings.preset("vdp-2mode")))
     elapsed = time.monotonic() - t0
     assert len(session.history) == 400  # every iteration is kept for the Training plot ...
     assert len(view.progress) <= elapsed * PROGRESS_HZ + 3  # ... but the GUI hears of them a few times a second
@@ -561,11 +561,11 @@ def test_real_tiny_training_warm_start_through_the_session():
     view = RecordingView()
     session = Session(view, pretrained=FakeIndex([]), **FAST)
     settings = Settings.preset("pendulum-2mode", budget="tiny")
-    run(session, "train", settings)
+    run(session, Train(settings))
     first = session.current.pair
     assert first is not None and view.evaluations[-1].status.source == "trained now"
     assert view.progress and view.progress[-1][1][-1]["phase"] == "done"
-    run(session, "train", settings)
+    run(session, Train(settings))
     assert session.current.pair.meta["warm_start"] is True and len(session.runs.all()) == 2
 
 
@@ -645,7 +645,7 @@ def test_dashboard_weights_reach_the_simplex_corners(dashboard):
         assert not [t for level, t in d.messages if level == "error"], d.messages
         misses = d.session.evaluator.cache.misses
         d.session.full_delay = -1.0  # quick stage only
-        d.session._stage(Task(SimpleNamespace(has_pending=lambda: False), Request("evaluate", None)),
+        d.session._stage(Task(SimpleNamespace(has_pending=lambda: False), Evaluate(None)),
                          Settings("vdp-2mode", "vdp", 0.7, back).scenario(), "quick", lambda: False)
         d.session.full_delay = 0.0
         assert d.session.evaluator.cache.misses == misses, back  # prefetched
@@ -662,7 +662,7 @@ def test_dashboard_typed_lambda_and_seed_are_parsed_or_refused(dashboard):
     n = len(d.session.timings)
     d.gui_lambda_text.value = "-1"
     settle(d)
-    assert "lambda must be a finite number >= 0" in d.gui_message.content and "kept lambda 2500" in d.gui_message.content
+    assert "lambda must be a finite number in 0..1e+12" in d.gui_message.content and "kept lambda 2500" in d.gui_message.content
     assert d.gui_lambda.value == 2500.0 and len(d.session.timings) == n  # nothing evaluated
     d.gui_seed.value = "1e20"
     settle(d)
@@ -820,7 +820,7 @@ def test_a_sweep_directory_adds_its_own_calm_front(tmp_path, vdp_index):
     (sweep_dir / "results.jsonl").write_text("".join(json.dumps(r) + "\n" for r in rows))
     view = RecordingView()
     session = Session(view, pretrained=vdp_index, sweep_dir=sweep_dir, **FAST)
-    run(session, "evaluate", Settings.preset("vdp-2mode"))
+    run(session, Evaluate(Settings.preset("vdp-2mode")))
     full = view.evaluations[-1]
     study = [c for c in full.curves if c["name"] == "CALM runs of the sweep directory"]
     assert len(study) == 1 and len(study[0]["transmissions"]) == 2

@@ -52,7 +52,7 @@ def start(scenario: str, **kw):
     import viser
 
     from calm_viz.app.server import Dashboard
-    from calm_viz.app.worker import set_torch_threads
+    from calm_viz.app.session import set_torch_threads
     set_torch_threads(1)
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     dash = Dashboard(server, scenario, autoplay=False, **{"auto_train": False, **kw})
@@ -76,7 +76,8 @@ def pendulum(_pendulum_server):
     assert dash.worker.wait_idle(60)
     dash.gui_scenario.value = "pendulum-2mode"
     dash._sync(lambda: (dash._write_lambda(45.0), dash._write_weights([0.3, 0.7])))
-    dash.post("evaluate")
+    from calm_viz.app.worker import Evaluate
+    dash.post(Evaluate)
     time.sleep(0.05)
     assert dash.worker.wait_idle(60)
     return dash
@@ -236,7 +237,7 @@ def test_lambda_slider_changes_the_pareto_plot_and_the_status_in_every_tab(brows
         box.fill("-5")
         box.press("Enter")
         for page in (a, b):
-            page.wait_text("lambda must be a finite number >= 0", timeout=10000)
+            page.wait_text("lambda must be a finite number in 0..1e+12", timeout=10000)
         assert pendulum.session.settings.lam == 0.001
         # a flip in one tab shows in the other
         time.sleep(0.15)

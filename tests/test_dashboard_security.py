@@ -22,7 +22,8 @@ import zstandard
 from websockets.sync.client import connect  # noqa: E402
 
 from calm_viz.app import guard as guard_mod  # noqa: E402
-from calm_viz.app.guard import (REJECTION_LOG, SEED_MAX, OriginPolicy, check_bind_host, display_url,  # noqa: E402
+from calm_viz.config import SEED_MAX  # noqa: E402
+from calm_viz.app.guard import (REJECTION_LOG, OriginPolicy, check_bind_host, display_url,  # noqa: E402
                                 normalize_origin)
 
 FAST = dict(quick_episodes=8, full_episodes=16, quick_front_episodes=4, full_front_episodes=4, full_delay=0.0)
@@ -110,7 +111,7 @@ def small_kw() -> dict:
     import inspect
 
     from calm_viz.app.server import Dashboard
-    from calm_viz.app.worker import Session
+    from calm_viz.app.session import Session
     accepted = inspect.signature(Session.__init__).parameters
     kw = {"autoplay": False, "session_kw": {k: v for k, v in FAST.items() if k in accepted}}
     if "auto_train" in inspect.signature(Dashboard.__init__).parameters:

@@ -634,8 +634,6 @@ CHECKPOINT_KINDS = ("flip", "truncate", "header_size", "header_json", "meta_not_
                     "hidden_bad", "layers_huge", "dim_bad", "format_bad", "checksum_bad", "scenario_bad",
                     "tensor_nan", "tensor_shape", "tensor_dtype", "tensor_extra", "zero_scale", "empty", "directory",
                     "symlink_missing", "symlink_good", "fifo", "huge_sparse", "foreign_function")
-XFAIL: dict[str, str] = {}
-"""Checkpoint cases known to fail (none: a foreign step function and a dangling symlink are refused)."""
 
 
 def _raw(path):
@@ -815,16 +813,13 @@ def good_pair(tmp_path_factory):
 
 @pytest.mark.parametrize("n", [SAMPLE["checkpoint"], pytest.param(FULL, marks=pytest.mark.slow)])
 def test_checkpoint_fuzz(n, good_pair):
-    """Every corruption except the ones the lead is fixing (XFAIL, tested one by one below)."""
+    """Every corruption kind, drawn at random (each kind is also tested on its own below)."""
     root, good = good_pair
-    kinds = [k for k in CHECKPOINT_KINDS if k not in XFAIL]
-    fails = run_checkpoint_cases(_checkpoint_cases(n, kinds), root, good)
+    fails = run_checkpoint_cases(_checkpoint_cases(n, list(CHECKPOINT_KINDS)), root, good)
     fails.check(n)
 
 
-@pytest.mark.parametrize("kind", [pytest.param(k, marks=pytest.mark.xfail(reason=f"checkpoint hardening by lead: {XFAIL[k]}",
-                                                                              strict=False)) if k in XFAIL else k
-                                  for k in CHECKPOINT_KINDS])
+@pytest.mark.parametrize("kind", CHECKPOINT_KINDS)
 def test_checkpoint_corruption_kind(kind, good_pair):
     root, good = good_pair
     fails = run_checkpoint_cases([(1000 + j, kind) for j in range(3)], root, good)

@@ -6,7 +6,7 @@ from pathlib import Path
 import pytest
 
 from calm_viz.metrics import evaluate, visited_errors
-from calm_viz.pretrained import PRETRAINED_DIR, ROOT, find_pretrained, load_entry, load_index, specs
+from calm_viz.pretrained import PRETRAINED_DIR, ROOT, find_pretrained, load_entry, load_index, recipes
 from calm_viz.scenarios import PRESET_NAMES, get_scenario
 
 INDEX = load_index()
@@ -15,7 +15,7 @@ REQUIRED = {"name", "scenario", "lam", "checkpoint", "metrics"}
 
 def test_index_lists_every_pair_and_the_folder_is_small():
     names = {e["name"] for e in INDEX}
-    assert names == {s.name for s in specs()}
+    assert names == {s.name for s in recipes()}
     for name in PRESET_NAMES:
         assert find_pretrained(get_scenario(name), entries=INDEX)["name"] == name
     for family in ("pendulum-2mode", "tracking-4mode"):

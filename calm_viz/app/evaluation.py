@@ -5,7 +5,7 @@ One :func:`Evaluator.stage` serves both stages: the *quick* one (the pair and ev
 and the *full* one (``FULL_EPISODES`` episodes, the families with the pair's own estimator, CALM's
 lambda sweep of pretrained pairs). The baselines (threshold and periodic families, always, never,
 PPO + linear, offset + threshold where :mod:`calm_viz.baselines` provides it) run in one batched
-rollout (:func:`metrics.sweep`); every method sees the same episodes, so the results table reports
+rollout (:func:`metrics.measure_families`); every method sees the same episodes, so the results table reports
 paired intervals against the pair (:meth:`metrics.Costs.paired`).
 
 Lambda is a price: every rollout is cached as lambda-free :class:`metrics.Costs` (and its record),
@@ -15,7 +15,6 @@ policies, seed, episodes), and priced at the current lambda.
 
 from __future__ import annotations
 
-import importlib
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -23,6 +22,7 @@ import numpy as np
 import torch
 
 from .. import figures, metrics
+from ..baselines import offset_threshold
 from ..policies import AlwaysScheduler, LinearEstimator, NeverScheduler, PeriodicScheduler, ThresholdScheduler
 from ..scenarios import Scenario, ScenarioCache
 
@@ -37,9 +37,6 @@ LANDSCAPE_RESOLUTION = 81
 """Grid points per axis of the scheduling landscape."""
 VISITED_POINTS = 2000
 """Visited errors drawn on the landscape (subsampled)."""
-OFFSET_BASELINE_MODULE = "calm_viz.baselines"
-"""Where the "offset + threshold" baseline lives: ``offset_threshold(scenario)`` with ``.scheduler`` and
-``.estimator`` (:func:`offset_threshold_hook`)."""
 
 
 @dataclass(frozen=True)
@@ -110,14 +107,10 @@ class Evaluation:
 
 
 def offset_threshold_hook(scenario: Scenario):
-    """(scheduler, estimator) of the "offset + threshold" baseline fitted on ``scenario``, or None while
-    :data:`OFFSET_BASELINE_MODULE` does not exist. Its fit takes seconds per new scenario, so the
+    """(scheduler, estimator) of the "offset + threshold" baseline fitted on ``scenario``
+    (:func:`calm_viz.baselines.offset_threshold`). Its fit takes seconds per new scenario, so the
     dashboard runs it only in the full stage and only when asked (the Offset baseline toggle)."""
-    try:
-        module = importlib.import_module(OFFSET_BASELINE_MODULE)
-    except ImportError:
-        return None
-    fitted = module.offset_threshold(scenario)
+    fitted = offset_threshold(scenario)
     return fitted.scheduler, fitted.estimator
 
 
@@ -198,7 +191,7 @@ class Evaluator:
             extra = self.single_baselines(ppo) if singles else {}
             fams = [(ThresholdScheduler, taus), (PeriodicScheduler, np.asarray(PERIODS))]
             fams += [(_const(s), np.zeros(1)) for s in extra.values()]
-            out = metrics.sweep(scenario, fams, est, episodes=episodes, seed=seed)
+            out = metrics.measure_families(scenario, fams, est, episodes=episodes, seed=seed)
             return Baselines(out[0], out[1], dict(zip(extra, out[2:])))
         return self.cache.get(scenario, parts, compute)
 
@@ -254,9 +247,9 @@ class StageInput:
     ppo_label: str = "PPO + linear"
     offset: Any = None
     """(scheduler, estimator) of offset + threshold, or None."""
-    sweep: list = field(default_factory=list)
-    """(pair, lambda it was trained at) of CALM's pretrained lambda sweep (full stage only)."""
-    study: list = field(default_factory=list)
+    lambda_family: list = field(default_factory=list)
+    """(pair, lambda it was trained at) of the pretrained pairs on this mixture at any lambda (full stage only)."""
+    sweep_runs: list = field(default_factory=list)
     """(pair, lambda it was trained at) of a ``calm-viz sweep`` directory's runs (``serve --sweep``)."""
 
 
@@ -304,8 +297,8 @@ def run_stage(ev: Evaluator, inp: StageInput, episodes: int, *, full: bool, stal
         fam = ev.baselines(s, inp.taus, seed, episodes, estimator=inp.pair.estimator, singles=False)
         curves += [curve("threshold + CALM estimator", fam.threshold, lam, "tau", **figures.style("threshold", dash="dash")),
                    curve("periodic + CALM estimator", fam.periodic, lam, "k", **figures.style("periodic", dash="dash"))]
-    for label, pairs, dash in (("CALM lambda sweep (pretrained)", inp.sweep, "dot"),
-                               ("CALM runs of the sweep directory", inp.study, "dashdot")):
+    for label, pairs, dash in (("CALM lambda sweep (pretrained)", inp.lambda_family, "dot"),
+                               ("CALM runs of the sweep directory", inp.sweep_runs, "dashdot")):
         if full and pairs and not stale():
             front = ev.pairs_front(s, [p for p, _ in pairs], [lam_ for _, lam_ in pairs], seed, episodes)
             curves.append(curve(label, front, lam, "trained at lambda", **figures.style("sweep", dash=dash)))

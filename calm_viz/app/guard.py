@@ -14,8 +14,7 @@ handle, to any value). This module closes that, for the servers it is told about
 * **Values.** Every ``GuiUpdateMessage`` is checked against its control before viser applies it:
   only ``value`` may be set; a disabled or hidden control takes nothing; a dropdown takes one of its
   options; a checkbox or button a boolean; a slider or number box a finite number (an integer for
-  integer controls) within the control's range or a documented bound (:data:`SEED_MAX`,
-  :data:`INT_LIMIT`); text at most :data:`TEXT_MAX` characters. A rejected
+  integer controls) within the control's range and :data:`INT_LIMIT`; text at most :data:`TEXT_MAX` characters. A rejected
   value never reaches the handle: the sender's control snaps back and the message is shown.
 * **Frames.** An undecodable frame is dropped (the connection stays; after
   :data:`MAX_MALFORMED_PER_CONNECTION` it is closed with 1008) instead of ending the connection with
@@ -50,8 +49,6 @@ from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass, field
 from typing import Any, Callable, Iterable
 from urllib.parse import urlsplit
-
-from ..config import SEED_MAX
 
 INT_LIMIT = 2 ** 53 - 1
 """Any integer control without a tighter bound: |value| <= 2**53 - 1 (exact in JavaScript and
@@ -274,22 +271,11 @@ class OriginPolicy:
 
 # ---------------------------------------------------------------------------------- the guard
 @dataclass
-class Limit:
-    """A bound for one numeric control, overriding (or adding to) its own min and max."""
-
-    lo: float
-    hi: float
-    integer: bool | None = None
-
-
-@dataclass
 class Guard:
     """The validating state of one hardened server (see the module doc)."""
 
     server: Any
     policy: OriginPolicy
-    limits: dict = field(default_factory=dict)
-    """uuid -> :class:`Limit`."""
     on_reject: Callable[[str], None] | None = None
     rejections: collections.deque = field(default_factory=lambda: collections.deque(maxlen=REJECTION_LOG))
     counts: collections.Counter = field(default_factory=collections.Counter)
@@ -372,13 +358,7 @@ class Guard:
         props = handle._impl.props
         current = handle._impl.value
         integer = isinstance(current, int) and not isinstance(current, bool)
-        limit = self.limits.get(handle._impl.uuid)
-        if limit is not None:
-            lo, hi = limit.lo, limit.hi
-            integer = integer if limit.integer is None else limit.integer
-        else:
-            lo, hi = getattr(props, "min", None), getattr(props, "max", None)
-        return self._scalar(label, value, integer, lo, hi)
+        return self._scalar(label, value, integer, getattr(props, "min", None), getattr(props, "max", None))
 
     @staticmethod
     def _scalar(label: str, value, integer: bool, lo, hi):
@@ -543,15 +523,10 @@ def protect(server, *, allow_origins: Iterable[str] = ()) -> Guard:
 
 
 def harden(server, dashboard=None, *, allow_origins: Iterable[str] = ()) -> Guard:
-    """:func:`protect` ``server`` and apply the dashboard's bounds: a numeric Seed control 0..SEED_MAX
-    (a text Seed is parsed by the dashboard itself), rejection messages in its message line."""
-    from viser import _gui_handles as gh
-
+    """:func:`protect` ``server`` and show the guard's rejections in the dashboard's message line.
+    (The Seed box is text: the dashboard parses it itself, :func:`calm_viz.app.views.parse_seed`.)"""
     guard = protect(server, allow_origins=allow_origins)
     if dashboard is not None:
-        seed = getattr(dashboard, "gui_seed", None)
-        if isinstance(seed, (gh.GuiNumberHandle, gh.GuiSliderHandle)):
-            guard.limits[seed._impl.uuid] = Limit(0, SEED_MAX, integer=True)
         show = getattr(dashboard, "show_message", None)
         if show is not None:
             guard.on_reject = lambda text: show(text, "warning")

@@ -220,10 +220,6 @@ class SystemScene:
     def frame(self) -> int:
         return self._frame
 
-    @property
-    def playing(self) -> bool:
-        return self._playing
-
     def play(self, on: bool = True) -> None:
         self._playing = bool(on)
 

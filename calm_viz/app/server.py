@@ -13,7 +13,7 @@ the background.
   system itself in the 3-D scene, replaying the current episode. Figures and table export as HTML/CSV.
 * Every control takes the dashboard's one lock, updates the controls, re-sends their values to every
   tab (so each tab ends showing the server's state) and posts a request to the job thread
-  (:mod:`calm_viz.app.jobs`); the latest request wins. The session (:mod:`calm_viz.app.worker`)
+  (:mod:`calm_viz.app.worker`); the latest request wins. The session (:mod:`calm_viz.app.session`)
   reports back through the ``show_*`` methods, which draw with :mod:`calm_viz.figures`. No science here.
 """
 
@@ -32,15 +32,13 @@ from ..presets import DEFAULT_SCENARIO
 from ..scenarios import scenario_names
 from ..systems import SYSTEMS
 from .evaluation import Evaluation, Progress, Status
-from .jobs import Request, Worker
+from .worker import Episode, Evaluate, Landscape, Load, Request, Select, Train, Worker
 from .scene import SystemScene
 from .views import (format_progress, format_runs, format_status, landscape_title, parse_lambda, parse_seed,
                     weights_label)
 from .settings import rebalance
-from .worker import Session, Settings, base_scenario, set_torch_threads
+from .session import Session, Settings, base_scenario, set_torch_threads
 
-MAX_MODES = 4
-"""Weight sliders created (the presets have at most four modes); unused ones are hidden."""
 LAMBDA_RANGE = 10.0
 """The lambda slider spans 0 .. LAMBDA_RANGE x the preset's lambda (the text box goes beyond)."""
 BUDGETS = ("tiny", "fast", "paper")
@@ -75,6 +73,12 @@ def lambda_range(preset_lam: float) -> tuple[float, float]:
     return float(top), float(top / 1000)
 
 
+def weight_sliders() -> int:
+    """Weight sliders to create: the most modes of any scenario on offer (presets: 4; unused ones are
+    hidden). A mixture may have up to :data:`calm_viz.noise.MAX_MODES` modes."""
+    return max(base_scenario(name, None).noise.n_modes for name in scenario_names())
+
+
 def compatible_systems(scenario_name: str) -> list[str]:
     """The preset's system and its variants (``vdp`` and the paper's literal ``vdp-literal``)."""
     own = base_scenario(scenario_name, None).system_name
@@ -86,7 +90,7 @@ def slice_options(n_modes: int) -> list[str]:
 
 
 class Dashboard:
-    """The GUI of one viser server; ``session_kw`` go to :class:`~calm_viz.app.worker.Session`."""
+    """The GUI of one viser server; ``session_kw`` go to :class:`~calm_viz.app.session.Session`."""
 
     def __init__(self, server: viser.ViserServer, scenario_name: str = DEFAULT_SCENARIO, *,
                  autoplay: bool = True, auto_train: bool = True, session_kw: dict | None = None):
@@ -113,7 +117,7 @@ class Dashboard:
         self._build_gui(scenario_name, autoplay, auto_train)
         self.scene = SystemScene(server, autoplay=autoplay, on_frame=self._on_scene_frame)
         self.scene.set_system(base_scenario(scenario_name, None).system_name)
-        self.post("evaluate")
+        self.post(Evaluate)
         _harden(server, self)  # calm_viz.app.guard: Origin/Host check, every client value validated
 
     # ------------------------------------------------------------------------------------ layout
@@ -145,7 +149,7 @@ class Dashboard:
                                             hint="any number >= 0, e.g. 0.001 or 1e-3; Enter to apply")
         self.gui_weights = [gui.add_slider(f"weight {k + 1}", 0.0, 1.0, WEIGHT_STEP,
                                            weights[k] if k < len(weights) else 0.0,
-                                           visible=k < len(weights)) for k in range(MAX_MODES)]
+                                           visible=k < len(weights)) for k in range(weight_sliders())]
         self.gui_flip = gui.add_button("Flip weights", visible=len(weights) == 2,
                                        hint="swap the two mixture weights")
         self.gui_seed = gui.add_text("Seed", "0", hint="an integer 0 .. 4294967295 (2**32 - 1)")
@@ -214,21 +218,21 @@ class Dashboard:
     def _connect(self) -> None:
         self.gui_scenario.on_update(lambda _: self._control(self._on_scenario))
         for handle in (self.gui_system, self.gui_auto, self.gui_offset):
-            handle.on_update(lambda _: self._control(lambda: "evaluate"))
+            handle.on_update(lambda _: self._control(lambda: Evaluate))
         self.gui_lambda.on_update(lambda _: self._control(self._on_lambda_slider))
         self.gui_lambda_text.on_update(lambda _: self._control(self._on_lambda_text))
         for k, handle in enumerate(self.gui_weights):
             handle.on_update(lambda _, k=k: self._control(lambda: self._on_weight(k)))
         self.gui_flip.on_click(lambda _: self._control(self._on_flip))
         self.gui_seed.on_update(lambda _: self._control(self._on_seed))
-        self.gui_load.on_click(lambda _: self._control(lambda: "load"))
-        self.gui_train.on_click(lambda _: self._control(lambda: "train"))
+        self.gui_load.on_click(lambda _: self._control(lambda: Load))
+        self.gui_train.on_click(lambda _: self._control(lambda: Train))
         self.gui_stop.on_click(lambda _: self.worker.stop())
         self.gui_use_run.on_click(lambda _: self._control(self._on_use_run))
         self.gui_save_run.on_click(lambda event: self.save_run(getattr(event, "client", None)))
-        self.gui_episode.on_click(lambda _: self._control(lambda: "episode"))
+        self.gui_episode.on_click(lambda _: self._control(lambda: Episode))
         for handle in (self.gui_dim_x, self.gui_dim_y, self.gui_slice):
-            handle.on_update(lambda _: self._control(lambda: "landscape"))
+            handle.on_update(lambda _: self._control(lambda: Landscape))
         self.gui_pareto.on_update(lambda _: self._redraw_pareto())
         self.gui_play.on_update(lambda _: self.scene.play(self.gui_play.value))
         self.gui_frame.on_update(lambda _: self._on_frame())
@@ -249,15 +253,15 @@ class Dashboard:
                         self.gui_budget.value, dims, through, bool(self.gui_auto.value), bool(self.gui_offset.value))
 
     def _control(self, fn) -> None:
-        """Run a control's update ``fn`` under the one lock; it returns the request kind to post (or
+        """Run a control's update ``fn`` under the one lock; it returns the request type to post (or
         None); then every tab is sent the controls' values, so each ends showing the server's state."""
         if self._syncing:
             return
         self.scene.hold(INTERACTION_PAUSE_S)
         with self._lock:
-            kind = fn()
-            if kind is not None:
-                self.post(kind)
+            request = fn()
+            if request is not None:
+                self.post(request)
             self._resend()
 
     def _resend(self) -> None:
@@ -266,7 +270,7 @@ class Dashboard:
         for h in handles:
             h._impl.gui_api._websock_interface.queue_message(GuiUpdateMessage(h._impl.uuid, {"value": h.value}))
 
-    def post(self, kind: str, arg=None) -> None:
+    def post(self, request: type[Request], **fields) -> None:
         """Post a request built from the controls (a no-op while the controls are being synced)."""
         if self._syncing:
             return
@@ -276,7 +280,7 @@ class Dashboard:
             except (ValueError, TypeError) as exc:
                 self.show_message(f"{exc}; not applied", "warning")
                 return
-            self.worker.post(Request(kind, settings, arg))
+            self.worker.post(request(settings, **fields))
 
     def _sync(self, fn) -> None:
         """Run ``fn`` (which assigns control values) without posting requests."""
@@ -287,7 +291,7 @@ class Dashboard:
             finally:
                 self._syncing = was
 
-    def _on_scenario(self) -> str:
+    def _on_scenario(self) -> type[Request]:
         name = self.gui_scenario.value
         preset = base_scenario(name, None)
 
@@ -307,7 +311,7 @@ class Dashboard:
             self.gui_slice.value = options[1 + int(np.argmax(preset.noise.weights.numpy()))]
             self.gui_dim_x.visible = self.gui_dim_y.visible = self.gui_slice.visible = len(labels) > 2
         self._sync(apply)
-        return "evaluate"
+        return Evaluate
 
     def _write_lambda(self, lam: float, text: bool = True) -> None:
         if lam > self.gui_lambda.max:
@@ -316,12 +320,12 @@ class Dashboard:
         if text:
             self.gui_lambda_text.value = f"{lam:g}" if float(f"{lam:g}") == lam else repr(float(lam))
 
-    def _on_lambda_slider(self) -> str:
+    def _on_lambda_slider(self) -> type[Request]:
         lam = float(self.gui_lambda.value)
         self._sync(lambda: setattr(self.gui_lambda_text, "value", f"{lam:g}"))
-        return "evaluate"
+        return Evaluate
 
-    def _on_lambda_text(self) -> str | None:
+    def _on_lambda_text(self) -> type[Request] | None:
         """Apply a typed lambda; text that is not (yet) a valid number is left as typed, with a message
         saying which lambda is kept (each keystroke arrives: ``1e`` on the way to ``1e-3``)."""
         try:
@@ -332,9 +336,9 @@ class Dashboard:
         if lam == self.gui_lambda.value:
             return None
         self._sync(lambda: self._write_lambda(lam, text=False))
-        return "evaluate"
+        return Evaluate
 
-    def _on_seed(self) -> str | None:
+    def _on_seed(self) -> type[Request] | None:
         """Apply a typed seed (kept as typed when invalid, with a message naming the seed kept)."""
         try:
             seed = parse_seed(self.gui_seed.value)
@@ -344,7 +348,7 @@ class Dashboard:
         if seed == self._seed:
             return None
         self._seed = seed
-        return "evaluate"
+        return Evaluate
 
     def _write_weights(self, weights: list[float]) -> None:
         for k, handle in enumerate(self.gui_weights):
@@ -353,7 +357,7 @@ class Dashboard:
                 handle.value = float(weights[k])
         self.gui_flip.visible = len(weights) == 2
 
-    def _on_weight(self, k: int) -> str | None:
+    def _on_weight(self, k: int) -> type[Request] | None:
         n = base_scenario(self.gui_scenario.value, None).noise.n_modes
         if k >= n:
             return None
@@ -368,22 +372,22 @@ class Dashboard:
                 self._sync(lambda: self._write_weights(previous))
             return None
         self._sync(lambda: self._write_weights(new))
-        return "evaluate"
+        return Evaluate
 
-    def _on_flip(self) -> str | None:
+    def _on_flip(self) -> type[Request] | None:
         n = base_scenario(self.gui_scenario.value, None).noise.n_modes
         if n != 2:
             self.show_message("Flip swaps the weights of a two-mode mixture", "warning")
             return None
         w = [float(h.value) for h in self.gui_weights[:2]]
         self._sync(lambda: self._write_weights(w[::-1]))
-        return "evaluate"
+        return Evaluate
 
-    def _on_use_run(self) -> str | None:
+    def _on_use_run(self) -> type[Request] | None:
         value = str(self.gui_run.value)
         if not value.startswith("#"):
             return None
-        self.post("select", int(value[1:].split()[0]))
+        self.post(Select, run_id=int(value[1:].split()[0]))
         return None
 
     def save_run(self, client=None):

@@ -6,7 +6,7 @@ from __future__ import annotations
 import functools
 from dataclasses import dataclass
 
-from ..config import SEED_MAX, Bound
+from ..config import LAM, SEED
 from ..scenarios import Scenario, get_scenario
 
 
@@ -34,8 +34,8 @@ class Settings:
     """Include the offset + threshold baseline in the full stage (its fit takes seconds)."""
 
     def scenario(self) -> Scenario:
-        lam = self.lam if self.lam is None else Bound(float, 0.0).check("lambda", self.lam)
-        Bound(int, 0, SEED_MAX).check("seed", self.seed)
+        lam = self.lam if self.lam is None else LAM.check("lambda", self.lam)
+        SEED.check("seed", self.seed)
         base = base_scenario(self.scenario_name, self.system)
         scenario = base if lam is None else base.with_lam(lam)
         scenario = scenario if self.weights is None else scenario.with_weights(self.weights)

@@ -16,11 +16,11 @@ from typing import TYPE_CHECKING
 
 from ..scenarios import Scenario
 from .evaluation import Progress
-from .jobs import Task
+from .worker import Task
 from .runs import SOURCE_TRAINED, Current, describe
 
 if TYPE_CHECKING:  # the session runs training; training only reports to it
-    from .worker import Session
+    from .session import Session
 
 PROGRESS_HZ = 4.0
 """Training progress reaches the view at most this often."""

@@ -5,7 +5,8 @@
 * :func:`landscape_title`: the landscape's title with each mode's transmit share, wrapped so that it
   fits any number of modes.
 * :func:`parse_lambda`, :func:`parse_seed`: typed text (scientific notation included) to a value, or
-  a ValueError that says what is accepted; nothing is rounded or changed silently.
+  a ValueError that says what is accepted (:data:`calm_viz.config.LAM`, :data:`calm_viz.config.SEED`:
+  the ranges every lambda and seed have); nothing is rounded or changed silently.
 """
 
 from __future__ import annotations
@@ -13,7 +14,7 @@ from __future__ import annotations
 import math
 
 from .. import figures
-from ..config import SEED_MAX
+from ..config import LAM, SEED
 from .evaluation import Progress, Status
 from .runs import SOURCE_NONE, SOURCE_PRETRAINED
 
@@ -36,32 +37,24 @@ def landscape_title(what: str, scenario, visited: dict, note: str = "") -> str:
 
 
 def parse_lambda(text: str) -> float:
-    """A lambda typed as text: any finite number >= 0 (``0.001``, ``1e-3``, ``1E9``)."""
-    try:
-        value = float(str(text).strip())
-    except ValueError:
-        raise ValueError(f"lambda must be a finite number >= 0 (1e-3 and 2.5E2 work), got {str(text)[:40]!r}") from None
-    if not math.isfinite(value) or value < 0:
-        raise ValueError(f"lambda must be a finite number >= 0, got {str(text)[:40]!r}")
-    return value
+    """A lambda typed as text (``0.001``, ``1e-3``, ``1E9``), checked by :data:`calm_viz.config.LAM`."""
+    return LAM.parse("lambda", text)
 
 
 def parse_seed(text: str) -> int:
-    """A seed typed as text: an integer in 0..SEED_MAX (``42``, ``1e6``); ``1.5`` or ``2**64`` are refused."""
+    """A seed typed as text (``42``, or ``1e6`` for an integer in scientific notation), checked by
+    :data:`calm_viz.config.SEED`; ``1.5`` or ``2**64`` are refused."""
     raw = str(text).strip()
     try:
-        value = int(raw)
+        return SEED.parse("seed", raw)
     except ValueError:
         try:
             f = float(raw)
         except ValueError:
-            f = math.nan
+            raise SEED.fail("seed", repr(raw[:40])) from None
         if not (math.isfinite(f) and f.is_integer()):
-            raise ValueError(f"seed must be an integer in 0..{SEED_MAX}, got {raw[:40]!r}") from None
-        value = int(f)
-    if not 0 <= value <= SEED_MAX:
-        raise ValueError(f"seed must be an integer in 0..{SEED_MAX} (2**32 - 1), got {raw[:40]!r}")
-    return value
+            raise SEED.fail("seed", repr(raw[:40])) from None
+        return SEED.check("seed", int(f))
 
 
 def format_status(status: Status) -> str:

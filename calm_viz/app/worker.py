@@ -1,381 +1,198 @@
-"""The dashboard's session: its settings, the current pair, the runs trained so far, and the tasks
-the job thread (:mod:`calm_viz.app.jobs`) runs for it.
+"""The dashboard's job thread: one background thread serving the latest request.
 
-* Tasks: evaluate the current pair and the baselines on new settings (two stages,
-  :mod:`calm_viz.app.evaluation`), load a pretrained pair, train (warm-started from the current
-  pair), select an earlier run, show another episode, redraw the landscape.
-* Which pair is shown (:meth:`Session._select_pair`): the current one if it was trained for exactly
-  these settings; else the best run of this session trained for them; else the pretrained pair trained
-  for them (:func:`calm_viz.pretrained.find_pretrained`); else the *nearest* pair (session runs and
-  pretrained ones, :func:`calm_viz.pretrained.scenario_distance`), labelled as such. With auto-train
-  on, a nearest pair is then warm-started for a short run that replaces it only if it does better on
-  validation.
-* Every run ends in the session's :class:`~calm_viz.app.runs.RunLibrary` (finished or stopped).
+:class:`Worker` runs one request at a time. It holds at most one pending request: posting a new one
+replaces the pending one (latest value wins, no pile-up) and asks the running task to end early (its
+``cancel`` event is set). A *light* request (another episode, other landscape coordinates) neither
+interrupts the running task nor replaces a pending heavy one. :meth:`Worker.stop` ends the running
+task only. The worker knows nothing of what a request means: a handler runs it.
 
-The session only calls the backend and reports to a :class:`View` (the viser GUI, or a recorder in
-tests); it holds no GUI. Its state is touched only on the job thread.
+Requests are typed: :class:`Evaluate`, :class:`Load`, :class:`Train`, :class:`Select` (a run of this
+session), :class:`Episode` and :class:`Landscape` (the light ones), each with the settings the
+controls held when it was posted.
 """
 
 from __future__ import annotations
 
-import math
+import threading
 import time
 import traceback
-from dataclasses import replace
-from typing import Any, Protocol
-
-import numpy as np
-import torch
-
-from .. import metrics
-from .. import pretrained as pretrained_module
-from ..scenarios import Scenario
-from .evaluation import (FULL_EPISODES, QUICK_EPISODES, QUICK_TAUS, Evaluation, Evaluator, Progress, StageInput,
-                         Status, landscape, offset_threshold_hook, run_stage)
-from .jobs import Request, Task
-from .runs import SOURCE_PRETRAINED, SOURCE_TRAINED, Current, RunLibrary, describe
-from .settings import Settings, base_scenario, weight_steps
-from .training import run_training
-
-FULL_DELAY_S = 0.4
-"""The full stage starts after this long without a newer request (so a drag does not start it)."""
-INDEX_TTL_S = 1.0
-AUTO_BUDGET = "tiny"
-"""Budget of an auto-train run from the nearest pair."""
+from dataclasses import dataclass, field, replace
+from typing import Any, Callable, ClassVar
 
 
-class View(Protocol):
-    """What the session reports; every method is called on the job thread."""
+@dataclass(frozen=True)
+class Request:
+    """What the controls said when a request was posted; the subclasses say what to do with it."""
 
-    def show_evaluation(self, evaluation: Evaluation) -> None: ...
-    def show_episode(self, episode: dict) -> None: ...
-    def show_landscape(self, evaluation: Evaluation) -> None: ...
-    def show_progress(self, progress: Progress, history: list[dict]) -> None: ...
-    def show_status(self, status: Status) -> None: ...
-    def show_message(self, text: str, level: str = "info") -> None: ...
-    def show_runs(self, runs: list) -> None: ...
-    def revert_settings(self, settings: Settings) -> None: ...
+    settings: Any
+    """:class:`calm_viz.app.settings.Settings`."""
+    posted_at: float = field(default_factory=time.perf_counter, kw_only=True)
+    light: ClassVar[bool] = False
+    """Redraws one view and never interrupts training or an evaluation."""
+
+    @property
+    def kind(self) -> str:
+        """The request's name in messages: ``evaluate``, ``train``, ..."""
+        return type(self).__name__.lower()
+
+    def timings(self, started: float, computed: float, sent: float) -> dict:
+        """Where the time went from posting to ``sent`` (``time.perf_counter`` readings): in the queue
+        until ``started``, computing until ``computed``, then sending."""
+        return {"queued_s": started - self.posted_at, "compute_s": computed - started, "send_s": sent - computed,
+                "total_s": sent - self.posted_at, "posted_at": self.posted_at, "sent_at": sent}
 
 
-class Session:
-    """The dashboard's state and the tasks the job thread runs; see the module docstring.
+class Evaluate(Request):
+    """Show the pair for the settings and evaluate it (quick stage, then full stage)."""
 
-    ``pretrained``: an object with ``load_index()`` and ``load_entry(entry)`` (default
-    :mod:`calm_viz.pretrained`); ``train_fn`` and ``get_budget`` as in :mod:`calm_viz.train`.
-    """
 
-    def __init__(self, view: View, *, pretrained=None, train_fn=None, get_budget=None,
-                 quick_episodes: int = QUICK_EPISODES, full_episodes: int = FULL_EPISODES,
-                 full_delay: float = FULL_DELAY_S, runs_dir=None, auto_budget: str = AUTO_BUDGET,
-                 prefetch_step: float = 0.0, sweep_dir=None):
-        self.view = view
-        self.backend = pretrained if pretrained is not None else pretrained_module
-        self._train_fn, self._get_budget = train_fn, get_budget
-        self.quick_episodes, self.full_episodes, self.full_delay = quick_episodes, full_episodes, full_delay
-        self.auto_budget, self.prefetch_step = auto_budget, prefetch_step
-        self.sweep_dir = sweep_dir
-        """A ``calm-viz sweep`` directory whose runs on the current mixture form an extra CALM front."""
-        self.settings: Settings | None = None
-        """The last valid settings."""
-        self.scenario: Scenario | None = None
-        self.current = Current()
-        self.runs = RunLibrary(runs_dir)
-        self.evaluator = Evaluator()
-        self._pairs: dict[str, Any] = {}
-        self._index: tuple[float, list] | None = None
-        self._land_key, self._land = None, None
-        self._serials, self._record_serial = 0, 0
-        self.history: list[dict] = []
-        self.record = None
-        self.costs: metrics.Costs | None = None
-        self.episode_index = 0
-        self.last_evaluation: Evaluation | None = None
-        self._landscape_scheduler = None
-        self.stop_latency_s: float | None = None
-        """Seconds from the last Stop to training returning."""
-        self.timings: list[dict] = []
-        """Server-side timings of each evaluation stage (request posted -> figures sent)."""
+class Load(Request):
+    """Load the pretrained pair trained for the settings."""
 
-    # ------------------------------------------------------------------------------------ dispatch
-    def handle(self, task: Task) -> None:
-        """Run one request: another episode as it is, any other on its settings, validated first
-        (:meth:`_accept`: invalid settings are reported and run nothing)."""
-        kind = task.request.kind
-        if kind == "episode":
-            return self.next_episode(task)
-        tasks = {"evaluate": self.evaluate, "load": self.load, "train": self.train, "select": self.select,
-                 "landscape": self.redraw_landscape}
-        if kind not in tasks:
-            raise ValueError(f"unknown request kind {kind!r}")
-        scenario = self._accept(task.request.settings)
-        if scenario is not None:
-            tasks[kind](task, scenario)
 
-    def on_error(self, request: Request, exc: BaseException) -> None:
-        traceback.print_exc()
-        self.view.show_message(f"{request.kind} failed: {type(exc).__name__}: {exc}; kept the last good settings", "error")
-        if self.settings is not None:
-            self.view.revert_settings(self.settings)
+class Train(Request):
+    """Train on the settings, warm-started from the current pair."""
 
-    def _accept(self, settings: Settings) -> Scenario | None:
-        """Validate settings; on error say so, revert the controls and return None."""
-        try:
-            scenario = settings.scenario()
-        except ValueError as exc:
-            kept = f"; kept {describe(self.scenario)}" if self.scenario is not None else ""
-            self.view.show_message(f"{exc}{kept}", "warning")
-            if self.settings is not None:
-                self.view.revert_settings(self.settings)
-            return None
-        self.settings, self.scenario = settings, scenario
-        return scenario
 
-    # ------------------------------------------------------------------------------ pair choice
-    def _entries(self) -> list[dict]:
-        """The pretrained index, read at most once a second (matching runs on every slider move)."""
-        now = time.monotonic()
-        if self._index is not None and now - self._index[0] < INDEX_TTL_S:
-            return self._index[1]
-        try:
-            entries = self.backend.load_index()
-        except (ValueError, OSError) as exc:
-            self.view.show_message(f"the pretrained index could not be read: {exc}", "error")
-            entries = []
-        self._index = (now, entries)
-        return entries
+@dataclass(frozen=True)
+class Select(Request):
+    """Show run ``run_id`` of this session."""
 
-    def _load_entry(self, entry: dict):
-        """The entry's pair, loaded once; CheckpointError (a ValueError) or OSError propagate."""
-        key = f"{entry.get('name')}|{entry.get('checkpoint')}"
-        if key not in self._pairs:
-            self._pairs[key] = self.backend.load_entry(entry)
-        return self._pairs[key]
+    run_id: int
 
-    def _use_entry(self, entry: dict, nearest: bool = False) -> bool:
-        try:
-            self.current = Current(self._load_entry(entry), SOURCE_PRETRAINED, str(entry.get("name")), nearest)
-            return True
-        except (ValueError, OSError) as exc:
-            self.view.show_message(f"pretrained pair {entry.get('name', '?')!r} could not be loaded: {exc}; "
-                                   "kept the current pair", "error")
-            return False
 
-    def _select_pair(self, scenario: Scenario) -> None:
-        """See the module docstring: exact (current, session run, pretrained), else the nearest."""
-        cur = self.current
-        if cur.pair is not None and cur.pair.scenario.matches(scenario):
-            self.current = replace(cur, nearest=False)
-            return
-        run = self.runs.matching(scenario)
-        if run is not None:
-            self.current = Current(run.pair, SOURCE_TRAINED, f"run #{run.id}")
-            return
-        entries = self._entries()
-        exact = pretrained_module.find_pretrained(scenario, entries=entries)
-        if exact is not None and self._use_entry(exact):
-            return
-        near = pretrained_module.nearest_pretrained(scenario, entries=entries)
-        d_entry = math.inf if near is None else pretrained_module.scenario_distance(
-            scenario, pretrained_module.entry_scenario(near))
-        d_runs = [(pretrained_module.scenario_distance(scenario, r.scenario), -r.id, r) for r in self.runs.candidates()]
-        best_run = min(d_runs, key=lambda t: t[:2]) if d_runs else None
-        if best_run is not None and best_run[0] < math.inf and best_run[0] <= d_entry:
-            self.current = Current(best_run[2].pair, SOURCE_TRAINED, f"run #{best_run[2].id}", True)
-        elif near is not None and self._use_entry(near, nearest=True):
-            return
-        elif cur.pair is None or cur.pair.scenario.system_name != scenario.system_name:
-            self.current = Current()
-        else:
-            self.current = replace(cur, nearest=True)
+class Episode(Request):
+    """Show the next episode of the current evaluation."""
 
-    # ------------------------------------------------------------------------------------- tasks
-    def evaluate(self, task: Task, scenario: Scenario) -> None:
-        """Show the pair for the settings (see the module docstring) and evaluate it."""
-        self._select_pair(scenario)
-        done = self._evaluate(task, scenario)
-        if done and self.current.nearest and task.request.settings.auto_train and not task.superseded():
-            run_training(self, task, scenario, self.auto_budget, auto=True)
-        if done:  # with the pair that is shown now (auto-train may have replaced it)
-            self._prefetch(scenario, task.stale)
+    light = True
 
-    def load(self, task: Task, scenario: Scenario) -> None:
-        """Load the pretrained pair matching the settings, replacing the current pair."""
-        entry = pretrained_module.find_pretrained(scenario, entries=self._entries())
-        if entry is None:
-            self.view.show_message(f"no pretrained pair for {describe(scenario)}; press Train to train one", "warning")
-        elif self._use_entry(entry):
-            self.view.show_message(f"loaded pretrained pair {entry.get('name')!r}", "info")
-        self._evaluate(task, scenario)
 
-    def train(self, task: Task, scenario: Scenario) -> None:
-        """Train on the settings, warm-started from the current pair if it is for this system."""
-        run_training(self, task, scenario, task.request.settings.budget)
+class Landscape(Request):
+    """Redraw the landscape on other coordinates or another slice."""
 
-    def select(self, task: Task, scenario: Scenario) -> None:
-        """Show run ``task.request.arg`` (on the current settings, labelled if trained for others)."""
-        try:
-            run = self.runs.get(int(task.request.arg))
-        except (KeyError, TypeError, ValueError) as exc:
-            self.view.show_message(str(exc).strip("'\""), "warning")
-            return
-        self.current = Current(run.pair, SOURCE_TRAINED, f"run #{run.id}", not run.scenario.matches(scenario))
-        self.view.show_message(f"selected {run.label}", "info")
-        self._evaluate(task, scenario)
+    light = True
 
-    def next_episode(self, task: Task) -> None:
-        """Show the next seeded episode of the current evaluation batch."""
-        if self.record is None or self.scenario is None:
-            return
-        self.episode_index = (self.episode_index + 1) % self.record.episodes
-        self.view.show_episode(self._episode(self.scenario))
 
-    def redraw_landscape(self, task: Task, scenario: Scenario) -> None:
-        """New landscape coordinates or slice: recompute only the landscape."""
-        if self.last_evaluation is None or self.record is None:
-            return
-        ev = replace(self.last_evaluation, settings=self.settings)
-        ev.landscape, ev.visited = self._landscape(scenario)
-        self.last_evaluation = ev
-        self.view.show_landscape(ev)
+class Task:
+    """What a running request may ask of the worker."""
 
-    # -------------------------------------------------------------------------------- evaluation
-    def _episode(self, scenario: Scenario) -> dict:
-        ep = self.record.episode(self.episode_index)
-        return {"x": ep.x[:, 0].numpy(), "xhat": ep.xhat[:, 0].numpy(), "delta": ep.delta[:, 0].numpy(),
-                "labels": scenario.system.state_labels, "system": scenario.system_name,
-                "index": self.episode_index, "seed": self.settings.seed, "lam": scenario.lam,
-                "cost": float(self.costs.costs(scenario.lam)[0, self.episode_index]),
-                "key": (self._record_serial, self.episode_index)}
+    def __init__(self, worker: "Worker", request: Request):
+        self.worker, self.request = worker, request
+        self.cancel = threading.Event()
+        self.cancelled_at: float | None = None
+        """When :meth:`Worker.stop` asked this task to end."""
 
-    def _landscape(self, scenario: Scenario) -> tuple[dict, dict]:
-        """The landscape of the shown scheduler over its record (the same objects again when neither
-        changed: a lambda move does not recompute or resend it)."""
-        key = (self._landscape_scheduler, self.record, self.settings.dims, self.settings.through)
-        if self._land_key is None or any(a is not b and a != b for a, b in zip(key[2:], self._land_key[2:])) \
-                or key[0] is not self._land_key[0] or key[1] is not self._land_key[1]:
-            self._land_key = key
-            land, visited = landscape(key[0], key[1], key[2], scenario.system.dim, key[3])
-            self._land = (dict(land, serial=self._serial()), visited)
-        return self._land
+    def superseded(self) -> bool:
+        """A newer request is waiting."""
+        return self.worker.has_pending()
 
-    def _serial(self) -> int:
-        self._serials += 1
-        return self._serials
+    def stale(self) -> bool:
+        """Asked to end (a newer request was posted, or Stop) or a newer request is waiting."""
+        return self.cancel.is_set() or self.superseded()
 
-    def pair_label(self) -> str:
-        cur = self.current
-        near = ", nearest" if cur.nearest else ""
-        return f"CALM ({cur.name}{near})"
+    def settle(self, delay: float) -> bool:
+        """Wait up to ``delay`` seconds (not at all if ``delay <= 0``) for a newer request or Stop:
+        True if none came and none waits (the task is still wanted), else False, as soon as one comes."""
+        return not (delay > 0 and self.cancel.wait(delay)) and not self.stale()
 
-    def status(self, scenario: Scenario, summary: dict | None = None, *, state: str = "idle",
-               episodes: int | None = None) -> Status:
-        cur, pair = self.current, self.current.pair
-        numbers = {} if summary is None else dict(
-            J=summary["cost_mean"], J_ci95=summary["cost_ci95"], transmissions=summary["transmissions_mean"],
-            transmission_rate=summary["transmission_rate"], diverged=summary["diverged_episodes"])
-        return Status(cur.source, cur.name, state, describe(scenario), scenario.lam,
-                      trained_for_settings=pair is not None and pair.scenario.matches(scenario),
-                      trained_for=describe(pair.scenario) if pair is not None else None,
-                      nearest=cur.nearest, episodes=episodes, **numbers)
 
-    def _stage_input(self, scenario: Scenario, full: bool) -> StageInput:
-        entries = self._entries()
-        ppo_entry = pretrained_module.nearest_pretrained(scenario, entries=entries, kind="ppo-linear")
-        ppo, ppo_label = None, "PPO + linear"
-        if ppo_entry is not None:
-            try:
-                ppo = self._load_entry(ppo_entry).scheduler
-                ref = pretrained_module.entry_scenario(ppo_entry)
-                if not ref.matches(scenario):
-                    weights = ", ".join(f"{w:.2f}" for w in ref.noise.weights.tolist())
-                    ppo_label = f"PPO + linear (trained for lambda {ref.lam:g}, weights ({weights}))"
-            except (ValueError, OSError) as exc:
-                self.view.show_message(f"baseline {ppo_entry.get('name')!r} could not be loaded: {exc}", "error")
-        sweep = self._loadable(pretrained_module.lambda_family(scenario, entries=entries),
-                               lambda entry: pretrained_module.entry_scenario(entry).lam) if full else []
-        study = self._study(scenario) if full and self.sweep_dir is not None else []
-        preset = base_scenario(self.settings.scenario_name, self.settings.system)
-        taus = metrics.default_taus(preset, QUICK_TAUS).astype(np.float32)  # per preset: a lambda move re-uses them
-        offset = offset_threshold_hook(scenario) if full and self.settings.offset else None
-        return StageInput(scenario, self.settings.seed, taus, self.current.pair, self.pair_label(), ppo, ppo_label,
-                          offset, sweep, study)
+class Worker:
+    """One background thread serving the latest request; see the module docstring."""
 
-    def _study(self, scenario: Scenario) -> list:
-        """(pair, lambda) of the sweep directory's finished runs on this system and mixture."""
-        from ..sweep import front_entries
-        try:
-            entries = front_entries(self.sweep_dir, scenario)
-        except (ValueError, OSError) as exc:
-            self.view.show_message(f"sweep directory {str(self.sweep_dir)!r} could not be read: {exc}", "error")
-            return []
-        return self._loadable(entries, lambda entry: entry["lam"])
+    def __init__(self, handler: Callable[[Task], None], *, on_error: Callable[[Request, BaseException], None] | None = None,
+                 name: str = "calm-viz-worker"):
+        self._handler, self._on_error = handler, on_error
+        self._cond = threading.Condition()
+        self._pending: Request | None = None
+        self._pending_interrupts = False
+        self._task: Task | None = None
+        self._closed = False
+        self.handled: list[str] = []
+        """Kinds of the requests run so far, in order (for tests and the benchmark)."""
+        self._thread = threading.Thread(target=self._run, name=name, daemon=True)
+        self._thread.start()
 
-    def _loadable(self, entries, lam) -> list:
-        """(pair, ``lam(entry)``) of each entry whose pair loads; the others are left out."""
-        out = []
-        for entry in entries:
-            try:
-                out.append((self._load_entry(entry), lam(entry)))
-            except (ValueError, OSError):
-                continue
-        return out
+    def post(self, request: Request) -> None:
+        """Queue ``request`` in place of any pending one and ask the running task to end.
 
-    def _stage(self, task: Task, scenario: Scenario, stage: str, stale) -> Evaluation | None:
-        """Run one stage and send it to the view (None if it went stale)."""
-        t0 = time.perf_counter()
-        episodes = self.quick_episodes if stage == "quick" else self.full_episodes
-        res = run_stage(self.evaluator, self._stage_input(scenario, stage == "full"), episodes,
-                        full=stage == "full", stale=stale)
-        if res is None:
-            return None
-        if stage == "quick":
-            if res.record is not self.record:
-                self._record_serial = self._serial()
-            self.costs, self.record, self._landscape_scheduler = res.costs, res.record, res.scheduler
-            self.episode_index = min(self.episode_index, episodes - 1)
-            land, visited = self._landscape(scenario)
-        else:
-            land, visited = self.last_evaluation.landscape, self.last_evaluation.visited
-        state = "evaluating" if stage == "quick" and self.full_delay >= 0 else "idle"
-        status = self.status(scenario, res.costs.summary(scenario.lam), state=state, episodes=episodes)
-        episode = self._episode(scenario) if stage == "quick" else self.last_evaluation.episode
-        ev = Evaluation(self.settings, scenario, stage, status, episode, land, visited, res.curves, res.points,
-                        res.table, res.iso)
-        t1 = time.perf_counter()
-        self.view.show_evaluation(ev)
-        self.last_evaluation = ev
-        t2 = time.perf_counter()
-        ev.timings = {"stage": stage, "lam": scenario.lam, **task.request.timings(t0, t1, t2)}
-        self.timings.append(ev.timings)
-        return ev
-
-    def _evaluate(self, task: Task, scenario: Scenario, *, allow_cancel: bool = True) -> bool:
-        """Quick stage, sent at once; then, after ``full_delay`` without a newer request, the full
-        stage. True if both were sent."""
-        if self._stage(task, scenario, "quick", lambda: False) is None:
-            return False
-        if allow_cancel and not task.settle(self.full_delay):
-            return False
-        return self._stage(task, scenario, "full", task.stale if allow_cancel else (lambda: False)) is not None
-
-    def _prefetch(self, scenario: Scenario, stale) -> None:
-        """Simulate (into the cache) the quick stage one weight-slider step either side of each weight
-        (:func:`~calm_viz.app.settings.weight_steps`), so that the next arrow-key step of a weight
-        slider only looks its rollouts up."""
-        if self.prefetch_step <= 0 or scenario.noise.n_modes < 2:
-            return
-        for weights in weight_steps(scenario.noise.weights.tolist(), self.prefetch_step):
-            if stale():
+        A light request (:class:`Episode`, :class:`Landscape`) neither
+        interrupts the running task nor replaces a pending heavy one (which redraws those views
+        anyway); it only passes its settings on to it.
+        """
+        with self._cond:
+            if self._closed:
                 return
-            near = scenario.with_weights(weights)
-            shown = self.current
-            self._select_pair(near)  # the pair that step would show
+            pending = self._pending
+            light = request.light
+            if light and pending is not None and not pending.light:
+                request = replace(pending, settings=request.settings)
+                light = False
+            self._pending = request
+            self._pending_interrupts = not light
+            if not light and self._task is not None:
+                self._task.cancel.set()
+            self._cond.notify_all()
+
+    def stop(self) -> bool:
+        """End the running task early (training keeps its best pair); True if one was running."""
+        with self._cond:
+            if isinstance(self._pending, Train):
+                self._pending = None
+            if self._task is None:
+                return False
+            self._task.cancel.set()
+            self._task.cancelled_at = time.perf_counter()
+            return True
+
+    def has_pending(self) -> bool:
+        """A request that interrupts the running one is waiting."""
+        with self._cond:
+            return self._pending is not None and self._pending_interrupts
+
+    @property
+    def running(self) -> str | None:
+        """The kind of the running request, or None."""
+        with self._cond:
+            return None if self._task is None else self._task.request.kind
+
+    def wait_idle(self, timeout: float = 30.0) -> bool:
+        """Block until nothing runs or waits; False on timeout."""
+        deadline = time.monotonic() + timeout
+        with self._cond:
+            while self._task is not None or self._pending is not None:
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cond.wait(left)
+        return True
+
+    def close(self, timeout: float = 5.0) -> None:
+        with self._cond:
+            self._closed = True
+            self._pending = None
+            if self._task is not None:
+                self._task.cancel.set()
+            self._cond.notify_all()
+        self._thread.join(timeout)
+
+    def _run(self) -> None:
+        while True:
+            with self._cond:
+                while self._pending is None and not self._closed:
+                    self._cond.wait()
+                if self._closed:
+                    return
+                task = self._task = Task(self, self._pending)
+                self._pending = None
             try:
-                run_stage(self.evaluator, self._stage_input(near, False), self.quick_episodes, full=False, stale=stale)
+                self._handler(task)
+            except Exception as exc:  # noqa: BLE001 - a failed request must not kill the worker
+                if self._on_error is not None:
+                    self._on_error(task.request, exc)
+                else:
+                    traceback.print_exc()
             finally:
-                self.current = shown
-
-
-def set_torch_threads(n: int = 1) -> None:
-    """Interactive evaluation is many small steps: one thread is fastest (and fair to the machine)."""
-    torch.set_num_threads(n)
+                with self._cond:
+                    self.handled.append(task.request.kind)
+                    self._task = None
+                    self._cond.notify_all()

@@ -74,6 +74,12 @@ def gae(rewards, values, v_last, gamma, gae_lambda):
     return adv, adv + values
 
 
+def clipped_surrogate(ratio: torch.Tensor, adv: torch.Tensor, clip: float) -> torch.Tensor:
+    """PPO's clipped policy loss ``-mean(min(r A, clip(r, 1 - eps, 1 + eps) A))``: the pessimistic
+    bound, so a ratio pushed past 1 +- eps by the advantage's sign earns nothing more."""
+    return -torch.min(ratio * adv, ratio.clamp(1 - clip, 1 + clip) * adv).mean()
+
+
 def ppo_update(cfg: TrainConfig, gen: torch.Generator, batch: dict, logits: Callable, values: Callable,
                params: list, opt: torch.optim.Optimizer) -> dict:
     """``cfg.ppo_epochs`` passes of clipped-surrogate minibatch updates over one collected ``batch``
@@ -91,7 +97,7 @@ def ppo_update(cfg: TrainConfig, gen: torch.Generator, batch: dict, logits: Call
             dist = Bernoulli(logits=logits(idx), validate_args=False)  # a NaN raises TrainingDiverged below
             log_ratio = dist.log_prob(d) - batch["logp"][idx]
             ratio = log_ratio.exp()
-            pg = -torch.min(ratio * a, ratio.clamp(1 - cfg.clip, 1 + cfg.clip) * a).mean()
+            pg = clipped_surrogate(ratio, a, cfg.clip)
             v_loss = 0.5 * ((values(idx) - batch["ret"][idx]) ** 2).mean()
             ent = dist.entropy().mean()
             loss = pg + cfg.vf_coef * v_loss - cfg.ent_coef * ent

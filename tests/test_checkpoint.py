@@ -215,3 +215,15 @@ def test_a_foreign_step_function_runs_only_when_trusted(tmp_path, monkeypatch):
     monkeypatch.setenv("CALM_VIZ_TRUSTED_MODULES", "mydyn")
     back = load_pair(path)
     assert back.scenario.system.step(torch.ones(1, 1), torch.zeros(1, 1)).item() == pytest.approx(0.8)
+
+
+def test_a_format_2_checkpoint_without_its_checksum_is_refused(saved, tmp_path):
+    """Fails if format 2 is accepted without a checksum (mutant: the ``checksum`` check in
+    ``validate_meta`` removed), so weights could be changed by dropping the field; a format-1 file
+    (written before checksums) still loads."""
+    s, pair, path = saved
+    with pytest.raises(CheckpointError, match="'checksum' is missing"):
+        load_pair(_with_meta(path, tmp_path, lambda d: d.pop("checksum")))
+    legacy = load_pair(_with_meta(path, tmp_path, lambda d: (d.pop("checksum"), d.update(format=1))))
+    e = torch.randn(8, 2)
+    assert torch.equal(legacy.scheduler.transmit_prob(e), pair.scheduler.transmit_prob(e))

@@ -83,3 +83,15 @@ def test_presets_are_the_papers():
     with pytest.raises(ValueError, match="lam must be"):
         get_scenario("vdp-2mode", lam=-1)
     assert math.isclose(get_scenario("pendulum-2mode", lam=10).lam, 10)
+
+
+def test_each_mode_is_drawn_with_its_own_covariance():
+    """Per mode, the sample covariance is Sigma_k = L L^T (fails when drawn as L^T z, whose covariance
+    is L^T L: a correlated mode such as pendulum-3mode's second, [[1, 0.8], [0.8, 1]], comes out
+    [[1.64, 0.48], [0.48, 0.36]]; the mixture-level moments hide it under the spread of the means)."""
+    gm = get_scenario("pendulum-3mode").noise
+    w, modes = gm.sample((100_000,), torch.Generator().manual_seed(2))
+    for k in range(gm.n_modes):
+        wk = w[modes == k].double()
+        assert (wk.mean(0) - gm.means[k]).abs().max() < 0.03, k
+        assert (torch.cov(wk.T) - gm.covs[k]).abs().max() < 0.05, k

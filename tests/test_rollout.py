@@ -147,3 +147,23 @@ def test_discounted_cost_by_hand(pend):
     d = draw(pend, 2, 3, seed=0)
     r = simulate(pend, AlwaysScheduler(), LinearEstimator(pend.system, pend.noise), d)
     assert torch.allclose(discounted_cost(r, 45.0, 0.5), torch.full((2,), 45 * (1 + 0.5 + 0.25), dtype=torch.float64))
+
+
+def test_x0_is_uniform_on_minus_one_to_one(pend):
+    """x0 ~ U[-1, 1]^n (Algorithm 1); fails for U[0, 1] (the mutant drops ``* 2 - 1``)."""
+    x0 = draw(pend, 4000, 1, seed=5).x0
+    assert -1.0 <= float(x0.min()) < -0.99 and 0.99 < float(x0.max()) <= 1.0
+    assert abs(float((x0 < 0).float().mean()) - 0.5) < 0.03 and abs(float(x0.mean())) < 0.03
+
+
+def test_the_bootstrap_error_at_the_cut_is_the_next_steps_lookahead_error(pend):
+    """``e_next`` (the critic's input at the truncation) is ``x_T - xhat_T`` with the *prior* the
+    estimator predicts for T, exactly the error the scheduler would see at step T. Fails when it is
+    computed from the posterior of step T - 1 (``x - post``)."""
+    full = draw(pend, 6, 31, seed=2)
+    cut = type(full)(full.x0, full.w[:30], full.mode[:30], full.u[:30], full.seed)
+    est = LinearEstimator(pend.system, pend.noise)
+    short, longer = simulate(pend, PeriodicScheduler(4), est, cut), simulate(pend, PeriodicScheduler(4), est, full)
+    assert torch.equal(short.e, longer.e[:30])
+    assert torch.equal(short.e_next, longer.e[30])
+    assert not torch.equal(short.e_next, longer.x[30] - short.xhat[29])

@@ -10,7 +10,7 @@ from calm_viz.metrics import evaluate, threshold_front, best_of, visited_errors
 from calm_viz.policies import LinearEstimator
 from calm_viz.rollout import draw
 from calm_viz.scenarios import get_scenario
-from calm_viz.train import VALIDATION_SEED, Trainer, gae, get_budget, train
+from calm_viz.train import VALIDATION_SEED, Trainer, clipped_surrogate, gae, get_budget, train
 
 SMALL = dict(pretrain_iters=10, outer_iters=1, ppo_iters=5, est_iters=30, n_envs=64, est_batch=128,
              val_episodes=64, val_horizon=320, hidden=32, starts="paper")
@@ -128,6 +128,18 @@ def test_gae_bootstraps_at_the_truncation_and_weighs_by_gae_lambda():
     assert adv[0, 0].item() == pytest.approx(1.25 + 0.25 * 5.5)
     assert ret[0, 0].item() == pytest.approx(1.25 + 0.25 * 5.5)  # returns = advantages + values
     assert ret[1, 0].item() == pytest.approx(6.0)
+
+
+def test_the_clipped_surrogate_takes_the_pessimistic_bound():
+    """By hand, with eps 0.2: r = 1.5, A = +1 -> min(1.5, 1.2) = 1.2; r = 0.5, A = -1 -> min(-0.5, -0.8)
+    = -0.8; inside the clip range the plain r A. Fails with torch.max instead of torch.min (the
+    optimistic bound, which lets one update move the policy without limit)."""
+    ratio = torch.tensor([1.5, 0.5, 1.1, 0.5])
+    adv = torch.tensor([1.0, -1.0, 2.0, 1.0])
+    per_sample = torch.tensor([1.2, -0.8, 2.2, 0.5])
+    assert clipped_surrogate(ratio, adv, 0.2).item() == pytest.approx(-per_sample.mean().item())
+    assert clipped_surrogate(ratio[:1], adv[:1], 0.2).item() == pytest.approx(-1.2)
+    assert clipped_surrogate(ratio[1:2], adv[1:2], 0.2).item() == pytest.approx(0.8)
 
 
 @pytest.mark.parametrize("bad, field", [(dict(horizon=0), "horizon"), (dict(gamma=1.5), "gamma"),

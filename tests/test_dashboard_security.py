@@ -23,8 +23,8 @@ from websockets.sync.client import connect  # noqa: E402
 
 from calm_viz.app import guard as guard_mod  # noqa: E402
 from calm_viz.config import SEED_MAX  # noqa: E402
-from calm_viz.app.guard import (REJECTION_LOG, OriginPolicy, check_bind_host, display_url,  # noqa: E402
-                                normalize_origin)
+from calm_viz.app.guard import REJECTION_LOG  # noqa: E402
+from calm_viz.app.hosts import OriginPolicy, check_bind_host, display_url, normalize_origin  # noqa: E402
 
 FAST = dict(quick_episodes=8, full_episodes=16, quick_front_episodes=4, full_front_episodes=4, full_delay=0.0)
 CAMERA = {"type": "ViewerCameraMessage", "wxyz": [1.0, 0.0, 0.0, 0.0], "position": [0.0, 0.0, 3.0], "fov": 1.0,

@@ -616,7 +616,7 @@ def serve(host: str = "127.0.0.1", port: int = 8080, scenario: str = DEFAULT_SCE
           block: bool = True, allow_remote: bool = False, allow_origins=(), **kw) -> tuple[viser.ViserServer, Dashboard]:
     """Start the server and the dashboard; with ``block``, run until Ctrl-C.
 
-    ``host`` is resolved first (:func:`calm_viz.app.guard.check_bind_host`): a name that does not
+    ``host`` is resolved first (:func:`calm_viz.app.hosts.check_bind_host`): a name that does not
     resolve, an address of another machine, or one other machines can reach without
     ``allow_remote`` raises ValueError before anything binds. ``allow_origins`` (``http://host:port``)
     are web origins allowed besides the dashboard's own.
@@ -624,7 +624,8 @@ def serve(host: str = "127.0.0.1", port: int = 8080, scenario: str = DEFAULT_SCE
     import contextlib
     import io
 
-    from .guard import check_bind_host, display_url, normalize_origin, protect
+    from .guard import protect
+    from .hosts import check_bind_host, display_url, normalize_origin
 
     check_bind_host(host, allow_remote=allow_remote)
     allow_origins = [normalize_origin(o) for o in allow_origins]

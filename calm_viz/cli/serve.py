@@ -36,7 +36,7 @@ def run(args) -> int:
     """Run ``calm-viz serve`` until Ctrl-C (or SIGTERM)."""
     from pathlib import Path
 
-    from ..app.guard import check_bind_host, normalize_origin
+    from ..app.hosts import check_bind_host, normalize_origin
     from ..app.server import serve
     from ..scenarios import load_scenario_file, register_scenario, scenario_names
 

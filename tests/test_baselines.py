@@ -53,3 +53,18 @@ def test_an_age_with_too_few_silent_samples_keeps_the_previous_ages_offset(refit
     fallback."""
     assert refitted[2].item() == pytest.approx(2.0)
     assert refitted[5:].tolist() == pytest.approx([5.0] * (AOI_CAP + 1 - 5))
+
+
+def test_the_linear_start_stays_the_linear_estimator_and_the_others_are_refitted():
+    """The first start keeps G E[w] at every age (so the family contains threshold + linear); the
+    mixture-mean and mode starts are refitted. Fails when ``fixed`` is inverted."""
+    from calm_viz.baselines import LINEAR_START, fit, start_offsets
+    from calm_viz.scenarios import get_scenario
+
+    s = get_scenario("pendulum-2mode")
+    names, starts = start_offsets(s)
+    fitted = fit(s, taus=[2.0, 20.0], episodes=32, iters=1)
+    assert fitted.starts[0] == LINEAR_START == names[0]
+    assert torch.equal(fitted.offsets[0], starts[0].expand_as(fitted.offsets[0]))
+    for k in range(1, len(names)):
+        assert not torch.equal(fitted.offsets[k], starts[k].expand_as(fitted.offsets[k])), names[k]

@@ -68,3 +68,18 @@ def test_the_linear_start_stays_the_linear_estimator_and_the_others_are_refitted
     assert torch.equal(fitted.offsets[0], starts[0].expand_as(fitted.offsets[0]))
     for k in range(1, len(names)):
         assert not torch.equal(fitted.offsets[k], starts[k].expand_as(fitted.offsets[k])), names[k]
+
+
+def test_the_starts_are_the_linear_estimator_the_mixture_mean_and_each_modes_mean_through_G():
+    """Van der Pol's noise enters scaled by eps (G = 0.05 I): the start "silence means mode m" is
+    G mu_m, not mu_m. Fails when the mode starts leave out G."""
+    from calm_viz.baselines import start_offsets
+    from calm_viz.scenarios import get_scenario
+
+    s = get_scenario("vdp-2mode")
+    G = s.system.noise_gain.double()
+    names, rows = start_offsets(s)
+    assert names[1:] == ("mixture mean", "mode 1 mean", "mode 2 mean")
+    expected = torch.stack([G @ s.noise.mean(), G @ s.noise.mean(), G @ s.noise.means[0], G @ s.noise.means[1]])
+    assert torch.allclose(rows.double(), expected, atol=1e-6)
+    assert not torch.allclose(rows[2].double(), s.noise.means[0], atol=1e-3)

@@ -167,3 +167,25 @@ def test_the_bootstrap_error_at_the_cut_is_the_next_steps_lookahead_error(pend):
     assert torch.equal(short.e, longer.e[:30])
     assert torch.equal(short.e_next, longer.e[30])
     assert not torch.equal(short.e_next, longer.x[30] - short.xhat[29])
+
+
+class ConstantProbability:
+    """A scheduler that transmits with probability ``p`` at every step."""
+
+    def __init__(self, p: float):
+        self.p = p
+
+    def transmit_prob(self, e, t, aoi):
+        return torch.full((e.shape[0],), self.p)
+
+
+def test_sampled_decisions_transmit_when_the_uniform_is_below_p(pend):
+    """``sample=True`` (training) transmits on ``u_t < p``: with p = 0.2 exactly where the pre-drawn
+    uniform is below 0.2 (about a fifth of the steps); greedy decisions (p > 0.5) never transmit.
+    Fails for ``u > p`` (transmitting with probability 1 - p)."""
+    d = draw(pend, 40, 50, seed=4)
+    est = LinearEstimator(pend.system, pend.noise)
+    sampled = simulate(pend, ConstantProbability(0.2), est, d, sample=True)
+    assert torch.equal(sampled.delta.bool(), d.u < 0.2)
+    assert 0.15 < float(sampled.delta.mean()) < 0.25
+    assert float(simulate(pend, ConstantProbability(0.2), est, d).delta.sum()) == 0.0

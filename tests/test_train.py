@@ -142,6 +142,24 @@ def test_the_clipped_surrogate_takes_the_pessimistic_bound():
     assert clipped_surrogate(ratio[1:2], adv[1:2], 0.2).item() == pytest.approx(0.8)
 
 
+def test_the_entropy_bonus_raises_the_entropy(pend):
+    """With no advantage to follow and no value loss, a PPO update only follows the entropy bonus: the
+    scheduler's decisions get less certain. Fails when the bonus enters the loss as a penalty."""
+    from torch.distributions import Bernoulli
+
+    cfg = get_budget("tiny", **TINIER, ent_coef=0.5, vf_coef=0.0, ppo_epochs=2, minibatches=1, lr=1e-4)
+    trainer = Trainer(pend, cfg, seed=0)
+    batch, _ = trainer.collect()
+    batch["adv"] = torch.zeros_like(batch["adv"])
+
+    def entropy():
+        with torch.no_grad():
+            return Bernoulli(logits=trainer.pair.scheduler.logits(batch["e"])).entropy().mean().item()
+    before = entropy()
+    trainer.ppo_update(batch)
+    assert entropy() > before
+
+
 @pytest.mark.parametrize("bad, field", [(dict(horizon=0), "horizon"), (dict(gamma=1.5), "gamma"),
                                         (dict(lr=float("nan")), "lr"), (dict(pretrain_iters=-1), "pretrain_iters"),
                                         (dict(val_horizon=100), "val_horizon"), (dict(starts="some"), "starts"),

@@ -189,3 +189,29 @@ def test_sampled_decisions_transmit_when_the_uniform_is_below_p(pend):
     assert torch.equal(sampled.delta.bool(), d.u < 0.2)
     assert 0.15 < float(sampled.delta.mean()) < 0.25
     assert float(simulate(pend, ConstantProbability(0.2), est, d).delta.sum()) == 0.0
+
+
+def test_the_linear_estimator_is_the_expected_next_state():
+    """``E_w f(xhat, w) = f(xhat, 0) + G E[w]``: on Van der Pol, where the noise enters scaled by eps
+    (G = 0.05 I), it is the step at w = E[w] (f is affine in w). Fails without G (the pendulum, G = I,
+    cannot tell)."""
+    vdp = get_scenario("vdp-2mode")
+    xhat = torch.randn(20, 2, generator=torch.Generator().manual_seed(0)) * 3
+    aoi = torch.randint(0, 50, (20,))
+    mean_w = vdp.noise.mean().float().expand(20, 2)
+    got = LinearEstimator(vdp.system, vdp.noise)(xhat, aoi)
+    assert torch.allclose(got, vdp.system.step(xhat, mean_w), atol=1e-5)
+    assert not torch.allclose(got, vdp.system.step(xhat, torch.zeros(20, 2)) + mean_w, atol=1e-2)
+
+
+def test_the_age_features_are_bounded_for_any_age():
+    """One-hot below AOI_ONEHOT, then ``min(aoi, AOI_CAP) / AOI_CAP``: every age past AOI_CAP (a 500-step
+    evaluation after 80-step training) reads as AOI_CAP. Fails for an unbounded ramp ``aoi / AOI_CAP``."""
+    from calm_viz.policies import AOI_CAP, AOI_ONEHOT, aoi_features
+    ages = torch.tensor([0, 3, AOI_ONEHOT, AOI_CAP, AOI_CAP + 1, 500, 10 ** 6])
+    f = aoi_features(ages)
+    assert f.shape == (7, AOI_ONEHOT + 1) and float(f.max()) <= 1.0
+    assert torch.equal(f[0, :AOI_ONEHOT], torch.eye(AOI_ONEHOT)[0]) and torch.equal(f[1, :AOI_ONEHOT], torch.eye(AOI_ONEHOT)[3])
+    assert float(f[2:, :AOI_ONEHOT].sum()) == 0.0
+    assert f[2, -1].item() == pytest.approx(AOI_ONEHOT / AOI_CAP)
+    assert torch.equal(f[3], f[4]) and torch.equal(f[3], f[6]) and f[3, -1].item() == 1.0

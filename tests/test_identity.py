@@ -95,3 +95,15 @@ def test_pretrained_matching_uses_the_key(files):
     assert find(files["renamed"]) == "a" and find(files["other_means"]) == "other_means"
     assert find(files["a"].with_lam(7.0)) is None
     assert [e["name"] for e in pretrained.lambda_family(files["renamed"], entries=entries)] == ["other_lam", "a"]
+
+
+def test_a_presets_overrides_are_part_of_its_identity():
+    """``get_scenario`` with ``lam``, ``weights`` or ``system`` gives that scenario (fails if an override
+    is ignored: the lambda override once was, in a mutant no other test caught)."""
+    base = get_scenario("vdp-2mode")
+    lam = get_scenario("vdp-2mode", lam=5.0)
+    assert lam.lam == 5.0 and base.lam == 0.7 and lam.key() == base.key() and lam.key(lam=True) != base.key(lam=True)
+    flipped = get_scenario("vdp-2mode", weights=[0.7, 0.3])
+    assert flipped.noise.weights.tolist() == [0.7, 0.3] and flipped.matches(get_scenario("vdp-2mode-flipped"))
+    literal = get_scenario("vdp-2mode", system="vdp-literal")
+    assert literal.system_name == "vdp-literal" and literal.key() != base.key()

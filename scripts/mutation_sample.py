@@ -1,7 +1,7 @@
 """Apply one-line mutations to calm_viz, one at a time, and check that the default suite's relevant tests
 kill each of them.
 
-    python scripts/mutation_sample.py                # all 36 (about 15 min on 2 busy cores)
+    python scripts/mutation_sample.py                # all 36 (about 12 min on the 2-core VM, under load)
     python scripts/mutation_sample.py --only 1 7 22  # some of them
     python scripts/mutation_sample.py --list         # what each one changes
 
@@ -138,7 +138,7 @@ def run_one(i: int, timeout: float) -> tuple[str, str, float]:
     seconds = time.perf_counter() - t0
     if proc.returncode == 0:
         return "SURVIVED", "", seconds
-    failed = re.findall(r"^(?:FAILED|ERROR) (\S+)", proc.stdout, re.M)
+    failed = re.findall(r"^(?:FAILED|ERROR) (.+?)(?: - .*)?$", proc.stdout, re.M)
     return "killed", failed[0] if failed else f"pytest exit {proc.returncode}", seconds
 
 

@@ -9,13 +9,12 @@ import sys
 
 from ..config import SEED
 from ..presets import PRESETS
+from ..specs import ESTIMATOR_FORMS, SCHEDULER_FORMS
 from .args import EPISODE_STEPS_MAX, CliError, add_scenario_args, positive_int, scenario_from_args
 
 
 def add(sub) -> None:
     """Add ``calm-viz scenarios`` and ``calm-viz evaluate``."""
-    from ..specs import ESTIMATOR_FORMS, SCHEDULER_FORMS
-
     p = sub.add_parser("scenarios", help="list the paper presets")
     p.add_argument("--json", action="store_true", help="one JSON list with each preset's system, noise and lambda")
     p.set_defaults(func=run_scenarios)

@@ -14,7 +14,8 @@ import numpy as np
 import pytest
 
 from calm_viz import metrics, pretrained
-from calm_viz.app.session import Session, Settings
+from calm_viz.app.session import Session
+from calm_viz.app.settings import Settings
 from calm_viz.app.worker import Episode, Evaluate, Landscape, Load, Select, Task, Train, Worker
 from calm_viz.checkpoint import load_pair, new_pair, save_pair
 from calm_viz.scenarios import get_scenario

@@ -30,17 +30,15 @@ from viser._messages import GuiUpdateMessage
 from .. import figures
 from ..presets import DEFAULT_SCENARIO
 from ..scenarios import scenario_names
-from ..systems import SYSTEMS
 from .evaluation import Evaluation, Progress, Status
-from .worker import Episode, Evaluate, Landscape, Load, Request, Select, Train, Worker
 from .scene import SystemScene
-from .views import (format_progress, format_runs, format_status, landscape_title, parse_lambda, parse_seed,
-                    weights_label)
-from .settings import rebalance
-from .session import Session, Settings, base_scenario, set_torch_threads
+from .session import Session, set_torch_threads
+from .settings import (LAMBDA_RANGE, Settings, base_scenario, compatible_systems, lambda_range, rebalance,
+                       slice_options, weight_sliders)
+from .views import (VIEW_COST, VIEW_ERROR, format_progress, format_runs, format_status, landscape_figure, pareto_figure,
+                    parse_lambda, parse_seed, trajectory_figure, training_baselines, weights_label)
+from .worker import Episode, Evaluate, Landscape, Load, Request, Select, Train, Worker
 
-LAMBDA_RANGE = 10.0
-"""The lambda slider spans 0 .. LAMBDA_RANGE x the preset's lambda (the text box goes beyond)."""
 BUDGETS = ("tiny", "fast", "paper")
 WEIGHT_STEP = 0.01
 """Step of the weight sliders (the session prefetches one step either side)."""
@@ -56,37 +54,10 @@ INTERACTION_PAUSE_S = 3.0
 """The replay pauses this long after any control input, so the redraw gets the browser."""
 SCENE_DELAY_S = 0.25
 """A new episode reaches the 3-D scene this long after the figures (software WebGL is slow to rebuild)."""
-VIEW_ERROR, VIEW_COST = "error vs transmissions (no lambda)", "J_500 at lambda"
-"""The two Pareto views."""
-SLICE_ZERO = "other coordinates at 0"
 SCENE_LEGEND = ("**3-D scene**: solid = true state · translucent ghost = estimate · "
                 "yellow flash = a transmission")
 HIDE_NUMBER_BOXES = "div:has(> [id='{uuid}']) input:not([type=hidden]) {{ display: none !important; }}"
 """CSS that hides a slider's number box (the client mangles typed scientific notation in it)."""
-
-
-def lambda_range(preset_lam: float) -> tuple[float, float]:
-    """(max, step) of the lambda slider for a preset: a nice max, 1000 steps."""
-    top = LAMBDA_RANGE * max(preset_lam, 1.0)
-    mag = 10 ** math.floor(math.log10(top))
-    top = math.ceil(top / mag) * mag
-    return float(top), float(top / 1000)
-
-
-def weight_sliders() -> int:
-    """Weight sliders to create: the most modes of any scenario on offer (presets: 4; unused ones are
-    hidden). A mixture may have up to :data:`calm_viz.noise.MAX_MODES` modes."""
-    return max(base_scenario(name, None).noise.n_modes for name in scenario_names())
-
-
-def compatible_systems(scenario_name: str) -> list[str]:
-    """The preset's system and its variants (``vdp`` and the paper's literal ``vdp-literal``)."""
-    own = base_scenario(scenario_name, None).system_name
-    return [own] + [name for name in SYSTEMS if name != own and name.startswith(own + "-")]
-
-
-def slice_options(n_modes: int) -> list[str]:
-    return [SLICE_ZERO] + [f"through mode {k + 1}'s errors' mean" for k in range(n_modes)]
 
 
 class Dashboard:
@@ -420,31 +391,9 @@ class Dashboard:
         self._sync(lambda: setattr(self.gui_frame, "value", int(t)))
 
     # ------------------------------------------------------------------------ the worker reports
-    def _pareto_figure(self, ev: Evaluation):
-        s = ev.scenario
-        what = f"lambda = {s.lam:g}, weights {weights_label(s)} ({ev.stage}: {ev.status.episodes} episodes, seed " \
-               f"{ev.settings.seed})"
-        if self.gui_pareto.value == VIEW_COST:
-            return figures.pareto_figure(ev.curves, ev.points, title=f"Pareto at {what}")
-        return figures.pareto_figure(ev.curves, ev.points, y="error", lines=[ev.iso] if ev.iso else [],
-                                     yaxis_title="discounted error sum (J_500 without lambda)",
-                                     title=f"Pareto, error vs transmissions; iso-cost at {what}")
-
     def _redraw_pareto(self) -> None:
         if self.last_evaluation is not None:
-            self._draw(self.plot_pareto, self._pareto_figure(self.last_evaluation))
-
-    def _landscape_figure(self, ev: Evaluation, what: str):
-        s = ev.scenario
-        note = ""
-        if s.system.dim > 2:
-            through = ev.landscape.get("through", -1)
-            note = ("slice with the other coordinates at 0" if through < 0 else
-                    f"slice through mode {through + 1}'s mean visited error") + "; dots: visited errors projected " \
-                   "(filled = sent, open = silent)"
-        return figures.landscape_figure(ev.landscape, ev.visited, labels=s.system.state_labels,
-                                        mode_weights=s.noise.weights.tolist(), projected=s.system.dim > 2,
-                                        title=landscape_title(what, s, ev.visited, note))
+            self._draw(self.plot_pareto, pareto_figure(self.last_evaluation, self.gui_pareto.value))
 
     def show_evaluation(self, ev: Evaluation) -> None:
         """Quick stage: every view; full stage: the Pareto plot, the table and the status."""
@@ -455,10 +404,10 @@ class Dashboard:
             if ev.stage == "quick":
                 what = self.session.pair_label() if ev.status.source != "none" else "best threshold + linear"
                 self._draw_once(self.plot_landscape, (ev.landscape.get("serial"), what, weights_label(ev.scenario)),
-                                lambda: self._landscape_figure(ev, what))
+                                lambda: landscape_figure(ev, what))
                 self._draw_once(self.plot_trajectories, (ev.episode["key"], ev.episode["seed"]),
-                                lambda: self._trajectory_figure(ev.episode))
-            self._draw(self.plot_pareto, self._pareto_figure(ev))
+                                lambda: trajectory_figure(ev.episode))
+            self._draw(self.plot_pareto, pareto_figure(ev, self.gui_pareto.value))
             self.gui_table.content = table
             self._write_status(ev.status)
         if ev.stage == "quick":
@@ -496,21 +445,15 @@ class Dashboard:
         timer.daemon = True
         timer.start()
 
-    def _trajectory_figure(self, ep: dict):
-        # nothing here depends on lambda, so a lambda move does not resend (and redraw) this figure
-        title = (f"Trajectory: episode {ep['index']} of seed {ep['seed']}, {int(np.sum(ep['delta']))} transmissions "
-                 f"in {len(ep['delta'])} steps")
-        return figures.trajectory_figure(ep["x"], ep["xhat"], ep["delta"], labels=ep["labels"], title=title)
-
     def show_episode(self, episode: dict) -> None:
         self._drawn.pop(id(self.plot_trajectories), None)
-        self._draw(self.plot_trajectories, self._trajectory_figure(episode))
+        self._draw(self.plot_trajectories, trajectory_figure(episode))
         self._show_scene(episode)
 
     def show_landscape(self, ev: Evaluation) -> None:
         dims = ", ".join(ev.scenario.system.state_labels[d] for d in ev.landscape["dims"])
         self._drawn.pop(id(self.plot_landscape), None)
-        self._draw(self.plot_landscape, self._landscape_figure(ev, f"{self.session.pair_label()} slice ({dims})"))
+        self._draw(self.plot_landscape, landscape_figure(ev, f"{self.session.pair_label()} slice ({dims})"))
 
     def show_progress(self, progress: Progress, history: list[dict]) -> None:
         now = time.monotonic()
@@ -524,14 +467,7 @@ class Dashboard:
             self.gui_eta.content = format_progress(progress)
             if redraw:
                 self._last_training_plot = now
-                self.plot_training.figure = figures.training_figure(history, baselines=self._training_baselines())
-
-    def _training_baselines(self) -> dict:
-        ev = self.last_evaluation
-        if ev is None:
-            return {}
-        return {f"{r['method']} (evaluation)": r["J_500"] for r in ev.table[1:]
-                if r["method"].startswith(("best threshold", "PPO"))}
+                self.plot_training.figure = figures.training_figure(history, baselines=training_baselines(self.last_evaluation))
 
     def show_status(self, status: Status) -> None:
         self._write_status(status)
@@ -593,7 +529,7 @@ class Dashboard:
         else:
             figs = {"Landscape": self.plot_landscape.figure, "Pareto": self.plot_pareto.figure,
                     "Trajectories": self.plot_trajectories.figure,
-                    "Training": figures.training_figure(self._history, baselines=self._training_baselines())}
+                    "Training": figures.training_figure(self._history, baselines=training_baselines(self.last_evaluation))}
             name = f"{stem}.html"
             data = figures.standalone_html(figs, title=stem, table_md=figures.results_markdown(ev.table)).encode()
         if client is not None and hasattr(client, "send_file_download"):

@@ -1,13 +1,21 @@
-"""What the dashboard's controls say, validated: :class:`Settings`, the presets it starts from, and
-how the weight sliders keep the weights normalised (:func:`rebalance`, :func:`weight_steps`)."""
+"""What the dashboard's controls say, validated (:class:`Settings`), the presets they start from, what
+they offer (:func:`lambda_range`, :func:`compatible_systems`, :func:`slice_options`,
+:func:`weight_sliders`), and how the weight sliders keep the weights normalised (:func:`rebalance`,
+:func:`weight_steps`)."""
 
 from __future__ import annotations
 
 import functools
+import math
 from dataclasses import dataclass
 
 from ..config import LAM, SEED
-from ..scenarios import Scenario, get_scenario
+from ..scenarios import Scenario, get_scenario, scenario_names
+from ..systems import SYSTEMS
+
+LAMBDA_RANGE = 10.0
+"""The lambda slider spans 0 .. LAMBDA_RANGE x the preset's lambda (the text box goes beyond)."""
+SLICE_ZERO = "other coordinates at 0"
 
 
 @functools.lru_cache(maxsize=32)
@@ -81,3 +89,28 @@ def weight_steps(weights: list[float], step: float) -> list[list[float]]:
             if new is not None and new not in out:
                 out.append(new)
     return out
+
+
+def lambda_range(preset_lam: float) -> tuple[float, float]:
+    """(max, step) of the lambda slider for a preset: a nice max, 1000 steps."""
+    top = LAMBDA_RANGE * max(preset_lam, 1.0)
+    mag = 10 ** math.floor(math.log10(top))
+    top = math.ceil(top / mag) * mag
+    return float(top), float(top / 1000)
+
+
+def weight_sliders() -> int:
+    """Weight sliders to create: the most modes of any scenario on offer (presets: 4; unused ones are
+    hidden). A mixture may have up to :data:`calm_viz.noise.MAX_MODES` modes."""
+    return max(base_scenario(name, None).noise.n_modes for name in scenario_names())
+
+
+def compatible_systems(scenario_name: str) -> list[str]:
+    """The preset's system and its variants (``vdp`` and the paper's literal ``vdp-literal``)."""
+    own = base_scenario(scenario_name, None).system_name
+    return [own] + [name for name in SYSTEMS if name != own and name.startswith(own + "-")]
+
+
+def slice_options(n_modes: int) -> list[str]:
+    """The landscape slices of an n > 2 system: the other coordinates at 0, or through a mode."""
+    return [SLICE_ZERO] + [f"through mode {k + 1}'s errors' mean" for k in range(n_modes)]

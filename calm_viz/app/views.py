@@ -1,9 +1,11 @@
-"""Text the dashboard shows, and the parsing of what a user types: pure functions, no GUI.
+"""Text and figures the dashboard shows, and the parsing of what a user types: pure functions, no GUI.
 
 * :func:`format_status`, :func:`format_progress`, :func:`format_runs`: markdown for the status line,
   the progress line and the list of this session's runs.
 * :func:`landscape_title`: the landscape's title with each mode's transmit share, wrapped so that it
   fits any number of modes.
+* :func:`pareto_figure`, :func:`landscape_figure`, :func:`trajectory_figure`, :func:`training_baselines`:
+  what each plot shows of an evaluation (the server only sends them).
 * :func:`parse_lambda`, :func:`parse_seed`: typed text (scientific notation included) to a value, or
   a ValueError that says what is accepted (:data:`calm_viz.config.LAM`, :data:`calm_viz.config.SEED`:
   the ranges every lambda and seed have); nothing is rounded or changed silently.
@@ -13,11 +15,15 @@ from __future__ import annotations
 
 import math
 
+import numpy as np
+
 from .. import figures
 from ..config import LAM, SEED
-from .evaluation import Progress, Status
+from .evaluation import Evaluation, Progress, Status
 from .runs import SOURCE_NONE, SOURCE_PRETRAINED
 
+VIEW_ERROR, VIEW_COST = "error vs transmissions (no lambda)", "J_500 at lambda"
+"""The two Pareto views."""
 TITLE_MODES_PER_LINE = 2
 """Landscape title: this many modes' transmit shares per line."""
 
@@ -107,3 +113,46 @@ def format_runs(runs: list) -> str:
         auto = " · auto" if run.auto else ""
         lines.append(f"- {run.label} · {run.done}/{run.total} iterations{auto}{saved}")
     return "\n".join(lines)
+
+
+def pareto_figure(ev: Evaluation, view: str = VIEW_ERROR):
+    """The Pareto plot of an evaluation: the error against transmissions with the iso-cost line
+    (VIEW_ERROR), or J_500 at lambda (VIEW_COST)."""
+    s = ev.scenario
+    what = f"lambda = {s.lam:g}, weights {weights_label(s)} ({ev.stage}: {ev.status.episodes} episodes, seed " \
+           f"{ev.settings.seed})"
+    if view == VIEW_COST:
+        return figures.pareto_figure(ev.curves, ev.points, title=f"Pareto at {what}")
+    return figures.pareto_figure(ev.curves, ev.points, y="error", lines=[ev.iso] if ev.iso else [],
+                                 yaxis_title="discounted error sum (J_500 without lambda)",
+                                 title=f"Pareto, error vs transmissions; iso-cost at {what}")
+
+
+def landscape_figure(ev: Evaluation, what: str):
+    """The scheduling landscape of an evaluation (a slice, with the visited errors projected, for n > 2)."""
+    s = ev.scenario
+    note = ""
+    if s.system.dim > 2:
+        through = ev.landscape.get("through", -1)
+        note = ("slice with the other coordinates at 0" if through < 0 else
+                f"slice through mode {through + 1}'s mean visited error") + "; dots: visited errors projected " \
+               "(filled = sent, open = silent)"
+    return figures.landscape_figure(ev.landscape, ev.visited, labels=s.system.state_labels,
+                                    mode_weights=s.noise.weights.tolist(), projected=s.system.dim > 2,
+                                    title=landscape_title(what, s, ev.visited, note))
+
+
+def trajectory_figure(ep: dict):
+    """One episode's states, estimates and transmissions."""
+    # nothing here depends on lambda, so a lambda move does not resend (and redraw) this figure
+    title = (f"Trajectory: episode {ep['index']} of seed {ep['seed']}, {int(np.sum(ep['delta']))} transmissions "
+             f"in {len(ep['delta'])} steps")
+    return figures.trajectory_figure(ep["x"], ep["xhat"], ep["delta"], labels=ep["labels"], title=title)
+
+
+def training_baselines(ev: Evaluation | None) -> dict:
+    """The baselines' J_500 of the last evaluation, as reference lines on the Training plot."""
+    if ev is None:
+        return {}
+    return {f"{r['method']} (evaluation)": r["J_500"] for r in ev.table[1:]
+            if r["method"].startswith(("best threshold", "PPO"))}

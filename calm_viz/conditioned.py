@@ -39,10 +39,10 @@ import torch
 from torch import nn
 
 from .baselines import LINEAR_START
-from .checkpoint import CheckpointError, Pair, RESERVED, checksum, load_part, write_checkpoint
+from .checkpoint_file import FORMAT_VERSION, RESERVED, CheckpointError, checksum, load_part, versions, write_checkpoint
 from .config import LAM_MAX
 from .noise import GaussianMixture
-from .policies import (AOI_CAP, AOI_ONEHOT, BOUND, THRESHOLD_SHARPNESS, LearnedScheduler, ResidualEstimator,
+from .policies import (AOI_CAP, AOI_ONEHOT, BOUND, THRESHOLD_SHARPNESS, LearnedScheduler, Pair, ResidualEstimator,
                        aoi_features, forward_linears, mlp, resolve_inputs)
 from .scenarios import Scenario
 
@@ -357,14 +357,13 @@ def _est_input(p: ConditionedPair, xhat: torch.Tensor) -> torch.Tensor:
 def save_conditioned(pair: ConditionedPair, path, *, overwrite: bool = True):
     """Save a conditioned pair as a checkpoint (``kind`` ``conditioned``: the reference scenario,
     the box, the experts, the network sizes and ``pair.meta``); see :mod:`calm_viz.checkpoint`."""
-    from .checkpoint import FORMAT_VERSION, _versions
     tensors = {f"conditioned.{k}": v.detach().contiguous() for k, v in pair.state_dict().items()}
     doc = {"format": FORMAT_VERSION, "kind": "conditioned", "scenario": pair.scenario.to_dict(),
            "box": pair.box.to_dict(),
            "networks": {"dim": pair.dim, "scheduler": {"hidden": pair.hidden, "layers": pair.layers},
                         "estimator": {"hidden": pair.hidden, "layers": pair.layers, "inputs": pair.inputs},
                         "heads": {"hidden": pair.head_hidden}, "experts": list(pair.experts)},
-           "checksum": checksum(tensors), "versions": _versions(),
+           "checksum": checksum(tensors), "versions": versions(),
            **{k: v for k, v in getattr(pair, "meta", {}).items() if k not in RESERVED}}
     return write_checkpoint(tensors, doc, path, overwrite=overwrite)
 

@@ -16,7 +16,8 @@ means. That is exactly the baseline CALM improves on by learning the residual ``
 
 from __future__ import annotations
 
-from typing import Protocol, runtime_checkable
+from dataclasses import dataclass, field
+from typing import TYPE_CHECKING, Protocol, runtime_checkable
 
 import torch
 from torch import nn
@@ -24,6 +25,9 @@ from torch import nn
 from .config import ESTIMATOR_INPUTS
 from .noise import GaussianMixture
 from .systems import System
+
+if TYPE_CHECKING:  # a pair records its scenario; the scenarios module builds on this one
+    from .scenarios import Scenario
 
 AOI_ONEHOT = 8
 """The learned estimator sees aoi one-hot for aoi < AOI_ONEHOT ..."""
@@ -330,3 +334,13 @@ class OffsetEstimator:
         else:
             plus = self.offsets[torch.arange(xhat.shape[0]), idx]
         return self.system.predict(xhat, plus=plus)
+
+
+@dataclass
+class Pair:
+    """A learned scheduler and estimator for one scenario, with their metadata."""
+
+    scheduler: LearnedScheduler
+    estimator: ResidualEstimator
+    scenario: "Scenario"
+    meta: dict = field(default_factory=dict)

@@ -55,9 +55,9 @@ MUTANTS = [
      "rows = [G @ noise.mean(), G @ noise.mean()] + [noise.means[m]", ["test_baselines.py", "test_generality.py"],
      "mode starts without the noise gain G"),
     # checkpoint
-    ("checkpoint.py", 'if doc["format"] == FORMAT_VERSION and not isinstance(doc.get("checksum"), str):', "if False:",
+    ("checkpoint_file.py", 'if doc["format"] == FORMAT_VERSION and not isinstance(doc.get("checksum"), str):', "if False:",
      ["test_checkpoint.py"], "a format-2 checkpoint accepted without its checksum"),
-    ("checkpoint.py", 'h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())', 'h.update(f"{name}|".encode())',
+    ("checkpoint_file.py", 'h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())', 'h.update(f"{name}|".encode())',
      ["test_checkpoint.py", "test_pretrained.py"], "the checksum ignores dtypes and shapes"),
     ("checkpoint.py", "if scenario is not None and not scenario.same_system(saved):", "if False:",
      ["test_checkpoint.py"], "a pair loads for another system"),

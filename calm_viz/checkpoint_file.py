@@ -1,0 +1,221 @@
+"""The checkpoint file: safetensors tensors plus one JSON metadata document, validated, checksummed,
+never unpickled.
+
+A checkpoint ``PATH`` is a ``.safetensors`` file whose header metadata holds one JSON document
+(``calm_viz`` key). :func:`write_checkpoint` writes a uniquely named temporary file, fsyncs it and
+renames it into place; :func:`read_meta` reads and validates the document (:func:`validate_meta`:
+structure and :data:`LIMITS`, before any network is built); :func:`read_tensors` verifies the
+tensors against the document's SHA-256 :func:`checksum`; :func:`load_part` loads one network's
+tensors, checking names, shapes, dtypes and values. What the document holds for each kind of pair is
+written by :func:`calm_viz.checkpoint.save_pair` and :func:`calm_viz.conditioned.save_conditioned`.
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import os
+import stat
+import tempfile
+from pathlib import Path
+
+import torch
+from safetensors import SafetensorError
+from safetensors.torch import load_file, safe_open, save_file
+
+from .config import ESTIMATOR_INPUTS, HIDDEN, LAYERS, Bound
+from .systems import MAX_DIM
+
+FORMAT_VERSION = 2
+"""2: system definition inline, estimator inputs and a tensor checksum. 1 (read only): named systems."""
+LIMITS = {"hidden": HIDDEN, "layers": LAYERS, "dim": Bound(int, 1, MAX_DIM)}
+"""Allowed ranges of the network sizes in checkpoint metadata (checked before allocating)."""
+MAX_EXPERTS = 70
+"""A conditioned pair's gate chooses among at most this many experts (2 + modes)."""
+MAX_FILE_BYTES = 256 << 20
+"""Checkpoints larger than this are refused."""
+OPTIONAL_TENSORS = ("scheduler.quad", "estimator.age_offset", "estimator.x_seen")
+"""Tensors added in format 2; a format-1 file lacks them and they keep their neutral (zero) values."""
+
+
+class CheckpointError(ValueError):
+    """A checkpoint that is missing, corrupt, or does not fit the scenario."""
+
+
+def versions() -> dict:
+    """The package versions a checkpoint records."""
+    from importlib.metadata import PackageNotFoundError, version
+    try:
+        pkg = version("calm_viz")
+    except PackageNotFoundError:
+        pkg = "unknown"
+    return {"calm_viz": pkg, "torch": torch.__version__}
+
+
+def checksum(tensors: dict[str, torch.Tensor]) -> str:
+    """SHA-256 over the tensors' names, dtypes, shapes and bytes, in name order."""
+    h = hashlib.sha256()
+    for name in sorted(tensors):
+        t = tensors[name].detach().contiguous().cpu()
+        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
+        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    return h.hexdigest()
+
+
+def _kind(path: Path) -> str | None:
+    """'a symlink', 'a FIFO', ... for a path that is not a regular file (None if it is one or is absent)."""
+    try:
+        mode = os.lstat(path).st_mode
+    except FileNotFoundError:
+        return None
+    if stat.S_ISLNK(mode):
+        return "a symbolic link"
+    if stat.S_ISREG(mode):
+        return None
+    return {stat.S_ISDIR(mode): "a directory", stat.S_ISFIFO(mode): "a FIFO", stat.S_ISSOCK(mode): "a socket",
+            stat.S_ISCHR(mode): "a character device", stat.S_ISBLK(mode): "a block device"}.get(True, "not a regular file")
+
+
+RESERVED = ("scenario", "networks", "format", "versions", "checksum", "kind", "box", "experts")
+"""Metadata keys the checkpoint itself writes (a pair's ``meta`` cannot override them)."""
+
+
+def write_checkpoint(tensors: dict[str, torch.Tensor], doc: dict, path: str | os.PathLike, *,
+                     overwrite: bool = True) -> Path:
+    """Write ``tensors`` with the JSON ``doc`` (its checksum already set) to ``path`` as
+    :func:`save_pair` describes."""
+    path = Path(path)
+    kind = _kind(path)
+    if kind is not None:
+        raise CheckpointError(f"checkpoint {str(path)!r} is {kind}; give a regular file path")
+    if path.exists() and not overwrite:
+        raise CheckpointError(f"checkpoint {str(path)!r} exists; pass --force (overwrite=True) to replace it")
+    for name, t in tensors.items():
+        if not torch.isfinite(t).all():
+            raise CheckpointError(f"refusing to save {str(path)!r}: tensor {name} contains NaN or inf")
+    try:
+        meta = json.dumps(doc, allow_nan=False)
+    except ValueError as exc:
+        raise CheckpointError(f"refusing to save {str(path)!r}: metadata holds NaN or inf ({exc})") from None
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    os.close(fd)
+    try:
+        save_file(tensors, tmp, metadata={"calm_viz": meta})
+        with open(tmp, "rb+") as f:
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _open_checked(path: Path) -> None:
+    if not os.path.lexists(path):
+        raise CheckpointError(f"checkpoint {str(path)!r} does not exist")
+    target = Path(os.path.realpath(path))
+    if not target.exists():
+        raise CheckpointError(f"checkpoint {str(path)!r} is a symbolic link to a missing file")
+    kind = _kind(target)
+    if kind is not None:
+        raise CheckpointError(f"checkpoint {str(path)!r} is {kind}, not a regular file")
+    if target.stat().st_size > MAX_FILE_BYTES:
+        raise CheckpointError(f"checkpoint {str(path)!r} is larger than {MAX_FILE_BYTES >> 20} MiB")
+
+
+def read_meta(path: str | os.PathLike) -> dict:
+    """The JSON metadata of a checkpoint, without loading weights (validated, see :func:`validate_meta`)."""
+    path = Path(path)
+    _open_checked(path)
+    try:
+        with safe_open(str(path), framework="pt") as f:
+            raw = (f.metadata() or {}).get("calm_viz")
+    except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"checkpoint {str(path)!r} is not a readable safetensors file ({_short(exc)})") from None
+    if raw is None:
+        raise CheckpointError(f"checkpoint {str(path)!r} has no calm_viz metadata")
+    try:
+        doc = json.loads(raw)
+    except (json.JSONDecodeError, RecursionError) as exc:
+        raise CheckpointError(f"checkpoint {str(path)!r} has corrupt metadata ({_short(exc)})") from None
+    validate_meta(doc, str(path))
+    return doc
+
+
+def _short(exc: BaseException) -> str:
+    text = str(exc).splitlines()[0] if str(exc) else type(exc).__name__
+    return text[:200]
+
+
+def _int_in(value, name: str, where: str) -> int:
+    try:
+        return LIMITS[name.rsplit(".", 1)[-1]].check(f"networks.{name}", value)
+    except ValueError as exc:
+        raise CheckpointError(f"checkpoint {where!r}: {exc}"[:300]) from None
+
+
+def validate_meta(doc, where: str = "checkpoint") -> None:
+    """Check the metadata's structure and ranges before anything is built (CheckpointError names the field)."""
+    if not isinstance(doc, dict):
+        raise CheckpointError(f"checkpoint {where!r}: metadata must be a JSON object, got {type(doc).__name__}")
+    if doc.get("format") not in (1, FORMAT_VERSION):
+        raise CheckpointError(f"checkpoint {where!r} has format {str(doc.get('format'))[:40]!r}, expected {FORMAT_VERSION}")
+    net = doc.get("networks")
+    if not isinstance(net, dict):
+        raise CheckpointError(f"checkpoint {where!r}: metadata field 'networks' must be an object")
+    _int_in(net.get("dim"), "dim", where)
+    for part in ("scheduler", "estimator"):
+        sub = net.get(part)
+        if not isinstance(sub, dict):
+            raise CheckpointError(f"checkpoint {where!r}: metadata field 'networks.{part}' must be an object")
+        _int_in(sub.get("hidden"), f"{part}.hidden", where)
+        _int_in(sub.get("layers"), f"{part}.layers", where)
+    inputs = net["estimator"].get("inputs", "paper")
+    if inputs not in ESTIMATOR_INPUTS or inputs == "auto":
+        raise CheckpointError(f"checkpoint {where!r}: networks.estimator.inputs must be one of age, paper, bounded, "
+                              f"got {str(inputs)[:40]!r}")
+    if not isinstance(doc.get("scenario"), dict):
+        raise CheckpointError(f"checkpoint {where!r}: metadata field 'scenario' must be an object")
+    if doc.get("kind") == "conditioned":
+        heads, experts = net.get("heads"), net.get("experts")
+        if not isinstance(heads, dict):
+            raise CheckpointError(f"checkpoint {where!r}: metadata field 'networks.heads' must be an object")
+        _int_in(heads.get("hidden"), "heads.hidden", where)
+        if not (isinstance(experts, list) and 1 <= len(experts) <= MAX_EXPERTS and all(isinstance(e, str) for e in experts)):
+            raise CheckpointError(f"checkpoint {where!r}: networks.experts must be a list of 1..{MAX_EXPERTS} names")
+        if not isinstance(doc.get("box"), dict):
+            raise CheckpointError(f"checkpoint {where!r}: metadata field 'box' must be an object")
+    if doc["format"] == FORMAT_VERSION and not isinstance(doc.get("checksum"), str):
+        raise CheckpointError(f"checkpoint {where!r}: metadata field 'checksum' is missing")
+
+
+def read_tensors(path: Path, doc: dict) -> dict[str, torch.Tensor]:
+    """The checkpoint's tensors, verified against the checksum in its metadata."""
+    try:
+        tensors = load_file(str(path))
+    except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
+        raise CheckpointError(f"checkpoint {str(path)!r} has corrupt weights ({_short(exc)})") from None
+    if "checksum" in doc and checksum(tensors) != doc["checksum"]:
+        raise CheckpointError(f"checkpoint {str(path)!r} fails its checksum: the weights were changed or corrupted")
+    return tensors
+
+
+def load_part(path: Path, prefix: str, module: torch.nn.Module, tensors: dict) -> None:
+    """Load ``module``'s state from the tensors named ``prefix...``, checking names, shapes, dtypes and values."""
+    part = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
+    expected = module.state_dict()
+    missing = sorted(k for k in set(expected) - set(part) if prefix + k not in OPTIONAL_TENSORS)
+    if missing:
+        raise CheckpointError(f"checkpoint {str(path)!r} lacks {prefix}{missing[0]}")
+    for k, v in part.items():
+        if k not in expected or expected[k].shape != v.shape:
+            want = tuple(expected[k].shape) if k in expected else "no such tensor"
+            raise CheckpointError(f"checkpoint {str(path)!r}: {prefix}{k} has shape {tuple(v.shape)}, expected {want}")
+        if v.dtype != expected[k].dtype:
+            raise CheckpointError(f"checkpoint {str(path)!r}: {prefix}{k} has dtype {v.dtype}, expected {expected[k].dtype}")
+        if not torch.isfinite(v).all():
+            raise CheckpointError(f"checkpoint {str(path)!r}: {prefix}{k} contains NaN or inf")
+    if "e_scale" in part and not (part["e_scale"] > 0).all() or "x_scale" in part and not (part["x_scale"] > 0).all():
+        raise CheckpointError(f"checkpoint {str(path)!r}: {prefix}e_scale/x_scale must be positive")
+    module.load_state_dict({**expected, **part})

@@ -31,7 +31,6 @@ alternation on settings drawn from the box.
 
 from __future__ import annotations
 
-import copy
 import math
 from dataclasses import dataclass
 
@@ -41,7 +40,6 @@ from torch import nn
 from .baselines import LINEAR_START
 from .checkpoint_file import FORMAT_VERSION, RESERVED, CheckpointError, checksum, load_part, versions, write_checkpoint
 from .config import LAM_MAX
-from .noise import GaussianMixture
 from .policies import (AOI_CAP, AOI_ONEHOT, BOUND, THRESHOLD_SHARPNESS, LearnedScheduler, Pair, ResidualEstimator,
                        aoi_features, forward_linears, mlp, resolve_inputs)
 from .scenarios import Scenario
@@ -342,13 +340,14 @@ class _BatchEstimator:
         p = self.b.pair
         idx = aoi.clamp(max=AOI_CAP)
         rows = torch.arange(xhat.shape[0])
-        parts = [] if p.inputs == "age" else [_est_input(p, xhat)]
+        parts = [] if p.inputs == "age" else [est_input(p, xhat)]
         inp = torch.cat(parts + [p.aoi_basis.index_select(0, idx), self.b.ctx], dim=-1)
         plus = self.offset + self.table[rows, idx] + forward_linears(p.est_net, inp)
         return self.system.predict(xhat, plus=plus)
 
 
-def _est_input(p: ConditionedPair, xhat: torch.Tensor) -> torch.Tensor:
+def est_input(p: ConditionedPair, xhat: torch.Tensor) -> torch.Tensor:
+    """What the estimator net reads of ``xhat`` (``inputs`` paper or bounded)."""
     u = xhat / p.x_scale
     return BOUND * torch.tanh(u / BOUND) if p.inputs == "bounded" else u
 

@@ -39,6 +39,22 @@ WEIGHT_SKIP = {"vdp-2mode": (0.1, 0.8, 0.9)}
 most episodes, whatever the scheduler (always-transmit's J is not finite without clamping)."""
 TRACKING_LAMS = (5.0, 10.0, 15.0, 30.0, 40.0, 70.0, 150.0, 300.0)
 """lambda grid of the tracking mixture (15, 30, 40 and 70 are the paper's presets)."""
+CONDITIONED = {
+    "pendulum-2mode": {"lam": (0.5, 450.0)},
+    "pendulum-3mode": {"lam": (0.5, 450.0), "overrides": {"anchor_steps": 8}},
+    "vdp-2mode": {"lam": (0.05, 10.0), "weight_lo": (0.15, 0.25), "weight_hi": (0.75, 0.85)},
+    "boeing747-2mode": {"lam": (0.5, 450.0)},
+    "tracking-4mode-lam15": {"lam": (1.0, 700.0), "overrides": {"anchor_steps": 5}},
+}
+"""The box of each shipped conditioned pair (one per preset system and mixture): lambda over the
+dashboard slider's useful part (0.1 to 10 x the preset's, 0.5 to 450 where the slider starts at 0),
+the weights over the whole simplex except where Van der Pol's state diverges whatever the scheduler
+(w1 < 0.15 or > 0.75: divergent episodes within 500 steps at w1 = 0.12 and 0.8); ``overrides`` of
+:class:`calm_viz.train_conditioned.ConditionedConfig` (coarser anchor lattices for more modes). The
+CALM stage runs CONDITIONED_TRAIN on the ``fast`` budget."""
+CONDITIONED_TRAIN = {"outer_iters": 2, "lr": 3e-4, "est_lr": 3e-4}
+"""The CALM stage of a conditioned pair: two outer iterations at a tenth of the dedicated pairs'
+learning rates (one network serves every setting: a step that helps one setting must not undo others)."""
 
 
 @dataclass(frozen=True)
@@ -77,6 +93,19 @@ def recipes() -> list[Recipe]:
     out += [Recipe(f"{name}-ppo-linear", name, kind="ppo-linear",
                  overrides={"outer_iters": 0, "pretrain_iters": 60, "starts": "paper"}) for name in PRESET_NAMES]
     return out
+
+
+def conditioned_name(preset: str) -> str:
+    """``pendulum-2mode-conditioned``; the tracking presets share one (``tracking-4mode-conditioned``)."""
+    return ("tracking-4mode" if preset.startswith("tracking-4mode") else preset) + "-conditioned"
+
+
+def conditioned_box(preset: str):
+    """The :class:`~calm_viz.conditioned.Box` of a preset's shipped conditioned pair."""
+    from .conditioned import Box
+    spec = CONDITIONED[preset]
+    modes = get_scenario(preset).noise.n_modes
+    return Box(spec["lam"], spec.get("weight_lo", (0.0,) * modes), spec.get("weight_hi", (1.0,) * modes))
 
 
 def index_path() -> Path:
@@ -129,6 +158,30 @@ def _of_kind(entries: list[dict] | None, kind: str) -> list[tuple[dict, Scenario
     return out
 
 
+def find_conditioned(scenario: Scenario, entries: list[dict] | None = None) -> dict | None:
+    """The conditioned entry on this system and mixture modes whose box holds the scenario's lambda and
+    weights, if any."""
+    from .conditioned import Box
+
+    for entry, ref in _of_kind(entries, "conditioned"):
+        if scenario_distance(scenario, ref) == math.inf:
+            continue
+        try:
+            box = Box.from_dict(entry.get("box"))
+        except (TypeError, ValueError):
+            continue
+        if box.contains(scenario.lam, scenario.noise.weights.tolist()):
+            return entry
+    return None
+
+
+def dedicated_in(box, scenario: Scenario, entries: list[dict] | None = None) -> list[tuple[dict, Scenario]]:
+    """(entry, its scenario) of the dedicated CALM pairs on this system and mixture modes whose setting
+    lies inside ``box`` (a :class:`~calm_viz.conditioned.Box`)."""
+    return [(entry, ref) for entry, ref in _of_kind(entries, "calm")
+            if scenario_distance(scenario, ref) < math.inf and box.contains(ref.lam, ref.noise.weights.tolist())]
+
+
 def find_pretrained(scenario: Scenario, kind: str = "calm", entries: list[dict] | None = None) -> dict | None:
     """The entry trained on exactly this scenario (the same :meth:`Scenario.key` with lambda), if any."""
     for entry, ref in _of_kind(entries, kind):
@@ -172,6 +225,16 @@ def lambda_family(scenario: Scenario, entries: list[dict] | None = None, kind: s
     return [entry for _, entry in sorted(out, key=lambda le: le[0])]
 
 
+def load_conditioned_entry(entry: dict):
+    """A conditioned entry's networks (:class:`calm_viz.conditioned.ConditionedPair`), unbound."""
+    from .checkpoint import load_conditioned
+
+    pair = load_conditioned(checkpoint_path(entry))
+    pair.meta["source"] = "pretrained"
+    pair.meta["pretrained_name"] = entry["name"]
+    return pair
+
+
 def load_entry(entry: dict):
     from .checkpoint import load_pair
 
@@ -190,6 +253,8 @@ def build_one(recipe: Recipe, directory: Path | None = None) -> dict:
     from .train import get_budget, train_and_save
 
     torch.set_num_threads(1)
+    if recipe.kind == "conditioned":
+        return build_conditioned(recipe, directory)
     scenario = recipe.scenario()
     cfg = get_budget(recipe.budget, **recipe.overrides)
     t0 = time.perf_counter()
@@ -202,6 +267,38 @@ def build_one(recipe: Recipe, directory: Path | None = None) -> dict:
             "weights": scenario.noise.weights.tolist(), "system": scenario.system_name,
             "checkpoint": rel.as_posix(), "metrics": metrics, "seed": SEED, "budget": recipe.budget,
             "config_overrides": recipe.overrides, "status": result.status,
+            "train_seconds": round(time.perf_counter() - t0, 2), "scenario_record": scenario.to_dict()}
+
+
+def build_conditioned(recipe: Recipe, directory: Path | None = None) -> dict:
+    """Train, check and save one conditioned pair; its entry records the box, the validation ratio
+    and its J at every dedicated pair's setting inside the box (the dashboard uses the better one)."""
+    from .conditioned import save_conditioned
+    from .metrics import evaluate
+    from .train import get_budget
+    from .train_conditioned import ConditionedConfig, ConditionedTrainer
+
+    scenario, box = recipe.scenario(), conditioned_box(recipe.preset)
+    t0 = time.perf_counter()
+    teachers = [(entry["name"], load_entry(entry)) for entry, _ in dedicated_in(box, scenario)]
+    result = ConditionedTrainer(scenario, box, ConditionedConfig(**recipe.overrides),
+                                get_budget(recipe.budget, **CONDITIONED_TRAIN), seed=SEED, teachers=teachers).run()
+    at_dedicated = {}
+    for name, dedicated in teachers:
+        ref = dedicated.scenario
+        bound = result.pair.at(ref.lam, ref.noise.weights.tolist())
+        at_dedicated[name] = evaluate(ref, bound.scheduler, bound.estimator, episodes=EVAL_EPISODES,
+                                      seed=0)["cost_mean"]
+    result.pair.meta.update({"scenario_name": recipe.preset, "kind": "conditioned", "source": "pretrained",
+                             "at_dedicated": at_dedicated})
+    out = Path(directory or PRETRAINED_DIR) / f"{recipe.name}.safetensors"
+    save_conditioned(result.pair, out)
+    rel = Path("pretrained") / f"{recipe.name}.safetensors"
+    return {"name": recipe.name, "scenario": recipe.preset, "kind": "conditioned", "lam": scenario.lam,
+            "weights": scenario.noise.weights.tolist(), "system": scenario.system_name, "checkpoint": rel.as_posix(),
+            "box": box.to_dict(), "metrics": {"validation_ratio": result.pair.meta["validation_ratio"],
+                                              "at_dedicated": at_dedicated},
+            "seed": SEED, "budget": recipe.budget, "config_overrides": recipe.overrides, "status": result.status,
             "train_seconds": round(time.perf_counter() - t0, 2), "scenario_record": scenario.to_dict()}
 
 
@@ -227,8 +324,8 @@ def rebuild_all(jobs: int = 2, only: list[str] | None = None) -> int:
             raise ValueError(f"unknown pretrained entries: {', '.join(sorted(unknown))}; "
                              f"valid: {', '.join(s.name for s in todo)}")
         todo = [s for s in todo if s.name in only]
-    # the slow (full CALM) pairs first, so the two processes finish together
-    todo.sort(key=lambda s: s.kind != "calm")
+    # the slow (conditioned, then full CALM) pairs first, so the two processes finish together
+    todo.sort(key=lambda s: {"conditioned": 0, "calm": 1}.get(s.kind, 2))
     PRETRAINED_DIR.mkdir(parents=True, exist_ok=True)
     old = {e["name"]: e for e in load_index()}
     keep = dict(old) if only else {}

@@ -29,9 +29,9 @@ from torch import nn
 from torch.distributions import Bernoulli
 
 from .baselines import FIT_EPISODES, FIT_SEED, fit, offset_threshold, refit, start_offsets
-from .conditioned import Batch, Box, ConditionedPair
+from .conditioned import Batch, Box, ConditionedPair, est_input
 from .metrics import EVAL_HORIZON, Costs, discounted_cost, measure
-from .policies import AOI_CAP, AOI_ONEHOT, AlwaysScheduler, OffsetEstimator, ThresholdScheduler, ZeroMeanEstimator, \
+from .policies import AOI_CAP, AOI_ONEHOT, AlwaysScheduler, OffsetEstimator, Pair, ThresholdScheduler, ZeroMeanEstimator, \
     aoi_features, forward_linears, mlp
 from .config import EPISODES, HIDDEN, ITERATIONS, VALIDATION_SEED, Bound, TrainConfig, knob
 from .rollout import Draws, draw, make_generator, simulate
@@ -150,12 +150,88 @@ def make_anchors(scenario: Scenario, box: Box, steps: int, lams: int = ANCHOR_LA
                    cat["tables"].float(), cat["share"])
 
 
+@dataclass
+class Teacher:
+    """A dedicated pair at its setting, as distillation targets: its logits at the errors it visited,
+    and its residual (beyond ``f(xhat, 0)``) at the estimates and ages it visited."""
+
+    name: str
+    lam: float
+    weights: tuple[float, ...]
+    e: torch.Tensor
+    logits: torch.Tensor
+    xhat: torch.Tensor
+    aoi: torch.Tensor
+    residual: torch.Tensor
+
+
+TEACHER_EPISODES = 64
+TEACHER_POINTS = 2048
+"""Visited errors (and estimates) kept per teacher."""
+LOGIT_CAP = 6.0
+"""Teacher logits are matched up to +-LOGIT_CAP (beyond, the decision is certain either way)."""
+TEACHER_SEED = 4_000_037
+TEACHERS_PER_STEP = 4
+"""Teachers in each distillation step's loss (drawn at random)."""
+
+
+def teacher(name: str, dedicated: Pair, seed: int = 0) -> Teacher:
+    """Roll the dedicated pair out at its own setting (seed + TEACHER_SEED) and keep what it visited."""
+    s = dedicated.scenario
+    draws = draw(s, TEACHER_EPISODES, EVAL_HORIZON, seed + TEACHER_SEED)
+    with torch.inference_mode():
+        rec = simulate(s, dedicated.scheduler, dedicated.estimator, draws)
+        n = s.system.dim
+        e = rec.e[1:].reshape(-1, n)
+        post, aoi = rec.xhat[:-1].reshape(-1, n), rec.aoi[:-1].reshape(-1)
+        gen = make_generator(seed + TEACHER_SEED)
+        pick = torch.randperm(e.shape[0], generator=gen)[:TEACHER_POINTS]
+        logits = dedicated.scheduler.logits(e[pick]).clamp(-LOGIT_CAP, LOGIT_CAP)
+        residual = dedicated.estimator.residual(post[pick], aoi[pick])
+    return Teacher(name, s.lam, tuple(s.noise.weights.tolist()), e[pick].clone(), logits.clone(), post[pick].clone(),
+                   aoi[pick].clone(), residual.clone())
+
+
+def _teacher_loss(pair: ConditionedPair, t: Teacher) -> torch.Tensor:
+    """Squared logit error (in units of LOGIT_CAP) and residual error (in units of e_scale) at the
+    teacher's visited points, through the expert the gate picks at its setting."""
+    w = torch.tensor(t.weights, dtype=torch.float64)
+    ctx, expert = pair.context(torch.tensor(t.lam, dtype=torch.float64), w)
+    P = t.e.shape[0]
+    b_ctx = ctx.expand(P, -1)
+    quad = pair.quad(ctx, expert)
+    logits = forward_linears(pair.sched_net, torch.cat((t.e / pair.e_scale, b_ctx), -1)).squeeze(-1) \
+        + quad[0] * (t.e * t.e).sum(-1) + quad[1]
+    sched = ((logits.clamp(-LOGIT_CAP, LOGIT_CAP) - t.logits) / LOGIT_CAP).pow(2).mean()
+    table = pair.table(ctx, expert, w)
+    idx = t.aoi.clamp(max=AOI_CAP)
+    parts = [] if pair.inputs == "age" else [est_input(pair, t.xhat)]
+    inp = torch.cat(parts + [pair.aoi_basis.index_select(0, idx), b_ctx], dim=-1)
+    resid = pair.mean_offset(w) + table.index_select(0, idx) + forward_linears(pair.est_net, inp)
+    est = (((resid - t.residual) / pair.e_scale) ** 2).mean()
+    return sched + est
+
+
+def _quiet_nets(pair: ConditionedPair, ctx: torch.Tensor, gen: torch.Generator) -> torch.Tensor:
+    """The nets' outputs at settings ``ctx`` (away from the teachers), pulled to zero: there the
+    pair is its experts' threshold and table (the closed form)."""
+    B = ctx.shape[0]
+    e = torch.randn(B, pair.dim, generator=gen) * 2.0
+    s_out = forward_linears(pair.sched_net, torch.cat((e, ctx), -1))
+    aoi = torch.randint(0, AOI_CAP + 1, (B,), generator=gen)
+    parts = [] if pair.inputs == "age" else [torch.randn(B, pair.dim, generator=gen)]
+    e_out = forward_linears(pair.est_net, torch.cat(parts + [pair.aoi_basis.index_select(0, aoi), ctx], -1))
+    return (s_out / LOGIT_CAP).pow(2).mean() + (e_out / pair.e_scale).pow(2).mean()
+
+
 def distill(pair: ConditionedPair, targets: Targets, steps: int = 1500, batch: int = 256, lr: float = 3e-3,
-            generator: torch.Generator | None = None, anneal: bool = True) -> dict:
+            generator: torch.Generator | None = None, anneal: bool = True,
+            teachers: list[Teacher] | None = None) -> dict:
     """Fit the gate (each expert's log J relative to the others at the setting: the gate picks the
     lowest), the quad head (log tau) and the table head (share-weighted offsets) to ``targets``; the
-    threshold and offsets of an expert count where it is near the best (RELEVANCE); the two nets are
-    left as they are."""
+    threshold and offsets of an expert count where it is near the best (RELEVANCE). With ``teachers``
+    (dedicated pairs) the nets are fitted too: to each teacher's logits and residuals at its setting,
+    and to zero at the targets' settings."""
     gen = generator if generator is not None else make_generator(0)
     phi = pair.box.features(targets.lam, targets.weights)
     rel_J = targets.log_J - targets.log_J.mean(1, keepdim=True)
@@ -164,6 +240,8 @@ def distill(pair: ConditionedPair, targets: Targets, steps: int = 1500, batch: i
     # the table head holds the offsets beyond the linear estimator's G E_c[w] (added in both forms)
     offsets = targets.tables - pair.mean_offset(targets.weights)[:, None, None, :]
     params = list(pair.gate.parameters()) + list(pair.quad_head.parameters()) + list(pair.table_head.parameters())
+    if teachers:
+        params += list(pair.sched_net.parameters()) + list(pair.est_net.parameters())
     opt = torch.optim.Adam(params, lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps) if anneal else None
     R, S = len(targets), len(pair.experts)
@@ -178,19 +256,28 @@ def distill(pair: ConditionedPair, targets: Targets, steps: int = 1500, batch: i
         sq = (((pair.tables(ctx, targets.weights[idx]) - offsets[idx]) / scale) ** 2).mean(-1)   # (B, S, A)
         table_loss = (w * ((targets.share[idx] + 1e-3) * sq).sum(-1)).sum() / w.sum()
         loss = gate_loss + tau_loss + table_loss
+        if teachers:
+            with torch.no_grad():
+                ctx_full, _ = pair.context(targets.lam[idx], targets.weights[idx])
+            some = torch.randperm(len(teachers), generator=gen)[:TEACHERS_PER_STEP].tolist()
+            teach = sum(_teacher_loss(pair, teachers[i]) for i in some) / len(some)
+            loss = loss + teach + _quiet_nets(pair, ctx_full, gen)
+            losses_t = {"teachers": teach.item()}
+        else:
+            losses_t = {}
         opt.zero_grad()
         loss.backward()
         opt.step()
         if sched is not None:
             sched.step()
-        losses = {"gate": gate_loss.item(), "log_tau": tau_loss.item(), "table": table_loss.item()}
+        losses = {"gate": gate_loss.item(), "log_tau": tau_loss.item(), "table": table_loss.item(), **losses_t}
     with torch.no_grad():
         _, expert = pair.context(targets.lam, targets.weights)
         chosen = targets.regret.gather(1, expert[:, None]).squeeze(1)
     return {**losses, "gate_regret_mean": float(chosen.mean()), "gate_regret_max": float(chosen.max())}
 
 
-RELEVANCE = 0.05
+RELEVANCE = 0.1
 """An expert's threshold and offsets are fitted with weight exp(-regret / RELEVANCE) at a setting."""
 GATE_SCALE = 0.01
 """The gate's log-J regression is scaled so that an error of 1% counts as 1 ..."""
@@ -314,12 +401,19 @@ class _Stopped(Exception):
     pass
 
 
+WORST_WEIGHT = 0.5
+"""Validation score = mean ratio + WORST_WEIGHT x (worst ratio - 1)+: the best pair is good on
+average and nowhere much worse than the simple answer."""
+
+
 class ConditionedTrainer:
     """One conditioned run: the closed-form stages, then CALM's alternation on the box."""
 
     def __init__(self, scenario: Scenario, box: Box, cconfig: ConditionedConfig, config: TrainConfig,
-                 seed: int = 0, init: ConditionedPair | None = None):
+                 seed: int = 0, init: ConditionedPair | None = None, teachers: list[tuple[str, Pair]] = ()):
+        """``teachers``: (name, dedicated pair) at settings inside the box, distilled with the anchors."""
         self.scenario, self.box, self.cconfig, self.config, self.seed = scenario, box, cconfig, config, seed
+        self.teachers = [teacher(name, p, seed) for name, p in teachers]
         self.gen = make_generator(seed)
         sys = scenario.system
         with torch.random.fork_rng(devices=[]):
@@ -342,29 +436,35 @@ class ConditionedTrainer:
                                         + list(self.value.parameters()), lr=config.lr)
         self.opt_est = torch.optim.AdamW(list(p.table_head.parameters()) + list(p.est_net.parameters()),
                                          lr=config.est_lr, weight_decay=config.est_weight_decay)
-        self._validation_set()
+        self._validation_set(list(teachers))
         self.ret_scale: float | None = None
-        self.best_score, self.best_state, self.last = math.inf, None, {}
+        self.best_score, self.best_state, self.last, self._best_ratio = math.inf, None, {}, None
         self.anchors: dict = {}
         self.steps = 0
 
     # ---------------------------------------------------------------------------------- validation
-    def _validation_set(self) -> None:
-        """Fixed validation settings and episodes (seed + VALIDATION_SEED), with offset + threshold
-        fitted at each setting as the reference."""
+    def _validation_set(self, teachers: list[tuple[str, Pair]]) -> None:
+        """Fixed validation settings and episodes (seed + VALIDATION_SEED), each with its reference:
+        offset + threshold fitted at the setting, and at each teacher's setting the better of that and
+        the teacher."""
         gen = make_generator(self.seed + VALIDATION_SEED)
-        self.val_lam, self.val_w = self.box.sample(self.cconfig.val_settings, gen)
+        lam, w = self.box.sample(self.cconfig.val_settings, gen)
+        pairs = [None] * len(lam) + [p for _, p in teachers]
+        if teachers:
+            lam = torch.cat((lam, torch.tensor([p.scenario.lam for _, p in teachers], dtype=lam.dtype)))
+            w = torch.cat((w, torch.stack([p.scenario.noise.weights.to(w.dtype) for _, p in teachers])))
+        self.val_lam, self.val_w = lam, w
         E, T = self.cconfig.val_episodes, self.config.val_horizon
         self.val_draws = draw_settings(self.scenario, self.val_w, E, T, gen)
         ref = []
-        for i, (lam, w) in enumerate(zip(self.val_lam.tolist(), self.val_w)):
-            s = self.scenario.with_lam(lam).with_weights(w.tolist())
-            ot = offset_threshold(s, seed=self.seed)
+        for i, (a, b, ded) in enumerate(zip(lam.tolist(), w, pairs)):
+            s = self.scenario.with_lam(a).with_weights(b.tolist())
             d = Draws(*(v[i * E:(i + 1) * E] if f == "x0" else v[:, i * E:(i + 1) * E]
                         for f, v in zip(("x0", "w", "mode", "u"), (self.val_draws.x0, self.val_draws.w,
                                                                    self.val_draws.mode, self.val_draws.u))))
-            costs, _ = measure(s, ot.scheduler, ot.estimator, draws=d)
-            ref.append(costs.summary(lam)["cost_mean"])
+            ot = offset_threshold(s, seed=self.seed)
+            policies = [(ot.scheduler, ot.estimator)] + ([] if ded is None else [(ded.scheduler, ded.estimator)])
+            ref.append(min(measure(s, sc, es, draws=d)[0].summary(a)["cost_mean"] for sc, es in policies))
         self.val_ref = torch.tensor(ref, dtype=torch.float64)
 
     def validate(self) -> dict:
@@ -381,9 +481,10 @@ class ConditionedTrainer:
         ratio = J / self.val_ref
         out = {"ratio_mean": float(ratio.mean()), "ratio_max": float(ratio.max()),
                "transmission_rate": float(costs.transmission_rate.mean())}
+        out["score"] = out["ratio_mean"] + WORST_WEIGHT * max(0.0, out["ratio_max"] - 1.0)
         self.last = out
-        if out["ratio_mean"] < self.best_score:
-            self.best_score = out["ratio_mean"]
+        if out["score"] < self.best_score:
+            self.best_score, self._best_ratio = out["score"], out["ratio_mean"]
             self.best_state = (copy.deepcopy(self.pair.state_dict()), copy.deepcopy(self.value.state_dict()))
         return out
 
@@ -395,7 +496,8 @@ class ConditionedTrainer:
         self.anchors = {"weights": simplex_lattice(self.box, cc.anchor_steps),
                         "lams": np.geomspace(*self.box.lam, cc.anchor_lams).tolist(),
                         "taus": anchor_taus(self.box, cc.anchor_taus).tolist(), "seed": self.seed}
-        info = distill(self.pair, anchors, steps=cc.distill_steps, generator=self.gen)
+        teachers = self.teachers or None
+        info = distill(self.pair, anchors, steps=cc.distill_steps, generator=self.gen, teachers=teachers)
         report("distill", 1, 1, {**info, **self.validate()})
         memory: list[Targets] = []
         for r in range(1, cc.refine_rounds + 1):
@@ -404,7 +506,7 @@ class ConditionedTrainer:
             lam, w = self.refine_settings(cc.refine_settings)
             memory = (memory + [probe(self.pair, self.scenario, lam, w, cc.refine_episodes, self.gen)])[-cc.refine_memory:]
             info = distill(self.pair, Targets.cat([anchors] + memory), steps=cc.refine_steps, lr=1e-3,
-                           generator=self.gen, anneal=False)
+                           generator=self.gen, anneal=False, teachers=teachers)
             extra = self.validate() if r % 5 == 0 or r == cc.refine_rounds else {}
             report("refine", r, cc.refine_rounds, {**info, **extra})
 
@@ -412,6 +514,9 @@ class ConditionedTrainer:
         """Half of a round's settings uniform on the box, half where the gate is least sure (the two
         lowest predicted costs closest: the switch between experts must be placed well)."""
         lam, w = self.box.sample(count - count // 2, self.gen)
+        if self.teachers:  # one teacher's setting per round: the gate and thresholds see its imprint
+            t = self.teachers[int(torch.randint(len(self.teachers), (1,), generator=self.gen))]
+            lam[0], w[0] = t.lam, torch.tensor(t.weights, dtype=w.dtype)
         pool_lam, pool_w = self.box.sample(AMBIGUOUS_POOL * count, self.gen)
         with torch.no_grad():
             pred = forward_linears(self.pair.gate, self.box.features(pool_lam, pool_w))
@@ -496,7 +601,7 @@ class ConditionedTrainer:
 
         def report(phase, it, total, extra):
             prog = {"phase": phase, "iteration": it, "total": total, "elapsed_s": time.perf_counter() - t0,
-                    "best_ratio": self.best_score if math.isfinite(self.best_score) else None, **self.last, **extra}
+                    "best_score": self.best_score if math.isfinite(self.best_score) else None, **self.last, **extra}
             history.append({k: v for k, v in prog.items() if isinstance(v, (int, float, str, type(None)))})
             if callback is not None:
                 callback(prog)
@@ -526,9 +631,11 @@ class ConditionedTrainer:
         self.pair.eval()
         self.pair.meta = {"config": asdict(cfg), "conditioned_config": asdict(self.cconfig), "seed": self.seed,
                           "warm_start": self.warm,
-                          "status": status, "validation_ratio": self.best_score if math.isfinite(self.best_score) else None,
+                          "status": status, "validation_score": self.best_score if math.isfinite(self.best_score) else None,
+                          "validation_ratio": self._best_ratio,
                           "validation_settings": {"lam": self.val_lam.tolist(), "weights": self.val_w.tolist()},
                           "anchors": self.anchors, "box": self.box.to_dict(),
+                          "teachers": [t.name for t in self.teachers],
                           "train_seconds": time.perf_counter() - t0, "history": history}
         report("done", 0, 0, {"status": status, "message": message})
         return ConditionedResult(self.pair, history, status, message)

@@ -1,0 +1,70 @@
+"""The conditioned pairs on settings they never saw: J_500 against the best simple answer there.
+
+For each shipped conditioned pair (or those named), at 25 held-out settings drawn from its box with
+``calm_viz.heldout.HELDOUT_SEED`` and at every shipped dedicated pair's setting inside the box: the
+conditioned pair bound at the setting, offset + threshold fitted at that setting, and the dedicated
+pair where one ships, on the same episodes (seed 0, 1000 by default). The ratio is J(conditioned) /
+min(J(offset + threshold), J(dedicated)); the interval is that of the paired difference to that best.
+
+    python benchmarks/conditioned.py                       # every system, 1000 episodes
+    python benchmarks/conditioned.py --only vdp-2mode --episodes 200 --rows
+"""
+
+from __future__ import annotations
+
+import argparse
+import time
+
+import torch
+
+from calm_viz import pretrained
+from calm_viz.heldout import HELDOUT_SETTINGS, check, heldout_settings, summary
+
+
+def settings_for(entry: dict, box, count: int) -> list:
+    out = [(lam, w, "held-out", None) for lam, w in heldout_settings(box, count)]
+    for ded, ref in pretrained.dedicated_in(box, pretrained.entry_scenario(entry)):
+        out.append((ref.lam, tuple(ref.noise.weights.tolist()), ded["name"], pretrained.load_entry(ded)))
+    return out
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--only", nargs="+", metavar="PRESET", help="presets of the pairs to check")
+    ap.add_argument("--episodes", type=int, default=1000)
+    ap.add_argument("--settings", type=int, default=HELDOUT_SETTINGS, help="held-out settings per system")
+    ap.add_argument("--rows", action="store_true", help="print every setting")
+    args = ap.parse_args()
+    torch.set_num_threads(1)
+    print(f"| system | box | settings (held-out + dedicated) | worst ratio | median ratio | best ratio | "
+          f"worst setting | train s | check s |")
+    print("|---|---|---|---|---|---|---|---|---|")
+    details = []
+    for preset in args.only or list(pretrained.CONDITIONED):
+        entry = next((e for e in pretrained.load_index() if e.get("name") == pretrained.conditioned_name(preset)), None)
+        if entry is None:
+            print(f"| {preset} | no shipped conditioned pair | | | | | | | |")
+            continue
+        pair = pretrained.load_conditioned_entry(entry)
+        t0 = time.perf_counter()
+        rows = check(pair, settings_for(entry, pair.box, args.settings), episodes=args.episodes)
+        sm = summary(rows)
+        worst = max(rows, key=lambda r: r.ratio)
+        held = sum(r.source == "held-out" for r in rows)
+        print(f"| {preset} | {pair.box.describe()} | {held} + {len(rows) - held} | {sm['ratio_worst']:.4f} | "
+              f"{sm['ratio_median']:.4f} | {sm['ratio_best']:.4f} | lambda {worst.lam:.3g}, w "
+              f"({', '.join(f'{v:.2f}' for v in worst.weights)}): {worst.diff_mean:+.1f} ± {worst.diff_ci95:.1f} | "
+              f"{entry.get('train_seconds', float('nan')):.0f} | {time.perf_counter() - t0:.0f} |", flush=True)
+        details.append((preset, rows))
+    if args.rows:
+        for preset, rows in details:
+            print(f"\n{preset}\n\n| lambda | weights | source | expert | J | offset + threshold | dedicated | ratio | "
+                  f"diff to best (95%) |\n|---|---|---|---|---|---|---|---|---|")
+            for r in rows:
+                ded = "" if r.J_dedicated is None else f"{r.J_dedicated:.1f}"
+                print(f"| {r.lam:.4g} | ({', '.join(f'{v:.3f}' for v in r.weights)}) | {r.source} | {r.expert} | "
+                      f"{r.J:.1f} | {r.J_offset:.1f} | {ded} | {r.ratio:.4f} | {r.diff_mean:+.1f} ± {r.diff_ci95:.1f} |")
+
+
+if __name__ == "__main__":
+    main()

@@ -46,6 +46,8 @@ from .scenarios import Scenario
 
 BOX_LAM_MIN = 1e-3
 """The smallest lambda a box may start at (log lambda is an input)."""
+AROUND = 10.0
+"""A scenario's default box spans its lambda / AROUND .. its lambda x AROUND."""
 
 
 @dataclass(frozen=True)
@@ -77,6 +79,32 @@ class Box:
     def full(cls, lam: tuple[float, float], modes: int) -> "Box":
         return cls(lam, (0.0,) * modes, (1.0,) * modes)
 
+    @classmethod
+    def around(cls, lam: float, modes: int) -> "Box":
+        """The default box of a scenario: lambda from AROUND^-1 to AROUND times its own, any weights."""
+        if not lam > 0:
+            raise ValueError(f"a box around lambda {lam:g} is empty; give the box's lambda range (--box-lam LO HI)")
+        return cls.full((max(lam / AROUND, BOX_LAM_MIN), min(lam * AROUND, LAM_MAX)), modes)
+
+    @classmethod
+    def from_doc(cls, doc, modes: int, source: str = "conditioned") -> "Box":
+        """A box from a scenario file's ``[conditioned]`` table: ``lam = [lo, hi]`` and optionally
+        ``weight_lo``/``weight_hi`` (one per mode; default 0 and 1)."""
+        if not isinstance(doc, dict) or "lam" not in doc or set(doc) - {"lam", "weight_lo", "weight_hi"}:
+            raise ValueError(f"{source} must be a table with lam = [lo, hi] and optional weight_lo, weight_hi")
+        try:
+            lam = tuple(float(v) for v in doc["lam"])
+            lo = tuple(float(v) for v in doc.get("weight_lo", (0.0,) * modes))
+            hi = tuple(float(v) for v in doc.get("weight_hi", (1.0,) * modes))
+        except (TypeError, ValueError, OverflowError):
+            raise ValueError(f"{source}: lam, weight_lo and weight_hi must be lists of numbers") from None
+        if len(lam) != 2 or len(lo) != modes or len(hi) != modes:
+            raise ValueError(f"{source}: lam needs 2 numbers, weight_lo and weight_hi one per mode ({modes})")
+        try:
+            return cls(lam, lo, hi)
+        except ValueError as exc:
+            raise ValueError(f"{source}: {exc}") from None
+
     @property
     def modes(self) -> int:
         return len(self.weight_lo)
@@ -106,6 +134,13 @@ class Box:
         else:
             raise ValueError("box: the weight bounds hold too small a part of the simplex to sample")
         return lam, torch.cat(out)[:count]
+
+    def centre(self) -> tuple[float, ...]:
+        """A point inside the weight bounds: each weight the same share of the way from lo to hi."""
+        lo, hi = self.weight_lo, self.weight_hi
+        span = sum(hi) - sum(lo)
+        share = (1.0 - sum(lo)) / span if span > 0 else 0.0
+        return tuple(a + share * (b - a) for a, b in zip(lo, hi))
 
     def features(self, lam, weights) -> torch.Tensor:
         """phi without the expert one-hot: (..., 1 + M) in [-1, 1]."""

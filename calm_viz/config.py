@@ -205,6 +205,42 @@ class TrainConfig:
         return [(f.name, f.metadata["bound"], f.metadata["doc"]) for f in fields(cls) if f.name != "budget"]
 
 
+@dataclass(frozen=True)
+class ConditionedConfig:
+    """The closed-form stages of a conditioned run (the CALM stage reads a :class:`TrainConfig`:
+    ``outer_iters``, ``ppo_iters``, ``est_iters``, ``n_envs``, ``est_batch``, ``horizon``, the PPO and
+    estimator settings). Frozen and validated like TrainConfig."""
+
+    anchor_steps: int = knob(10, Bound(int, 1, 64), "Anchor weights on the simplex lattice k / anchor_steps.")
+    anchor_lams: int = knob(17, Bound(int, 2, 256), "Lambdas per anchor (log grid over the box).")
+    anchor_taus: int = knob(56, Bound(int, 3, 1024), "Thresholds in the anchors' common grid.")
+    distill_steps: int = knob(1500, ITERATIONS, "Gradient steps of the first distillation (anchors).")
+    refine_rounds: int = knob(40, ITERATIONS, "Rounds of the closed form amortised over the box (probe + distil).")
+    refine_settings: int = knob(16, Bound(int, 1, 4096), "Settings drawn per refinement round.")
+    refine_episodes: int = knob(32, EPISODES, "Episodes per setting, expert and threshold probe in a round.")
+    refine_steps: int = knob(150, ITERATIONS, "Distillation steps per refinement round.")
+    refine_memory: int = knob(16, Bound(int, 1, 100_000), "Refinement rounds whose targets are kept.")
+    block: int = knob(8, EPISODES, "Episodes per setting in CALM's rollouts (a setting per block).")
+    val_settings: int = knob(12, Bound(int, 1, 4096), "Validation settings (their own seed).")
+    val_setting_episodes: int = knob(64, EPISODES, "Validation episodes per setting (val_horizon steps).")
+    head_hidden: int = knob(64, HIDDEN, "Width of the gate, quad and table heads.")
+
+    def __post_init__(self):
+        for f in fields(self):
+            object.__setattr__(self, f.name, f.metadata["bound"].check(f"ConditionedConfig.{f.name}", getattr(self, f.name)))
+
+    @classmethod
+    def knobs(cls):
+        """``(name, bound, doc)`` of every field."""
+        return [(f.name, f.metadata["bound"], f.metadata["doc"]) for f in fields(cls)]
+
+
+CONDITIONED_TRAIN = {"outer_iters": 2, "lr": 3e-4, "est_lr": 3e-4}
+"""The CALM stage of a conditioned pair (on the named budget): two outer iterations at a tenth of the
+dedicated pairs' learning rates (one network serves every setting: a step that helps one setting must
+not undo others)."""
+
+
 BUDGETS = {
     "tiny": TrainConfig(budget="tiny", pretrain_iters=6, outer_iters=1, ppo_iters=4, est_iters=6, n_envs=64,
                         est_batch=64, val_episodes=64, val_horizon=320, hidden=32),

@@ -16,6 +16,7 @@ import time
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from .config import CONDITIONED_TRAIN
 from .presets import PRESET_NAMES
 from .scenarios import Scenario, get_scenario
 
@@ -52,9 +53,6 @@ the weights over the whole simplex except where Van der Pol's state diverges wha
 (w1 < 0.15 or > 0.75: divergent episodes within 500 steps at w1 = 0.12 and 0.8); ``overrides`` of
 :class:`calm_viz.train_conditioned.ConditionedConfig` (coarser anchor lattices for more modes). The
 CALM stage runs CONDITIONED_TRAIN on the ``fast`` budget."""
-CONDITIONED_TRAIN = {"outer_iters": 2, "lr": 3e-4, "est_lr": 3e-4}
-"""The CALM stage of a conditioned pair: two outer iterations at a tenth of the dedicated pairs'
-learning rates (one network serves every setting: a step that helps one setting must not undo others)."""
 
 
 @dataclass(frozen=True)
@@ -276,7 +274,8 @@ def build_conditioned(recipe: Recipe, directory: Path | None = None) -> dict:
     from .conditioned import save_conditioned
     from .metrics import evaluate
     from .train import get_budget
-    from .train_conditioned import ConditionedConfig, ConditionedTrainer
+    from .config import ConditionedConfig
+    from .train_conditioned import ConditionedTrainer
 
     scenario, box = recipe.scenario(), conditioned_box(recipe.preset)
     t0 = time.perf_counter()

@@ -201,7 +201,8 @@ def read_scenario_doc(path) -> dict:
     return doc
 
 
-SCENARIO_FIELDS = ("name", "lam", "description", "system", "noise")
+SCENARIO_FIELDS = ("name", "lam", "description", "system", "noise", "conditioned")
+"""``conditioned``: the box of the scenario's conditioned pair (read by ``calm-viz train --conditioned``)."""
 
 
 def scenario_from_doc(doc: dict, source: str = "scenario") -> Scenario:

@@ -33,14 +33,14 @@ from .conditioned import Batch, Box, ConditionedPair, est_input
 from .metrics import EVAL_HORIZON, Costs, discounted_cost, measure
 from .policies import AOI_CAP, AOI_ONEHOT, AlwaysScheduler, OffsetEstimator, Pair, ThresholdScheduler, ZeroMeanEstimator, \
     aoi_features, forward_linears, mlp
-from .config import EPISODES, HIDDEN, ITERATIONS, VALIDATION_SEED, Bound, TrainConfig, knob
+from .config import VALIDATION_SEED, ConditionedConfig, TrainConfig
 from .rollout import Draws, draw, make_generator, simulate
 from .scenarios import Scenario
 from .train import TrainingDiverged, gae, ppo_update
 
-ANCHOR_TAUS = 56
+ANCHOR_TAUS = ConditionedConfig().anchor_taus
 """Thresholds in the anchors' common grid (log-spaced from 0.05 to 50 x the box's largest lambda)."""
-ANCHOR_LAMS = 17
+ANCHOR_LAMS = ConditionedConfig().anchor_lams
 """Lambdas per anchor (log grid over the box)."""
 
 
@@ -76,7 +76,8 @@ class Targets:
 
 
 def simplex_lattice(box: Box, steps: int) -> list[tuple[float, ...]]:
-    """Weights on the lattice ``k / steps`` of the simplex that lie inside the box's bounds."""
+    """Weights on the lattice ``k / steps`` of the simplex that lie inside the box's bounds (the box's
+    centre where none does)."""
     M = box.modes
     out = []
 
@@ -88,7 +89,8 @@ def simplex_lattice(box: Box, steps: int) -> list[tuple[float, ...]]:
             rec(prefix + (k,), left - k)
     rec((), steps)
     pts = [tuple(k / steps for k in p) for p in out]
-    return [p for p in pts if all(a - 1e-9 <= v <= b + 1e-9 for v, a, b in zip(p, box.weight_lo, box.weight_hi))]
+    inside = [p for p in pts if all(a - 1e-9 <= v <= b + 1e-9 for v, a, b in zip(p, box.weight_lo, box.weight_hi))]
+    return inside if inside else [box.centre()]
 
 
 def anchor_taus(box: Box, count: int = ANCHOR_TAUS) -> np.ndarray:
@@ -364,31 +366,6 @@ class ConditionedValue(nn.Module):
         return forward_linears(self.net, torch.cat((e / self.e_scale, aoi_features(aoi), ctx), -1)).squeeze(-1)
 
 
-@dataclass(frozen=True)
-class ConditionedConfig:
-    """The closed-form stages of a conditioned run (the CALM stage reads a :class:`TrainConfig`:
-    ``outer_iters``, ``ppo_iters``, ``est_iters``, ``n_envs``, ``est_batch``, ``horizon``, the PPO and
-    estimator settings). Frozen and validated like TrainConfig."""
-
-    anchor_steps: int = knob(10, Bound(int, 1, 64), "Anchor weights on the simplex lattice k / anchor_steps.")
-    anchor_lams: int = knob(ANCHOR_LAMS, Bound(int, 2, 256), "Lambdas per anchor (log grid over the box).")
-    anchor_taus: int = knob(ANCHOR_TAUS, Bound(int, 3, 1024), "Thresholds in the anchors' common grid.")
-    distill_steps: int = knob(1500, ITERATIONS, "Gradient steps of the first distillation (anchors).")
-    refine_rounds: int = knob(40, ITERATIONS, "Rounds of the closed form amortised over the box (probe + distil).")
-    refine_settings: int = knob(16, Bound(int, 1, 4096), "Settings drawn per refinement round.")
-    refine_episodes: int = knob(32, EPISODES, "Episodes per setting, expert and threshold probe in a round.")
-    refine_steps: int = knob(150, ITERATIONS, "Distillation steps per refinement round.")
-    refine_memory: int = knob(16, Bound(int, 1, 100_000), "Refinement rounds whose targets are kept.")
-    block: int = knob(8, EPISODES, "Episodes per setting in CALM's rollouts (a setting per block).")
-    val_settings: int = knob(12, Bound(int, 1, 4096), "Validation settings (their own seed).")
-    val_episodes: int = knob(64, EPISODES, "Validation episodes per setting (500 steps).")
-    head_hidden: int = knob(64, HIDDEN, "Width of the gate, quad and table heads.")
-
-    def __post_init__(self):
-        for f in fields(self):
-            object.__setattr__(self, f.name, f.metadata["bound"].check(f"ConditionedConfig.{f.name}", getattr(self, f.name)))
-
-
 @dataclass
 class ConditionedResult:
     pair: ConditionedPair
@@ -454,7 +431,7 @@ class ConditionedTrainer:
             lam = torch.cat((lam, torch.tensor([p.scenario.lam for _, p in teachers], dtype=lam.dtype)))
             w = torch.cat((w, torch.stack([p.scenario.noise.weights.to(w.dtype) for _, p in teachers])))
         self.val_lam, self.val_w = lam, w
-        E, T = self.cconfig.val_episodes, self.config.val_horizon
+        E, T = self.cconfig.val_setting_episodes, self.config.val_horizon
         self.val_draws = draw_settings(self.scenario, self.val_w, E, T, gen)
         ref = []
         for i, (a, b, ded) in enumerate(zip(lam.tolist(), w, pairs)):
@@ -469,7 +446,7 @@ class ConditionedTrainer:
 
     def validate(self) -> dict:
         """The pair's J over the box's validation settings relative to offset + threshold there."""
-        E = self.cconfig.val_episodes
+        E = self.cconfig.val_setting_episodes
         ep = lambda v: v.repeat_interleave(E, dim=0)  # noqa: E731
         with torch.inference_mode():
             b = self.pair.batch(ep(self.val_lam), ep(self.val_w))

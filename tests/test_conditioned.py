@@ -53,6 +53,8 @@ def test_simplex_lattice_respects_the_bounds():
     pts = simplex_lattice(Box((1.0, 2.0), (0.2, 0.0), (0.7, 1.0)), 10)
     assert [round(p[0], 6) for p in pts] == [0.2, 0.3, 0.4, 0.5, 0.6, 0.7]
     assert len(simplex_lattice(Box.full((1.0, 2.0), 3), 4)) == 15
+    narrow = Box((1.0, 2.0), (0.2, 0.1), (0.9, 0.8))
+    assert simplex_lattice(narrow, 1) == [narrow.centre()] and narrow.contains(1.5, narrow.centre())
 
 
 @pytest.mark.parametrize("name, inputs", [("pendulum-3mode", "auto"), ("vdp-2mode", "auto"),
@@ -141,7 +143,7 @@ def test_distilling_the_anchors_learns_the_closed_form_at_them():
 
 
 PLUMBING = ConditionedConfig(anchor_steps=1, anchor_lams=3, anchor_taus=8, distill_steps=20, refine_rounds=1,
-                             refine_settings=2, refine_episodes=4, refine_steps=5, val_settings=1, val_episodes=8,
+                             refine_settings=2, refine_episodes=4, refine_steps=5, val_settings=1, val_setting_episodes=8,
                              head_hidden=8)
 PLUMBING_CFG = dict(outer_iters=1, ppo_iters=1, est_iters=1, horizon=20, val_horizon=80, n_envs=16, est_batch=16,
                     hidden=8)
@@ -178,7 +180,7 @@ def test_a_stopped_run_keeps_its_best_pair():
 
 
 TINY = ConditionedConfig(anchor_steps=4, anchor_lams=5, anchor_taus=28, distill_steps=300, refine_rounds=3,
-                         refine_settings=6, refine_episodes=12, refine_steps=60, val_settings=2, val_episodes=24,
+                         refine_settings=6, refine_episodes=12, refine_steps=60, val_settings=2, val_setting_episodes=24,
                          head_hidden=32)
 
 
@@ -204,3 +206,48 @@ def test_a_tiny_run_learns_the_closed_form_across_the_box():
             out.append(measure(target, p.scheduler, p.estimator, episodes=64, seed=5)[0].summary(a)["cost_mean"] / ref)
     assert sorted(ours)[2] < 1.03 and max(ours) < 1.15, ours
     assert sum(raw) / len(raw) > sum(ours) / len(ours) + 0.2, (raw, ours)
+
+
+TINY_FLAGS = ["--anchor-steps", "1", "--anchor-lams", "3", "--anchor-taus", "8", "--distill-steps", "20",
+              "--refine-rounds", "1", "--refine-settings", "2", "--refine-episodes", "4", "--refine-steps", "5",
+              "--val-settings", "1", "--val-setting-episodes", "8", "--head-hidden", "8", "--outer-iters", "1",
+              "--ppo-iters", "1", "--est-iters", "1", "--horizon", "20", "--val-horizon", "80", "--n-envs", "16",
+              "--est-batch", "16", "--hidden", "8", "--quiet"]
+
+
+def test_train_conditioned_reads_the_box_from_the_scenario_file_and_checkpoint_specs_bind_it(tmp_path, capsys):
+    from calm_viz.cli import main
+    doc = SCALAR.read_text() + '\n[conditioned]\nlam = [2.0, 30.0]\nweight_lo = [0.2, 0.1]\nweight_hi = [0.9, 0.8]\n'
+    path = tmp_path / "bimodal.toml"
+    path.write_text(doc)
+    out = tmp_path / "c.safetensors"
+    assert main(["train", "--conditioned", "--scenario-file", str(path), "--out", str(out), *TINY_FLAGS]) == 0
+    assert "conditioned pair for lambda 2..30, w1 0.2..0.9, w2 0.1..0.8" in capsys.readouterr().out
+    cond = load_conditioned(out)
+    assert cond.box == Box((2.0, 30.0), (0.2, 0.1), (0.9, 0.8)) and cond.meta["teachers"] == []
+    spec = f"checkpoint:{out}"
+    assert main(["evaluate", "--scenario-file", str(path), "--weights", "0.6", "0.4", "--lam", "5", "--scheduler", spec,
+                 "--estimator", spec, "--episodes", "4"]) == 0
+    capsys.readouterr()
+    assert main(["evaluate", "--scenario-file", str(path), "--lam", "50", "--scheduler", spec, "--estimator", "linear",
+                 "--episodes", "4"]) == 2
+    assert "outside the pair's box (lambda 2..30" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--box-weight-lo", "0.1", "0.1"], "--box-weight-lo/--box-weight-hi need --box-lam"),
+    (["--box-lam", "3", "1"], "lo < hi"),
+    (["--box-lam", "1", "3", "--box-weight-lo", "0.1"], "one per mode (2)"),
+    (["--box-lam", "1", "3", "--box-weight-lo", "0.6", "0.6"], "no point of the simplex"),
+    (["--box-lam", "1", "3", "--init", "x.safetensors"], "not supported with --conditioned"),
+    (["--anchor-steps", "0"], "--anchor-steps must be an integer in 1..64"),
+])
+def test_train_conditioned_refuses_bad_boxes_before_training(argv, message, tmp_path, capsys):
+    from calm_viz.cli import main
+    try:
+        rc = main(["train", "--conditioned", "--scenario", "pendulum-2mode", "--out", str(tmp_path / "c.safetensors"),
+                   *argv])
+    except SystemExit as exc:
+        rc = exc.code
+    assert rc == 2 and message in capsys.readouterr().err
+    assert not (tmp_path / "c.safetensors").exists()

@@ -12,8 +12,8 @@ import sys
 import threading
 import time
 
-from ..config import BUDGETS, SEED, TrainConfig, get_budget
-from .args import CliError, add_scenario_args, positive_int, scenario_from_args
+from ..config import BUDGETS, CONDITIONED_TRAIN, LAM, SEED, ConditionedConfig, TrainConfig, get_budget
+from .args import WEIGHT, CliError, add_scenario_args, positive_int, scenario_from_args
 
 
 def add(sub) -> None:
@@ -32,12 +32,32 @@ def add(sub) -> None:
     p.add_argument("--jobs", type=positive_int("--jobs"), default=2, help="processes for --all")
     p.add_argument("--only", nargs="+", metavar="NAME", help="with --all: only these pretrained entries")
     hp = p.add_argument_group("hyperparameters (each overrides the budget's value; generated from TrainConfig)")
-    for name, bound, doc in TrainConfig.knobs():
+    _knob_flags(hp, TrainConfig.knobs(), lambda name: f"fast: {getattr(BUDGETS['fast'], name)}")
+    cond = p.add_argument_group(
+        "conditioned pair (--conditioned: one pair for every lambda and weights in a box, docs/conditioned.md)")
+    cond.add_argument("--conditioned", action="store_true",
+                      help="train a conditioned pair; the CALM stage runs the budget with the conditioned defaults "
+                           "(outer_iters 2, lr and est_lr 3e-4) unless given")
+    cond.add_argument("--box-lam", type=LAM.argtype("--box-lam"), nargs=2, metavar=("LO", "HI"), default=None,
+                      help="the box's lambda range (default: the scenario file's [conditioned] table, the shipped "
+                           "box of a preset, else 0.1x .. 10x the scenario's lambda)")
+    cond.add_argument("--box-weight-lo", type=WEIGHT.argtype("--box-weight-lo"), nargs="+", metavar="W", default=None,
+                      help="lower bound of each mode's weight in the box (default 0)")
+    cond.add_argument("--box-weight-hi", type=WEIGHT.argtype("--box-weight-hi"), nargs="+", metavar="W", default=None,
+                      help="upper bound of each mode's weight in the box (default 1)")
+    cond.add_argument("--no-teachers", action="store_true",
+                      help="do not distil the shipped dedicated pairs inside the box (used by default for presets)")
+    _knob_flags(cond, ConditionedConfig.knobs(), lambda name: f"default: {getattr(ConditionedConfig(), name)}")
+    p.set_defaults(func=run)
+
+
+def _knob_flags(group, knobs, default_text) -> None:
+    """One flag per config field, typed and described by its bound."""
+    for name, bound, doc in knobs:
         flag = f"--{name.replace('_', '-')}"
         metavar = "{" + ",".join(bound.choices) + "}" if bound.choices else bound.kind.__name__.upper()
-        hp.add_argument(flag, dest=name, type=bound.argtype(flag), default=None, metavar=metavar,
-                        help=f"{doc} [{bound.describe()}; fast: {getattr(BUDGETS['fast'], name)}]")
-    p.set_defaults(func=run)
+        group.add_argument(flag, dest=name, type=bound.argtype(flag), default=None, metavar=metavar,
+                           help=f"{doc} [{bound.describe()}; {default_text(name)}]")
 
 
 def _check_writable(path: str) -> None:
@@ -61,10 +81,10 @@ def _check_writable(path: str) -> None:
         raise CliError(f"--out {path!r} is not writable ({exc.strerror or exc})") from None
 
 
-def _train_config(args):
+def _train_config(args, defaults: dict | None = None):
     overrides = {name: getattr(args, name) for name, _, _ in TrainConfig.knobs() if getattr(args, name) is not None}
     try:
-        return get_budget(args.budget, **overrides)
+        return get_budget(args.budget, **{**(defaults or {}), **overrides})
     except ValueError as exc:
         raise CliError(str(exc)) from None
 
@@ -80,11 +100,13 @@ def run(args) -> int:
     if not (args.scenario or args.scenario_file) or not args.out:
         raise CliError("train needs --scenario NAME (or --scenario-file PATH) and --out PATH (or --all)")
     scenario = scenario_from_args(args)
-    config = _train_config(args)
     from pathlib import Path
     if Path(args.out).exists() and not getattr(args, "force", False):
         raise CliError(f"--out {args.out!r} exists; pass --force to overwrite it")
     _check_writable(args.out)
+    if args.conditioned:
+        return _run_conditioned(args, scenario)
+    config = _train_config(args)
     init = None
     if args.init:
         from ..checkpoint import CheckpointError, load_pair
@@ -189,3 +211,81 @@ def _save_with_fallback(pair, out: str, name: str) -> str:
               f"{candidate} instead", file=sys.stderr)
         return str(candidate)
     raise CliError(f"could not write --out {out!r} ({reason}), nor a fallback copy; the trained pair is lost")
+
+
+def _box(args, scenario):
+    """The box: the flags, else the scenario file's [conditioned] table, else a preset's shipped box,
+    else around the scenario's lambda (any weights)."""
+    from ..conditioned import Box
+    from ..pretrained import CONDITIONED, conditioned_box
+    modes = scenario.noise.n_modes
+    try:
+        if args.box_lam is not None or args.box_weight_lo is not None or args.box_weight_hi is not None:
+            if args.box_lam is None:
+                raise ValueError("--box-weight-lo/--box-weight-hi need --box-lam LO HI")
+            doc = {"lam": args.box_lam, **({"weight_lo": args.box_weight_lo} if args.box_weight_lo else {}),
+                   **({"weight_hi": args.box_weight_hi} if args.box_weight_hi else {})}
+            return Box.from_doc(doc, modes, "--box-lam/--box-weight-lo/--box-weight-hi")
+        if args.scenario_file is not None:
+            from ..scenarios import read_scenario_doc
+            doc = read_scenario_doc(args.scenario_file)
+            if "conditioned" in doc:
+                return Box.from_doc(doc["conditioned"], modes, f"scenario file {args.scenario_file!r}: [conditioned]")
+        elif args.noise is None and args.system is None:
+            preset = next((p for p in CONDITIONED if p == args.scenario or
+                           p.startswith("tracking-4mode") and args.scenario.startswith("tracking-4mode")), None)
+            if preset is not None:
+                return conditioned_box(preset)
+        return Box.around(scenario.lam, modes)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+
+def _run_conditioned(args, scenario) -> int:
+    """``train --conditioned``: the closed-form stages and CALM on the box; save the conditioned pair."""
+    if args.init is not None:
+        raise CliError("--init warm-starts a pair for one setting; it is not supported with --conditioned")
+    box = _box(args, scenario)
+    config = _train_config(args, CONDITIONED_TRAIN)
+    overrides = {name: getattr(args, name) for name, _, _ in ConditionedConfig.knobs() if getattr(args, name) is not None}
+    try:
+        cconfig = ConditionedConfig(**overrides)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+
+    import torch
+    from tqdm import tqdm
+
+    from ..conditioned import save_conditioned
+    from ..pretrained import dedicated_in, load_entry
+    from ..train_conditioned import ConditionedTrainer
+
+    torch.set_num_threads(args.threads)
+    teachers = [] if args.no_teachers else [(e["name"], load_entry(e)) for e, _ in dedicated_in(box, scenario)]
+    try:
+        trainer = ConditionedTrainer(scenario, box, cconfig, config, seed=args.seed, teachers=teachers)
+    except ValueError as exc:
+        raise CliError(str(exc)) from None
+    bar = tqdm(desc=f"{scenario.name} (conditioned: {box.describe()})", unit="step", disable=args.quiet)
+
+    def progress(p):
+        bar.update(1)
+        if p.get("ratio_mean") is not None:
+            bar.set_postfix_str(f"{p['phase']} J/offset+threshold {p['ratio_mean']:.4f} (worst {p['ratio_max']:.3f})",
+                                refresh=False)
+
+    stop = threading.Event()
+    with _stop_on_signals(stop):
+        result = trainer.run(callback=progress, stop=stop)
+        bar.close()
+        if result.status != "finished":
+            print(f"calm-viz train: {result.message}", file=sys.stderr)
+        result.pair.meta.update({"scenario_name": scenario.name, "teachers": [n for n, _ in teachers]})
+        save_conditioned(result.pair, args.out, overwrite=True)
+    meta = result.pair.meta
+    ratio = meta["validation_ratio"]
+    print(f"{scenario.name}: conditioned pair for {box.describe()}; validation J / offset + threshold "
+          f"{'n/a' if ratio is None else f'{ratio:.4f}'} (mean over {len(meta['validation_settings']['lam'])} "
+          f"settings); {len(teachers)} teachers; trained in {meta['train_seconds']:.1f} s; saved {args.out} "
+          f"(status {result.status})")
+    return 0 if result.status != "failed" else 1

@@ -251,3 +251,16 @@ def test_train_conditioned_refuses_bad_boxes_before_training(argv, message, tmp_
         rc = exc.code
     assert rc == 2 and message in capsys.readouterr().err
     assert not (tmp_path / "c.safetensors").exists()
+
+
+def test_reproduce_a_scenario_file_with_a_conditioned_pair(tmp_path, capsys):
+    from calm_viz.cli import main
+    s = load_scenario_file(SCALAR)
+    pair = _perturbed(s, Box.full((2.0, 30.0), 2))
+    path = save_conditioned(pair, tmp_path / "c.safetensors")
+    assert main(["reproduce", "--scenario-file", str(SCALAR), "--pair", str(path), "--episodes", "8",
+                 "--out", str(tmp_path / "rep")]) == 0
+    text = capsys.readouterr().out + "".join(p.read_text() for p in (tmp_path / "rep").glob("*.md"))
+    bound = pair.at(s.lam, s.noise.weights.tolist())
+    J = measure(s, bound.scheduler, bound.estimator, episodes=8, seed=0)[0].summary(s.lam)["cost_mean"]
+    assert f"{J:.1f}" in text

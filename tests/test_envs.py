@@ -182,3 +182,26 @@ def test_base_modules_do_not_import_the_extras():
             "assert not bad, bad")
     env = dict(os.environ)
     subprocess.run([sys.executable, "-c", code], check=True, env=env)
+
+
+def test_a_conditioned_checkpoint_estimator_is_bound_at_the_envs_setting(tmp_path):
+    """``checkpoint:PATH`` of a conditioned pair: the environment's estimator is the pair bound at the
+    scenario's lambda and weights (mutation: bind at the checkpoint's own setting: the costs differ)."""
+    from calm_viz.baselines import start_offsets
+    from calm_viz.conditioned import Box, ConditionedPair, save_conditioned
+
+    base = get_scenario("pendulum-2mode")
+    s = base.with_lam(20.0).with_weights([0.6, 0.4])
+    with torch.random.fork_rng():
+        torch.manual_seed(0)
+        cond = ConditionedPair(base, Box.full((0.5, 450.0), 2), start_offsets(base)[0], 16, 1, 16)
+        with torch.no_grad():
+            for p in cond.table_head.parameters():
+                p.add_(0.3 * torch.randn_like(p))
+    path = save_conditioned(cond, tmp_path / "cond.safetensors")
+    venv = envs.SchedulingVectorEnv(s, f"checkpoint:{path}", 16, reward_scale=1.0)
+    costs, _, _ = _drive_threshold(venv, seed=0)
+    J = discounted(torch.as_tensor(costs)).numpy().mean()
+    ref = evaluate(s, ThresholdScheduler(TAU), cond.at(20.0, [0.6, 0.4]).estimator, episodes=16, seed=0)["cost_mean"]
+    other = evaluate(s, ThresholdScheduler(TAU), cond.at(45.0, [0.3, 0.7]).estimator, episodes=16, seed=0)["cost_mean"]
+    assert J == pytest.approx(ref, rel=1e-9) and abs(J - other) > 1e-3 * other

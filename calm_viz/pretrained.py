@@ -289,16 +289,30 @@ def build_conditioned(recipe: Recipe, directory: Path | None = None) -> dict:
         at_dedicated[name] = evaluate(ref, bound.scheduler, bound.estimator, episodes=EVAL_EPISODES,
                                       seed=0)["cost_mean"]
     result.pair.meta.update({"scenario_name": recipe.preset, "kind": "conditioned", "source": "pretrained",
-                             "at_dedicated": at_dedicated})
-    out = Path(directory or PRETRAINED_DIR) / f"{recipe.name}.safetensors"
-    save_conditioned(result.pair, out)
-    rel = Path("pretrained") / f"{recipe.name}.safetensors"
+                             "at_dedicated": at_dedicated, "build_seconds": round(time.perf_counter() - t0, 2)})
+    save_conditioned(result.pair, Path(directory or PRETRAINED_DIR) / f"{recipe.name}.safetensors")
+    return conditioned_entry(recipe, result.pair.meta)
+
+
+def conditioned_entry(recipe: Recipe, meta: dict) -> dict:
+    """The index entry of a conditioned pair, from its recipe and its checkpoint's metadata."""
+    scenario = recipe.scenario()
     return {"name": recipe.name, "scenario": recipe.preset, "kind": "conditioned", "lam": scenario.lam,
-            "weights": scenario.noise.weights.tolist(), "system": scenario.system_name, "checkpoint": rel.as_posix(),
-            "box": box.to_dict(), "metrics": {"validation_ratio": result.pair.meta["validation_ratio"],
-                                              "at_dedicated": at_dedicated},
-            "seed": SEED, "budget": recipe.budget, "config_overrides": recipe.overrides, "status": result.status,
-            "train_seconds": round(time.perf_counter() - t0, 2), "scenario_record": scenario.to_dict()}
+            "weights": scenario.noise.weights.tolist(), "system": scenario.system_name,
+            "checkpoint": (Path("pretrained") / f"{recipe.name}.safetensors").as_posix(), "box": meta["box"],
+            "metrics": {"validation_ratio": meta["validation_ratio"], "validation_score": meta["validation_score"],
+                        "at_dedicated": meta["at_dedicated"]},
+            "seed": meta["seed"], "budget": recipe.budget, "config_overrides": recipe.overrides,
+            "status": meta["status"], "train_seconds": meta.get("build_seconds", round(meta["train_seconds"], 2)),
+            "scenario_record": scenario.to_dict()}
+
+
+def headline(entry: dict) -> str:
+    """An entry's result in a few characters (progress bars)."""
+    metrics = entry.get("metrics", {})
+    if entry.get("kind") == "conditioned":
+        return f"J/offset+threshold={metrics.get('validation_ratio', float('nan')):.4f}"
+    return f"J={metrics.get('cost_mean', float('nan')):.1f}"
 
 
 def _build_entry(recipe: Recipe) -> dict:
@@ -332,7 +346,7 @@ def rebuild_all(jobs: int = 2, only: list[str] | None = None) -> int:
     with tempfile.TemporaryDirectory(prefix="calm-viz-rebuild-") as tmp:
         summary = run_tasks(_build_entry, [(s.name, s, {}) for s in todo], Path(tmp) / "results.jsonl", jobs=jobs,
                             desc="pretrained", unit="pair",
-                            postfix=lambda row: f"{row['name']} J={row['entry']['metrics']['cost_mean']:.1f}")
+                            postfix=lambda row: f"{row['name']} {headline(row['entry'])}")
     for row in summary.finished:
         keep[row["name"]] = row["entry"]
     incomplete = summary.failed or summary.interrupted

@@ -39,7 +39,7 @@ from torch import nn
 
 from .baselines import LINEAR_START
 from .checkpoint_file import FORMAT_VERSION, RESERVED, CheckpointError, checksum, load_part, versions, write_checkpoint
-from .config import LAM_MAX
+from .config import LAM_MAX, describe_box
 from .policies import (AOI_CAP, AOI_ONEHOT, BOUND, THRESHOLD_SHARPNESS, LearnedScheduler, Pair, ResidualEstimator,
                        aoi_features, forward_linears, mlp, resolve_inputs)
 from .scenarios import Scenario
@@ -160,9 +160,7 @@ class Box:
         return cls(tuple(d["lam"]), tuple(d["weight_lo"]), tuple(d["weight_hi"]))
 
     def describe(self) -> str:
-        bounds = ", ".join(f"w{m + 1} {a:g}..{b:g}" for m, (a, b) in enumerate(zip(self.weight_lo, self.weight_hi))
-                           if (a, b) != (0.0, 1.0))
-        return f"lambda {self.lam[0]:g}..{self.lam[1]:g}" + (f", {bounds}" if bounds else ", any weights")
+        return describe_box(self.lam, self.weight_lo, self.weight_hi)
 
 
 @dataclass(frozen=True)

@@ -235,6 +235,14 @@ class ConditionedConfig:
         return [(f.name, f.metadata["bound"], f.metadata["doc"]) for f in fields(cls)]
 
 
+def describe_box(lam, weight_lo, weight_hi) -> str:
+    """A conditioned pair's box in words: ``lambda 0.5..450, any weights`` or ``..., w1 0.15..0.75``
+    (:meth:`calm_viz.conditioned.Box.describe`; torch-free, for ``calm-viz scenarios``)."""
+    bounds = ", ".join(f"w{m + 1} {a:g}..{b:g}" for m, (a, b) in enumerate(zip(weight_lo, weight_hi))
+                       if (a, b) != (0.0, 1.0))
+    return f"lambda {lam[0]:g}..{lam[1]:g}" + (f", {bounds}" if bounds else ", any weights")
+
+
 CONDITIONED_TRAIN = {"outer_iters": 2, "lr": 3e-4, "est_lr": 3e-4}
 """The CALM stage of a conditioned pair (on the named budget): two outer iterations at a tenth of the
 dedicated pairs' learning rates (one network serves every setting: a step that helps one setting must

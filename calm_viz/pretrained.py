@@ -5,6 +5,11 @@
 paper's stage-one baseline (a PPO scheduler trained against the fixed linear estimator, ``kind`` =
 ``ppo-linear``; its estimator half is the untrained residual, i.e. exactly the linear estimator).
 ``calm-viz train --all`` rebuilds them all from scratch, deterministically, one process per core.
+
+The folder is the top-level ``pretrained/`` of the source (an editable install reads it there); a wheel
+carries a copy inside the package (``calm_viz/data/pretrained``, found through importlib.resources);
+``CALM_VIZ_PRETRAINED`` names another folder (:func:`pretrained_dir`). An entry's ``checkpoint`` is a
+file name in that folder (or an absolute path).
 """
 
 from __future__ import annotations
@@ -14,15 +19,34 @@ import math
 import os
 import time
 from dataclasses import dataclass, field
+from importlib import resources
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from .config import CONDITIONED_TRAIN
 from .presets import PRESET_NAMES
-from .scenarios import Scenario, get_scenario
 
-ROOT = Path(__file__).resolve().parent.parent
-PRETRAINED_DIR = Path(os.environ.get("CALM_VIZ_PRETRAINED", ROOT / "pretrained"))
-"""Where the pairs live (override with the CALM_VIZ_PRETRAINED environment variable)."""
+if TYPE_CHECKING:  # torch-free at import: ``calm-viz scenarios`` lists the shipped pairs
+    from .scenarios import Scenario
+
+ENV_VAR = "CALM_VIZ_PRETRAINED"
+"""A folder of pairs (an index.json beside its checkpoints) to use instead of the shipped one."""
+SHIPPED_DIR = ("data", "pretrained")
+"""Where an installed wheel carries the pairs, inside the package (setup.py copies them there)."""
+SOURCE_DIR = Path(__file__).resolve().parent.parent / "pretrained"
+"""The top-level folder of a source checkout (an editable install reads it in place)."""
+
+
+def pretrained_dir() -> Path:
+    """Where the pairs live: $CALM_VIZ_PRETRAINED if set, else the copy inside the installed package,
+    else the top-level ``pretrained/`` of the source checkout (read at each call)."""
+    override = os.environ.get(ENV_VAR)
+    if override:
+        return Path(override)
+    shipped = resources.files(__package__).joinpath(*SHIPPED_DIR)
+    return Path(str(shipped)) if shipped.is_dir() else SOURCE_DIR
+
+
 SEED = 0
 """Every pretrained pair is trained with this seed."""
 EVAL_EPISODES = 200
@@ -68,6 +92,8 @@ class Recipe:
     weights: tuple | None = None
 
     def scenario(self) -> Scenario:
+        from .scenarios import get_scenario
+
         return get_scenario(self.preset, lam=self.lam, weights=self.weights)
 
 
@@ -76,6 +102,8 @@ def _lam_name(preset_base: str, lam: float) -> str:
 
 
 def recipes() -> list[Recipe]:
+    from .scenarios import get_scenario
+
     out = [Recipe(name, name) for name in PRESET_NAMES]
     out += [Recipe(_lam_name("pendulum-2mode", lam), "pendulum-2mode", lam) for lam in PENDULUM_LAMS if lam != 45.0]
     tracking_presets = {15.0, 30.0, 40.0, 70.0}
@@ -101,17 +129,19 @@ def conditioned_name(preset: str) -> str:
 def conditioned_box(preset: str):
     """The :class:`~calm_viz.conditioned.Box` of a preset's shipped conditioned pair."""
     from .conditioned import Box
+    from .scenarios import get_scenario
+
     spec = CONDITIONED[preset]
     modes = get_scenario(preset).noise.n_modes
     return Box(spec["lam"], spec.get("weight_lo", (0.0,) * modes), spec.get("weight_hi", (1.0,) * modes))
 
 
 def index_path() -> Path:
-    return PRETRAINED_DIR / "index.json"
+    return pretrained_dir() / "index.json"
 
 
 def load_index() -> list[dict]:
-    """The entries of pretrained/index.json ([] when there is none)."""
+    """The entries of the pairs' index.json (:func:`pretrained_dir`; [] when there is none)."""
     path = index_path()
     if not path.is_file():
         return []
@@ -123,8 +153,24 @@ def load_index() -> list[dict]:
 
 
 def checkpoint_path(entry: dict) -> Path:
+    """An entry's checkpoint: an absolute path as it is, a relative one in :func:`pretrained_dir` (an
+    index written before the pairs were package data names them ``pretrained/NAME.safetensors``)."""
     p = Path(entry["checkpoint"])
-    return p if p.is_absolute() else ROOT / p
+    if p.is_absolute():
+        return p
+    if p.parts[:1] == ("pretrained",):
+        p = Path(*p.parts[1:])
+    return pretrained_dir() / p
+
+
+def entry_named(name: str, entries: list[dict] | None = None) -> dict:
+    """The entry called ``name``; ValueError naming the valid names if there is none."""
+    entries = load_index() if entries is None else entries
+    for entry in entries:
+        if isinstance(entry, dict) and entry.get("name") == name:
+            return entry
+    names = [e["name"] for e in entries if isinstance(e, dict) and isinstance(e.get("name"), str)]
+    raise ValueError(f"no pretrained pair {name!r} in {pretrained_dir()}; valid: {', '.join(names) or 'none'}")
 
 
 _PARSED: dict[str, Scenario | None] = {}
@@ -139,6 +185,8 @@ def entry_scenario(entry: dict) -> Scenario | None:
         return None
     key = json.dumps(rec, sort_keys=True)
     if key not in _PARSED:
+        from .scenarios import Scenario
+
         try:
             _PARSED[key] = Scenario.from_dict(rec)
         except (KeyError, TypeError, ValueError):
@@ -244,8 +292,8 @@ def load_entry(entry: dict):
 
 # ------------------------------------------------------------------------------------------ rebuild
 def build_one(recipe: Recipe, directory: Path | None = None) -> dict:
-    """Train, evaluate and save one pair into ``directory`` (default ``pretrained/``); returns its index
-    entry (runs in a worker process)."""
+    """Train, evaluate and save one pair into ``directory`` (default :func:`pretrained_dir`); returns its
+    index entry (runs in a worker process), whose checkpoint is relative to that folder."""
     import torch
 
     from .train import get_budget, train_and_save
@@ -256,14 +304,13 @@ def build_one(recipe: Recipe, directory: Path | None = None) -> dict:
     scenario = recipe.scenario()
     cfg = get_budget(recipe.budget, **recipe.overrides)
     t0 = time.perf_counter()
-    out = Path(directory or PRETRAINED_DIR) / f"{recipe.name}.safetensors"
+    out = Path(directory or pretrained_dir()) / f"{recipe.name}.safetensors"
     result, metrics = train_and_save(scenario, cfg, out, seed=SEED,
                                      eval_episodes=EVAL_EPISODES,
                                      meta={"scenario_name": recipe.preset, "kind": recipe.kind, "source": "pretrained"})
-    rel = Path("pretrained") / f"{recipe.name}.safetensors"
     return {"name": recipe.name, "scenario": recipe.preset, "kind": recipe.kind, "lam": scenario.lam,
             "weights": scenario.noise.weights.tolist(), "system": scenario.system_name,
-            "checkpoint": rel.as_posix(), "metrics": metrics, "seed": SEED, "budget": recipe.budget,
+            "checkpoint": out.name, "metrics": metrics, "seed": SEED, "budget": recipe.budget,
             "config_overrides": recipe.overrides, "status": result.status,
             "train_seconds": round(time.perf_counter() - t0, 2), "scenario_record": scenario.to_dict()}
 
@@ -290,7 +337,7 @@ def build_conditioned(recipe: Recipe, directory: Path | None = None) -> dict:
                                       seed=0)["cost_mean"]
     result.pair.meta.update({"scenario_name": recipe.preset, "kind": "conditioned", "source": "pretrained",
                              "at_dedicated": at_dedicated, "build_seconds": round(time.perf_counter() - t0, 2)})
-    save_conditioned(result.pair, Path(directory or PRETRAINED_DIR) / f"{recipe.name}.safetensors")
+    save_conditioned(result.pair, Path(directory or pretrained_dir()) / f"{recipe.name}.safetensors")
     return conditioned_entry(recipe, result.pair.meta)
 
 
@@ -299,7 +346,7 @@ def conditioned_entry(recipe: Recipe, meta: dict) -> dict:
     scenario = recipe.scenario()
     return {"name": recipe.name, "scenario": recipe.preset, "kind": "conditioned", "lam": scenario.lam,
             "weights": scenario.noise.weights.tolist(), "system": scenario.system_name,
-            "checkpoint": (Path("pretrained") / f"{recipe.name}.safetensors").as_posix(), "box": meta["box"],
+            "checkpoint": f"{recipe.name}.safetensors", "box": meta["box"],
             "metrics": {"validation_ratio": meta["validation_ratio"], "validation_score": meta["validation_score"],
                         "at_dedicated": meta["at_dedicated"]},
             "seed": meta["seed"], "budget": recipe.budget, "config_overrides": recipe.overrides,
@@ -339,7 +386,8 @@ def rebuild_all(jobs: int = 2, only: list[str] | None = None) -> int:
         todo = [s for s in todo if s.name in only]
     # the slow (conditioned, then full CALM) pairs first, so the two processes finish together
     todo.sort(key=lambda s: {"conditioned": 0, "calm": 1}.get(s.kind, 2))
-    PRETRAINED_DIR.mkdir(parents=True, exist_ok=True)
+    folder = pretrained_dir()
+    folder.mkdir(parents=True, exist_ok=True)
     old = {e["name"]: e for e in load_index()}
     keep = dict(old) if only else {}
     t0 = time.perf_counter()
@@ -356,7 +404,7 @@ def rebuild_all(jobs: int = 2, only: list[str] | None = None) -> int:
                 keep[name] = old[name]
     order = [s.name for s in recipes()]
     for name in set(keep) - set(order):  # entries that are no longer specified
-        stale = PRETRAINED_DIR / f"{name}.safetensors"
+        stale = folder / f"{name}.safetensors"
         if stale.exists():
             stale.unlink()
         del keep[name]

@@ -2,10 +2,10 @@
 
 Scheduler SPEC: ``always``, ``never``, ``periodic:K`` (K >= 1), ``threshold:TAU`` (TAU >= 0),
 ``threshold:fit`` (the threshold of the fitted offset + threshold baseline), ``checkpoint:PATH`` (the
-scheduler half of a saved pair).
+scheduler half of a saved pair), ``pretrained:NAME`` (that of a shipped pair, by its index name).
 Estimator SPEC: ``linear``, ``zero-mean``, ``offset:fit`` (the per-age offsets of the offset + threshold
 baseline, fitted on the scenario: :mod:`calm_viz.baselines`), ``checkpoint:PATH`` (the estimator half of
-a saved pair).
+a saved pair), ``pretrained:NAME``.
 """
 
 from __future__ import annotations
@@ -16,12 +16,45 @@ if TYPE_CHECKING:  # the forms below are read by every --help: the policies (tor
     from .scenarios import Scenario
 
 SCHEDULER_FORMS = ("always, never, periodic:K (integer K >= 1), threshold:TAU (number TAU >= 0), threshold:fit, "
-                   "checkpoint:PATH")
-ESTIMATOR_FORMS = "linear, zero-mean, offset:fit, checkpoint:PATH"
+                   "checkpoint:PATH, pretrained:NAME")
+ESTIMATOR_FORMS = "linear, zero-mean, offset:fit, checkpoint:PATH, pretrained:NAME"
 
 
 class SpecError(ValueError):
     """A malformed scheduler or estimator spec."""
+
+
+def _saved_pair(kind: str, arg: str, scenario: Scenario):
+    """The pair a ``checkpoint:PATH`` or ``pretrained:NAME`` spec names, checked against ``scenario``."""
+    import os
+
+    from .checkpoint import CheckpointError, load_pair
+    from .pretrained import checkpoint_path, entry_named
+
+    if kind == "pretrained":
+        return load_pair(checkpoint_path(entry_named(arg)), scenario=scenario)
+    try:
+        return load_pair(arg, scenario=scenario)
+    except CheckpointError as exc:
+        if os.path.lexists(arg):
+            raise
+        raise CheckpointError(f"{exc} (in {os.getcwd()}); a shipped pair is pretrained:NAME "
+                              "(calm-viz scenarios lists them)") from None
+
+
+def pretrained_scenario(scheduler: str, estimator: str) -> Scenario | None:
+    """The scenario the first ``pretrained:NAME`` of the two specs was trained on (None if neither is
+    one): what ``calm-viz evaluate`` runs on when no scenario is given."""
+    from .pretrained import entry_named, entry_scenario
+
+    for role, spec in (("scheduler", scheduler), ("estimator", estimator)):
+        kind, _, arg = spec.partition(":")
+        if kind == "pretrained" and arg:
+            try:
+                return entry_scenario(entry_named(arg))
+            except ValueError as exc:
+                raise SpecError(f"bad {role} spec {spec!r}: {exc}") from None
+    return None
 
 
 def parse_scheduler(spec: str, scenario: Scenario):
@@ -41,9 +74,8 @@ def parse_scheduler(spec: str, scenario: Scenario):
             return offset_threshold(scenario).scheduler
         if kind == "threshold" and arg:
             return ThresholdScheduler(float(arg))
-        if kind == "checkpoint" and arg:
-            from .checkpoint import load_pair
-            return load_pair(arg, scenario=scenario).scheduler
+        if kind in ("checkpoint", "pretrained") and arg:
+            return _saved_pair(kind, arg, scenario).scheduler
     except (ValueError, OSError) as exc:
         raise SpecError(f"bad scheduler spec {spec!r}: {exc}. Valid forms: {SCHEDULER_FORMS}") from None
     raise SpecError(f"bad scheduler spec {spec!r}. Valid forms: {SCHEDULER_FORMS}")
@@ -61,9 +93,8 @@ def parse_estimator(spec: str, scenario: Scenario):
         if kind == "offset" and arg == "fit":
             from .baselines import offset_threshold
             return offset_threshold(scenario).estimator
-        if kind == "checkpoint" and arg:
-            from .checkpoint import load_pair
-            return load_pair(arg, scenario=scenario).estimator
+        if kind in ("checkpoint", "pretrained") and arg:
+            return _saved_pair(kind, arg, scenario).estimator
     except (ValueError, OSError) as exc:
         raise SpecError(f"bad estimator spec {spec!r}: {exc}. Valid forms: {ESTIMATOR_FORMS}") from None
     raise SpecError(f"bad estimator spec {spec!r}. Valid forms: {ESTIMATOR_FORMS}")

@@ -3,6 +3,7 @@ import json
 import pytest
 
 from calm_viz.cli import main
+from calm_viz.presets import PRESETS
 
 REQUIRED = {"scenario", "scheduler", "estimator", "episodes", "seed", "horizon", "discount", "cost_mean",
             "cost_ci95", "transmissions_mean", "transmissions_ci95"}
@@ -62,7 +63,98 @@ def test_noise_override_replaces_the_mixture(capsys):
     assert "--noise has dimension 3, the system has 2" in capsys.readouterr().err
 
 
-def test_scenarios_lists_every_preset(capsys):
+def test_scenarios_lists_every_preset_and_the_pretrained_pairs(capsys):
+    from calm_viz.pretrained import load_index, pretrained_dir
+
     assert main(["scenarios"]) == 0
-    lines = capsys.readouterr().out.strip().splitlines()
+    presets, pairs = capsys.readouterr().out.strip().split("\n\n")
+    lines = presets.splitlines()
     assert len(lines) == 9 and lines[0].startswith("pendulum-2mode") and "lambda 45" in lines[0]
+    head, *rows = pairs.splitlines()
+    assert head == f"pretrained pairs ({len(load_index())}, in {pretrained_dir()}; a spec: pretrained:NAME):"
+    listed = " ".join(rows).replace(",", " ").split()
+    assert sorted(set(listed) - set(PRESETS)) == sorted({e["name"] for e in load_index()} - set(PRESETS))
+    assert main(["scenarios", "--json"]) == 0
+    doc = {d["name"]: d["pretrained"] for d in json.loads(capsys.readouterr().out)}
+    assert doc["vdp-2mode-flipped"] == ["vdp-2mode-flipped", "vdp-2mode-flipped-ppo-linear"]
+
+
+def test_scenarios_labels_conditioned_pairs_with_their_box(capsys, tmp_path, monkeypatch):
+    """A conditioned entry (kind ``conditioned``) is listed under its preset as conditioned, with its
+    box where the index records one (an index in another folder: CALM_VIZ_PRETRAINED)."""
+    from calm_viz.pretrained import ENV_VAR, load_index
+
+    dedicated = load_index()[0]
+    box = {"lam": [0.5, 450.0], "weight_lo": [0.0, 0.0], "weight_hi": [1.0, 1.0]}
+    vdp_box = {"lam": [0.05, 10.0], "weight_lo": [0.15, 0.25], "weight_hi": [0.75, 0.85]}
+    entries = [dedicated, {**dedicated, "name": "pc", "kind": "conditioned", "box": box},
+               {**dedicated, "name": "vc", "scenario": "vdp-2mode", "kind": "conditioned", "box": vdp_box},
+               {**dedicated, "name": "nobox", "kind": "conditioned"}]
+    (tmp_path / "index.json").write_text(json.dumps(entries))
+    monkeypatch.setenv(ENV_VAR, str(tmp_path))
+    assert main(["scenarios"]) == 0
+    listed = " ".join(capsys.readouterr().out.split("\n\n")[1].split())
+    assert listed.startswith(f"pretrained pairs (4, in {tmp_path}; a spec: pretrained:NAME): ")
+    assert ("pendulum-2mode pendulum-2mode, pc (conditioned: lambda 0.5..450, any weights), nobox (conditioned) "
+            "vdp-2mode vc (conditioned: lambda 0.05..10, w1 0.15..0.75, w2 0.25..0.85)") in listed
+    assert main(["scenarios", "--json"]) == 0
+    doc = {d["name"]: d for d in json.loads(capsys.readouterr().out)}
+    assert doc["pendulum-2mode"]["pretrained"] == ["pendulum-2mode", "pc", "nobox"]
+    assert doc["pendulum-2mode"]["conditioned"] == {"pc": box, "nobox": None}
+    assert doc["vdp-2mode"]["conditioned"] == {"vc": vdp_box} and doc["pendulum-3mode"]["conditioned"] == {}
+
+
+def test_pretrained_specs_need_no_scenario_and_give_the_checkpoints_numbers(capsys, tmp_path, monkeypatch):
+    """``pretrained:NAME`` from any directory: without --scenario it runs on the pair's own scenario,
+    with the same numbers as ``checkpoint:PATH`` of its file on that preset."""
+    from calm_viz.pretrained import checkpoint_path, entry_named
+
+    monkeypatch.chdir(tmp_path)
+    tail = ["--episodes", "20", "--horizon", "100", "--json"]
+    assert main(["evaluate", "--scheduler", "pretrained:pendulum-2mode-lam5",
+                 "--estimator", "pretrained:pendulum-2mode-lam5", *tail]) == 0
+    by_name = json.loads(capsys.readouterr().out)
+    path = checkpoint_path(entry_named("pendulum-2mode-lam5"))
+    assert main(["evaluate", "--scenario", "pendulum-2mode", "--lam", "5", "--scheduler", f"checkpoint:{path}",
+                 "--estimator", f"checkpoint:{path}", *tail]) == 0
+    by_path = json.loads(capsys.readouterr().out)
+    assert by_name["scenario"] == "pendulum-2mode" and by_name["lam"] == 5.0
+    assert by_name["cost_mean"] == by_path["cost_mean"] and by_name["transmissions_mean"] == by_path["transmissions_mean"]
+    # a half mixes with a baseline, and --lam overrides the pair's own lambda
+    assert main(["evaluate", "--scheduler", "threshold:20", "--estimator", "pretrained:vdp-2mode", "--lam", "2",
+                 *tail]) == 0
+    assert json.loads(capsys.readouterr().out)["lam"] == 2.0
+
+
+@pytest.mark.parametrize("argv, message", [
+    (["--scheduler", "pretrained:nope", "--estimator", "linear"],
+     "no pretrained pair 'nope' in "),
+    (["--scenario", "vdp-2mode", "--scheduler", "always", "--estimator", "pretrained:pendulum-2mode"],
+     "was trained on system 'pendulum', not 'vdp'"),
+    (["--scheduler", "checkpoint:pretrained/vdp-2mode.safetensors", "--estimator", "linear", "--scenario", "vdp-2mode"],
+     "does not exist (in "),
+    (["--scheduler", "pretrained:vdp-2mode", "--estimator", "linear", "--system", "vdp-literal"],
+     "a pretrained pair defines its own"),
+])
+def test_bad_pretrained_specs_name_the_valid_ones(argv, message, capsys, tmp_path, monkeypatch):
+    monkeypatch.chdir(tmp_path)
+    assert main(["evaluate", *argv]) == 2
+    err = capsys.readouterr().err
+    assert message in err and err.count("\n") == 1
+    if "nope" in message:
+        assert "valid: pendulum-2mode, pendulum-3mode, vdp-2mode" in err and "tracking-4mode-lam70-ppo-linear" in err
+    if "does not exist" in message:
+        assert "a shipped pair is pretrained:NAME" in err
+
+
+def test_version_and_python_dash_m(capsys):
+    import subprocess
+    import sys
+
+    from calm_viz import __version__
+    with pytest.raises(SystemExit) as exc:
+        main(["--version"])
+    assert exc.value.code == 0 and capsys.readouterr().out == f"calm-viz {__version__}\n"
+    res = subprocess.run([sys.executable, "-m", "calm_viz", "evaluate", "--scenario", "vdp-2mode", "--scheduler",
+                          "always", "--estimator", "pretrained:nope"], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 2 and res.stderr.startswith("calm-viz evaluate: error: bad estimator spec")

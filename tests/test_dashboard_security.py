@@ -1,9 +1,5 @@
-"""The dashboard against hostile and careless clients, over a real websocket (calm_viz.app.guard).
-
-A minimal viser client: msgpack frames out (``{"type": "GuiUpdateMessage", "uuid", "updates"}``),
-zstd-compressed msgpack windows in (``viser/infra/_infra.py``, ``_message_producer``). It registers
-by sending a camera message, as the browser does.
-"""
+"""The dashboard against hostile and careless clients, over a real websocket (calm_viz.app.guard),
+with the minimal viser client of tests/viser_client.py."""
 
 from __future__ import annotations
 
@@ -18,8 +14,7 @@ import pytest
 
 import msgspec  # viser depends on msgspec and zstandard: hard dependencies, not skips
 import viser
-import zstandard
-from websockets.sync.client import connect  # noqa: E402
+from viser_client import CAMERA, Client
 
 from calm_viz.app import guard as guard_mod  # noqa: E402
 from calm_viz.config import SEED_MAX  # noqa: E402
@@ -27,10 +22,6 @@ from calm_viz.app.guard import REJECTION_LOG  # noqa: E402
 from calm_viz.app.hosts import OriginPolicy, check_bind_host, display_url, normalize_origin  # noqa: E402
 
 FAST = dict(quick_episodes=8, full_episodes=16, quick_front_episodes=4, full_front_episodes=4, full_delay=0.0)
-CAMERA = {"type": "ViewerCameraMessage", "wxyz": [1.0, 0.0, 0.0, 0.0], "position": [0.0, 0.0, 3.0], "fov": 1.0,
-          "near": 0.01, "far": 100.0, "image_height": 600, "image_width": 800, "look_at": [0.0, 0.0, 0.0],
-          "up_direction": [0.0, 0.0, 1.0]}
-
 
 def rss_mb() -> float:
     with open("/proc/self/status") as f:
@@ -47,50 +38,6 @@ def wait_for(pred, timeout=10.0, what="condition"):
             return
         time.sleep(0.01)
     raise AssertionError(f"timed out waiting for {what}")
-
-
-class Client:
-    """A websocket client speaking viser's wire format; keeps the GUI updates it receives."""
-
-    def __init__(self, port: int, origin: str | None = "auto"):
-        if origin == "auto":
-            origin = f"http://127.0.0.1:{port}"
-        self.ws = connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"],
-                          origin=origin, compression=None, max_size=None, open_timeout=10)
-        self.updates: collections.deque = collections.deque(maxlen=20000)
-        self.closed = threading.Event()
-        self._dec = zstandard.ZstdDecompressor()
-        self._thread = threading.Thread(target=self._read, daemon=True)
-        self._thread.start()
-        self.send(CAMERA)
-
-    def _read(self):
-        try:
-            for frame in self.ws:
-                n = int.from_bytes(frame[:8], "little")
-                m = int.from_bytes(frame[8:16], "little")
-                doc = msgspec.msgpack.decode(self._dec.decompress(frame[16:16 + m], max_output_size=n))
-                for msg in doc["messages"]:
-                    if msg.get("type") == "GuiUpdateMessage":
-                        self.updates.append((msg["uuid"], msg["updates"]))
-        except Exception:  # noqa: BLE001 - closed
-            pass
-        finally:
-            self.closed.set()
-
-    def send(self, msg) -> None:
-        self.ws.send(msg if isinstance(msg, (bytes, str)) else msgspec.msgpack.encode(msg))
-
-    def set(self, handle, value=None, **updates) -> None:
-        self.send({"type": "GuiUpdateMessage", "uuid": handle._impl.uuid,
-                   "updates": updates if updates else {"value": value}})
-
-    def values_for(self, handle) -> list:
-        return [u["value"] for uuid, u in list(self.updates) if uuid == handle._impl.uuid and "value" in u]
-
-    def close(self) -> None:
-        self.ws.close()
-        self._thread.join(5)
 
 
 def handshake_status(port: int, headers: dict, path: str = "/", upgrade: bool = True) -> int:

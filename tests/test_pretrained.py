@@ -1,12 +1,14 @@
 """The shipped pretrained pairs: complete, consistent with their presets, and as good as they claim."""
 
+import json
 import math
 from pathlib import Path
 
 import pytest
 
 from calm_viz.metrics import evaluate, visited_errors
-from calm_viz.pretrained import PRETRAINED_DIR, ROOT, find_pretrained, load_entry, load_index, recipes
+from calm_viz import pretrained
+from calm_viz.pretrained import checkpoint_path, find_pretrained, load_entry, load_index, pretrained_dir, recipes
 from calm_viz.scenarios import PRESET_NAMES, get_scenario
 
 INDEX = load_index()
@@ -21,7 +23,7 @@ def test_index_lists_every_pair_and_the_folder_is_small():
     for family in ("pendulum-2mode", "tracking-4mode"):
         lams = sorted(e["lam"] for e in INDEX if e["name"].startswith(family) and e["kind"] == "calm")
         assert len(lams) >= 8 and lams[0] <= 5 and lams[-1] >= 150
-    total = sum(p.stat().st_size for p in Path(PRETRAINED_DIR).iterdir())
+    total = sum(p.stat().st_size for p in pretrained_dir().iterdir())
     assert total < 5 * 2 ** 20
 
 
@@ -32,6 +34,26 @@ def _first_of_each_system_and_kind(entries) -> set[str]:
     return set(seen.values())
 
 
+def test_the_folder_is_read_at_use_time_and_entries_resolve_inside_it(tmp_path, monkeypatch):
+    """CALM_VIZ_PRETRAINED names another folder (read at each call, not at import); an entry's
+    checkpoint is a file name in the folder, and an old-style ``pretrained/NAME`` entry still loads."""
+    assert pretrained_dir() == pretrained.SOURCE_DIR  # a source checkout: the top-level folder
+    source = checkpoint_path(INDEX[0])
+    (tmp_path / "a.safetensors").write_bytes(source.read_bytes())
+    (tmp_path / "b.safetensors").write_bytes(source.read_bytes())
+    entries = [{**INDEX[0], "name": "new-style", "checkpoint": "a.safetensors"},
+               {**INDEX[0], "name": "old-style", "checkpoint": "pretrained/b.safetensors"}]
+    (tmp_path / "index.json").write_text(json.dumps(entries))
+    monkeypatch.setenv(pretrained.ENV_VAR, str(tmp_path))
+    assert pretrained_dir() == tmp_path and [e["name"] for e in load_index()] == ["new-style", "old-style"]
+    assert [checkpoint_path(e) for e in load_index()] == [tmp_path / "a.safetensors", tmp_path / "b.safetensors"]
+    assert load_entry(pretrained.entry_named("old-style")).meta["pretrained_name"] == "old-style"
+    with pytest.raises(ValueError, match="no pretrained pair 'x' in .*; valid: new-style, old-style"):
+        pretrained.entry_named("x")
+    monkeypatch.delenv(pretrained.ENV_VAR)
+    assert pretrained_dir() == pretrained.SOURCE_DIR
+
+
 REEVALUATED = _first_of_each_system_and_kind(INDEX)
 """Entries whose metrics are re-evaluated by default: the first of each (system, kind); ``-m slow``
 re-evaluates every other entry too (the metadata of every entry is checked by default)."""
@@ -40,7 +62,7 @@ re-evaluates every other entry too (the metadata of every entry is checked by de
 @pytest.mark.parametrize("entry", INDEX, ids=lambda e: e["name"])
 def test_entry_matches_its_preset_and_its_recorded_metrics(entry):
     assert REQUIRED <= entry.keys()
-    assert (ROOT / entry["checkpoint"]).is_file() and not Path(entry["checkpoint"]).is_absolute()
+    assert checkpoint_path(entry).is_file() and not Path(entry["checkpoint"]).is_absolute()
     preset = get_scenario(entry["scenario"], lam=entry["lam"], weights=entry.get("weights"))
     pair = load_entry(entry)
     assert pair.scenario.matches(preset), entry["name"]

@@ -20,7 +20,10 @@ COMMANDS = (evaluate, train, reproduce, serve, sweep)
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from .. import __version__
+
     parser = argparse.ArgumentParser(prog="calm-viz", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--version", action="version", version=f"calm-viz {__version__}")
     sub = parser.add_subparsers(dest="command", required=True)
     for module in COMMANDS:
         module.add(sub)

@@ -95,24 +95,26 @@ def add_scenario_args(p: argparse.ArgumentParser, required: bool = True) -> None
                    help='override the whole mixture: {"weights": [...], "means": [[...]], "covs": [[[...]]]}')
 
 
-def scenario_from_args(args):
-    """The scenario the arguments name (a preset or a file) with its overrides; CliError on bad input."""
+def scenario_from_args(args, default=None):
+    """The scenario the arguments name (a preset or a file, else ``default`` if given) with its
+    overrides; CliError on bad input."""
     import warnings
 
     from ..scenarios import get_scenario, load_scenario_file
     if args.scenario is not None and args.scenario_file is not None:
         raise CliError("give --scenario or --scenario-file, not both")
-    if args.scenario is None and args.scenario_file is None:
+    if args.scenario is None and args.scenario_file is None and default is None:
         raise CliError(f"give --scenario NAME ({', '.join(PRESET_NAMES)}) or --scenario-file PATH")
     if args.scenario is not None and args.scenario not in PRESET_NAMES:
         raise CliError(f"unknown scenario {args.scenario!r}; valid: {', '.join(PRESET_NAMES)} (or --scenario-file PATH)")
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")
-            if args.scenario_file is not None:
+            if args.scenario is None:  # a file, or the default
                 if args.system is not None:
-                    raise ValueError("--system overrides a preset's system; a scenario file defines its own")
-                scenario = load_scenario_file(args.scenario_file)
+                    raise ValueError("--system overrides a preset's system (--scenario NAME); a scenario file "
+                                     "or a pretrained pair defines its own")
+                scenario = load_scenario_file(args.scenario_file) if args.scenario_file is not None else default
                 if args.lam is not None:
                     scenario = scenario.with_lam(args.lam)
             else:

@@ -1,5 +1,5 @@
-"""``calm-viz scenarios`` (the presets, one line each) and ``calm-viz evaluate`` (a scheduler and an
-estimator, each given by its spec, on seeded episodes)."""
+"""``calm-viz scenarios`` (the presets, one line each, and the shipped pretrained pairs of each) and
+``calm-viz evaluate`` (a scheduler and an estimator, each given by its spec, on seeded episodes)."""
 
 from __future__ import annotations
 
@@ -15,12 +15,12 @@ from .args import EPISODE_STEPS_MAX, CliError, add_scenario_args, positive_int, 
 
 def add(sub) -> None:
     """Add ``calm-viz scenarios`` and ``calm-viz evaluate``."""
-    p = sub.add_parser("scenarios", help="list the paper presets")
+    p = sub.add_parser("scenarios", help="list the paper presets and the shipped pretrained pairs")
     p.add_argument("--json", action="store_true", help="one JSON list with each preset's system, noise and lambda")
     p.set_defaults(func=run_scenarios)
 
     p = sub.add_parser("evaluate", help="evaluate a scheduler/estimator pair on seeded episodes")
-    add_scenario_args(p)
+    add_scenario_args(p)  # none given with a pretrained:NAME spec: the scenario that pair was trained on
     p.add_argument("--scheduler", required=True, metavar="SPEC", help=SCHEDULER_FORMS)
     p.add_argument("--estimator", required=True, metavar="SPEC", help=ESTIMATOR_FORMS)
     p.add_argument("--episodes", type=positive_int("--episodes"), default=200)
@@ -32,24 +32,64 @@ def add(sub) -> None:
 
 
 def run_scenarios(args) -> int:
-    """Run ``calm-viz scenarios``."""
+    """Run ``calm-viz scenarios``: each preset, then the shipped pairs trained on it (torch-free)."""
+    import textwrap
+
+    from ..pretrained import load_index, pretrained_dir
+
     rows = [(name, p.description) for name, p in PRESETS.items()]
+    entries = [e for e in load_index() if isinstance(e, dict)]
+    pairs = {name: [] for name, _ in rows}
+    for entry in entries:
+        pairs.setdefault(entry.get("scenario"), []).append(entry)
     if args.json:
         from ..scenarios import get_scenario
-        print(json.dumps([{"name": n, "description": d, **get_scenario(n).to_dict()} for n, d in rows]))
+        print(json.dumps([{"name": n, "description": d, **get_scenario(n).to_dict(),
+                           "pretrained": [e.get("name") for e in pairs[n]],
+                           "conditioned": {e.get("name"): e.get("box") for e in pairs[n] if _is_conditioned(e)}}
+                          for n, d in rows]))
         return 0
     width = max(len(n) for n, _ in rows)
     for name, desc in rows:
         print(f"{name:<{width}}  {desc}")
+    print(f"\npretrained pairs ({len(entries)}, in {pretrained_dir()}; a spec: pretrained:NAME):")
+    for name, listed in pairs.items():
+        if listed:
+            print(textwrap.fill(", ".join(map(_pair_label, listed)), 110, initial_indent=f"{name:<{width}}  ",
+                                subsequent_indent=" " * (width + 2), break_on_hyphens=False))
     return 0
+
+
+def _is_conditioned(entry: dict) -> bool:
+    return entry.get("kind") == "conditioned"
+
+
+def _pair_label(entry: dict) -> str:
+    """An entry's name; a conditioned pair's says so, with its box when the index records one."""
+    from ..config import describe_box
+
+    name = str(entry.get("name"))
+    if not _is_conditioned(entry):
+        return name
+    box = entry.get("box")
+    try:
+        return f"{name} (conditioned: {describe_box(box['lam'], box['weight_lo'], box['weight_hi'])})"
+    except (KeyError, IndexError, TypeError, ValueError):  # no box, or not one
+        return f"{name} (conditioned)"
 
 
 def run_evaluate(args) -> int:
     """Run ``calm-viz evaluate``."""
     from ..metrics import evaluate
-    from ..specs import SpecError, parse_estimator, parse_scheduler
+    from ..specs import SpecError, parse_estimator, parse_scheduler, pretrained_scenario
 
-    scenario = scenario_from_args(args)
+    try:
+        default = None  # no --scenario: a pretrained pair's own
+        if args.scenario is None and args.scenario_file is None:
+            default = pretrained_scenario(args.scheduler, args.estimator)
+    except SpecError as exc:
+        raise CliError(str(exc)) from None
+    scenario = scenario_from_args(args, default)
     try:
         estimator = parse_estimator(args.estimator, scenario)  # first: a bad spec fails before a fit
         scheduler = parse_scheduler(args.scheduler, scenario)

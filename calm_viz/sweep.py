@@ -17,8 +17,10 @@ Output: one directory ::
   everything that defines the run, so a changed run is a new run. Failed runs are retried.
 * **Isolated failures**: an exception in a run is recorded (status ``failed``, error, traceback); the
   other runs go on. Exit status 1 if any run failed.
-* **Ctrl-C** (or SIGTERM) stops the workers and keeps every finished row (rows are appended and fsynced one by one;
-  a half-written last line from a killed process is ignored by :func:`load_results`).
+* **Ctrl-C** or SIGTERM, in any phase (the runs being built, the workers starting, runs in flight, a run
+  being recorded), stops the sweep the same way: exit status 130, every finished row kept (rows are
+  appended and fsynced one by one; a half-written last line from a killed process is ignored by
+  :func:`load_results`), and the next call runs the rest.
 * **Backends**: ``local`` (default; a process pool, spawn context, no extra dependency) and ``ray``
   (extra ``[ray]``; ``--address`` joins a cluster, default a local instance), both through
   :func:`calm_viz.tasks.run_tasks`, the same submit loop ``calm-viz train --all`` uses.

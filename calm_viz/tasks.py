@@ -3,7 +3,8 @@
 :func:`run_tasks` runs ``fn(payload)`` for each task not already finished in the table, on a backend
 (``local``: a spawn-context process pool, no extra dependency; ``ray``: the ``[ray]`` extra, a local
 instance or a cluster), and appends one row per task as it ends (fsynced, so Ctrl-C or a killed
-process keeps every finished row; :func:`read_rows` ignores a line cut short). A failed task never
+process keeps every finished row; :func:`read_rows` ignores a line cut short). Ctrl-C and SIGTERM stop
+it the same way whenever they come (:class:`calm_viz.signals.StopOnSignals`). A failed task never
 stops the others; a worker that dies is retried (see :func:`run_tasks`). ``calm-viz sweep``
 (:mod:`calm_viz.sweep`) and ``calm-viz train --all`` (:func:`calm_viz.pretrained.rebuild_all`) are
 both run by it.
@@ -24,6 +25,8 @@ from datetime import datetime, timezone
 from pathlib import Path
 from typing import Any, Callable
 
+from .signals import StopOnSignals
+
 BACKENDS = ("local", "ray")
 
 
@@ -42,9 +45,13 @@ def _call(fn: Callable[[Any], dict], payload) -> dict:
 
 
 def _ignore_sigint() -> None:
+    """A worker's first act: Ctrl-C is the parent's to handle (it ends the workers). The worker was
+    born with SIGINT blocked (:meth:`LocalBackend.submit`), so one sent while it started waits, and is
+    discarded here."""
     import signal
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # the parent handles Ctrl-C and ends the workers
+    signal.signal(signal.SIGINT, signal.SIG_IGN)
+    signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
 
 
 class LocalBackend:
@@ -64,12 +71,19 @@ class LocalBackend:
                                       initializer=_ignore_sigint)
 
     def submit(self, fn, payload):
+        """Submit (a worker may start here: with SIGINT blocked, which it inherits, so that a Ctrl-C to
+        the process group cannot kill it, with a traceback, before it ignores SIGINT)."""
+        import signal
+
+        mask = signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
         try:
             return self.pool.submit(_call, fn, payload)
         except cf.process.BrokenProcessPool:  # a worker died earlier: start a new pool
             self.pool.shutdown(wait=False, cancel_futures=True)
             self.pool = self._new_pool()
             return self.pool.submit(_call, fn, payload)
+        finally:
+            signal.pthread_sigmask(signal.SIG_SETMASK, mask)
 
     def wait(self, handles, timeout: float):
         done, _ = cf.wait(handles, timeout=timeout, return_when=cf.FIRST_COMPLETED)
@@ -183,31 +197,6 @@ def _lock(directory: Path):
     return f
 
 
-class _TermAsInterrupt:
-    """While active (in the main thread), SIGTERM is handled like Ctrl-C: the workers are ended and
-    every finished row is kept, instead of the workers outliving a killed sweep."""
-
-    def __enter__(self):
-        import signal
-        import threading
-
-        self.previous = None
-        if threading.current_thread() is threading.main_thread():
-            self.previous = signal.signal(signal.SIGTERM, self._raise)
-        return self
-
-    @staticmethod
-    def _raise(signum, frame):
-        raise KeyboardInterrupt
-
-    def __exit__(self, *exc):
-        import signal
-
-        if self.previous is not None:
-            signal.signal(signal.SIGTERM, self.previous)
-        return False
-
-
 class _TaskLoop:
     """The submit loop of one :func:`run_tasks` call: the handles in flight, the retries of runs whose
     worker died, and what each finished handle becomes (a row appended to ``results``, a summary entry,
@@ -215,9 +204,11 @@ class _TaskLoop:
 
     def __init__(self, fn: Callable[[Any], dict], pool, todo: list[tuple[str, Any, dict]], results: Path,
                  summary: Summary, bar, *, desc: str, postfix: Callable[[dict], str] | None,
-                 on_result: Callable[[dict], dict] | None):
+                 on_result: Callable[[dict], dict] | None, stop):
         self.fn, self.pool, self.todo, self.results, self.summary, self.bar = fn, pool, todo, results, summary, bar
         self.desc, self.postfix, self.on_result = desc, postfix, on_result
+        self.stop = stop
+        """An event: set (by a signal), the loop ends at its next turn, every ended run recorded."""
         self.handles: dict = {}
         """Each submitted handle: (name, row)."""
         self.payloads = {name: payload for name, payload, _ in todo}
@@ -231,9 +222,12 @@ class _TaskLoop:
         self.handles[self.pool.submit(self.fn, self.payloads[name])] = (name, row)
 
     def run(self) -> None:
+        """Submit every task, then record each one as it ends, until all have or ``stop`` is set."""
         for name, _, row in self.todo:  # one submit path for every backend
+            if self.stop.is_set():
+                return
             self._submit(name, row)
-        while self.handles or self.alone:
+        while (self.handles or self.alone) and not self.stop.is_set():
             if self.alone and not self.handles:
                 name, row = self.alone.pop(0)
                 self.solo.add(name)
@@ -281,7 +275,7 @@ class _TaskLoop:
         return record
 
     def interrupt(self) -> None:
-        """Ctrl-C (or SIGTERM): end the workers; every finished row is already in ``results``."""
+        """Ctrl-C or SIGTERM: end the workers; every finished row is already in ``results``."""
         self.summary.interrupted = True
         if isinstance(self.pool, RayBackend):
             self.pool.shutdown(cancel=True, handles=list(self.handles))
@@ -311,8 +305,11 @@ def run_tasks(fn: Callable[[Any], dict], tasks: list[tuple[str, Any, dict]], res
     """Run ``fn(payload)`` for each task ``(name, payload, row)`` not already finished in ``results``
     (a JSON-lines table), on ``backend`` (a name, with ``jobs`` workers, or a backend object the caller
     keeps and shuts down: its workers stay warm across calls); append ``{name, status, **row, **fn's
-    dict, wall_s, finished_at, worker}`` as each one ends. Ctrl-C ends the workers and returns with
-    ``interrupted`` set (so does SIGTERM). ``fn`` must be importable (a module-level function).
+    dict, wall_s, finished_at, worker}`` as each one ends. Ctrl-C or SIGTERM, whenever it comes (while
+    the workers start, while runs are in flight, while one is being recorded), lets the run being
+    recorded finish its row, ends the workers and returns with ``interrupted`` set; a second one
+    stops at once (:class:`calm_viz.signals.StopOnSignals`). ``fn`` must be importable (a module-level
+    function).
     ``on_result(record) -> record`` runs in the driver on each finished record before it is written;
     an exception there turns the record into a failure.
 
@@ -327,23 +324,25 @@ def run_tasks(fn: Callable[[Any], dict], tasks: list[tuple[str, Any, dict]], res
     t0 = time.perf_counter()
     summary = Summary()
     try:
-        todo = _todo(tasks, results, summary)
-        if not todo:
-            return summary
-        own = isinstance(backend, str)
-        pool = make_backend(backend, jobs, address) if own else backend
-        bar = tqdm(total=len(todo), desc=desc, unit=unit, disable=quiet, dynamic_ncols=True)
-        loop = _TaskLoop(fn, pool, todo, results, summary, bar, desc=desc, postfix=postfix, on_result=on_result)
-        term = _TermAsInterrupt().__enter__()
-        try:
-            loop.run()
-            if own:
-                pool.shutdown()
-        except KeyboardInterrupt:
-            loop.interrupt()
-        finally:
-            term.__exit__()
-            bar.close()
+        with StopOnSignals(f"{desc}: {{signal}}: stopping; finished {unit}s are kept (again to stop at once)") as signals:
+            todo = _todo(tasks, results, summary)
+            if not todo:
+                return summary
+            own = isinstance(backend, str)
+            pool = make_backend(backend, jobs, address) if own else backend
+            bar = tqdm(total=len(todo), desc=desc, unit=unit, disable=quiet, dynamic_ncols=True)
+            loop = _TaskLoop(fn, pool, todo, results, summary, bar, desc=desc, postfix=postfix, on_result=on_result,
+                             stop=signals.stop)
+            try:
+                loop.run()
+                if signals.stop.is_set():
+                    loop.interrupt()
+                elif own:
+                    pool.shutdown()
+            except KeyboardInterrupt:  # a second signal
+                loop.interrupt()
+            finally:
+                bar.close()
     finally:
         summary.seconds = time.perf_counter() - t0
         lock.close()

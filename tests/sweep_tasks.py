@@ -1,6 +1,12 @@
-"""Tasks for tests/test_sweep.py's runner tests, importable by spawned workers (no torch)."""
+"""Tasks for tests/test_sweep.py's runner tests, importable by spawned workers (no torch), and the gates
+its signal tests hold a sweep at (tests/sweep_cli.py)."""
 
 import os
+import time
+from pathlib import Path
+
+GATES_ENV = "SWEEP_TEST_GATES"
+"""A folder: a file ``hold-NAME`` in it holds gate NAME closed."""
 
 
 def echo_or_crash(payload: dict) -> dict:
@@ -10,3 +16,40 @@ def echo_or_crash(payload: dict) -> dict:
     if "raise" in payload:
         raise RuntimeError(payload["raise"])
     return {"value": payload["value"] * 2}
+
+
+def pass_gate(name: str) -> None:
+    """Return at once unless the test holds gate ``name``; if it does, say so (a file ``at-NAME``) and
+    wait until the test lets go (removes ``hold-NAME``) or ends this process."""
+    folder = os.environ.get(GATES_ENV)
+    hold = Path(folder or ".") / f"hold-{name}"
+    if not folder or not hold.exists():
+        return
+    (hold.parent / f"at-{name}").touch()
+    while hold.exists():
+        time.sleep(0.005)
+
+
+class GatedPath:
+    """A relative path that passes gate ``gate`` when the sweep's driver resolves it (``os.fspath``):
+    the moment it is recording a finished run (writing its checkpoint, then its row)."""
+
+    def __init__(self, path: str, gate: str):
+        self.path, self.gate = path, gate
+
+    def __fspath__(self) -> str:
+        pass_gate(self.gate)
+        return self.path
+
+    def __str__(self) -> str:
+        return self.path
+
+
+def gated_run(payload: dict) -> dict:
+    """A stand-in for ``calm_viz.sweep.execute_run`` (no training): passes gate ``run-LAM`` in the worker,
+    then returns a result whose checkpoint passes gate ``record-LAM`` in the driver."""
+    run = payload["run"]
+    lam = f"{run['lam']:g}"
+    pass_gate(f"run-{lam}")
+    return {"metrics": {"cost_mean": run["lam"]}, "checkpoint_bytes": b"pair",
+            "checkpoint": GatedPath(f"checkpoints/{run['name']}.safetensors", f"record-{lam}")}

@@ -372,9 +372,9 @@ def test_sigterm_during_training_saves_the_best_pair_as_stopped(tmp_path, monkey
 
 def test_a_second_ctrl_c_aborts_without_a_traceback(tmp_path, monkeypatch):
     started = _flag_training(monkeypatch, pause=0.05)  # the signals arrive while training runs
-    import calm_viz.cli.train as cli
+    from calm_viz.signals import StopOnSignals
     handled = threading.Event()
-    real_handle = cli._stop_on_signals._handle
+    real_handle = StopOnSignals._handle
 
     def handle(self, signum, frame):
         try:
@@ -388,7 +388,7 @@ def test_a_second_ctrl_c_aborts_without_a_traceback(tmp_path, monkeypatch):
         handled.wait(30)
         os.kill(os.getpid(), signal.SIGINT)
 
-    monkeypatch.setattr(cli._stop_on_signals, "_handle", handle)
+    monkeypatch.setattr(StopOnSignals, "_handle", handle)
     out = tmp_path / "pair.safetensors"
     threading.Thread(target=twice, daemon=True).start()
     previous = signal.getsignal(signal.SIGINT)

@@ -6,11 +6,13 @@ import os
 import signal
 import subprocess
 import sys
+import threading
 import time
 from dataclasses import fields
 from pathlib import Path
 
 import pytest
+import sweep_tasks  # tests/ is on sys.path (pytest's rootdir conftest), and so on the spawned workers'
 
 from calm_viz import sweep, tasks
 from calm_viz.train import TrainConfig
@@ -22,6 +24,7 @@ SMALL = {"pretrain_iters": 2, "ppo_iters": 2, "est_iters": 2, "n_envs": 16, "est
 if "starts" in {f.name for f in fields(TrainConfig)}:
     SMALL["starts"] = "paper"  # Algorithm 1's start only (no baseline fits)
 EVAL = 8
+REPO = Path(__file__).resolve().parent.parent
 
 
 def _four_runs():
@@ -164,32 +167,122 @@ def test_ray_backend_gives_the_same_runs(local_sweep, tmp_path):
     print(f"ray: 4 runs in {seconds:.1f} s (local pool: {local_sweep[4]:.1f} s incl. one failure)")
 
 
-def test_ctrl_c_keeps_finished_runs_and_resume_completes(tmp_path, pool):
-    """A sweep in a subprocess is interrupted (SIGINT to its process group, like Ctrl-C in a terminal)
-    after its first finished run; the finished rows stay, and a second call runs only the rest."""
-    lams = ["1", "2", "3", "4", "5"]
-    sets = [a for k, v in SMALL.items() for a in ("--set", f"{k}={v}")]
-    cmd = [sys.executable, "-m", "calm_viz.cli", "sweep", "--out", str(tmp_path), "--scenario", "pendulum-2mode",
-           "--lam", *lams, "--eval-episodes", str(EVAL), "--jobs", "1", "--quiet", *sets]
-    proc = subprocess.Popen(cmd, start_new_session=True, stderr=subprocess.PIPE, text=True)
-    results = tmp_path / sweep.RESULTS_FILE
-    deadline = time.monotonic() + 60
-    while time.monotonic() < deadline and not (results.is_file() and results.read_text().count("\n") >= 1):
-        assert proc.poll() is None, proc.stderr.read()
-        time.sleep(0.1)
-    os.killpg(proc.pid, signal.SIGINT)
-    rc = proc.wait(timeout=30)
-    err = proc.stderr.read()
+class GatedSweep:
+    """``calm-viz sweep`` on :func:`sweep_tasks.gated_run` (tests/sweep_cli.py) in its own process group,
+    as a terminal runs a job, started with SIGINT ignored, as a script's ``&`` starts one (so the sweep
+    must install its own handler), with the gates ``held`` closed; its stderr read as it comes."""
+
+    def __init__(self, out: Path, held: list[str], cli: bool):
+        self.out, self.gates = out, out.parent / "gates"
+        self.gates.mkdir()
+        for name in held:
+            (self.gates / f"hold-{name}").touch()
+        if cli:
+            args = ["--out", str(out), "--scenario", "pendulum-2mode", "--lam", *map(str, SIGNAL_LAMS),
+                    "--eval-episodes", "2", "--jobs", "1", "--quiet"]
+        else:  # the same runs, built here: the sweep's process loads no torch and starts at once
+            (out.parent / "runs.json").write_text(json.dumps(_signal_runs()))
+            args = ["--runs", str(out.parent / "runs.json"), str(out)]
+        cmd = ["sh", "-c", 'trap "" INT; exec "$0" "$@"', sys.executable, str(Path(__file__).with_name("sweep_cli.py")),
+               *args]
+        path = os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))
+        env = {**os.environ, "PYTHONPATH": path, sweep_tasks.GATES_ENV: str(self.gates)}
+        self.proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                                     text=True, env=env)
+        self.err: list[str] = []
+        self.changed = threading.Condition()
+        self.reader = threading.Thread(target=self._read, daemon=True)
+        self.reader.start()
+
+    def _read(self):
+        for line in self.proc.stderr:
+            with self.changed:
+                self.err.append(line)
+                self.changed.notify_all()
+        with self.changed:
+            self.err.append("")  # the end
+            self.changed.notify_all()
+
+    def wait_err(self, needle: str, timeout: float = 60) -> None:
+        with self.changed:
+            found = self.changed.wait_for(lambda: any(needle in line for line in self.err) or self.err[-1:] == [""],
+                                          timeout)
+            assert found and any(needle in line for line in self.err), f"no {needle!r} in: {''.join(self.err)}"
+
+    def wait(self, what: str, condition, timeout: float = 60) -> None:
+        """Until ``condition()`` (a file the sweep writes), while the sweep runs."""
+        deadline = time.monotonic() + timeout
+        while not condition():
+            assert self.proc.poll() is None, f"the sweep ended before {what}: {''.join(self.err)}"
+            assert time.monotonic() < deadline, f"no {what} in {timeout} s: {''.join(self.err)}"
+            time.sleep(0.01)
+
+    def at(self, gate: str) -> None:
+        self.wait(f"gate {gate}", (self.gates / f"at-{gate}").exists)
+
+    def release(self, gate: str) -> None:
+        (self.gates / f"hold-{gate}").unlink()
+
+    def finish(self, timeout: float = 60) -> tuple[int, str]:
+        rc = self.proc.wait(timeout=timeout)
+        self.reader.join(timeout)
+        return rc, "".join(self.err)
+
+    def close(self) -> None:
+        for hold in self.gates.glob("hold-*"):
+            hold.unlink()
+        if self.proc.poll() is None:
+            os.killpg(self.proc.pid, signal.SIGKILL)
+            self.proc.wait()
+
+
+SIGNAL_LAMS = (1.0, 2.0, 3.0)
+"""The gated sweep's runs, one worker: run 1, then 2, then 3."""
+
+
+def _signal_runs() -> list[dict]:
+    return sweep.expand_grid("pendulum-2mode", lam=list(SIGNAL_LAMS), eval_episodes=2)  # = the command line's
+PHASES = {  # phase: gates held, the gate the sweep is held at when the signal comes, kept lambdas
+    "building the runs": (["build"], "build", []),
+    "a worker starting": (["start"], "start", []),
+    "a run in flight": (["run-2"], "run-2", [1.0]),
+    "recording a finished run": (["record-1", "run-2"], "record-1", [1.0]),
+}
+
+
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=lambda s: s.name)
+@pytest.mark.parametrize("phase", list(PHASES))
+def test_ctrl_c_keeps_finished_runs_and_resume_completes(phase, sig, tmp_path, pool, monkeypatch):
+    """SIGINT to the process group (Ctrl-C in a terminal) or SIGTERM, with the sweep held in one phase:
+    exit 130, no traceback (a worker that was starting included), the finished rows kept, and the next
+    call runs only the rest. Where the driver itself is held (building, recording), the gate opens only
+    once the signal was handled there, and what it was doing still completes (the run's row). Building
+    the runs is ``calm-viz sweep``'s phase; the others run ``sweep.run_sweep`` on the same runs."""
+    held, at, kept = PHASES[phase]
+    out = tmp_path / "sweep"
+    cli = phase == "building the runs"
+    job = GatedSweep(out, held, cli)
+    try:
+        job.at(at)
+        if phase == "a run in flight":
+            job.wait("the first run's row", lambda: len(sweep.load_results(out)) == 1)
+        os.killpg(job.proc.pid, sig)
+        if at in ("build", "record-1"):
+            job.wait_err(f"sweep: {sig.name}: stopping")
+            job.release(at)
+        rc, err = job.finish()
+    finally:
+        job.close()
     assert rc == 130, err
-    assert "interrupted" in err
-    kept = sweep.load_results(tmp_path)
-    assert 1 <= len(kept) < len(lams) and all(r["status"] == "finished" for r in kept)
-    runs = sweep.expand_grid("pendulum-2mode", lam=[float(v) for v in lams], budget="tiny", overrides=SMALL,
-                             eval_episodes=EVAL)
-    second = sweep.run_sweep(runs, tmp_path, backend=pool, quiet=True)
-    assert sorted(second.skipped) == sorted(r["name"] for r in kept)
-    assert len(second.finished) == len(lams) - len(kept) and not second.failed
-    assert len(sweep.load_results(tmp_path)) == len(lams)
+    assert "Traceback" not in err and ("; interrupted" in err or not cli), err
+    rows = sweep.load_results(out)
+    assert [r["lam"] for r in rows] == kept and all(r["status"] == "finished" for r in rows)
+    assert all((out / r["checkpoint"]).read_bytes() == b"pair" for r in rows)
+    monkeypatch.setattr(sweep, "execute_run", sweep_tasks.gated_run)
+    second = sweep.run_sweep(_signal_runs(), out, backend=pool, quiet=True)
+    assert sorted(second.skipped) == sorted(r["name"] for r in rows)
+    assert len(second.finished) == len(SIGNAL_LAMS) - len(rows) and not second.failed
+    assert sorted(r["lam"] for r in sweep.load_results(out)) == list(SIGNAL_LAMS)
 
 
 def test_reproduce_adds_the_sweep_front(local_sweep, tmp_path):

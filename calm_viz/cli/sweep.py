@@ -9,6 +9,7 @@ from typing import Any
 
 from .. import sweep
 from ..config import LAM, SEED
+from ..signals import StopOnSignals
 from .args import CliError, positive_int
 
 
@@ -64,7 +65,12 @@ def add(sub) -> None:
 
 
 def run(args) -> int:
-    """Run ``calm-viz sweep``."""
+    """Run ``calm-viz sweep``; a signal while the runs are built stops it as one while they run."""
+    with StopOnSignals("sweep: {signal}: stopping; finished runs are kept (again to stop at once)"):
+        return _sweep(args)
+
+
+def _sweep(args) -> int:
     try:
         doc = sweep.read_sweep_file(args.file) if args.file else {}
         for key, value in (("scenario", args.scenario), ("lam", args.lam), ("weights", args.weights),

@@ -7,12 +7,11 @@ descriptions. Ctrl-C (or SIGTERM) ends training at the next iteration and saves 
 from __future__ import annotations
 
 import math
-import signal
 import sys
-import threading
 import time
 
 from ..config import BUDGETS, CONDITIONED_TRAIN, LAM, SEED, ConditionedConfig, TrainConfig, get_budget
+from ..signals import StopOnSignals
 from .args import WEIGHT, CliError, add_scenario_args, positive_int, scenario_from_args
 
 
@@ -130,10 +129,9 @@ def run(args) -> int:
             bar.set_postfix_str(f"{p['phase']} J={p['J']:.1f} tx={p['transmission_rate']:.3f}", refresh=False)
         bar.refresh()
 
-    stop = threading.Event()
-    with _stop_on_signals(stop):
+    with _stop_on_signals() as signals:
         # train_and_save's steps, so that a failed save still has the pair to write elsewhere
-        result = train(scenario, config, seed=args.seed, init=init, callback=progress, stop=stop)
+        result = train(scenario, config, seed=args.seed, init=init, callback=progress, stop=signals.stop)
         bar.close()
         if result.status != "finished":
             print(f"calm-viz train: {result.message}", file=sys.stderr)
@@ -158,32 +156,11 @@ def _evaluate_trained(scenario, pair, episodes: int) -> dict:
     return evaluate(scenario, pair.scheduler, pair.estimator, episodes=episodes, seed=0)
 
 
-class _stop_on_signals:
-    """While active, SIGINT (Ctrl-C) and SIGTERM set ``stop`` (training ends at the next iteration
-    and keeps its best pair, status ``stopped``); a second signal aborts at once."""
-
-    def __init__(self, stop: threading.Event):
-        self.stop = stop
-        self.previous = {}
-
-    def _handle(self, signum, frame):
-        if self.stop.is_set():
-            raise KeyboardInterrupt
-        self.stop.set()
-        name = signal.Signals(signum).name
-        print(f"\ncalm-viz train: {name}: stopping after this iteration and saving the best pair so far "
-              "(again to abort without saving)", file=sys.stderr, flush=True)
-
-    def __enter__(self):
-        if threading.current_thread() is threading.main_thread():
-            for sig in (signal.SIGINT, signal.SIGTERM):
-                self.previous[sig] = signal.signal(sig, self._handle)
-        return self
-
-    def __exit__(self, *exc):
-        for sig, handler in self.previous.items():
-            signal.signal(sig, handler)
-        return False
+def _stop_on_signals() -> StopOnSignals:
+    """SIGINT (Ctrl-C) and SIGTERM end training at the next iteration, keeping its best pair (status
+    stopped); a second one aborts at once."""
+    return StopOnSignals("calm-viz train: {signal}: stopping after this iteration and saving the best pair so far "
+                         "(again to abort without saving)")
 
 
 def _save_with_fallback(pair, out: str, name: str) -> str:
@@ -274,9 +251,8 @@ def _run_conditioned(args, scenario) -> int:
             bar.set_postfix_str(f"{p['phase']} J/offset+threshold {p['ratio_mean']:.4f} (worst {p['ratio_max']:.3f})",
                                 refresh=False)
 
-    stop = threading.Event()
-    with _stop_on_signals(stop):
-        result = trainer.run(callback=progress, stop=stop)
+    with _stop_on_signals() as signals:
+        result = trainer.run(callback=progress, stop=signals.stop)
         bar.close()
         if result.status != "finished":
             print(f"calm-viz train: {result.message}", file=sys.stderr)

@@ -14,6 +14,7 @@ import pytest
 
 import msgspec  # viser depends on msgspec and zstandard: hard dependencies, not skips
 import viser
+from conditions import drain_callbacks, wait_for
 from viser_client import CAMERA, Client
 
 from calm_viz.app import guard as guard_mod  # noqa: E402
@@ -29,15 +30,6 @@ def rss_mb() -> float:
             if line.startswith("VmRSS:"):
                 return int(line.split()[1]) / 1024
     return float("nan")
-
-
-def wait_for(pred, timeout=10.0, what="condition"):
-    end = time.monotonic() + timeout
-    while time.monotonic() < end:
-        if pred():
-            return
-        time.sleep(0.01)
-    raise AssertionError(f"timed out waiting for {what}")
 
 
 def handshake_status(port: int, headers: dict, path: str = "/", upgrade: bool = True) -> int:
@@ -87,7 +79,8 @@ def client(dash):
 
 
 def settle(d):
-    time.sleep(0.05)
+    """Every client message the server has read so far has reached the dashboard, and its work is done."""
+    drain_callbacks(d.server)
     assert d.worker.wait_idle(60)
 
 
@@ -129,7 +122,7 @@ def refused_and_kept(d, c, handle, value):
     c.set(handle, value)
     wait_for(lambda: len(c.values_for(handle)) > seen and c.values_for(handle)[-1] == before and handle.value == before,
              what=f"{value!r} refused")
-    time.sleep(0.02)
+    drain_callbacks(d.server)  # had it got through, its callbacks would have run by now
     assert handle.value == before
 
 
@@ -166,7 +159,7 @@ def test_huge_seeds_are_refused_and_every_client_stays_connected(dash, client):
         assert not client.closed.is_set() and not other.closed.is_set()
         late = Client(dash.server.get_port())  # a new tab connects and gets the state
         try:
-            time.sleep(0.3)
+            late.wait_text("settings: ", timeout=30)
             assert not late.closed.is_set()
         finally:
             late.close()
@@ -501,8 +494,8 @@ def test_five_tabs_two_hundred_changes_then_everything_works(dash):
                 c.set(dash.gui_seed, rng.choice([1e300, -3, 2 ** 64 - 1, [1]]))
             else:
                 c.set(dash.gui_lambda, rng.choice([float("nan"), -1.0, big]))
-            time.sleep(0.02)
-        assert time.monotonic() - t0 < 10
+            time.sleep(0.02)  # a quick user's pace
+        assert time.monotonic() - t0 < 60  # no send blocked: the server kept reading
         wait_for(lambda: dash.gui_lambda.value == last["lambda"] and dash.gui_seed.value == seed_value(dash, last["seed"])
                  and dash.gui_system.value == last["system"], timeout=20, what="the last valid inputs")
         settle(dash)
@@ -530,7 +523,7 @@ def test_five_tabs_two_hundred_changes_then_everything_works(dash):
         h._impl.update_cb.append(probes[h._impl.uuid])  # what on_update / on_click do
     try:
         wait_for(lambda: len(dash.server.get_clients()) >= 1, what="the new tab")
-        time.sleep(0.2)
+        fresh.wait_text("settings: ", timeout=30)  # it has the page's state
         tried = []
         for h in handles:
             value = valid_change(h)
@@ -585,13 +578,13 @@ def test_a_real_browser_passes_the_guard(dash):
             w0 = round(dash.gui_weights[0].value, 6)
             page.get_by_role("button", name="Flip weights", exact=True).click()
             wait_for(lambda: round(dash.gui_weights[0].value, 6) == round(1 - w0, 6), what="Flip from the browser")
-            time.sleep(0.15)
+            settle(dash)
             lam = dash.gui_lambda.value
             slider = page.locator(f'[id="{dash.gui_lambda._impl.uuid}"]').get_by_role("slider")
             slider.focus()
             slider.press("ArrowRight")
             wait_for(lambda: dash.gui_lambda.value > lam, what="a lambda step from the browser")
-            time.sleep(0.15)
+            settle(dash)
             page.locator(f'[id="{dash.gui_system._impl.uuid}"]').click()
             page.get_by_role("option", name="vdp-literal", exact=True).click()
             wait_for(lambda: dash.gui_system.value == "vdp-literal", what="a dropdown choice from the browser")

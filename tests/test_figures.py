@@ -202,14 +202,15 @@ def test_message_figure_and_grid():
 
 
 def test_figures_are_fast_to_build_and_serialise(episode):
-    """The dashboard's redraw budget is half a second; the figures must take a few ms of it."""
+    """The dashboard's redraw budget is half a second; the figures must take a few ms of it (CPU time of
+    this thread: what other processes do to the wall clock is not the figures' cost)."""
     rng = np.random.default_rng(1)
     x = rng.normal(size=(500, 4))
     land = {"e1": np.linspace(-1, 1, 81), "e2": np.linspace(-1, 1, 81), "prob": rng.random((81, 81)), "dims": (0, 1)}
     visited = {"e": rng.normal(size=(2000, 4)), "mode": rng.integers(0, 2, 2000), "delta": np.zeros(2000)}
     figures.trajectory_figure(x, x, np.zeros(500)).to_json()  # warm up plotly's imports
-    t0 = time.perf_counter()
+    t0 = time.thread_time()
     figures.trajectory_figure(x, x + 0.1, (rng.random(500) < 0.3)).to_json()
     figures.landscape_figure(land, visited).to_json()
     figures.pareto_figure([{"name": "a", "transmissions": np.arange(14.0), "cost": np.arange(14.0)}]).to_json()
-    assert time.perf_counter() - t0 < 0.25
+    assert time.thread_time() - t0 < 0.25

@@ -15,7 +15,6 @@ import math
 import os
 import random
 import signal
-import threading
 import time
 import traceback
 
@@ -329,41 +328,42 @@ SMALL_TRAIN = ["--budget", "tiny", "--starts", "paper", "--val-episodes", "8", "
                "--n-envs", "16", "--est-batch", "16", "--pretrain-iters", "0"]
 
 
-def _wait_started(stop_after: float, started: threading.Event):
-    started.wait(60)
-    time.sleep(stop_after)
-    os.kill(os.getpid(), signal.SIGTERM)
-
-
-def _flag_training(monkeypatch, pause: float = 0.0) -> threading.Event:
-    """Patch ``calm_viz.train.train`` so that the returned event is set at its first progress report;
-    each report then waits ``pause`` seconds (so that signals arrive while training runs)."""
+def _signal_at_first_report(monkeypatch, *signals):
+    """Patch ``calm_viz.train.train`` so that its first progress report (training is under way, in this
+    main thread) sends ``signals`` to this process, one after the other: the first once training runs,
+    each next one once the one before was handled (the handlers run in this thread)."""
     import calm_viz.train as train_mod
-    started = threading.Event()
     real_train = train_mod.train
+    sent = []
 
-    def train(*a, callback=None, **kw):
+    def handled(done) -> None:
+        deadline = time.monotonic() + 60
+        while not done():  # the handler runs here, between two bytecodes of this loop
+            assert time.monotonic() < deadline, f"signal {sent[-1]} was not handled"
+
+    def train(*a, callback=None, stop=None, **kw):
         def cb(p):
-            started.set()
-            time.sleep(pause)
+            for sig in signals if not sent else ():
+                sent.append(sig)
+                os.kill(os.getpid(), sig)
+                handled(stop.is_set if len(sent) == 1 else lambda: False)  # a second one raises out of here
             if callback:
                 callback(p)
-        return real_train(*a, callback=cb, **kw)
+        return real_train(*a, callback=cb, stop=stop, **kw)
 
     monkeypatch.setattr(train_mod, "train", train)
-    return started
+    return sent
 
 
 def test_sigterm_during_training_saves_the_best_pair_as_stopped(tmp_path, monkeypatch):
     from calm_viz.checkpoint import read_meta
-    started = _flag_training(monkeypatch)
+    sent = _signal_at_first_report(monkeypatch, signal.SIGTERM)
     out = tmp_path / "pair.safetensors"
-    threading.Thread(target=_wait_started, args=(0.3, started), daemon=True).start()
     previous = signal.getsignal(signal.SIGTERM)
     code, stdout, err, tb = run_cli(["train", "--scenario", "pendulum-2mode", "--eval-episodes", "4", "--out", str(out),
                                      "--quiet", *SMALL_TRAIN, "--outer-iters", "200"], limit=120)
     assert tb is None, tb
-    assert signal.getsignal(signal.SIGTERM) is previous  # handlers restored
+    assert sent == [signal.SIGTERM] and signal.getsignal(signal.SIGTERM) is previous  # handlers restored
     assert code == 0 and "SIGTERM: stopping" in err and "(status stopped)" in stdout, (code, stdout, err)
     meta = read_meta(out)
     assert meta["status"] == "stopped" and math.isfinite(meta["metrics"]["cost_mean"])
@@ -371,30 +371,13 @@ def test_sigterm_during_training_saves_the_best_pair_as_stopped(tmp_path, monkey
 
 
 def test_a_second_ctrl_c_aborts_without_a_traceback(tmp_path, monkeypatch):
-    started = _flag_training(monkeypatch, pause=0.05)  # the signals arrive while training runs
-    from calm_viz.signals import StopOnSignals
-    handled = threading.Event()
-    real_handle = StopOnSignals._handle
-
-    def handle(self, signum, frame):
-        try:
-            return real_handle(self, signum, frame)
-        finally:
-            handled.set()
-
-    def twice():  # the second signal after the first was handled (two pending signals merge into one)
-        started.wait(60)
-        os.kill(os.getpid(), signal.SIGINT)
-        handled.wait(30)
-        os.kill(os.getpid(), signal.SIGINT)
-
-    monkeypatch.setattr(StopOnSignals, "_handle", handle)
+    sent = _signal_at_first_report(monkeypatch, signal.SIGINT, signal.SIGINT)
     out = tmp_path / "pair.safetensors"
-    threading.Thread(target=twice, daemon=True).start()
     previous = signal.getsignal(signal.SIGINT)
     code, stdout, err, tb = run_cli(["train", "--scenario", "vdp-2mode", "--out", str(out), "--quiet", *SMALL_TRAIN,
                                      "--outer-iters", "200"], limit=120)
     assert tb is None, tb
+    assert sent == [signal.SIGINT, signal.SIGINT]
     assert code == 130 and "calm-viz train: interrupted" in err and "Traceback" not in err, (code, err)
     assert signal.getsignal(signal.SIGINT) is previous and not out.exists()
 
@@ -520,7 +503,7 @@ def test_mixture_fuzz(n):
             fn = lambda: GaussianMixture.normalized(*args)  # noqa: E731
         else:
             fn = lambda: GaussianMixture.from_dict(dict(zip(("weights", "means", "covs"), args)))  # noqa: E731
-        t0 = time.monotonic()
+        t0 = time.thread_time()  # CPU time: the case's own cost, whatever else the machine runs
         kind, value = _api_case(fn)
         if kind == "ok":
             why = check_mixture(value)
@@ -528,8 +511,8 @@ def test_mixture_fuzz(n):
                 fails.add((i, ctor), why)
         elif kind == "fail":
             fails.add((i, ctor), value)
-        if time.monotonic() - t0 > 2.0:
-            fails.add((i, ctor), f"took {time.monotonic() - t0:.1f} s")
+        if time.thread_time() - t0 > 2.0:
+            fails.add((i, ctor), f"took {time.thread_time() - t0:.1f} s of CPU")
         seen[kind if kind != "fail" else "error"] += 1
     fails.check(n)
     assert seen["ok"] > n // 5 and seen["error"] > n // 5, seen
@@ -549,10 +532,10 @@ def test_mixture_limits_are_one_line_errors_naming_the_field():
     GaussianMixture(**{**good, "covs": [[[1e6, 5e5], [5e5 * (1 + 1e-13), 1e6]], diag(1, 1)]})
     with pytest.raises(ValueError, match="symmetric"):
         GaussianMixture(**{**good, "covs": [[[1e-12, 0], [1e-14, 1e-12]], diag(1, 1)]})
-    t0 = time.monotonic()
+    t0 = time.thread_time()  # refused before any per-mode work (CPU time, not the loaded machine's wall clock)
     with pytest.raises(ValueError, match="at most 64"):
         GaussianMixture([1 / 20000] * 20000, [[0.0]] * 20000, [[[1.0]]] * 20000)
-    assert time.monotonic() - t0 < 0.5
+    assert time.thread_time() - t0 < 0.5
 
 
 # ------------------------------------------------------------------------------------------ scenarios

@@ -234,6 +234,39 @@ def test_train_conditioned_reads_the_box_from_the_scenario_file_and_checkpoint_s
     assert "outside the pair's box (lambda 2..30" in capsys.readouterr().err
 
 
+def test_sigterm_during_train_conditioned_saves_the_pair_as_stopped(tmp_path, capsys, monkeypatch):
+    """``train --conditioned`` stops on SIGTERM like ``train`` (:class:`calm_viz.signals.StopOnSignals`):
+    the signal, sent from the first progress report, ends training at its next check; the pair is saved
+    with status stopped and the previous handler comes back."""
+    import os
+    import signal
+
+    from calm_viz.cli import main
+    from calm_viz.signals import StopOnSignals
+    real_run = ConditionedTrainer.run
+
+    def run(self, callback=None, stop=None):
+        def first_report_signals(p):
+            if not sent:
+                handler = signal.getsignal(signal.SIGTERM)  # none installed: SIGTERM would end the test run
+                assert isinstance(getattr(handler, "__self__", None), StopOnSignals), handler
+                sent.append(p["phase"])
+                os.kill(os.getpid(), signal.SIGTERM)
+            callback(p)
+        return real_run(self, callback=first_report_signals, stop=stop)
+
+    sent: list[str] = []
+    monkeypatch.setattr(ConditionedTrainer, "run", run)
+    previous = signal.getsignal(signal.SIGTERM)
+    out = tmp_path / "c.safetensors"
+    assert main(["train", "--conditioned", "--scenario", "pendulum-2mode", "--box-lam", "1", "10", "--no-teachers",
+                 "--out", str(out), *TINY_FLAGS]) == 0
+    assert signal.getsignal(signal.SIGTERM) is previous and sent == ["anchors"]
+    captured = capsys.readouterr()
+    assert "calm-viz train: SIGTERM: stopping" in captured.err and "(status stopped)" in captured.out
+    assert load_conditioned(out).meta["status"] == "stopped"
+
+
 @pytest.mark.parametrize("argv, message", [
     (["--box-weight-lo", "0.1", "0.1"], "--box-weight-lo/--box-weight-hi need --box-lam"),
     (["--box-lam", "3", "1"], "lo < hi"),

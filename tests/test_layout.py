@@ -91,8 +91,12 @@ def test_no_import_cycle_in_calm_viz():
     assert find_cycle(import_graph()) is None
 
 
+COMMAND_LINE = ("calm_viz.cli", "calm_viz.__main__")
+"""The command line: the package calm_viz.cli and ``python -m calm_viz``, its other entry point."""
+
+
 def test_no_library_module_imports_the_command_line():
     graph = import_graph()
     offenders = {m: sorted(n for n in deps if n.startswith("calm_viz.cli")) for m, deps in graph.items()
-                 if not m.startswith("calm_viz.cli")}
+                 if not m.startswith(COMMAND_LINE)}
     assert {m: d for m, d in offenders.items() if d} == {}

@@ -315,7 +315,8 @@ def test_train_all_is_a_sweep_and_keeps_the_index_format(tmp_path):
     for key in ("scenario", "kind", "lam", "weights", "system", "checkpoint", "metrics", "seed", "budget",
                 "config_overrides", "status", "train_seconds", "scenario_record"):
         assert key in entry, key
-    assert entry["kind"] == "ppo-linear" and (tmp_path / f"{name}.safetensors").is_file()
+    assert entry["kind"] == "ppo-linear" and entry["checkpoint"] == f"{name}.safetensors"  # in the folder
+    assert (tmp_path / entry["checkpoint"]).is_file()
 
 
 def test_runner_survives_a_dying_worker(tmp_path):

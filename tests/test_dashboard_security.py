@@ -7,7 +7,6 @@ import base64
 import collections
 import os
 import socket
-import threading
 import time
 
 import pytest

@@ -54,6 +54,17 @@ def test_the_folder_is_read_at_use_time_and_entries_resolve_inside_it(tmp_path, 
     assert pretrained_dir() == pretrained.SOURCE_DIR
 
 
+def test_a_conditioned_entry_names_its_checkpoint_inside_the_folder():
+    """build_conditioned's entry (conditioned_entry), like build_one's: the file name, resolved in
+    :func:`pretrained_dir` wherever the folder is (no ``pretrained/`` prefix)."""
+    recipe = pretrained.Recipe("pendulum-2mode-conditioned", "pendulum-2mode", kind="conditioned")
+    meta = {"box": pretrained.conditioned_box("pendulum-2mode").to_dict(), "validation_ratio": 0.99,
+            "validation_score": 1.0, "at_dedicated": {}, "seed": 0, "status": "finished", "train_seconds": 1.0}
+    entry = pretrained.conditioned_entry(recipe, meta)
+    assert entry["checkpoint"] == "pendulum-2mode-conditioned.safetensors"
+    assert checkpoint_path(entry) == pretrained_dir() / "pendulum-2mode-conditioned.safetensors"
+
+
 REEVALUATED = _first_of_each_system_and_kind(INDEX)
 """Entries whose metrics are re-evaluated by default: the first of each (system, kind); ``-m slow``
 re-evaluates every other entry too (the metadata of every entry is checked by default)."""

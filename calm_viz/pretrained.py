@@ -115,6 +115,9 @@ def recipes() -> list[Recipe]:
                  and get_scenario(n).noise.n_modes == 2}
         out += [Recipe(f"{preset}-w{w:g}", preset, weights=(w, round(1.0 - w, 6))) for w in WEIGHT_GRID
                 if round(w, 6) not in taken and w not in WEIGHT_SKIP.get(preset, ())]
+    # one conditioned pair per preset system and mixture (calm_viz.conditioned)
+    out += [Recipe(conditioned_name(preset), preset, kind="conditioned", overrides=dict(box.get("overrides", {})))
+            for preset, box in CONDITIONED.items()]
     # the paper's stage-one baseline: PPO against the fixed linear estimator, no estimator training
     out += [Recipe(f"{name}-ppo-linear", name, kind="ppo-linear",
                  overrides={"outer_iters": 0, "pretrain_iters": 60, "starts": "paper"}) for name in PRESET_NAMES]

@@ -1,7 +1,7 @@
 """Retrain shipped pairs from their recipes and compare them with the files in ``pretrained/``.
 
     python scripts/check_pretrained.py pendulum-2mode vdp-2mode-ppo-linear   # some entries
-    python scripts/check_pretrained.py --all                                  # all 52 (about 40 min)
+    python scripts/check_pretrained.py --all                                  # all 57 (the 52 dedicated about 40 min, the 5 conditioned 20-45 min each)
 
 Each pair is trained into a temporary folder with its recorded seed and config (the same code path
 as ``calm-viz train --all``) and compared tensor by tensor (bit for bit) and on its evaluation
@@ -18,7 +18,7 @@ from pathlib import Path
 
 from safetensors.torch import load_file
 
-from calm_viz.pretrained import build_one, checkpoint_path, load_index, recipes
+from calm_viz.pretrained import build_one, checkpoint_path, headline, load_index, recipes
 
 
 def compare(name: str, fresh: Path, shipped: Path) -> list[str]:
@@ -50,7 +50,7 @@ def main() -> int:
             problems += [f"metric {k}: shipped {old[k]!r}, rebuilt {new[k]!r}" for k in sorted(old)
                          if k in new and old[k] != new[k]]
             status = "identical" if not problems else "DIFFERS: " + "; ".join(problems[:6])
-            print(f"{name}: J_500 {new['cost_mean']:.2f} ({time.perf_counter() - t0:.1f} s) {status}", flush=True)
+            print(f"{name}: {headline(entry)} ({time.perf_counter() - t0:.1f} s) {status}", flush=True)
             failed += bool(problems)
     print(f"{len(names) - failed} of {len(names)} pairs bit-identical to pretrained/")
     return 1 if failed else 0

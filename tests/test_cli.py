@@ -1,4 +1,5 @@
 import json
+import re
 
 import pytest
 
@@ -72,7 +73,7 @@ def test_scenarios_lists_every_preset_and_the_pretrained_pairs(capsys):
     assert len(lines) == 9 and lines[0].startswith("pendulum-2mode") and "lambda 45" in lines[0]
     head, *rows = pairs.splitlines()
     assert head == f"pretrained pairs ({len(load_index())}, in {pretrained_dir()}; a spec: pretrained:NAME):"
-    listed = " ".join(rows).replace(",", " ").split()
+    listed = re.sub(r"\([^)]*\)", " ", " ".join(rows)).replace(",", " ").split()  # minus the conditioned pairs' boxes
     assert sorted(set(listed) - set(PRESETS)) == sorted({e["name"] for e in load_index()} - set(PRESETS))
     assert main(["scenarios", "--json"]) == 0
     doc = {d["name"]: d["pretrained"] for d in json.loads(capsys.readouterr().out)}

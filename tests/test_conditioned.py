@@ -297,3 +297,46 @@ def test_reproduce_a_scenario_file_with_a_conditioned_pair(tmp_path, capsys):
     bound = pair.at(s.lam, s.noise.weights.tolist())
     J = measure(s, bound.scheduler, bound.estimator, episodes=8, seed=0)[0].summary(s.lam)["cost_mean"]
     assert f"{J:.1f}" in text
+
+
+# ----------------------------------------------------------------------------------- the shipped pairs
+from calm_viz import pretrained  # noqa: E402
+from calm_viz.heldout import HELDOUT_SETTINGS, check, heldout_settings, summary  # noqa: E402
+
+
+def _shipped(preset: str):
+    entry = next(e for e in pretrained.load_index() if e["name"] == pretrained.conditioned_name(preset))
+    return entry, pretrained.load_conditioned_entry(entry)
+
+
+@pytest.mark.parametrize("preset", list(pretrained.CONDITIONED))
+def test_each_shipped_conditioned_pair_is_near_the_best_simple_answer_where_it_never_trained(preset):
+    """The fast subset of benchmarks/conditioned.py: one held-out setting (within 5% of offset +
+    threshold fitted there) and the preset's dedicated pair's setting (within 1% of that pair) per
+    system, 200 episodes; the full check, 1000 episodes at every setting, is marked slow (mutation:
+    bind at the box's centre instead of the setting: this fails)."""
+    entry, cond = _shipped(preset)
+    assert cond.box == pretrained.conditioned_box(preset) and entry["box"] == cond.box.to_dict()
+    lam, w = heldout_settings(cond.box, 1)[0]
+    dedicated = pretrained.dedicated_in(cond.box, pretrained.entry_scenario(entry))
+    ded_entry, ref = dedicated[0]
+    rows = check(cond, [(lam, w, "held-out", None),
+                        (ref.lam, tuple(ref.noise.weights.tolist()), ded_entry["name"], pretrained.load_entry(ded_entry))],
+                 episodes=200)
+    held, ded = rows
+    assert held.ratio < 1.05 and ded.ratio < 1.01, [(r.source, r.ratio) for r in rows]
+
+
+@pytest.mark.slow
+@pytest.mark.xfail(strict=True, reason="issue 16: the shipped pairs miss the worst-ratio bar at a few held-out "
+                   "settings (worst 1.02-1.06, README 'Conditioned pairs'); strict, so a pair that meets it says so")
+@pytest.mark.parametrize("preset", list(pretrained.CONDITIONED))
+def test_the_held_out_check_of_every_shipped_conditioned_pair(preset):
+    """Issue 16's bar: at 25 held-out settings and every dedicated pair's setting in the box, J at
+    most 1.01 x min(offset + threshold fitted there, the dedicated pair), median ratio at most 1.003."""
+    entry, cond = _shipped(preset)
+    settings = [(lam, w, "held-out", None) for lam, w in heldout_settings(cond.box, HELDOUT_SETTINGS)]
+    settings += [(ref.lam, tuple(ref.noise.weights.tolist()), e["name"], pretrained.load_entry(e))
+                 for e, ref in pretrained.dedicated_in(cond.box, pretrained.entry_scenario(entry))]
+    sm = summary(check(cond, settings, episodes=1000))
+    assert sm["ratio_worst"] <= 1.01 and sm["ratio_median"] <= 1.003, sm

@@ -12,6 +12,8 @@ from calm_viz.pretrained import checkpoint_path, find_pretrained, load_entry, lo
 from calm_viz.scenarios import PRESET_NAMES, get_scenario
 
 INDEX = load_index()
+DEDICATED = [e for e in INDEX if e["kind"] != "conditioned"]
+"""The pairs for one setting (the conditioned ones are checked in tests/test_conditioned.py)."""
 REQUIRED = {"name", "scenario", "lam", "checkpoint", "metrics"}
 
 
@@ -65,12 +67,12 @@ def test_a_conditioned_entry_names_its_checkpoint_inside_the_folder():
     assert checkpoint_path(entry) == pretrained_dir() / "pendulum-2mode-conditioned.safetensors"
 
 
-REEVALUATED = _first_of_each_system_and_kind(INDEX)
+REEVALUATED = _first_of_each_system_and_kind(DEDICATED)
 """Entries whose metrics are re-evaluated by default: the first of each (system, kind); ``-m slow``
 re-evaluates every other entry too (the metadata of every entry is checked by default)."""
 
 
-@pytest.mark.parametrize("entry", INDEX, ids=lambda e: e["name"])
+@pytest.mark.parametrize("entry", DEDICATED, ids=lambda e: e["name"])
 def test_entry_matches_its_preset_and_its_recorded_metrics(entry):
     assert REQUIRED <= entry.keys()
     assert checkpoint_path(entry).is_file() and not Path(entry["checkpoint"]).is_absolute()
@@ -82,7 +84,7 @@ def test_entry_matches_its_preset_and_its_recorded_metrics(entry):
 
 
 @pytest.mark.parametrize("entry", [e if e["name"] in REEVALUATED else pytest.param(e, marks=pytest.mark.slow)
-                                   for e in INDEX], ids=lambda e: e["name"])
+                                   for e in DEDICATED], ids=lambda e: e["name"])
 def test_entry_metrics_hold_on_fresh_episodes(entry):
     """Re-evaluate fresh episodes: the recorded mean must hold within sampling error."""
     preset = get_scenario(entry["scenario"], lam=entry["lam"], weights=entry.get("weights"))

@@ -23,6 +23,44 @@ TRUE_WORDS = ("1", "true", "yes", "on")
 FALSE_WORDS = ("0", "false", "no", "off")
 SHOWN_CHARS = 40
 """A rejected value is shown up to this many characters."""
+STATE_VALUES_MAX = 20_000_000
+"""Episodes x horizon x state dimension: at most this many state values in one batch of draws (a
+rollout holds several tensors of that size: about 2 GB at the limit)."""
+ARRAY_LIBRARIES = ("numpy", "torch")
+
+
+def from_array_library(value) -> bool:
+    """Whether ``value`` is a numpy or torch object with ``tolist`` (an array, tensor or scalar)."""
+    return type(value).__module__.split(".")[0] in ARRAY_LIBRARIES and hasattr(value, "tolist")
+
+
+def plain(value):
+    """A numpy or torch scalar (``np.int64(8)``, a 0-d array or tensor) as the Python number it holds;
+    anything else as given. Booleans stay booleans (``np.True_`` -> ``True``), so a numeric
+    :class:`Bound` refuses them as it refuses ``True``; arrays of other shapes stay arrays."""
+    if from_array_library(value) and getattr(value, "ndim", None) == 0:
+        return value.tolist()
+    return value
+
+
+def digit_count(n: int) -> int:
+    """Decimal digits of the integer ``n`` (without ``str``, which refuses integers beyond 4300 digits)."""
+    digits = int(abs(n).bit_length() * math.log10(2)) + 1  # exact or one too many
+    return max(1, digits - (10 ** (digits - 1) > abs(n)))
+
+
+def _shown(value) -> str:
+    """``value`` as an error message shows it: its repr up to SHOWN_CHARS, a long integer by its length."""
+    if isinstance(value, int) and not isinstance(value, bool) and abs(value) >= 10 ** (SHOWN_CHARS - 1):
+        return f"a {digit_count(value)}-digit number"
+    return repr(value)[:SHOWN_CHARS]
+
+
+def check_type(name: str, value, kind: type):
+    """``value`` if it is a ``kind``; else TypeError naming ``name``."""
+    if not isinstance(value, kind):
+        raise TypeError(f"{name} must be a {kind.__name__}, got {type(value).__name__}")
+    return value
 
 
 @dataclass(frozen=True)
@@ -58,8 +96,10 @@ class Bound:
         return ValueError(f"{name} must be {self.describe()}, got {shown}")
 
     def check(self, name: str, value):
-        """``value`` if it is in bounds (ints accepted for floats, as floats); ValueError naming ``name``."""
-        shown = repr(value)[:SHOWN_CHARS]
+        """``value`` if it is in bounds (ints accepted for floats, as floats; numpy and torch scalars as the
+        Python numbers they hold, :func:`plain`); ValueError naming ``name``."""
+        value = plain(value)
+        shown = _shown(value)
         if self.kind is bool:
             if not isinstance(value, bool):
                 raise self.fail(name, shown)
@@ -71,13 +111,14 @@ class Bound:
         if isinstance(value, bool) or not isinstance(value, (int, float) if self.kind is float else int):
             raise self.fail(name, shown)
         if self.kind is float:
-            value = float(value)
+            try:
+                value = float(value)
+            except OverflowError:  # an int beyond float64
+                raise self.fail(name, _shown(value)) from None
             if not math.isfinite(value):
                 raise self.fail(name, shown)
         low_ok = self.lo is None or (value > self.lo if self.lo_open else value >= self.lo)
         if not (low_ok and (self.hi is None or value <= self.hi)):
-            if self.kind is int and len(shown) >= SHOWN_CHARS:
-                shown = f"a {len(str(value))}-digit number"
             raise self.fail(name, shown)
         return value
 

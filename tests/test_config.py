@@ -1,11 +1,12 @@
 """The one range checker (config.Bound) behind TrainConfig, the generated train flags and checkpoint metadata."""
 
+import re
 from dataclasses import fields, replace
 
 import pytest
 
 from calm_viz.cli import build_parser
-from calm_viz.config import BUDGETS, Bound, TrainConfig, get_budget
+from calm_viz.config import BUDGETS, LAM, SEED, Bound, TrainConfig, check_type, digit_count, get_budget, plain
 
 
 @pytest.mark.parametrize("bound, good, bad, message", [
@@ -102,3 +103,37 @@ def test_checkpoint_limits_are_the_training_bounds():
     from calm_viz.checkpoint import LIMITS
     hidden = {f.name: f.metadata["bound"] for f in fields(TrainConfig)}
     assert LIMITS["hidden"] == hidden["hidden"] and LIMITS["layers"] == hidden["layers"]
+
+
+def test_bound_takes_numpy_and_torch_scalars_as_the_numbers_they_hold():
+    import numpy as np
+    import torch
+    episodes = Bound(int, 1, 10)
+    for value in (np.int64(8), np.int32(8), np.uint8(8), torch.tensor(8), np.array(8), torch.tensor(8, dtype=torch.int16)):
+        out = episodes.check("episodes", value)
+        assert out == 8 and type(out) is int, value
+    unit = Bound(float, 0.0, 1.0)
+    for value in (np.float32(0.5), np.float64(0.5), torch.tensor(0.5), np.int64(1)):
+        out = unit.check("x", value)
+        assert out == value and type(out) is float, value
+    assert SEED.check("seed", np.uint32(2 ** 32 - 1)) == 2 ** 32 - 1
+    for value, shown in ((np.True_, "True"), (torch.tensor(True), "True"), (np.array([8]), "array([8])"),
+                         (torch.tensor([8]), "tensor([8])"), (np.float64(8.0), "8.0"), (np.float32("nan"), "nan")):
+        with pytest.raises(ValueError, match=rf"episodes must be an integer in 1\.\.10, got {re.escape(shown)}"):
+            episodes.check("episodes", value)
+    assert Bound(str).check("s", np.str_("a")) == "a" and plain(np.str_("a")) == "a"
+
+
+def test_bound_names_the_field_for_integers_beyond_float64_and_beyond_str():
+    for value in (10 ** 400, 10 ** 5000, -10 ** 400):
+        for bound in (LAM, Bound(int, 0, 10)):
+            with pytest.raises(ValueError, match=rf"lam must be .*, got a {digit_count(value)}-digit number"):
+                bound.check("lam", value)
+    assert [digit_count(n) for n in (0, 9, 10, 10 ** 400 - 1, 10 ** 400, -10 ** 39)] == [1, 1, 2, 400, 401, 40]
+
+
+def test_check_type_names_the_argument():
+    assert check_type("x", 3, int) == 3
+    with pytest.raises(TypeError, match="noise must be a GaussianMixture, got NoneType"):
+        from calm_viz.noise import GaussianMixture
+        check_type("noise", None, GaussianMixture)

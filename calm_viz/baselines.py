@@ -24,6 +24,7 @@ from dataclasses import dataclass, replace
 import numpy as np
 import torch
 
+from .config import EPISODES, LAM, SEED, check_type
 from .metrics import EVAL_HORIZON, Costs, default_taus
 from .policies import AOI_CAP, OffsetEstimator, ThresholdScheduler
 from .rollout import draw, simulate
@@ -150,6 +151,9 @@ def family(scenario: Scenario, fitted: OffsetFit, *, episodes: int, seed: int, h
 def offset_threshold(scenario: Scenario, *, seed: int = 0, episodes: int = FIT_EPISODES,
                      lam: float | None = None) -> OffsetThreshold:
     """The best (start, tau) at ``lam`` (default the scenario's), chosen on the fit's own episodes."""
+    check_type("scenario", scenario, Scenario)
+    seed, episodes = SEED.check("seed", seed), EPISODES.check("episodes", episodes)
+    lam = None if lam is None else LAM.check("lam", lam)
     fitted = fitted_for(scenario, seed, episodes)
     costs, chosen = family(scenario, fitted, episodes=episodes, seed=seed + FIT_SEED, lam=lam)
     k = costs.best(scenario.lam if lam is None else lam)

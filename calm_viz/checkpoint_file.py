@@ -6,7 +6,9 @@ A checkpoint ``PATH`` is a ``.safetensors`` file whose header metadata holds one
 renames it into place; :func:`read_meta` reads and validates the document (:func:`validate_meta`:
 structure and :data:`LIMITS`, before any network is built); :func:`read_tensors` verifies the
 tensors against the document's SHA-256 :func:`checksum`; :func:`load_part` loads one network's
-tensors, checking names, shapes, dtypes and values. What the document holds for each kind of pair is
+tensors, checking names, shapes, dtypes and the input scales' signs. A NaN or infinite number anywhere
+in the document or the tensors is refused (:func:`non_finite_field`; the checksum catches corruption,
+not a file rewritten with its checksum recomputed). What the document holds for each kind of pair is
 written by :func:`calm_viz.checkpoint.save_pair` and :func:`calm_viz.conditioned.save_conditioned`.
 """
 
@@ -14,6 +16,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
 import os
 import stat
 import tempfile
@@ -23,12 +26,12 @@ import torch
 from safetensors import SafetensorError
 from safetensors.torch import load_file, safe_open, save_file
 
-from .config import ESTIMATOR_INPUTS, HIDDEN, LAYERS, Bound
-from .systems import MAX_DIM
+from .config import ESTIMATOR_INPUTS, HIDDEN, LAYERS
+from .systems import DIM
 
 FORMAT_VERSION = 2
 """2: system definition inline, estimator inputs and a tensor checksum. 1 (read only): named systems."""
-LIMITS = {"hidden": HIDDEN, "layers": LAYERS, "dim": Bound(int, 1, MAX_DIM)}
+LIMITS = {"hidden": HIDDEN, "layers": LAYERS, "dim": DIM}
 """Allowed ranges of the network sizes in checkpoint metadata (checked before allocating)."""
 MAX_EXPERTS = 70
 """A conditioned pair's gate chooses among at most this many experts (2 + modes)."""
@@ -139,8 +142,27 @@ def read_meta(path: str | os.PathLike) -> dict:
         doc = json.loads(raw)
     except (json.JSONDecodeError, RecursionError) as exc:
         raise CheckpointError(f"checkpoint {str(path)!r} has corrupt metadata ({_short(exc)})") from None
+    bad = non_finite_field(doc)
+    if bad is not None:
+        raise CheckpointError(f"checkpoint {str(path)!r}: metadata field {bad[0]} is {bad[1]}; a checkpoint holds "
+                              f"finite numbers only")
     validate_meta(doc, str(path))
     return doc
+
+
+def non_finite_field(doc) -> tuple[str, float] | None:
+    """``(dotted path, value)`` of the first NaN or infinite number in a JSON document (json.loads reads
+    ``NaN``, ``Infinity`` and ``1e400`` as such), or None. Iterative: any nesting depth json.loads took."""
+    stack = [("", doc)]
+    while stack:
+        where, node = stack.pop()
+        if isinstance(node, float) and not math.isfinite(node):
+            return where or "(the document)", node
+        if isinstance(node, dict):
+            stack.extend((f"{where}.{k}" if where else str(k), v) for k, v in node.items())
+        elif isinstance(node, list):
+            stack.extend((f"{where}[{i}]", v) for i, v in enumerate(node))
+    return None
 
 
 def _short(exc: BaseException) -> str:
@@ -191,18 +213,23 @@ def validate_meta(doc, where: str = "checkpoint") -> None:
 
 
 def read_tensors(path: Path, doc: dict) -> dict[str, torch.Tensor]:
-    """The checkpoint's tensors, verified against the checksum in its metadata."""
+    """The checkpoint's tensors, verified against the checksum in its metadata; all finite."""
     try:
         tensors = load_file(str(path))
     except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
         raise CheckpointError(f"checkpoint {str(path)!r} has corrupt weights ({_short(exc)})") from None
     if "checksum" in doc and checksum(tensors) != doc["checksum"]:
         raise CheckpointError(f"checkpoint {str(path)!r} fails its checksum: the weights were changed or corrupted")
+    for name in sorted(tensors):
+        if not torch.isfinite(tensors[name]).all():
+            raise CheckpointError(f"checkpoint {str(path)!r}: tensor {name} contains NaN or inf; a checkpoint holds "
+                                  f"finite weights only")
     return tensors
 
 
 def load_part(path: Path, prefix: str, module: torch.nn.Module, tensors: dict) -> None:
-    """Load ``module``'s state from the tensors named ``prefix...``, checking names, shapes, dtypes and values."""
+    """Load ``module``'s state from the tensors named ``prefix...``, checking names, shapes, dtypes and that the
+    input scales are positive (:func:`read_tensors` checked that every value is finite)."""
     part = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
     expected = module.state_dict()
     missing = sorted(k for k in set(expected) - set(part) if prefix + k not in OPTIONAL_TENSORS)
@@ -214,8 +241,6 @@ def load_part(path: Path, prefix: str, module: torch.nn.Module, tensors: dict) -
             raise CheckpointError(f"checkpoint {str(path)!r}: {prefix}{k} has shape {tuple(v.shape)}, expected {want}")
         if v.dtype != expected[k].dtype:
             raise CheckpointError(f"checkpoint {str(path)!r}: {prefix}{k} has dtype {v.dtype}, expected {expected[k].dtype}")
-        if not torch.isfinite(v).all():
-            raise CheckpointError(f"checkpoint {str(path)!r}: {prefix}{k} contains NaN or inf")
     if "e_scale" in part and not (part["e_scale"] > 0).all() or "x_scale" in part and not (part["x_scale"] > 0).all():
         raise CheckpointError(f"checkpoint {str(path)!r}: {prefix}e_scale/x_scale must be positive")
     module.load_state_dict({**expected, **part})

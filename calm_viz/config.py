@@ -49,11 +49,11 @@ def digit_count(n: int) -> int:
     return max(1, digits - (10 ** (digits - 1) > abs(n)))
 
 
-def _shown(value) -> str:
+def show_value(value) -> str:
     """``value`` as an error message shows it: its repr up to SHOWN_CHARS, a long integer by its length."""
     if isinstance(value, int) and not isinstance(value, bool) and abs(value) >= 10 ** (SHOWN_CHARS - 1):
         return f"a {digit_count(value)}-digit number"
-    return repr(value)[:SHOWN_CHARS]
+    return " ".join(repr(value).split())[:SHOWN_CHARS]
 
 
 def check_type(name: str, value, kind: type):
@@ -99,7 +99,7 @@ class Bound:
         """``value`` if it is in bounds (ints accepted for floats, as floats; numpy and torch scalars as the
         Python numbers they hold, :func:`plain`); ValueError naming ``name``."""
         value = plain(value)
-        shown = _shown(value)
+        shown = show_value(value)
         if self.kind is bool:
             if not isinstance(value, bool):
                 raise self.fail(name, shown)
@@ -114,7 +114,7 @@ class Bound:
             try:
                 value = float(value)
             except OverflowError:  # an int beyond float64
-                raise self.fail(name, _shown(value)) from None
+                raise self.fail(name, show_value(value)) from None
             if not math.isfinite(value):
                 raise self.fail(name, shown)
         low_ok = self.lo is None or (value > self.lo if self.lo_open else value >= self.lo)

@@ -20,9 +20,9 @@ import numpy as np
 import torch
 from scipy.special import stdtrit
 
-from .config import POSITIVE_INT
+from .config import LAM, POSITIVE_INT, SEED, UNIT, Bound, check_type
 from .policies import PeriodicScheduler, ThresholdScheduler
-from .rollout import Draws, Record, draw, simulate
+from .rollout import FLAG, Draws, Record, draw, simulate
 from .scenarios import Scenario
 
 EVAL_DISCOUNT = 0.9999
@@ -84,6 +84,11 @@ class Costs:
     def of(cls, record: Record, k: int = 1, values=None, discount: float = EVAL_DISCOUNT,
            seed: int | None = None) -> "Costs":
         """Split a record of K blocks of consecutive episodes (K policies on tiled draws)."""
+        check_type("record", record, Record)
+        k = Bound(int, 1, record.episodes).check("k", k)
+        if record.episodes % k:
+            raise ValueError(f"k must divide the record's {record.episodes} episodes, got {k}")
+        discount = UNIT.check("discount", discount)
         n = record.episodes // k
         per = lambda v: v.numpy().reshape(k, n)  # noqa: E731
         err_t = record.error.reshape(record.horizon, k, n)
@@ -108,17 +113,21 @@ class Costs:
                      None if self.values is None else self.values[sl], self.seed, self.horizon, self.discount)
 
     def costs(self, lam: float) -> np.ndarray:
-        """(K, N) J of every episode at price ``lam``."""
-        return self.error + lam * self.sent
+        """(K, N) J of every episode at price ``lam`` (a number in 0..LAM_MAX)."""
+        return self.error + LAM.check("lam", lam) * self.sent
 
     def summary(self, lam: float, i: int = 0) -> dict:
         """The headline numbers of policy ``i`` at ``lam`` (floats, JSON-ready)."""
+        i = self._index("i", i)
         cost_mean, cost_ci = mean_ci(self.costs(lam)[i])
         tx_mean, tx_ci = mean_ci(self.transmissions[i])
-        return {"lam": float(lam), "cost_mean": cost_mean, "cost_ci95": cost_ci, "transmissions_mean": tx_mean,
+        return {"lam": LAM.check("lam", lam), "cost_mean": cost_mean, "cost_ci95": cost_ci, "transmissions_mean": tx_mean,
                 "transmissions_ci95": tx_ci, "error_per_step": float(self.error_per_step[i]),
                 "transmission_rate": float(self.transmission_rate[i]), "diverged_episodes": int(self.diverged[i]),
                 "episodes": self.episodes, "seed": self.seed, "horizon": self.horizon, "discount": self.discount}
+
+    def _index(self, name: str, i) -> int:
+        return Bound(int, 0, len(self) - 1).check(name, i)
 
     def front(self, lam: float) -> dict:
         """Arrays over the K policies at ``lam``: value, cost_mean, cost_ci95, transmissions_mean, ..."""
@@ -136,9 +145,10 @@ class Costs:
     def paired(self, lam: float, other: "Costs", i: int = 0, j: int = 0) -> dict:
         """Per-episode difference J(self[i]) - J(other[j]) at ``lam`` on the same episodes: its mean,
         CONFIDENCE half-width and the ratio of means."""
+        check_type("other", other, Costs)
         if other.episodes != self.episodes or other.seed != self.seed:
             raise ValueError("paired comparison needs the same episodes (same seed and count)")
-        a, b = self.costs(lam)[i], other.costs(lam)[j]
+        a, b = self.costs(lam)[self._index("i", i)], other.costs(lam)[other._index("j", j)]
         mean, half = mean_ci(a - b)
         return {"diff_mean": mean, "diff_ci95": half, "ratio": float(a.mean() / b.mean()) if b.mean() else math.nan}
 
@@ -157,17 +167,16 @@ def summarize(record: Record, lam: float, discount: float = EVAL_DISCOUNT) -> di
     return Costs.of(record, discount=discount).summary(lam)
 
 
-def _check_discount(discount) -> None:
-    if isinstance(discount, bool) or not (isinstance(discount, (int, float)) and 0.0 < discount <= 1.0):
-        raise ValueError(f"discount must be a number in (0, 1], got {discount!r}")
-
-
 def measure(scenario: Scenario, scheduler, estimator, *, episodes: int = 200, seed: int = 0,
             horizon: int = EVAL_HORIZON, discount: float = EVAL_DISCOUNT, sample: bool = False,
             draws: Draws | None = None) -> tuple[Costs, Record]:
-    """Simulate seeded episodes; their :class:`Costs` (price them at any lambda) and the record."""
-    _check_discount(discount)
-    draws = draws if draws is not None else draw(scenario, episodes, horizon, seed)
+    """Simulate seeded episodes; their :class:`Costs` (price them at any lambda) and the record.
+
+    ``episodes`` in 1..65536, ``horizon`` in 1..10000, ``seed`` in 0..SEED_MAX, ``discount`` in (0, 1]
+    (numpy and torch scalars too); ``draws`` replaces the three."""
+    discount = UNIT.check("discount", discount)
+    if draws is None:
+        draws = draw(scenario, episodes, horizon, SEED.check("seed", seed))
     with torch.inference_mode():
         record = simulate(scenario, scheduler, estimator, draws, sample=sample)
     return Costs.of(record, discount=discount, seed=draws.seed), record

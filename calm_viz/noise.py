@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 
 import torch
 
+from .config import digit_count, from_array_library
+
 WEIGHT_TOL = 1e-6
 """How far the weights may sum from 1 before they are rejected (use ``normalized`` in GUIs)."""
 SYMMETRY_RTOL = 1e-9
@@ -28,25 +30,31 @@ COV_MAX = 1e16
 
 
 def _nested(value, name: str, depth: int = 0):
-    """Nested lists of numbers -> nested lists of floats, checked without recursion beyond 3 levels,
-    without booleans and without numbers float64 cannot hold (a 400-digit integer)."""
+    """Nested lists of numbers (numpy and torch arrays and scalars among them) -> nested lists of
+    floats, checked without recursion beyond 3 levels, without booleans and without numbers float64
+    cannot hold (a 400-digit integer)."""
+    longest = max(MAX_MODES, MAX_DIM)
+    if from_array_library(value):
+        if any(d > longest for d in getattr(value, "shape", ())):
+            raise ValueError(f"GaussianMixture.{name} has shape {tuple(value.shape)}; at most {MAX_MODES} modes "
+                             f"of {MAX_DIM} dimensions")
+        value = value.tolist()  # an array as lists, a scalar as its number
     if isinstance(value, (list, tuple)):
         if depth >= 3:
             raise ValueError(f"GaussianMixture.{name} is nested too deeply (at most 3 levels of lists)")
-        if len(value) > max(MAX_MODES, MAX_DIM):
+        if len(value) > longest:
             raise ValueError(f"GaussianMixture.{name} has {len(value)} entries in one list; at most "
-                             f"{max(MAX_MODES, MAX_DIM)} (MAX_MODES {MAX_MODES}, MAX_DIM {MAX_DIM})")
+                             f"{longest} (MAX_MODES {MAX_MODES}, MAX_DIM {MAX_DIM})")
         return [_nested(v, name, depth + 1) for v in value]
     if isinstance(value, bool) or value is None:
         raise ValueError(f"GaussianMixture.{name} must be numeric, got {value!r}"
                          f"{' (booleans are not weights)' if isinstance(value, bool) else ''}")
-    if isinstance(value, (int, float)) or type(value).__module__ == "numpy" and hasattr(value, "dtype") \
-            and getattr(value.dtype, "kind", "") in "iuf":
+    if isinstance(value, (int, float)):
         try:
             return float(value)
         except OverflowError:
             raise ValueError(f"GaussianMixture.{name} holds a number too large for float64 "
-                             f"({len(str(value))} digits)") from None
+                             f"({digit_count(value)} digits)") from None
     raise ValueError(f"GaussianMixture.{name} must be numeric, got {type(value).__name__} {str(value)[:40]!r}")
 
 
@@ -58,10 +66,6 @@ def _as_tensor(value, name: str) -> torch.Tensor:
             raise ValueError(f"GaussianMixture.{name} has shape {tuple(value.shape)}; at most {MAX_MODES} modes "
                              f"of {MAX_DIM} dimensions")
         return value.detach().to(torch.float64)
-    if type(value).__module__ == "numpy" and hasattr(value, "tolist"):
-        if getattr(getattr(value, "dtype", None), "kind", "f") not in "iuf":
-            raise ValueError(f"GaussianMixture.{name} must be numeric (real), got dtype {value.dtype}")
-        value = value.tolist()
     nested = _nested(value, name)
     try:
         return torch.as_tensor(nested, dtype=torch.float64)
@@ -204,6 +208,16 @@ class GaussianMixture:
             if key not in d:
                 raise ValueError(f"GaussianMixture is missing the field {key!r}")
         return cls(d["weights"], d["means"], d["covs"])
+
+
+def check_noise(owner: str, noise, system) -> GaussianMixture:
+    """``noise`` if it is a GaussianMixture of ``system``'s dimension; TypeError or ValueError naming ``owner``."""
+    if not isinstance(noise, GaussianMixture):
+        raise TypeError(f"{owner}: noise must be a GaussianMixture, got {type(noise).__name__}")
+    if noise.dim != system.dim:
+        raise ValueError(f"{owner}: noise dimension {noise.dim} does not match system {system.name!r} "
+                         f"dimension {system.dim}")
+    return noise
 
 
 def diag(*values: float) -> list[list[float]]:

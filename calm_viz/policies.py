@@ -22,9 +22,9 @@ from typing import TYPE_CHECKING, Protocol, runtime_checkable
 import torch
 from torch import nn
 
-from .config import ESTIMATOR_INPUTS
-from .noise import GaussianMixture
-from .systems import System
+from .config import ESTIMATOR_INPUTS, HIDDEN, LAYERS, Bound, check_type, from_array_library, plain, show_value
+from .noise import GaussianMixture, check_noise
+from .systems import DIM, System
 
 if TYPE_CHECKING:  # a pair records its scenario; the scenarios module builds on this one
     from .scenarios import Scenario
@@ -74,17 +74,26 @@ TAU_MAX = 1e30
 """The largest threshold ``tau`` (squared error; float32 holds it with room to spare)."""
 
 
+STANDARD_INTS = (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)
+"""Integer dtypes torch computes with everywhere; wider unsigned ones (numpy's uint32) go through Python ints."""
+
+
 def _number_tensor(value, name: str) -> torch.Tensor:
-    """``value`` (a number, a list or a tensor of numbers, not booleans) as a tensor, or ValueError."""
+    """``value`` (a number, a list or a tensor of numbers, numpy and torch ones too, not booleans) as a
+    tensor, or ValueError naming ``name``."""
+    value = plain(value)
     if isinstance(value, bool) or (isinstance(value, torch.Tensor) and value.dtype == torch.bool):
-        raise ValueError(f"{name} must be a number, got {value!r}")
+        raise ValueError(f"{name} must be a number, got {show_value(value)}")
     try:
         t = torch.as_tensor(value)
+        if t.dtype == torch.float32 and not from_array_library(value):  # Python floats: keep float64's precision
+            t = torch.as_tensor(value, dtype=torch.float64)
+        if not (t.is_floating_point() or t.is_complex() or t.dtype == torch.bool or t.dtype in STANDARD_INTS):
+            t = torch.as_tensor(t.tolist())
     except (TypeError, ValueError, RuntimeError, OverflowError) as exc:
-        raise ValueError(f"{name} must be a number, got {value!r} ({exc})") from None
-    if t.dtype == torch.bool or t.is_complex() or not (t.is_floating_point() or t.dtype in
-                                                        (torch.int8, torch.int16, torch.int32, torch.int64, torch.uint8)):
-        raise ValueError(f"{name} must be a number, got {value!r}")
+        raise ValueError(f"{name} must be a number, got {show_value(value)} ({str(exc)[:100]})") from None
+    if t.dtype == torch.bool or t.is_complex() or not (t.is_floating_point() or t.dtype in STANDARD_INTS):
+        raise ValueError(f"{name} must be a number, got {show_value(value)}")
     if t.ndim > 1 or t.numel() == 0:
         raise ValueError(f"{name} must be a number or a 1-D list of numbers, got shape {tuple(t.shape)}")
     return t
@@ -165,6 +174,22 @@ THRESHOLD_SHARPNESS = 4.0
 """A scheduler started from a threshold tau has logit THRESHOLD_SHARPNESS at ||e||^2 = 2 tau."""
 
 
+def _sizes(owner: str, dim, hidden, layers) -> tuple[int, int, int]:
+    """A network's (input dimension, width, hidden layers), checked against their bounds."""
+    return (DIM.check(f"{owner}.dim", dim), HIDDEN.check(f"{owner}.hidden", hidden),
+            LAYERS.check(f"{owner}.layers", layers))
+
+
+def _scale(value, dim: int, name: str) -> torch.Tensor:
+    """An input scaling: ``dim`` positive finite numbers (a list, array or tensor), ones if None."""
+    if value is None:
+        return torch.ones(dim)
+    t = _number_tensor(value, name).float()
+    if t.shape != (dim,) or not torch.isfinite(t).all() or (t <= 0).any():
+        raise ValueError(f"{name} must be {dim} positive finite numbers (float32), got {str(value)[:80]}")
+    return t
+
+
 class LearnedScheduler(nn.Module):
     """Bernoulli policy on the lookahead error: ``p = sigmoid(net(e / e_scale) + a ||e||^2 + b)``.
 
@@ -177,10 +202,10 @@ class LearnedScheduler(nn.Module):
 
     def __init__(self, dim: int, hidden: int = 64, layers: int = 2, e_scale=None):
         super().__init__()
-        self.dim, self.hidden, self.layers = dim, hidden, layers
-        self.net = mlp(dim, 1, hidden, layers)
+        self.dim, self.hidden, self.layers = _sizes("LearnedScheduler", dim, hidden, layers)
+        self.net = mlp(self.dim, 1, self.hidden, self.layers)
         self.quad = nn.Parameter(torch.zeros(2))
-        self.register_buffer("e_scale", torch.ones(dim) if e_scale is None else torch.as_tensor(e_scale, dtype=torch.float32))
+        self.register_buffer("e_scale", _scale(e_scale, self.dim, "LearnedScheduler.e_scale"))
 
     def set_threshold(self, tau: float) -> "LearnedScheduler":
         """Become the threshold scheduler ``||e||^2 > tau`` (net output zeroed; tau <= 0: always)."""
@@ -209,7 +234,7 @@ class ZeroMeanEstimator:
     spec = "zero-mean"
 
     def __init__(self, system: System):
-        self.system = system
+        self.system = check_type("ZeroMeanEstimator: system", system, System)
 
     def __call__(self, xhat, aoi):
         return self.system.predict(xhat)
@@ -224,7 +249,8 @@ class LinearEstimator:
     spec = "linear"
 
     def __init__(self, system: System, noise: GaussianMixture):
-        self.system = system
+        self.system = check_type("LinearEstimator: system", system, System)
+        check_noise("LinearEstimator", noise, system)
         self.offset = (system.noise_gain.double() @ noise.mean()).float()
 
     def __call__(self, xhat, aoi):
@@ -252,9 +278,11 @@ BOUND = 3.0
 """The ``bounded`` input saturates at +-BOUND training standard deviations."""
 
 
+INPUTS = Bound(str, choices=ESTIMATOR_INPUTS)
+
+
 def resolve_inputs(inputs: str, system: System) -> str:
-    if inputs not in ESTIMATOR_INPUTS:
-        raise ValueError(f"estimator inputs must be one of {', '.join(ESTIMATOR_INPUTS)}, got {inputs!r}")
+    INPUTS.check("estimator inputs", inputs)
     if inputs == "auto":
         return "age" if system.linear else "bounded"
     return inputs
@@ -275,16 +303,17 @@ class ResidualEstimator(nn.Module):
     def __init__(self, system: System, noise: GaussianMixture, hidden: int = 64, layers: int = 2, x_scale=None,
                  inputs: str = "auto"):
         super().__init__()
-        self.system = system
+        self.system = check_type("ResidualEstimator: system", system, System)
+        check_noise("ResidualEstimator", noise, system)
         self.inputs = resolve_inputs(inputs, system)
-        self.dim, self.hidden, self.layers = system.dim, hidden, layers
+        self.dim, self.hidden, self.layers = _sizes("ResidualEstimator", system.dim, hidden, layers)
         n_x = 0 if self.inputs == "age" else system.dim
-        self.net = mlp(n_x + AOI_ONEHOT + 1, system.dim, hidden, layers)
+        self.net = mlp(n_x + AOI_ONEHOT + 1, system.dim, self.hidden, self.layers)
         nn.init.zeros_(self.net[-1].weight)
         nn.init.zeros_(self.net[-1].bias)
         self.age_offset = nn.Parameter(torch.zeros(AOI_CAP + 1, system.dim))
         self.register_buffer("offset", (system.noise_gain.double() @ noise.mean()).float())
-        self.register_buffer("x_scale", torch.ones(system.dim) if x_scale is None else torch.as_tensor(x_scale, dtype=torch.float32))
+        self.register_buffer("x_scale", _scale(x_scale, system.dim, "ResidualEstimator.x_scale"))
         self.register_buffer("x_seen", torch.zeros(system.dim))
         """Largest |xhat| per coordinate met in training (to flag extrapolation at evaluation)."""
         self.register_buffer("aoi_basis", aoi_features(torch.arange(AOI_CAP + 1)), persistent=False)
@@ -322,8 +351,13 @@ class OffsetEstimator:
     spec = "offset"
 
     def __init__(self, system: System, offsets):
-        self.system = system
-        self.offsets = torch.as_tensor(offsets, dtype=torch.float32)
+        self.system = check_type("OffsetEstimator: system", system, System)
+        try:
+            self.offsets = torch.as_tensor(offsets, dtype=torch.float32)
+        except (TypeError, ValueError, RuntimeError, OverflowError) as exc:
+            raise ValueError(f"offsets must be an array of numbers ({str(exc)[:100]})") from None
+        if not torch.isfinite(self.offsets).all():
+            raise ValueError("offsets must be finite")
         if self.offsets.shape[-2:] != (AOI_CAP + 1, system.dim):
             raise ValueError(f"offsets must have shape (..., {AOI_CAP + 1}, {system.dim}), got {tuple(self.offsets.shape)}")
 

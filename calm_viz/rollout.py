@@ -22,7 +22,7 @@ from dataclasses import dataclass, fields
 
 import torch
 
-from .config import NONNEG_INT, POSITIVE_INT
+from .config import EPISODES, LAM, STATE_VALUES_MAX, STEPS, Bound, check_type
 from .scenarios import X0_RANGE, Scenario
 from .systems import STATE_LIMIT
 
@@ -55,18 +55,36 @@ class Draws:
                      self.u.repeat(1, k), self.seed)
 
 
+GENERATOR_SEED = Bound(int, 0, 2 ** 64 - 1)
+"""The seeds ``torch.Generator.manual_seed`` takes. The public entry points take :data:`calm_viz.config.SEED`;
+the seeds derived from one (``seed + VALIDATION_SEED``) may be larger."""
+
+
 def make_generator(seed: int) -> torch.Generator:
-    return torch.Generator().manual_seed(NONNEG_INT.check("seed", seed))
+    return torch.Generator().manual_seed(GENERATOR_SEED.check("seed", seed))
+
+
+def batch_size(episodes: int, horizon: int, dim: int, *, name: str = "episodes") -> tuple[int, int]:
+    """``(episodes, horizon)`` checked (:data:`EPISODES`, :data:`STEPS`, and at most STATE_VALUES_MAX
+    state values in all), as Python ints; ValueError naming the argument (``name`` for the episodes)."""
+    episodes, horizon = EPISODES.check(name, episodes), STEPS.check("horizon", horizon)
+    if episodes * horizon * dim > STATE_VALUES_MAX:
+        raise ValueError(f"{name} x horizon x state dimension is {episodes:,} x {horizon:,} x {dim} = "
+                         f"{episodes * horizon * dim:,}; at most {STATE_VALUES_MAX:,} in one batch")
+    return episodes, horizon
 
 
 def draw(scenario: Scenario, episodes: int, horizon: int, seed: int | None = None,
          generator: torch.Generator | None = None) -> Draws:
-    """Draw x0, noise, modes and uniforms in a fixed order from ``seed`` (or ``generator``)."""
-    POSITIVE_INT.check("episodes", episodes)
-    POSITIVE_INT.check("horizon", horizon)
-    if generator is None:
-        generator = make_generator(0 if seed is None else seed)
+    """Draw x0, noise, modes and uniforms in a fixed order from ``seed`` (or ``generator``).
+
+    ``episodes`` in 1..65536, ``horizon`` in 1..10000 (numpy and torch integers too), at most
+    STATE_VALUES_MAX state values in all; ``seed`` an integer in 0..2**64 - 1."""
+    check_type("scenario", scenario, Scenario)
     n = scenario.system.dim
+    episodes, horizon = batch_size(episodes, horizon, n)
+    seed = None if seed is None else GENERATOR_SEED.check("seed", seed)
+    generator = make_generator(seed or 0) if generator is None else check_type("generator", generator, torch.Generator)
     x0 = (torch.rand(episodes, n, generator=generator) * 2 - 1) * X0_RANGE
     w, mode = scenario.noise.sample((horizon, episodes), generator)
     u = torch.rand(horizon, episodes, generator=generator)
@@ -108,7 +126,7 @@ class Record:
 
     def cost(self, lam: float) -> torch.Tensor:
         """(T, N) per-step cost ``||x_t - xhat_t||^2 + lam * delta_t`` (step 3)."""
-        return self.error + lam * self.delta
+        return self.error + LAM.check("lam", lam) * self.delta
 
     def episode(self, i: int) -> "Record":
         """One episode as a record with N = 1."""
@@ -128,7 +146,7 @@ def advance(system, estimator, x: torch.Tensor, post: torch.Tensor, aoi: torch.T
     """Step 4: ``x_{t+1} = f(x_t, w_t)``, ``xhat_{t+1} = estimator(xhat_t, aoi)``; clamped where the
     system may diverge. Returns (x_next, xhat_next, aoi + 1)."""
     x = system.step(x, w)
-    xhat = estimator(post, aoi)
+    xhat = _returned(estimator(post, aoi), post.shape, "estimator")
     if system.may_diverge:
         x = _clamp(x)
         xhat = _clamp(xhat)
@@ -139,6 +157,32 @@ def _clamp(v: torch.Tensor) -> torch.Tensor:
     return torch.nan_to_num(v, nan=STATE_LIMIT, posinf=STATE_LIMIT, neginf=-STATE_LIMIT).clamp(-STATE_LIMIT, STATE_LIMIT)
 
 
+FLAG = Bound(bool)
+
+
+def check_policies(scenario: Scenario, scheduler, estimator) -> None:
+    """TypeError unless ``scenario`` is a Scenario, ``scheduler`` has ``transmit_prob`` and
+    ``estimator`` is callable (the protocols of :mod:`calm_viz.policies`)."""
+    check_type("scenario", scenario, Scenario)
+    if not callable(getattr(scheduler, "transmit_prob", None)):
+        raise TypeError(f"scheduler must have a transmit_prob(e, t, aoi) method, got {type(scheduler).__name__}")
+    if not callable(estimator):
+        raise TypeError(f"estimator must be callable as estimator(xhat, aoi), got {type(estimator).__name__}")
+    n = scenario.system.dim
+    for what, policy in (("scheduler", scheduler), ("estimator", estimator)):
+        dim = getattr(policy, "dim", None) or getattr(getattr(policy, "system", None), "dim", None)
+        if isinstance(dim, int) and dim != n:
+            raise ValueError(f"{what} is for a {dim}-D system, scenario {scenario.name!r} is {n}-D")
+
+
+def _returned(value, shape, what: str) -> torch.Tensor:
+    """``value`` if it is a tensor of ``shape``; else ValueError (a policy broke its protocol)."""
+    if not isinstance(value, torch.Tensor) or value.shape != shape:
+        got = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
+        raise ValueError(f"{what} returned {got}, expected a tensor of shape {tuple(shape)}")
+    return value
+
+
 def simulate(scenario: Scenario, scheduler, estimator, draws: Draws, *, sample: bool = False,
              grad: bool = False) -> Record:
     """Run the batch of episodes in ``draws``; see the module docstring for the step order.
@@ -147,6 +191,9 @@ def simulate(scenario: Scenario, scheduler, estimator, draws: Draws, *, sample: 
     ``sample``: transmit on ``u < p`` (the stochastic policy, used in training) instead of ``p > 0.5``.
     ``grad``: keep the autograd graph through the estimator (for training it by gradient descent).
     """
+    check_policies(scenario, scheduler, estimator)
+    check_type("draws", draws, Draws)
+    sample, grad = FLAG.check("sample", sample), FLAG.check("grad", grad)
     system = scenario.system
     T, N = draws.horizon, draws.episodes
     if draws.x0.shape[1] != system.dim:
@@ -160,7 +207,7 @@ def simulate(scenario: Scenario, scheduler, estimator, draws: Draws, *, sample: 
         for t in range(T):
             e = x - xhat
             with torch.no_grad():  # decisions are never differentiated (the estimator is trained alone)
-                p = scheduler.transmit_prob(e, t, aoi)
+                p = _returned(scheduler.transmit_prob(e, t, aoi), (N,), "scheduler.transmit_prob")
             d = (draws.u[t] < p) if sample else (p > 0.5)
             post, aoi = transmit(x, xhat, aoi, d)
             xs.append(x); priors.append(xhat); posts.append(post); es.append(e)

@@ -16,8 +16,8 @@ from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
 
-from .config import LAM
-from .noise import GaussianMixture
+from .config import LAM, check_type, from_array_library, show_value
+from .noise import GaussianMixture, check_noise
 from .presets import PRESET_NAMES, PRESETS
 from .systems import System, SystemError_, get_system, system_from_spec
 
@@ -49,9 +49,9 @@ class Scenario:
 
     def __post_init__(self):
         object.__setattr__(self, "lam", LAM.check("lam", self.lam))
-        if self.noise.dim != self.system.dim:
-            raise ValueError(f"noise dimension {self.noise.dim} does not match system {self.system.name!r} "
-                             f"dimension {self.system.dim}")
+        check_type("Scenario: name", self.name, str)
+        check_type("Scenario: system", self.system, System)
+        check_noise("Scenario", self.noise, self.system)
         if not self.system_name:
             object.__setattr__(self, "system_name", self.system.name)
         object.__setattr__(self, "_keys", {})
@@ -81,7 +81,9 @@ class Scenario:
         return replace(self, lam=lam)
 
     def with_weights(self, weights) -> "Scenario":
-        w = list(weights)
+        w = weights.tolist() if from_array_library(weights) else weights
+        if not isinstance(w, (list, tuple)):
+            raise ValueError(f"weights must be a list of {self.noise.n_modes} numbers, got {type(weights).__name__}")
         if len(w) != self.noise.n_modes:
             raise ValueError(f"weights: scenario {self.name!r} has {self.noise.n_modes} modes, got {len(w)} weights")
         return replace(self, noise=self.noise.with_weights(w))
@@ -162,15 +164,15 @@ def scenario_names() -> tuple[str, ...]:
 def get_scenario(name: str, *, lam: float | None = None, weights=None, system: str | None = None) -> Scenario:
     """A named preset (or registered user scenario), optionally with lambda, weights or system (e.g.
     ``vdp-literal``, presets only) overridden."""
-    if name in _USER:
+    if isinstance(name, str) and name in _USER:
         if system is not None and system != _USER[name].system_name:
             raise ValueError(f"scenario {name!r} defines its own system; it cannot be replaced by {system!r}")
         scenario = _USER[name] if lam is None else _USER[name].with_lam(lam)
         return scenario if weights is None else scenario.with_weights(weights)
-    if name not in PRESETS:
-        raise ValueError(f"unknown scenario {name!r}; valid: {', '.join(scenario_names())} (or a scenario file)")
+    if not isinstance(name, str) or name not in PRESETS:
+        raise ValueError(f"unknown scenario {show_value(name)}; valid: {', '.join(scenario_names())} (or a scenario file)")
     p = PRESETS[name]
-    sys_name = system or p.system
+    sys_name = p.system if system is None else check_type("system", system, str)
     scenario = Scenario(name, get_system(sys_name), GaussianMixture(p.weights, p.means, p.covs),
                         p.lam if lam is None else lam, p.description, system_name=sys_name)
     return scenario if weights is None else scenario.with_weights(weights)
@@ -201,6 +203,17 @@ def read_scenario_doc(path) -> dict:
     return doc
 
 
+NAME_MAX = 64
+"""A scenario file's name, or a registered environment's, has at most this many characters."""
+
+
+def check_name(field: str, name) -> str:
+    """``name`` if it is 1..NAME_MAX letters, digits, '-', '_' or '.'; else ValueError naming ``field``."""
+    if not isinstance(name, str) or not 1 <= len(name) <= NAME_MAX or not all(c.isalnum() or c in "-_." for c in name):
+        raise ValueError(f"{field} must be 1..{NAME_MAX} letters, digits, '-', '_' or '.', got {repr(name)[:80]}")
+    return name
+
+
 SCENARIO_FIELDS = ("name", "lam", "description", "system", "noise", "conditioned")
 """``conditioned``: the box of the scenario's conditioned pair (read by ``calm-viz train --conditioned``)."""
 
@@ -214,9 +227,7 @@ def scenario_from_doc(doc: dict, source: str = "scenario") -> Scenario:
     for key in ("name", "lam", "system", "noise"):
         if key not in doc:
             raise ValueError(f"{source}: missing field {key!r}")
-    name = doc["name"]
-    if not isinstance(name, str) or not 1 <= len(name) <= 64 or not all(c.isalnum() or c in "-_." for c in name):
-        raise ValueError(f"{source}: name must be 1..64 letters, digits, '-', '_' or '.', got {name!r}")
+    name = check_name(f"{source}: name", doc["name"])
     try:
         with warnings.catch_warnings(record=True) as caught:
             warnings.simplefilter("always")

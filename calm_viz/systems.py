@@ -34,6 +34,8 @@ import numpy as np
 import scipy.linalg
 import torch
 
+from .config import Bound
+
 LQR_DISCOUNT = 0.9999
 """Discount of the LQR cost that closes the controlled benchmarks (paper appendix)."""
 
@@ -45,6 +47,8 @@ STATE_LIMIT = 1e6
 
 MAX_DIM = 64
 """Largest state dimension accepted from a system definition."""
+DIM = Bound(int, 1, MAX_DIM)
+"""A state dimension: of a system, of a network's input, in checkpoint metadata."""
 
 StepFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
 
@@ -84,8 +88,7 @@ class System:
     """The LQR gain K (u = K x) of a controlled linear system, else None."""
 
     def __post_init__(self):
-        if not isinstance(self.dim, int) or not 1 <= self.dim <= MAX_DIM:
-            raise ValueError(f"System.dim must be an integer in 1..{MAX_DIM}, got {self.dim!r}")
+        object.__setattr__(self, "dim", DIM.check("System.dim", self.dim))
         if not self.state_labels:
             object.__setattr__(self, "state_labels", tuple(f"x{i + 1}" for i in range(self.dim)))
         object.__setattr__(self, "spec", json.loads(json.dumps(self.spec)))  # a private copy: never shared

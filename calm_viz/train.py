@@ -25,7 +25,7 @@ from torch import nn
 from torch.distributions import Bernoulli
 
 from .checkpoint import Pair, new_pair
-from .config import VALIDATION_SEED, TrainConfig, get_budget  # noqa: F401 - get_budget re-exported
+from .config import SEED, VALIDATION_SEED, TrainConfig, check_type, get_budget  # noqa: F401 - get_budget re-exported
 from .metrics import discounted_cost, evaluate
 from .policies import AOI_ONEHOT, AlwaysScheduler, ZeroMeanEstimator, aoi_features, forward_linears, mlp
 from .rollout import Record, draw, make_generator, simulate
@@ -356,7 +356,8 @@ def train(scenario: Scenario, config: TrainConfig | None = None, *, seed: int = 
     threshold + linear or offset + threshold. The checkpoint metadata records every start's best
     validation J and which one won (``start``).
     """
-    config = config or get_budget("fast")
+    config = get_budget("fast") if config is None else check_type("config", config, TrainConfig)
+    seed = _check_run(scenario, seed, init, callback, stop)
     if init is not None:
         return Trainer(scenario, config, seed, init).run(callback, stop, start="warm start")
     if config.starts == "paper":
@@ -393,6 +394,18 @@ def train(scenario: Scenario, config: TrainConfig | None = None, *, seed: int = 
     status = "stopped" if any(r[2].status == "stopped" for r in results) else best.status
     message = best.message or f"best start: {best_name} (validation J {best_J:.4g})"
     return TrainResult(best.pair, history, status, message)
+
+
+def _check_run(scenario, seed, init, callback, stop) -> int:
+    """:func:`train`'s other arguments checked (TypeError or ValueError naming the argument); the seed as an int."""
+    check_type("scenario", scenario, Scenario)
+    if init is not None:
+        check_type("init", init, Pair)
+    if callback is not None and not callable(callback):
+        raise TypeError(f"callback must be callable, got {type(callback).__name__}")
+    if stop is not None and not callable(getattr(stop, "is_set", None)):
+        raise TypeError(f"stop must be a threading.Event, got {type(stop).__name__}")
+    return SEED.check("seed", seed)
 
 
 def _validation_J(trainer: Trainer, pair: Pair) -> float:

@@ -227,3 +227,65 @@ def test_a_format_2_checkpoint_without_its_checksum_is_refused(saved, tmp_path):
     legacy = load_pair(_with_meta(path, tmp_path, lambda d: (d.pop("checksum"), d.update(format=1))))
     e = torch.randn(8, 2)
     assert torch.equal(legacy.scheduler.transmit_prob(e), pair.scheduler.transmit_prob(e))
+
+
+def _rewritten(path, out, *, tensors=None, meta_text=None):
+    """A copy of the checkpoint at ``path`` with some tensors replaced and its checksum recomputed (so
+    the checksum passes: a forgery, not corruption), or with its metadata replaced by ``meta_text``."""
+    from safetensors.torch import load_file, save_file
+    from calm_viz.checkpoint import checksum
+    weights = {**load_file(str(path)), **(tensors or {})}
+    doc = read_meta(path)
+    doc["checksum"] = checksum(weights)
+    save_file(weights, str(out), metadata={"calm_viz": meta_text or json.dumps(doc)})
+    return out
+
+
+@pytest.mark.parametrize("value", [float("nan"), float("inf"), float("-inf")])
+def test_a_forged_checkpoint_with_non_finite_weights_is_refused_in_one_line(saved, tmp_path, value):
+    from safetensors.torch import load_file
+    _, _, path = saved
+    for name in ("scheduler.net.0.weight", "estimator.age_offset", "estimator.x_seen"):
+        t = load_file(str(path))[name].clone()
+        t.view(-1)[1] = value
+        bad = _rewritten(path, tmp_path / "forged.safetensors", tensors={name: t})
+        with pytest.raises(CheckpointError) as exc:
+            load_pair(bad)
+        assert f"tensor {name} contains NaN or inf" in str(exc.value) and "\n" not in str(exc.value)
+
+
+@pytest.mark.parametrize("field, literal", [("metrics.cost_mean", "NaN"), ("seed", "Infinity"),
+                                            ("scenario.lam", "-Infinity"), ("scenario.noise.means[1][0]", "1e400"),
+                                            ("networks.dim", "NaN")])
+def test_non_finite_metadata_values_are_refused_in_one_line(saved, tmp_path, field, literal):
+    """json.loads reads NaN, Infinity and 1e400 as floats that are not finite: anywhere in the document,
+    a free-form field (metrics) as much as a field the loader reads, they are refused by name."""
+    _, _, path = saved
+    doc = read_meta(path)
+    *parents, last = field.replace("[", ".").replace("]", "").split(".")
+    node = doc
+    for key in parents:
+        node = node[int(key)] if key.isdigit() else node[key]
+    node[int(last) if last.isdigit() else last] = "@@"
+    bad = _rewritten(path, tmp_path / "forged.safetensors", meta_text=json.dumps(doc).replace('"@@"', literal))
+    for load in (load_pair, read_meta):
+        with pytest.raises(CheckpointError) as exc:
+            load(bad)
+        assert f"metadata field {field} is" in str(exc.value) and "finite numbers only" in str(exc.value)
+        assert "\n" not in str(exc.value)
+    assert load_pair(_rewritten(path, tmp_path / "fine.safetensors")).meta["seed"] == 3  # the rewrite alone loads
+
+
+def test_a_conditioned_checkpoint_with_non_finite_weights_is_refused(tmp_path):
+    from safetensors.torch import load_file
+    from calm_viz.conditioned import Box, ConditionedPair, save_conditioned
+    from calm_viz.baselines import start_offsets
+    s = get_scenario("pendulum-2mode")
+    pair = ConditionedPair(s, Box.full((0.5, 50.0), 2), start_offsets(s)[0], hidden=8, layers=1, head_hidden=8)
+    path = save_conditioned(pair, tmp_path / "c.safetensors")
+    name = sorted(load_file(str(path)))[0]
+    t = load_file(str(path))[name].clone()
+    t.view(-1)[0] = float("nan")
+    with pytest.raises(CheckpointError, match=f"tensor {name} contains NaN or inf"):
+        load_pair(_rewritten(path, tmp_path / "forged.safetensors", tensors={name: t}))
+    assert load_pair(_rewritten(path, tmp_path / "fine.safetensors")).scenario.matches(s)

@@ -122,6 +122,8 @@ def test_bound_takes_numpy_and_torch_scalars_as_the_numbers_they_hold():
         with pytest.raises(ValueError, match=rf"episodes must be an integer in 1\.\.10, got {re.escape(shown)}"):
             episodes.check("episodes", value)
     assert Bound(str).check("s", np.str_("a")) == "a" and plain(np.str_("a")) == "a"
+    with pytest.raises(ValueError, match=r"^x must be an integer in 1\.\.10, got array\(\[\[0\], \[0\]\]\)$"):
+        episodes.check("x", np.zeros((2, 1), int))  # numpy's repr spans lines: the message does not
 
 
 def test_bound_names_the_field_for_integers_beyond_float64_and_beyond_str():

@@ -25,39 +25,12 @@ from calm_viz.checkpoint import CheckpointError, load_pair, new_pair, save_pair
 from calm_viz.cli import main
 from calm_viz.noise import COV_MAX, MAX_DIM, MAX_MODES, MEAN_MAX, GaussianMixture, diag
 from calm_viz.scenarios import PRESET_NAMES, Scenario, get_scenario
+from fuzzing import CASE_LIMIT_S, Hang, one_line, time_limit
 
 SAMPLE = {"cli": 16, "mixture": 300, "scenario": 120, "checkpoint": 45}
 """Cases per generator in the default run (a few seconds in all)."""
 FULL = 1000
 """Cases per generator with ``-m slow``."""
-CASE_LIMIT_S = 20.0
-"""Per-case time limit: a case running longer counts as a hang."""
-
-
-class Hang(BaseException):
-    """Raised by the per-case alarm (a BaseException, so code under test cannot swallow it)."""
-
-
-@contextlib.contextmanager
-def time_limit(seconds: float):
-    """SIGALRM after ``seconds``; restores any alarm already set (pytest-timeout uses one)."""
-    def fire(signum, frame):
-        raise Hang(f"no result within {seconds:g} s")
-    prev_handler = signal.signal(signal.SIGALRM, fire)
-    prev_delay, prev_interval = signal.getitimer(signal.ITIMER_REAL)
-    t0 = time.monotonic()
-    signal.setitimer(signal.ITIMER_REAL, seconds)
-    try:
-        yield
-    finally:
-        signal.setitimer(signal.ITIMER_REAL, 0)
-        signal.signal(signal.SIGALRM, prev_handler)
-        if prev_delay:
-            signal.setitimer(signal.ITIMER_REAL, max(1e-3, prev_delay - (time.monotonic() - t0)), prev_interval)
-
-
-def one_line(text: str) -> bool:
-    return bool(text) and "\n" not in text.strip() and "Traceback" not in text and len(text) < 2000
 
 
 class Failures:

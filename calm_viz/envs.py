@@ -7,7 +7,10 @@ agent's episodes are the same MDP CALM's PPO and the baselines are evaluated on.
 
 * **Observation**: the lookahead error ``e_t = x_t - xhat_t`` (n,), float32; with ``aoi=True`` the age
   of information before the decision (``t - t_last``) is appended as one more coordinate.
-* **Action**: 0 silent, 1 transmit (``Discrete(2)``; ``MultiDiscrete([2] * N)`` for the vector env).
+* **Action**: 0 silent, 1 transmit (``Discrete(2)``; ``MultiDiscrete([2] * N)`` for the vector env),
+  as integers or booleans (numpy and torch ones too). As Gymnasium's own environments do, an action
+  outside the action space (2, -1, NaN, a float, a string, the wrong shape) is a ValueError naming the
+  space, and the episode does not move (:func:`decisions`).
 * **Reward**: ``-(||x_t - xhat_t||^2 + lam * delta_t) / reward_scale`` (float64): the step cost the
   rollout core charges (:attr:`Record.error` plus lambda per transmission, priced in float64 as
   :class:`calm_viz.metrics.Costs` does), divided by ``reward_scale``. The default scale is ``max(lam, 1e-3)``
@@ -18,10 +21,13 @@ agent's episodes are the same MDP CALM's PPO and the baselines are evaluated on.
 * **Seeding**: ``reset(seed=s)`` draws the episodes with ``draw(scenario, N, horizon, seed=s)``: the
   vector env's first batch after ``reset(seed=s)`` is exactly the episodes that
   ``metrics.evaluate(..., episodes=N, seed=s)`` runs every baseline on, so results are paired.
-  Later batches (autoreset, or ``reset()`` without a seed) continue the same generator.
+  Later batches (autoreset, or ``reset()`` without a seed) continue the same generator. A seed is an
+  integer (numpy and torch integers too) in 0..2**64 - 1, or None; ``1.5`` or ``"0"`` is a ValueError.
+* **Sizes**: ``horizon`` in 1..10000, ``num_envs`` in 1..65536, and at most
+  :data:`~calm_viz.config.STATE_VALUES_MAX` state values per batch (:func:`calm_viz.rollout.batch_size`).
 
 Classes: :class:`SchedulingVectorEnv` (N episodes as one batch, next-step autoreset),
-:class:`SchedulingEnv` (one episode; passes ``gymnasium.utils.env_checker.check_env``), and
+:class:`SchedulingEnv` (one episode; passes Gymnasium's and Stable-Baselines3's ``check_env``), and
 :func:`sb3_vec_env` (the batch as a Stable-Baselines3 ``VecEnv``). Importing this module registers
 ``calm_viz/<preset>-v0`` for every paper preset::
 
@@ -30,6 +36,10 @@ Classes: :class:`SchedulingVectorEnv` (N episodes as one batch, next-step autore
     envs = gym.make_vec("calm_viz.envs:calm_viz/pendulum-2mode-v0", num_envs=256,
                         vectorization_mode="vector_entry_point")         # one batched rollout
     calm_viz.envs.register_scenario(my_scenario, "my-scenario")         # -> "calm_viz/my-scenario-v0"
+
+``register_scenario`` refuses an empty or malformed name and an id already registered (a preset's
+among them) unless ``force=True``. The SB3 adapter enforces SB3's call order: ``step_wait`` without a
+pending ``step_async``, or a second ``step_async``, is a RuntimeError.
 
 :func:`as_scheduler` wraps any agent's ``obs -> action`` function as a scheduler, so
 ``metrics.evaluate`` (and every front) can run it beside the baselines.
@@ -44,9 +54,9 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
-from .config import POSITIVE, POSITIVE_INT
-from .rollout import Draws, advance, draw, make_generator, transmit
-from .scenarios import PRESET_NAMES, Scenario, get_scenario
+from .config import POSITIVE, show_value
+from .rollout import FLAG, GENERATOR_SEED, Draws, advance, batch_size, draw, make_generator, transmit
+from .scenarios import PRESET_NAMES, Scenario, check_name, get_scenario
 from .systems import STATE_LIMIT
 
 DEFAULT_HORIZON = 500
@@ -86,12 +96,17 @@ class SchedulingBatch:
                  reward_scale: float | None = None):
         self.scenario = _scenario(scenario)
         self.estimator = _estimator(estimator, self.scenario)
-        self.horizon, self.observe_aoi = POSITIVE_INT.check("horizon", horizon), bool(aoi)
+        self.dim = self.scenario.system.dim
+        self.horizon = batch_size(1, horizon, self.dim)[1]
+        self.observe_aoi = FLAG.check("aoi", aoi)
         self.lam = self.scenario.lam
         self.reward_scale = POSITIVE.check("reward_scale", max(self.lam, 1e-3) if reward_scale is None else reward_scale)
-        self.dim = self.scenario.system.dim
         self.obs_dim = self.dim + int(self.observe_aoi)
         self.draws: Draws | None = None
+
+    def check_num_envs(self, num_envs) -> int:
+        """``num_envs`` checked with this batch's horizon and dimension (:func:`calm_viz.rollout.batch_size`)."""
+        return batch_size(num_envs, self.horizon, self.dim, name="num_envs")[0]
 
     def space(self) -> spaces.Box:
         return _obs_space(self.dim, self.observe_aoi, self.horizon)
@@ -141,6 +156,34 @@ def _obs_space(dim: int, aoi: bool = False, horizon: int = DEFAULT_HORIZON) -> s
     return spaces.Box(low, high, dtype=np.float32)
 
 
+def _space_name(space: spaces.Space) -> str:
+    return f"MultiDiscrete([2] * {space.shape[0]})" if isinstance(space, spaces.MultiDiscrete) else str(space)
+
+
+def decisions(space: spaces.Space, actions) -> torch.Tensor:
+    """``actions`` (a number, list, numpy array or tensor) as bool decisions if they are in ``space``
+    (``Discrete(2)`` or ``MultiDiscrete([2] * N)``): integers or booleans of the space's shape, each 0
+    (silent) or 1 (transmit). Anything else is a ValueError naming the space, as Gymnasium's own
+    environments refuse an action outside their ``action_space``."""
+    try:
+        a = np.asarray(actions.detach().cpu() if isinstance(actions, torch.Tensor) else actions)
+    except (TypeError, ValueError, RuntimeError):
+        a = None
+    if a is None or a.dtype.kind not in "biu" or a.shape != space.shape or not ((a == 0) | (a == 1)).all():
+        what = f"{space.shape[0]} integers or booleans" if space.shape else "one integer or boolean"
+        raise ValueError(f"action must be in the action space {_space_name(space)} ({what}: 0 silent, 1 transmit), "
+                         f"got {show_value(actions)}")
+    return torch.as_tensor(a.astype(bool).reshape(-1))
+
+
+def _seed(seed) -> int | None:
+    """A reset's seed: None or an integer (numpy and torch integers too) in 0..2**64 - 1, as Gymnasium takes them."""
+    if isinstance(seed, (list, tuple)):
+        raise ValueError("the batch is seeded as a whole (common random numbers): give one int seed, "
+                         "not one per episode")
+    return None if seed is None else GENERATOR_SEED.check("seed", seed)
+
+
 class _OnBatch:
     """What both Gymnasium wrappers read from their :class:`SchedulingBatch`."""
 
@@ -162,9 +205,8 @@ class SchedulingVectorEnv(_OnBatch, gym.vector.VectorEnv):
 
     def __init__(self, scenario="pendulum-2mode", estimator="linear", num_envs: int = 64, *,
                  horizon: int = DEFAULT_HORIZON, aoi: bool = False, reward_scale: float | None = None):
-        POSITIVE_INT.check("num_envs", num_envs)
         self.batch = SchedulingBatch(scenario, estimator, horizon=horizon, aoi=aoi, reward_scale=reward_scale)
-        self.num_envs = num_envs
+        self.num_envs = num_envs = self.batch.check_num_envs(num_envs)
         self.single_observation_space = self.batch.space()
         self.single_action_space = spaces.Discrete(2)
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, num_envs)
@@ -180,21 +222,19 @@ class SchedulingVectorEnv(_OnBatch, gym.vector.VectorEnv):
         return self.batch.start(draws).numpy()
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
-        if isinstance(seed, (list, tuple)):
-            raise ValueError("the batch is seeded as a whole (common random numbers): give one int seed, "
-                             "not one per episode")
+        seed = _seed(seed)
         if seed is not None:
-            self._gen = make_generator(int(seed))
+            self._gen = make_generator(seed)
         self._autoreset = False
         return self._new_batch(), {}
 
     def step(self, actions):
         n = self.num_envs
+        d = decisions(self.action_space, actions)
         if self._autoreset:
             self._autoreset = False
             zeros = np.zeros(n, dtype=bool)
             return self._new_batch(), np.zeros(n), zeros, zeros.copy(), {}
-        d = torch.as_tensor(np.asarray(actions).reshape(n) != 0)
         obs, cost, error = self.batch.step(d)
         done = self.batch.t >= self.batch.horizon
         self._autoreset = done
@@ -217,19 +257,17 @@ class SchedulingEnv(_OnBatch, gym.Env):
         self._gen: torch.Generator | None = None
 
     def reset(self, *, seed: int | None = None, options: dict | None = None):
+        seed = _seed(seed)
         super().reset(seed=seed)
         if seed is not None:
-            self._gen = make_generator(int(seed))
+            self._gen = make_generator(seed)
         elif self._gen is None:
             self._gen = make_generator(int(self.np_random.integers(2**31)))
         draws = draw(self.batch.scenario, 1, self.batch.horizon, generator=self._gen)
         return self.batch.start(draws)[0].numpy(), {"aoi": 0}
 
     def step(self, action):
-        if not self.action_space.contains(action):
-            raise ValueError(f"action must be 0 (silent) or 1 (transmit), got {action!r}")
-        d = torch.tensor([int(action) == 1])
-        obs, cost, error = self.batch.step(d)
+        obs, cost, error = self.batch.step(decisions(self.action_space, action))
         truncated = self.batch.t >= self.batch.horizon
         return (obs[0].numpy(), float(self.batch.reward(cost)[0]), False, truncated,
                 {"error": float(error[0]), "aoi": int(self.batch.aoi[0])})
@@ -243,17 +281,20 @@ class AgentScheduler:
     spec = "agent"
 
     def __init__(self, predict: Callable[[np.ndarray], Any], aoi: bool = False):
-        self.predict, self.aoi = predict, aoi
+        if not callable(predict):
+            raise TypeError(f"agent must be a callable obs -> actions or a model with predict(), got {type(predict).__name__}")
+        self.predict, self.aoi = predict, FLAG.check("aoi", aoi)
 
     def transmit_prob(self, e, t, aoi):
         obs = torch.cat((e, aoi.unsqueeze(-1).float()), -1) if self.aoi else e
-        actions = np.asarray(self.predict(obs.numpy().astype(np.float32, copy=False))).reshape(-1)
-        return torch.as_tensor(actions != 0, dtype=torch.float32)
+        actions = self.predict(obs.numpy().astype(np.float32, copy=False))
+        return decisions(spaces.MultiDiscrete([2] * e.shape[0]), actions).float()
 
 
 def as_scheduler(agent, aoi: bool = False) -> AgentScheduler:
-    """A scheduler from a callable ``obs -> actions`` or from an SB3 model (greedy: ``deterministic=True``)."""
-    if hasattr(agent, "predict") and not callable(getattr(agent, "transmit_prob", None)):
+    """A scheduler from a callable ``obs -> actions`` or from an SB3 model (greedy: ``deterministic=True``).
+    The agent's actions are checked as the vector env checks them (:func:`decisions`)."""
+    if callable(getattr(agent, "predict", None)) and not callable(getattr(agent, "transmit_prob", None)):
         model = agent
         return AgentScheduler(lambda obs: model.predict(obs, deterministic=True)[0], aoi)
     return AgentScheduler(agent, aoi)
@@ -268,25 +309,36 @@ class _SB3Methods:
     def __init__(self, batch: SchedulingBatch, num_envs: int, seed: int):
         self.batch = batch
         self.render_mode = None
-        super().__init__(num_envs, self.batch.space(), spaces.Discrete(2))  # VecEnv.__init__, next in the MRO
+        num_envs = batch.check_num_envs(num_envs)
         self._gen = make_generator(seed)
-        self._actions = None
+        super().__init__(num_envs, self.batch.space(), spaces.Discrete(2))  # VecEnv.__init__, next in the MRO
+        self._space = spaces.MultiDiscrete([2] * num_envs)
+        self._actions: torch.Tensor | None = None
 
     def _new_batch(self):
         return self.batch.start(draw(self.batch.scenario, self.num_envs, self.batch.horizon,
                                      generator=self._gen)).numpy()
 
+    def seed(self, seed: int | None = None):
+        """SB3's ``VecEnv.seed`` (``PPO(..., seed=s)`` calls it), with the seed checked first."""
+        return super().seed(_seed(seed))
+
     def reset(self):
         if self._seeds[0] is not None:  # VecEnv.seed(s), e.g. from PPO(..., seed=s): the batch's seed
-            self._gen = make_generator(int(self._seeds[0]))
+            self._gen = make_generator(self._seeds[0])
         self._reset_seeds()
+        self._actions = None
         return self._new_batch()
 
     def step_async(self, actions):
-        self._actions = actions
+        if self._actions is not None:
+            raise RuntimeError("step_async called twice: call step_wait for the pending step first")
+        self._actions = decisions(self._space, actions)
 
     def step_wait(self):
-        d = torch.as_tensor(np.asarray(self._actions).reshape(self.num_envs) != 0)
+        if self._actions is None:
+            raise RuntimeError("step_wait called without step_async: give the actions with step_async first")
+        d, self._actions = self._actions, None
         obs, cost, _ = self.batch.step(d)
         obs = obs.numpy()
         rewards = self.batch.reward(cost).astype(np.float32)
@@ -348,12 +400,17 @@ def env_id(name: str) -> str:
 
 
 def register_scenario(scenario, name: str | None = None, *, estimator="linear", horizon: int = DEFAULT_HORIZON,
-                      **kwargs) -> str:
+                      force: bool = False, **kwargs) -> str:
     """Register a scenario (a Scenario, a preset name, a scenario file or a record) for ``gymnasium.make``
     (one episode) and ``gymnasium.make_vec(..., vectorization_mode="vector_entry_point")`` (batched).
-    Returns its id, ``calm_viz/<name>-v0`` (``name`` defaults to the scenario's name)."""
-    s = _scenario(scenario)
-    eid = env_id(name or s.name)
+    Returns its id, ``calm_viz/<name>-v0`` (``name`` defaults to the scenario's name: 1..64 letters,
+    digits, '-', '_' or '.'). An id that is already registered (a preset's among them) is refused
+    unless ``force=True``."""
+    s, force = _scenario(scenario), FLAG.check("force", force)
+    eid = env_id(check_name("name", s.name if name is None else name))
+    if eid in gym.registry and not force:
+        raise ValueError(f"environment {eid!r} is already registered; choose another name or pass force=True")
+    horizon = batch_size(1, horizon, s.system.dim)[1]
     kw = {"scenario": s, "estimator": estimator, "horizon": horizon, **kwargs}
     gym.register(eid, entry_point=SchedulingEnv, vector_entry_point=SchedulingVectorEnv, kwargs=kw,
                  max_episode_steps=None)

@@ -205,3 +205,136 @@ def test_a_conditioned_checkpoint_estimator_is_bound_at_the_envs_setting(tmp_pat
     ref = evaluate(s, ThresholdScheduler(TAU), cond.at(20.0, [0.6, 0.4]).estimator, episodes=16, seed=0)["cost_mean"]
     other = evaluate(s, ThresholdScheduler(TAU), cond.at(45.0, [0.3, 0.7]).estimator, episodes=16, seed=0)["cost_mean"]
     assert J == pytest.approx(ref, rel=1e-9) and abs(J - other) > 1e-3 * other
+
+
+# ------------------------------------------------------------------------------------------ validation
+def test_single_env_passes_stable_baselines3s_checker():
+    try:
+        from stable_baselines3.common.env_checker import check_env as sb3_check_env
+    except ModuleNotFoundError:
+        if os.environ.get("CI"):
+            raise
+        pytest.skip("the [rl] extra (stable-baselines3) is not installed")
+    import warnings
+    for env in (envs.SchedulingEnv("pendulum-2mode", horizon=20), envs.SchedulingEnv("vdp-2mode", horizon=20, aoi=True)):
+        with warnings.catch_warnings():
+            warnings.simplefilter("error")  # SB3 warns about anything it does not like: none of that here
+            sb3_check_env(env, warn=True)
+
+
+BAD_ACTIONS = [2, -4, float("nan"), "x", None, 1.0, np.float32(1), [1, 0], np.array([1])]
+
+
+def test_an_action_outside_the_action_space_is_refused_naming_the_space():
+    single = envs.SchedulingEnv("pendulum-2mode", horizon=20)
+    single.reset(seed=0)
+    for action in BAD_ACTIONS:
+        with pytest.raises(ValueError, match=r"action must be in the action space Discrete\(2\) \(one integer or boolean"):
+            single.step(action)
+    for action in (0, 1, True, np.int64(1), np.array(0), torch.tensor(1), np.bool_(False)):
+        single.step(action)
+    venv = envs.SchedulingVectorEnv("pendulum-2mode", "linear", 4, horizon=5)
+    venv.reset(seed=0)
+    for actions in [*BAD_ACTIONS, np.zeros(3, int), np.zeros(5, int), np.zeros((4, 1), int), np.zeros(4), np.full(4, 2),
+                    np.array(["1"] * 4), torch.zeros(4)]:
+        with pytest.raises(ValueError, match=r"action must be in the action space MultiDiscrete\(\[2\] \* 4\) "
+                                             r"\(4 integers or booleans"):
+            venv.step(actions)
+    t0 = venv.batch.t
+    for actions in ([0, 1, 1, 0], np.ones(4, np.int8), np.ones(4, bool), torch.ones(4, dtype=torch.long)):
+        venv.step(actions)
+    assert venv.batch.t == t0 + 4  # every refused action left the episode where it was
+
+
+def test_seeds_are_integers_or_none_as_gymnasium_takes_them():
+    venv = envs.SchedulingVectorEnv("pendulum-2mode", "linear", 4, horizon=5)
+    single = envs.SchedulingEnv("pendulum-2mode", horizon=5)
+    for env in (venv, single):
+        for seed in (1.5, "0", -1, True, 2 ** 64, np.float64(1.0), np.array([1])):
+            with pytest.raises(ValueError, match=r"seed must be an integer in 0\.\.18446744073709551615"):
+                env.reset(seed=seed)
+        first = env.reset(seed=7)[0]
+        for seed in (np.int64(7), np.uint32(7), torch.tensor(7), np.array(7)):
+            assert np.array_equal(env.reset(seed=seed)[0], first)
+    assert np.array_equal(venv.reset(seed=7)[0], draw(venv.scenario, 4, 5, seed=7).x0.numpy())
+
+
+def test_the_sb3_adapter_enforces_step_async_then_step_wait():
+    pytest.importorskip("stable_baselines3")
+    venv = envs.sb3_vec_env("pendulum-2mode", "linear", 3, horizon=4)
+    venv.reset()
+    with pytest.raises(RuntimeError, match="step_wait called without step_async"):
+        venv.step_wait()
+    venv.step_async(np.ones(3, int))
+    with pytest.raises(RuntimeError, match="step_async called twice"):
+        venv.step_async(np.ones(3, int))
+    obs, rewards, dones, _ = venv.step_wait()
+    assert obs.shape == (3, 2) and np.allclose(rewards, -venv.batch.lam / venv.batch.reward_scale)  # always: error 0
+    with pytest.raises(RuntimeError, match="step_wait called without step_async"):
+        venv.step_wait()  # the actions are used once
+    with pytest.raises(ValueError, match="action space MultiDiscrete"):
+        venv.step_async(np.full(3, 2))
+    with pytest.raises(ValueError, match="seed must be an integer"):
+        venv.seed("0")
+    venv.seed(np.int64(5))
+    assert np.array_equal(venv.reset(), draw(venv.batch.scenario, 3, 4, seed=5).x0.numpy())
+
+
+def test_as_scheduler_refuses_what_is_not_an_agent_and_actions_outside_zero_one():
+    s = get_scenario("pendulum-2mode")
+    lin = LinearEstimator(s.system, s.noise)
+    for agent in (None, 2, "always"):
+        with pytest.raises(TypeError, match="agent must be a callable obs -> actions or a model with predict()"):
+            envs.as_scheduler(agent)
+    for act in (lambda obs: np.full(len(obs), 2), lambda obs: np.zeros(len(obs) + 1, int), lambda obs: np.zeros(len(obs)),
+                lambda obs: None):
+        with pytest.raises(ValueError, match=r"action must be in the action space MultiDiscrete\(\[2\] \* 5\)"):
+            evaluate(s, envs.as_scheduler(act), lin, episodes=5, horizon=3)
+    with pytest.raises(ValueError, match="aoi must be true or false"):
+        envs.as_scheduler(lambda obs: obs, aoi="yes")
+
+
+def test_register_scenario_refuses_empty_names_and_taken_ids_unless_forced():
+    for name in ("", "a b", "x" * 65, "a/b", 3):
+        with pytest.raises(ValueError, match=r"name must be 1\.\.64 letters, digits"):
+            envs.register_scenario("pendulum-2mode", name)
+    for name in (None, "pendulum-2mode"):  # the default name is the scenario's: a built-in id
+        with pytest.raises(ValueError, match="environment 'calm_viz/pendulum-2mode-v0' is already registered"):
+            envs.register_scenario("pendulum-2mode", name, horizon=7)
+    assert gym.spec("calm_viz/pendulum-2mode-v0").kwargs == {"scenario": "pendulum-2mode"}  # untouched
+    eid = envs.register_scenario("pendulum-2mode", "taken-once", horizon=7)
+    with pytest.raises(ValueError, match="already registered; choose another name or pass force=True"):
+        envs.register_scenario("vdp-2mode", "taken-once")
+    import warnings
+    with warnings.catch_warnings():
+        warnings.filterwarnings("ignore", ".*Overriding environment")
+        assert envs.register_scenario("vdp-2mode", "taken-once", force=True) == eid
+    assert gym.make(eid).unwrapped.scenario.name == "vdp-2mode"
+    with pytest.raises(ValueError, match=r"horizon must be an integer in 1\.\.10000"):
+        envs.register_scenario("vdp-2mode", "too-long", horizon=10 ** 9)
+    with pytest.raises(ValueError, match="force must be true or false"):
+        envs.register_scenario("vdp-2mode", "fresh-name", force="yes")
+
+
+def test_sizes_are_range_errors_not_allocator_failures():
+    for make, message in ((lambda: envs.SchedulingEnv(horizon=10 ** 9), r"horizon must be an integer in 1\.\.10000"),
+                          (lambda: envs.SchedulingVectorEnv(num_envs=10 ** 9), r"num_envs must be an integer in 1\.\.65536"),
+                          (lambda: envs.SchedulingVectorEnv(num_envs=0), r"num_envs must be an integer in 1\.\.65536"),
+                          (lambda: envs.SchedulingVectorEnv(num_envs=60_000, horizon=10_000),
+                           "num_envs x horizon x state dimension is 60,000 x 10,000 x 2"),
+                          (lambda: envs.SchedulingEnv(horizon=2.5), "horizon must be an integer"),
+                          (lambda: envs.SchedulingEnv(aoi="no"), "aoi must be true or false"),
+                          (lambda: envs.SchedulingEnv(reward_scale=float("nan")), "reward_scale must be a finite number > 0")):
+        with pytest.raises(ValueError, match=message):
+            make()
+    venv = envs.SchedulingVectorEnv(num_envs=np.int64(3), horizon=torch.tensor(4), aoi=np.True_)
+    assert venv.num_envs == 3 and venv.batch.horizon == 4 and venv.reset(seed=0)[0].shape == (3, 3)
+
+
+@pytest.mark.parametrize("n", [100, pytest.param(1000, marks=pytest.mark.slow)])
+def test_envs_fuzz(n):
+    import fuzzing
+    tally = fuzzing.Tally()
+    fuzzing.run_surface(tally, "envs", fuzzing.env_cases(), n)
+    print(tally.table())
+    tally.assert_clean("envs", at_least=n)

@@ -842,7 +842,7 @@ def checkpoint_files(root) -> tuple:
     return save_pair(pair, root / "pair.safetensors"), save_conditioned(conditioned, root / "conditioned.safetensors")
 
 
-def _rewrite(path, out, *, tensors=None, meta_text=None):
+def rewrite_checkpoint(path, out, *, tensors=None, meta_text=None):
     """``path`` copied to ``out`` with tensors replaced and the checksum recomputed (a forgery the checksum
     passes), or with the metadata text replaced."""
     from safetensors.torch import load_file, save_file
@@ -889,7 +889,7 @@ def _checkpoint_case(draw, root):
             t = weights[name].clone()
             t.view(-1)[draw(st.integers(0, t.numel() - 1))] = draw(st.sampled_from([NAN, INF, -INF]))
             tensors = {name: t}
-        make = lambda: _rewrite(path, out, tensors=tensors)  # noqa: E731
+        make = lambda: rewrite_checkpoint(path, out, tensors=tensors)  # noqa: E731
         bad, names = (None, ()) if kind == "unchanged" else ("weights", ("contains NaN or inf",))
     else:
         leaves = _numeric_leaves(doc)
@@ -903,7 +903,7 @@ def _checkpoint_case(draw, root):
         else:
             doc[draw(st.sampled_from(["notes", "metrics2"]))] = {"value": "@@"}
         text = json.dumps(doc).replace('"@@"', draw(st.sampled_from(["NaN", "Infinity", "-Infinity", "1e400", "-1e999"])))
-        make = lambda: _rewrite(path, out, meta_text=text)  # noqa: E731
+        make = lambda: rewrite_checkpoint(path, out, meta_text=text)  # noqa: E731
         bad, names = (None, ()) if "non-finite" not in kind else ("metadata", ("finite numbers only",))
 
     def load():

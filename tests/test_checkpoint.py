@@ -7,6 +7,7 @@ from calm_viz.checkpoint import CheckpointError, load_pair, new_pair, read_meta,
 from calm_viz.cli import main
 from calm_viz.metrics import evaluate
 from calm_viz.scenarios import get_scenario
+from fuzzing import rewrite_checkpoint
 
 
 @pytest.fixture()
@@ -229,18 +230,6 @@ def test_a_format_2_checkpoint_without_its_checksum_is_refused(saved, tmp_path):
     assert torch.equal(legacy.scheduler.transmit_prob(e), pair.scheduler.transmit_prob(e))
 
 
-def _rewritten(path, out, *, tensors=None, meta_text=None):
-    """A copy of the checkpoint at ``path`` with some tensors replaced and its checksum recomputed (so
-    the checksum passes: a forgery, not corruption), or with its metadata replaced by ``meta_text``."""
-    from safetensors.torch import load_file, save_file
-    from calm_viz.checkpoint import checksum
-    weights = {**load_file(str(path)), **(tensors or {})}
-    doc = read_meta(path)
-    doc["checksum"] = checksum(weights)
-    save_file(weights, str(out), metadata={"calm_viz": meta_text or json.dumps(doc)})
-    return out
-
-
 @pytest.mark.parametrize("value", [float("nan"), float("inf"), float("-inf")])
 def test_a_forged_checkpoint_with_non_finite_weights_is_refused_in_one_line(saved, tmp_path, value):
     from safetensors.torch import load_file
@@ -248,7 +237,7 @@ def test_a_forged_checkpoint_with_non_finite_weights_is_refused_in_one_line(save
     for name in ("scheduler.net.0.weight", "estimator.age_offset", "estimator.x_seen"):
         t = load_file(str(path))[name].clone()
         t.view(-1)[1] = value
-        bad = _rewritten(path, tmp_path / "forged.safetensors", tensors={name: t})
+        bad = rewrite_checkpoint(path, tmp_path / "forged.safetensors", tensors={name: t})
         with pytest.raises(CheckpointError) as exc:
             load_pair(bad)
         assert f"tensor {name} contains NaN or inf" in str(exc.value) and "\n" not in str(exc.value)
@@ -267,13 +256,13 @@ def test_non_finite_metadata_values_are_refused_in_one_line(saved, tmp_path, fie
     for key in parents:
         node = node[int(key)] if key.isdigit() else node[key]
     node[int(last) if last.isdigit() else last] = "@@"
-    bad = _rewritten(path, tmp_path / "forged.safetensors", meta_text=json.dumps(doc).replace('"@@"', literal))
+    bad = rewrite_checkpoint(path, tmp_path / "forged.safetensors", meta_text=json.dumps(doc).replace('"@@"', literal))
     for load in (load_pair, read_meta):
         with pytest.raises(CheckpointError) as exc:
             load(bad)
         assert f"metadata field {field} is" in str(exc.value) and "finite numbers only" in str(exc.value)
         assert "\n" not in str(exc.value)
-    assert load_pair(_rewritten(path, tmp_path / "fine.safetensors")).meta["seed"] == 3  # the rewrite alone loads
+    assert load_pair(rewrite_checkpoint(path, tmp_path / "fine.safetensors")).meta["seed"] == 3  # the rewrite alone loads
 
 
 def test_a_conditioned_checkpoint_with_non_finite_weights_is_refused(tmp_path):
@@ -287,5 +276,5 @@ def test_a_conditioned_checkpoint_with_non_finite_weights_is_refused(tmp_path):
     t = load_file(str(path))[name].clone()
     t.view(-1)[0] = float("nan")
     with pytest.raises(CheckpointError, match=f"tensor {name} contains NaN or inf"):
-        load_pair(_rewritten(path, tmp_path / "forged.safetensors", tensors={name: t}))
-    assert load_pair(_rewritten(path, tmp_path / "fine.safetensors")).scenario.matches(s)
+        load_pair(rewrite_checkpoint(path, tmp_path / "forged.safetensors", tensors={name: t}))
+    assert load_pair(rewrite_checkpoint(path, tmp_path / "fine.safetensors")).scenario.matches(s)

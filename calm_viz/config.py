@@ -112,7 +112,7 @@ class Bound:
             raise self.fail(name, shown)
         if self.kind is float:
             try:
-                value = float(value)
+                value = float(value) + 0.0  # + 0.0: -0.0 is 0 (a lambda shows as 0, not -0)
             except OverflowError:  # an int beyond float64
                 raise self.fail(name, show_value(value)) from None
             if not math.isfinite(value):

@@ -134,6 +134,11 @@ def test_bound_names_the_field_for_integers_beyond_float64_and_beyond_str():
     assert [digit_count(n) for n in (0, 9, 10, 10 ** 400 - 1, 10 ** 400, -10 ** 39)] == [1, 1, 2, 400, 401, 40]
 
 
+def test_minus_zero_is_zero():
+    import math
+    assert math.copysign(1.0, LAM.check("lam", -0.0)) == 1.0 and math.copysign(1.0, LAM.parse("lam", "-0")) == 1.0
+
+
 def test_check_type_names_the_argument():
     assert check_type("x", 3, int) == 3
     with pytest.raises(TypeError, match="noise must be a GaussianMixture, got NoneType"):

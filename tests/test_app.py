@@ -565,9 +565,12 @@ def test_real_tiny_training_warm_start_through_the_session():
 def test_parsing_typed_numbers_never_changes_them_silently():
     from calm_viz.app.views import parse_lambda, parse_seed
     assert parse_lambda("1e-3") == 0.001 and parse_lambda(" 2.5E2 ") == 250.0 and parse_lambda("1e9") == 1e9
-    for bad in ("-1", "nan", "inf", "1e400", "abc", ""):
-        with pytest.raises(ValueError, match="lambda must be"):
+    for bad in ("-1", "nan", "inf", "1e400", "abc", "", "1e13"):
+        with pytest.raises(ValueError, match=r"lambda must be a finite number in 0\.\.1e\+12"):
             parse_lambda(bad)
+    assert parse_lambda("500", 500.0) == 500.0
+    with pytest.raises(ValueError, match=r"^lambda must be a finite number in 0\.\.500, got 500\.5$"):
+        parse_lambda("500.5", 500.0)  # the slider's range: refused, not clamped
     assert parse_seed("42") == 42 and parse_seed("1e6") == 1_000_000 and parse_seed(str(2 ** 32 - 1)) == 2 ** 32 - 1
     for bad in ("1.5", "-1", "1e20", str(2 ** 64), "2**64", "x"):
         with pytest.raises(ValueError, match="seed must be an integer"):
@@ -649,14 +652,23 @@ def test_dashboard_typed_lambda_and_seed_are_parsed_or_refused(dashboard):
     d.gui_lambda_text.value = "1e-3"
     settle(d)
     assert d.gui_lambda.value == 0.001 and d.session.settings.lam == 0.001
-    d.gui_lambda_text.value = "2.5E3"  # beyond the slider: the slider grows, nothing is clamped
+    slider = (d.gui_lambda.min, d.gui_lambda.max, d.gui_lambda.step)
+    assert slider == (0.0, 10.0, 0.01)  # vdp-2mode: lambda 0.7, the slider 0..10
+    n = len(d.session.timings)
+    for text in ("2.5E3", "10.0001", "1e9", "1e12"):  # beyond the slider: refused; its range stays the scenario's
+        d.gui_lambda_text.value = text
+        settle(d)
+        assert "lambda must be a finite number in 0..10, got " in d.gui_message.content, text
+        assert "kept lambda 0.001" in d.gui_message.content and d.session.settings.lam == 0.001
+        assert (d.gui_lambda.min, d.gui_lambda.max, d.gui_lambda.step) == slider and len(d.session.timings) == n
+    d.gui_lambda_text.value = "1E1"  # the slider's top, typed
     settle(d)
-    assert d.session.settings.lam == 2500.0 and d.gui_lambda.max >= 2500.0
+    assert d.session.settings.lam == 10.0 and d.gui_lambda.value == 10.0
     n = len(d.session.timings)
     d.gui_lambda_text.value = "-1"
     settle(d)
-    assert "lambda must be a finite number in 0..1e+12" in d.gui_message.content and "kept lambda 2500" in d.gui_message.content
-    assert d.gui_lambda.value == 2500.0 and len(d.session.timings) == n  # nothing evaluated
+    assert "lambda must be a finite number in 0..10" in d.gui_message.content and "kept lambda 10" in d.gui_message.content
+    assert d.gui_lambda.value == 10.0 and len(d.session.timings) == n  # nothing evaluated
     d.gui_seed.value = "1e20"
     settle(d)
     assert "seed must be an integer in 0..4294967295" in d.gui_message.content and "kept seed 0" in d.gui_message.content
@@ -849,3 +861,17 @@ def test_a_sweep_directory_adds_its_own_calm_front(tmp_path, vdp_index):
     assert [str(v) for v in study[0]["labels"]] == ["trained at lambda=0.5", "trained at lambda=2"]
     quick = view.evaluations[-2]
     assert not [c for c in quick.curves if c["name"] == "CALM runs of the sweep directory"]
+
+
+def test_the_landscape_title_reads_with_its_separators_when_its_lines_are_joined():
+    """Plotly puts each line of a title in its own tspan, so its text is the lines joined without the
+    breaks: every break must follow a separator ("transmits on 50% ...", "(w 0.30), 20% ...")."""
+    import re
+    from calm_viz.app.views import landscape_title
+    s = get_scenario("tracking-4mode-lam30")
+    visited = {"mode": np.array([0, 0, 1, 2, 3, 3]), "delta": np.array([1.0, 0.0, 1.0, 0.0, 1.0, 1.0])}
+    title = landscape_title("CALM (tracking)", s, visited, note="slice through mode 1's mean visited error")
+    text = re.sub(r"<[^>]+>", "", title)
+    assert text == ("Landscape: CALM (tracking) · transmits on 50% of mode 1 (w 0.40), 100% of mode 2 (w 0.30), "
+                    "0% of mode 3 (w 0.20), 100% of mode 4 (w 0.10) slice through mode 1's mean visited error")
+    assert title.count("<br>") == 3  # the head, two modes a line, the note

@@ -8,6 +8,7 @@ Without /usr/bin/chromium or playwright these skip, unless CALM_VIZ_REQUIRE_BROW
 from __future__ import annotations
 
 import os
+import re
 import time
 from pathlib import Path
 
@@ -247,7 +248,7 @@ def test_lambda_slider_changes_the_pareto_plot_and_the_status_in_every_tab(brows
         box.fill("-5")
         box.press("Enter")
         for page in (a, b):
-            page.wait_text("lambda must be a finite number in 0..1e+12", timeout=30000)
+            page.wait_text("lambda must be a finite number in 0..500", timeout=30000)
         assert pendulum.session.settings.lam == 0.001
         # a flip in one tab shows in the other
         a.settled()
@@ -289,7 +290,6 @@ def test_interleaved_presses_leave_every_tab_equal_to_the_server(browser, pendul
 
 def test_results_table_equals_calm_viz_evaluate(browser, pendulum, capsys):
     import json
-    import re
 
     from calm_viz import pretrained
     from calm_viz.cli import main
@@ -330,7 +330,6 @@ def _transmit_by_mode(traces: list[dict]) -> list[float]:
 
 def _shares(title: str) -> dict[int, float]:
     """Mode -> percent of its visited errors sent, read from a landscape title."""
-    import re
     return {int(k): float(p) for p, k in re.findall(r"(\d+)% of mode (\d+)", title)}
 
 
@@ -363,7 +362,9 @@ def test_flip_on_pendulum_loads_the_flipped_pair_at_once_and_the_shares_swap(bro
     page = Page(browser, dash)
     try:
         page.tab("Landscape")
-        before = _shares(page.wait_title("Landscape: CALM (pendulum-2mode)"))
+        shown = page.wait_title("Landscape: CALM (pendulum-2mode)")
+        before = _shares(shown)
+        assert re.search(r"transmits on \d+% of mode 1 \(w 0\.30\), \d+% of mode 2", shown), shown  # as it reads
         assert before[1] > 90 and before[2] < 10, before  # weights (0.3, 0.7): the unlikely mode 1 is sent
         page.shot("pendulum-before-flip")
         page.settled()
@@ -447,3 +448,118 @@ def test_train_shows_progress_and_stop_stops_it(browser, pendulum):
         run.saved_to.unlink()
     finally:
         page.close()
+
+
+LAMBDA_CORPUS = [
+    # within the slider's range (pendulum-2mode: 0..500)
+    "0", "45", "1e-3", "4.5E2", "500", " 12.5 ", "0.0", "1e-320", "+7", "0045", "45e0", "3.", ".5", "1_0",
+    "499.999", "5E+2", "-0",
+    # beyond it: refused, the slider's range stays
+    "1e9", "1e12", "1e13", "500.0001", "501", "1e308", "1e400", "9" * 400, "1_000", "inf", "-inf", "Infinity",
+    "-1", "-0.001", "-1e-9",
+    # not numbers
+    "nan", "NaN", "", " ", "abc", "1e", "e5", "1e-", ".", "-", "+", "0x10", "1/2", "2**10", "45,5", "45.5.5", "∞",
+    "<script>alert(1)</script>", "None", "True", "[45]", '"45"', "45 45", "\u202e45", "٤٥٠٠", "4️⃣5", "１２",
+    "'; DROP TABLE runs; --", "%s%n", "${7*7}", "1" * 999 + "x",
+    # too long for a text box (the guard: at most 1000 characters)
+    "7" * 1001,
+]
+"""Text typed into the lambda box (``٤٥٠٠``: Arabic digits, 4500; ``１２``: full-width 12, which Python
+reads as a number: in range)."""
+
+
+def _lambda_expected(text: str, top: float) -> float | None:
+    """The lambda ``text`` must give (Python's float syntax, finite, in 0..top), or None: refused."""
+    if len(text) > 1000:
+        return None
+    try:
+        value = float(text)
+    except ValueError:
+        return None
+    return value if np.isfinite(value) and 0.0 <= value <= top else None
+
+
+def _lambda_generated(n: int, seed: int = 19) -> list[str]:
+    """``n`` more strings from the pieces numbers are made of (signs, digits, points, exponents, spaces)."""
+    import random
+    rng = random.Random(seed)
+    pieces = ["0", "1", "4", "5", "9", ".", "e", "E", "-", "+", " ", "_", "00", "e-3", "e12", "x", "٣"]
+    return ["".join(rng.choice(pieces) for _ in range(rng.randint(1, 8))) for _ in range(n)]
+
+
+def _type_lambda(page, dash, text: str, keystrokes: bool):
+    """Type ``text`` into the lambda box (the first characters one keystroke each when ``keystrokes``,
+    so intermediate text arrives as it does while typing), then the whole text; return the lambda the
+    server holds once it has handled the text, or raise ValueError with its refusal."""
+    box = page.text_box(dash.gui_lambda_text)
+
+    def send(typed: str, what: str) -> int:
+        seen = len(dash.messages)
+        box.fill(typed)
+        if len(typed) > 1000:  # the guard refuses it before the dashboard sees it
+            wait_for(lambda: len(dash.messages) > seen, what="the guard's message")
+        else:
+            wait_for(lambda: dash.gui_lambda_text.value == typed, what=what)
+        drain_callbacks(dash.server)
+        assert dash.worker.wait_idle(60)
+        return seen
+    if dash.gui_lambda_text.value == text:
+        send("#", "the box to change")
+    if keystrokes and 1 < len(text) < 30:
+        box.fill("")
+        box.press_sequentially(text[:-1])
+        wait_for(lambda: dash.gui_lambda_text.value == text[:-1], what=f"the keystrokes of {text!r}")
+    seen = send(text, f"the server to get {text[:40]!r}")
+    refusals = [t for _, t in dash.messages[seen:] if "lambda" in t and ("must be" in t or "characters" in t)]
+    if refusals:
+        raise ValueError(refusals[-1])
+    return dash.gui_lambda.value
+
+
+def _lambda_fuzz(browser, dash, corpus: list[str], capfd) -> None:
+    import fuzzing
+    page = Page(browser, dash)
+    slider = (dash.gui_lambda.min, dash.gui_lambda.max, dash.gui_lambda.step)
+    assert slider == (0.0, 500.0, 0.5)
+    tally = fuzzing.Tally()
+
+    def check(expected):
+        def verify(lam):
+            assert lam == expected, (lam, expected)
+            assert dash.session.settings.lam == expected
+        return verify
+    try:
+        for i, text in enumerate(corpus):
+            expected = _lambda_expected(text, slider[1])
+            case = fuzzing.Case(f"lambda box {text[:60]!r}", lambda: _type_lambda(page, dash, text, keystrokes=i % 2 == 0),
+                                None if expected is not None else "lambda", ("lambda must be", "1000 characters"),
+                                accept=(ValueError,), check=check(expected))
+            tally.run("lambda box", case)
+            assert (dash.gui_lambda.min, dash.gui_lambda.max, dash.gui_lambda.step) == slider, text
+            assert 0.0 <= dash.gui_lambda.value <= slider[1]
+        # the slider in the page kept its range, and one step moves it by one step
+        handle = page.slider(dash.gui_lambda)
+        assert float(handle.get_attribute("aria-valuemax")) == 500.0
+        assert _type_lambda(page, dash, "45", keystrokes=False) == 45.0
+        handle.focus()
+        handle.press("ArrowRight")
+        wait_for(lambda: dash.gui_lambda.value != 45.0, what="one slider step")
+        assert dash.gui_lambda.value == 45.5 and dash.gui_lambda_text.value == "45.5"
+    finally:
+        page.close()
+    out, err = capfd.readouterr()
+    with capfd.disabled():
+        print("\n" + tally.table())
+    assert "Traceback" not in out + err, (out + err)[-3000:]
+    tally.assert_clean("lambda box", at_least=len(corpus))
+
+
+def test_lambda_box_fuzz_corpus(browser, pendulum, capfd):
+    """The corpus typed into the real page: what is in the slider's range is applied, everything else
+    is refused with a message, the slider's range never changes, and nothing prints a traceback."""
+    _lambda_fuzz(browser, pendulum, LAMBDA_CORPUS, capfd)
+
+
+@pytest.mark.slow
+def test_lambda_box_fuzz_generated(browser, pendulum, capfd):
+    _lambda_fuzz(browser, pendulum, LAMBDA_CORPUS + _lambda_generated(1000 - len(LAMBDA_CORPUS)), capfd)

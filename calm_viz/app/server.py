@@ -33,7 +33,7 @@ from ..scenarios import scenario_names
 from .evaluation import Evaluation, Progress, Status
 from .scene import SystemScene
 from .session import Session, set_torch_threads
-from .settings import (LAMBDA_RANGE, Settings, base_scenario, compatible_systems, lambda_range, rebalance,
+from .settings import (Settings, base_scenario, compatible_systems, lambda_range, rebalance,
                        slice_options, weight_sliders)
 from .views import (VIEW_COST, VIEW_ERROR, format_progress, format_runs, format_status, landscape_figure, pareto_figure,
                     parse_lambda, parse_seed, trajectory_figure, training_baselines, weights_label)
@@ -115,9 +115,9 @@ class Dashboard:
         systems = compatible_systems(scenario_name)
         self.gui_system = gui.add_dropdown("System", systems, initial_value=systems[0])
         self.gui_lambda = gui.add_slider("lambda", 0.0, lam_max, lam_step, preset.lam,
-                                         hint="price of one transmission (type any value in the box below)")
+                                         hint="price of one transmission (or type a value in its range in the box below)")
         self.gui_lambda_text = gui.add_text("lambda =", f"{preset.lam:g}",
-                                            hint="any number >= 0, e.g. 0.001 or 1e-3; Enter to apply")
+                                            hint="a number in the slider's range, e.g. 0.001 or 1e-3; Enter to apply")
         self.gui_weights = [gui.add_slider(f"weight {k + 1}", 0.0, 1.0, WEIGHT_STEP,
                                            weights[k] if k < len(weights) else 0.0,
                                            visible=k < len(weights)) for k in range(weight_sliders())]
@@ -236,8 +236,11 @@ class Dashboard:
             self._resend()
 
     def _resend(self) -> None:
-        """Queue the current value of every scenario control for every tab (merged with pending updates)."""
-        handles = [self.gui_lambda, self.gui_lambda_text, self.gui_seed, *self.gui_weights]
+        """Queue the current value of every scenario slider for every tab (merged with pending updates).
+        The text boxes are not resent: viser sends typed text to the other tabs itself, and an echo to
+        the tab being typed in would overwrite what was typed since (every keystroke arrives: the echo
+        of "5" would turn "500" into "0")."""
+        handles = [self.gui_lambda, *self.gui_weights]
         for h in handles:
             h._impl.gui_api._websock_interface.queue_message(GuiUpdateMessage(h._impl.uuid, {"value": h.value}))
 
@@ -285,8 +288,7 @@ class Dashboard:
         return Evaluate
 
     def _write_lambda(self, lam: float, text: bool = True) -> None:
-        if lam > self.gui_lambda.max:
-            self.gui_lambda.max, self.gui_lambda.step = lambda_range(lam / LAMBDA_RANGE * 1.0001)
+        """Show ``lam`` (within the slider's range: the scenario's, which input never changes)."""
         self.gui_lambda.value = float(lam)
         if text:
             self.gui_lambda_text.value = f"{lam:g}" if float(f"{lam:g}") == lam else repr(float(lam))
@@ -297,10 +299,11 @@ class Dashboard:
         return Evaluate
 
     def _on_lambda_text(self) -> type[Request] | None:
-        """Apply a typed lambda; text that is not (yet) a valid number is left as typed, with a message
-        saying which lambda is kept (each keystroke arrives: ``1e`` on the way to ``1e-3``)."""
+        """Apply a typed lambda within the slider's range; text that is not (yet) such a number is left as
+        typed, with a message saying which lambda is kept (each keystroke arrives: ``1e`` on the way to
+        ``1e-3``). The slider's range is the scenario's and stays."""
         try:
-            lam = parse_lambda(self.gui_lambda_text.value)
+            lam = parse_lambda(self.gui_lambda_text.value, self.gui_lambda.max)
         except ValueError as exc:
             self.show_message(f"{exc}; kept lambda {self.gui_lambda.value:g}", "warning")
             return None

@@ -14,7 +14,8 @@ from ..scenarios import Scenario, get_scenario, scenario_names
 from ..systems import SYSTEMS
 
 LAMBDA_RANGE = 10.0
-"""The lambda slider spans 0 .. LAMBDA_RANGE x the preset's lambda (the text box goes beyond)."""
+"""The lambda slider spans 0 .. LAMBDA_RANGE x the preset's lambda (at least 0..LAMBDA_RANGE). The range
+is the scenario's: no input changes it, and the text box takes any number within it."""
 SLICE_ZERO = "other coordinates at 0"
 
 

@@ -7,8 +7,9 @@
 * :func:`pareto_figure`, :func:`landscape_figure`, :func:`trajectory_figure`, :func:`training_baselines`:
   what each plot shows of an evaluation (the server only sends them).
 * :func:`parse_lambda`, :func:`parse_seed`: typed text (scientific notation included) to a value, or
-  a ValueError that says what is accepted (:data:`calm_viz.config.LAM`, :data:`calm_viz.config.SEED`:
-  the ranges every lambda and seed have); nothing is rounded or changed silently.
+  a ValueError that says what is accepted (:data:`calm_viz.config.SEED`: the range every seed has; a
+  lambda within the slider's range, at most :data:`calm_viz.config.LAM_MAX`); nothing is rounded,
+  clamped or changed silently.
 """
 
 from __future__ import annotations
@@ -18,7 +19,7 @@ import math
 import numpy as np
 
 from .. import figures
-from ..config import LAM, SEED
+from ..config import LAM_MAX, SEED, Bound
 from .evaluation import Evaluation, Progress, Status
 from .runs import SOURCE_NONE, SOURCE_PRETRAINED
 
@@ -39,12 +40,15 @@ def landscape_title(what: str, scenario, visited: dict, note: str = "") -> str:
     parts = [f"{100 * share[k]:.0f}% of mode {k + 1} (w {w[k]:.2f})" for k in sorted(share) if k < len(w)]
     rows = [", ".join(parts[i:i + TITLE_MODES_PER_LINE]) for i in range(0, len(parts), TITLE_MODES_PER_LINE)]
     head = f"Landscape: {what} · transmits on"
-    return head + "<br>" + ",<br>".join(rows) + (f"<br><i>{note}</i>" if note else "")
+    # each line break follows a space, so the title's text (plotly puts each line in its own tspan) reads
+    # "transmits on 50% of mode 1", not "transmits on50% ..."
+    return head + " <br>" + ", <br>".join(rows) + (f" <br><i>{note}</i>" if note else "")
 
 
-def parse_lambda(text: str) -> float:
-    """A lambda typed as text (``0.001``, ``1e-3``, ``1E9``), checked by :data:`calm_viz.config.LAM`."""
-    return LAM.parse("lambda", text)
+def parse_lambda(text: str, maximum: float = LAM_MAX) -> float:
+    """A lambda typed as text (``0.001``, ``1e-3``, ``4.5E2``), a finite number in 0..maximum (the
+    dashboard's: the slider's range; never beyond :data:`calm_viz.config.LAM_MAX`)."""
+    return Bound(float, 0.0, min(float(maximum), LAM_MAX)).parse("lambda", text)
 
 
 def parse_seed(text: str) -> int:

@@ -22,7 +22,7 @@ from scipy.special import stdtrit
 
 from .config import LAM, POSITIVE_INT, SEED, UNIT, Bound, check_type
 from .policies import PeriodicScheduler, ThresholdScheduler
-from .rollout import FLAG, Draws, Record, draw, simulate
+from .rollout import Draws, Record, draw, simulate
 from .scenarios import Scenario
 
 EVAL_DISCOUNT = 0.9999

@@ -35,6 +35,7 @@ def main(argv=None) -> int:
         surfaces = {"Python API": fuzzing.api_cases(Path(tmp)), "checkpoints": fuzzing.checkpoint_cases(Path(tmp))}
         try:
             import gymnasium  # noqa: F401
+            import stable_baselines3  # noqa: F401
             surfaces = {"envs": fuzzing.env_cases(), **surfaces}
         except ModuleNotFoundError:
             print("envs: skipped (the [rl] extra is not installed)")

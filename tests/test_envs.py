@@ -149,13 +149,19 @@ def test_agent_scheduler_pairs_with_evaluate():
     assert evaluate(s, agent, lin, episodes=20, seed=1) == evaluate(s, ThresholdScheduler(TAU), lin, episodes=20, seed=1)
 
 
-def test_sb3_ppo_learns():
+def _need_sb3() -> None:
+    """Skip without stable-baselines3, except on CI (which installs the [rl] extra)."""
     try:
-        from stable_baselines3 import PPO
+        import stable_baselines3  # noqa: F401
     except ModuleNotFoundError:
         if os.environ.get("CI"):
             raise
         pytest.skip("the [rl] extra (stable-baselines3) is not installed")
+
+
+def test_sb3_ppo_learns():
+    _need_sb3()
+    from stable_baselines3 import PPO
 
     s = get_scenario("pendulum-2mode")
     lin = LinearEstimator(s.system, s.noise)
@@ -209,12 +215,8 @@ def test_a_conditioned_checkpoint_estimator_is_bound_at_the_envs_setting(tmp_pat
 
 # ------------------------------------------------------------------------------------------ validation
 def test_single_env_passes_stable_baselines3s_checker():
-    try:
-        from stable_baselines3.common.env_checker import check_env as sb3_check_env
-    except ModuleNotFoundError:
-        if os.environ.get("CI"):
-            raise
-        pytest.skip("the [rl] extra (stable-baselines3) is not installed")
+    _need_sb3()
+    from stable_baselines3.common.env_checker import check_env as sb3_check_env
     import warnings
     for env in (envs.SchedulingEnv("pendulum-2mode", horizon=20), envs.SchedulingEnv("vdp-2mode", horizon=20, aoi=True)):
         with warnings.catch_warnings():
@@ -260,7 +262,7 @@ def test_seeds_are_integers_or_none_as_gymnasium_takes_them():
 
 
 def test_the_sb3_adapter_enforces_step_async_then_step_wait():
-    pytest.importorskip("stable_baselines3")
+    _need_sb3()
     venv = envs.sb3_vec_env("pendulum-2mode", "linear", 3, horizon=4)
     venv.reset()
     with pytest.raises(RuntimeError, match="step_wait called without step_async"):
@@ -333,6 +335,7 @@ def test_sizes_are_range_errors_not_allocator_failures():
 
 @pytest.mark.parametrize("n", [100, pytest.param(1000, marks=pytest.mark.slow)])
 def test_envs_fuzz(n):
+    _need_sb3()  # the cases drive the SB3 adapter too
     import fuzzing
     tally = fuzzing.Tally()
     fuzzing.run_surface(tally, "envs", fuzzing.env_cases(), n)

@@ -493,23 +493,23 @@ def _type_lambda(page, dash, text: str, keystrokes: bool):
     server holds once it has handled the text, or raise ValueError with its refusal."""
     box = page.text_box(dash.gui_lambda_text)
 
-    def send(typed: str, what: str) -> int:
+    def send(typed: str, type_it=box.fill) -> int:
+        """Type; once the server has the text and its callbacks have run: the messages seen before."""
         seen = len(dash.messages)
-        box.fill(typed)
+        type_it(typed)
         if len(typed) > 1000:  # the guard refuses it before the dashboard sees it
             wait_for(lambda: len(dash.messages) > seen, what="the guard's message")
         else:
-            wait_for(lambda: dash.gui_lambda_text.value == typed, what=what)
+            wait_for(lambda: dash.gui_lambda_text.value == typed, what=f"the server to get {typed[:40]!r}")
         drain_callbacks(dash.server)
         assert dash.worker.wait_idle(60)
         return seen
-    if dash.gui_lambda_text.value == text:
-        send("#", "the box to change")
+    if dash.gui_lambda_text.value in (text, text[:-1], ""):  # each text sent must change the box, to be seen
+        send("#")
     if keystrokes and 1 < len(text) < 30:
         box.fill("")
-        box.press_sequentially(text[:-1])
-        wait_for(lambda: dash.gui_lambda_text.value == text[:-1], what=f"the keystrokes of {text!r}")
-    seen = send(text, f"the server to get {text[:40]!r}")
+        send(text[:-1], box.press_sequentially)
+    seen = send(text)
     refusals = [t for _, t in dash.messages[seen:] if "lambda" in t and ("must be" in t or "characters" in t)]
     if refusals:
         raise ValueError(refusals[-1])

@@ -501,8 +501,7 @@ def _type_lambda(page, dash, text: str, keystrokes: bool):
             wait_for(lambda: len(dash.messages) > seen, what="the guard's message")
         else:
             wait_for(lambda: dash.gui_lambda_text.value == typed, what=f"the server to get {typed[:40]!r}")
-        drain_callbacks(dash.server)
-        assert dash.worker.wait_idle(60)
+        page.settled()  # callbacks run, and the box shows the server's text (the guard snaps a refused one back)
         return seen
     if dash.gui_lambda_text.value in (text, text[:-1], ""):  # each text sent must change the box, to be seen
         send("#")

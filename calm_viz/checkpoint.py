@@ -4,7 +4,8 @@ A checkpoint ``PATH`` is a ``.safetensors`` file whose header metadata holds one
 (``calm_viz`` key): the scenario with its full system definition (matrices inline, or the import path
 and arguments of a nonlinear step), mixture and lambda; the network shapes and the estimator's inputs;
 the training config and seed; package versions; evaluation metrics; and a SHA-256 checksum of the
-tensors. Loading never unpickles anything, validates the metadata against :data:`LIMITS` before
+tensors and the metadata (format 3; format 2 files, read as before, checksum the tensors alone).
+Loading never unpickles anything, validates the metadata against :data:`LIMITS` before
 building any network, verifies the checksum, and rebuilds the system from its definition, so a pair
 loads in a fresh process without any registration. Saving writes a uniquely named temporary file,
 fsyncs it and renames it into place.
@@ -23,7 +24,7 @@ from .checkpoint_file import (FORMAT_VERSION, LIMITS, RESERVED, CheckpointError,
 from .conditioned import from_checkpoint
 from .policies import LearnedScheduler, Pair, ResidualEstimator
 from .scenarios import Scenario
-from .systems import TRUSTED_ENV, function_is_trusted
+from .steps import SystemError_
 
 def new_pair(scenario: Scenario, hidden: int = 64, layers: int = 2, e_scale=None, x_scale=None,
              inputs: str = "auto") -> Pair:
@@ -54,7 +55,6 @@ def save_pair(pair: Pair, path: str | os.PathLike, *, overwrite: bool = True) ->
             "estimator": {"hidden": pair.estimator.hidden, "layers": pair.estimator.layers,
                           "inputs": pair.estimator.inputs},
         },
-        "checksum": checksum(tensors),
         "versions": versions(),
         **{k: v for k, v in pair.meta.items() if k not in RESERVED},
     }
@@ -73,14 +73,13 @@ def load_pair(path: str | os.PathLike, scenario: Scenario | None = None) -> Pair
     if doc.get("kind") == "conditioned":
         return from_checkpoint(path, doc, saved, tensors).at_scenario(scenario or saved, where=str(path))
     net = doc["networks"]
-    dim = net["dim"]
     sched_cfg, est_cfg = net["scheduler"], net["estimator"]
-    pair = Pair(LearnedScheduler(dim, sched_cfg["hidden"], sched_cfg["layers"]),
-                ResidualEstimator(saved.system, saved.noise, est_cfg["hidden"], est_cfg["layers"],
-                                  inputs=est_cfg.get("inputs", "paper")),
-                saved, {k: v for k, v in doc.items() if k not in ("format", "scenario", "networks", "checksum")})
-    for prefix, module in (("scheduler.", pair.scheduler), ("estimator.", pair.estimator)):
-        load_part(path, prefix, module, tensors)
+    scheduler = load_part(path, "scheduler.", lambda: LearnedScheduler(net["dim"], sched_cfg["hidden"],
+                                                                       sched_cfg["layers"]), tensors)
+    estimator = load_part(path, "estimator.", lambda: ResidualEstimator(
+        saved.system, saved.noise, est_cfg["hidden"], est_cfg["layers"], inputs=est_cfg.get("inputs", "paper")), tensors)
+    pair = Pair(scheduler, estimator, saved,
+                {k: v for k, v in doc.items() if k not in ("format", "scenario", "networks", "checksum")})
     pair.scheduler.eval()
     pair.estimator.eval()
     return pair
@@ -99,13 +98,10 @@ def _saved_scenario(path: Path, doc: dict, scenario: Scenario | None) -> Scenari
     """The checkpoint's scenario record as a Scenario, checked against ``scenario``'s system."""
     spec = doc["scenario"].get("system_spec")
     given = scenario is not None and json.dumps(spec, sort_keys=True) == scenario.system.spec_key()
-    if not given and not function_is_trusted(spec):
-        raise CheckpointError(
-            f"checkpoint {str(path)!r} names the step function {str(spec.get('function'))[:80]!r} outside calm_viz; "
-            f"loading it would run that code. Give the scenario that defines it (--scenario-file), or trust its "
-            f"module with {TRUSTED_ENV}=module.prefix")
     try:
         saved = Scenario.from_dict(doc["scenario"]) if not given else _with_system(doc["scenario"], scenario)
+    except SystemError_ as exc:  # its system definition: the field is named (an untrusted step is refused unrun)
+        raise CheckpointError(f"checkpoint {str(path)!r}: {exc}") from None
     except (ValueError, TypeError, KeyError, RecursionError) as exc:
         raise CheckpointError(f"checkpoint {str(path)!r} has an invalid scenario record ({_short(exc)})") from None
     net = doc["networks"]

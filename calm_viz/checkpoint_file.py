@@ -5,8 +5,8 @@ A checkpoint ``PATH`` is a ``.safetensors`` file whose header metadata holds one
 (``calm_viz`` key). :func:`write_checkpoint` writes a uniquely named temporary file, fsyncs it and
 renames it into place; :func:`read_meta` reads and validates the document (:func:`validate_meta`:
 structure and :data:`LIMITS`, before any network is built); :func:`read_tensors` verifies the
-tensors against the document's SHA-256 :func:`checksum`; :func:`load_part` loads one network's
-tensors, checking names, shapes, dtypes and values. What the document holds for each kind of pair is
+tensors against the document's SHA-256 :func:`checksum`; :func:`load_part` builds one network and loads its
+tensors, checking names, shapes, dtypes and values before the network is allocated. What the document holds for each kind of pair is
 written by :func:`calm_viz.checkpoint.save_pair` and :func:`calm_viz.conditioned.save_conditioned`.
 """
 
@@ -18,6 +18,7 @@ import os
 import stat
 import tempfile
 from pathlib import Path
+from typing import Callable
 
 import torch
 from safetensors import SafetensorError
@@ -26,8 +27,11 @@ from safetensors.torch import load_file, safe_open, save_file
 from .config import ESTIMATOR_INPUTS, HIDDEN, LAYERS, Bound
 from .systems import MAX_DIM
 
-FORMAT_VERSION = 2
-"""2: system definition inline, estimator inputs and a tensor checksum. 1 (read only): named systems."""
+FORMAT_VERSION = 3
+"""3: the checksum covers the metadata document too. 2 (read only): system definition inline, estimator
+inputs and a checksum of the tensors alone. 1 (read only): named systems, no checksum."""
+READ_FORMATS = (1, 2, FORMAT_VERSION)
+"""The formats :func:`read_meta` accepts (an integer: ``true`` is not 1)."""
 LIMITS = {"hidden": HIDDEN, "layers": LAYERS, "dim": Bound(int, 1, MAX_DIM)}
 """Allowed ranges of the network sizes in checkpoint metadata (checked before allocating)."""
 MAX_EXPERTS = 70
@@ -52,14 +56,23 @@ def versions() -> dict:
     return {"calm_viz": pkg, "torch": torch.__version__}
 
 
-def checksum(tensors: dict[str, torch.Tensor]) -> str:
-    """SHA-256 over the tensors' names, dtypes, shapes and bytes, in name order."""
+def checksum(tensors: dict[str, torch.Tensor], doc: dict | None = None) -> str:
+    """SHA-256 over the tensors' names, dtypes, shapes and bytes, in name order, then (``doc`` given:
+    format 3) the metadata document without its ``checksum`` field as canonical JSON. Format 2 files
+    carry the checksum of the tensors alone."""
     h = hashlib.sha256()
     for name in sorted(tensors):
         t = tensors[name].detach().contiguous().cpu()
         h.update(f"{name}|{t.dtype}|{tuple(t.shape)}|".encode())
-        h.update(t.view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes() if t.numel() else b"")
+    if doc is not None:
+        h.update(b"metadata|" + canonical_json({k: v for k, v in doc.items() if k != "checksum"}).encode())
     return h.hexdigest()
+
+
+def canonical_json(doc) -> str:
+    """``doc`` as the one JSON text the checksum reads: sorted keys, no spaces, ASCII."""
+    return json.dumps(doc, sort_keys=True, separators=(",", ":"), ensure_ascii=True, allow_nan=False)
 
 
 def _kind(path: Path) -> str | None:
@@ -82,8 +95,8 @@ RESERVED = ("scenario", "networks", "format", "versions", "checksum", "kind", "b
 
 def write_checkpoint(tensors: dict[str, torch.Tensor], doc: dict, path: str | os.PathLike, *,
                      overwrite: bool = True) -> Path:
-    """Write ``tensors`` with the JSON ``doc`` (its checksum already set) to ``path`` as
-    :func:`save_pair` describes."""
+    """Write ``tensors`` with the JSON ``doc`` (its ``format``: :data:`FORMAT_VERSION`, or 2 for a
+    checksum of the tensors alone; the checksum is added here) to ``path`` as :func:`save_pair` describes."""
     path = Path(path)
     kind = _kind(path)
     if kind is not None:
@@ -94,9 +107,10 @@ def write_checkpoint(tensors: dict[str, torch.Tensor], doc: dict, path: str | os
         if not torch.isfinite(t).all():
             raise CheckpointError(f"refusing to save {str(path)!r}: tensor {name} contains NaN or inf")
     try:
-        meta = json.dumps(doc, allow_nan=False)
+        doc = json.loads(json.dumps({k: v for k, v in doc.items() if k != "checksum"}, allow_nan=False))
     except ValueError as exc:
         raise CheckpointError(f"refusing to save {str(path)!r}: metadata holds NaN or inf ({exc})") from None
+    meta = json.dumps({**doc, "checksum": checksum(tensors, doc if doc.get("format") != 2 else None)})
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
     os.close(fd)
@@ -159,8 +173,10 @@ def validate_meta(doc, where: str = "checkpoint") -> None:
     """Check the metadata's structure and ranges before anything is built (CheckpointError names the field)."""
     if not isinstance(doc, dict):
         raise CheckpointError(f"checkpoint {where!r}: metadata must be a JSON object, got {type(doc).__name__}")
-    if doc.get("format") not in (1, FORMAT_VERSION):
-        raise CheckpointError(f"checkpoint {where!r} has format {str(doc.get('format'))[:40]!r}, expected {FORMAT_VERSION}")
+    fmt = doc.get("format")
+    if type(fmt) is not int or fmt not in READ_FORMATS:
+        raise CheckpointError(f"checkpoint {where!r}: metadata field 'format' must be one of the integers "
+                              f"{', '.join(map(str, READ_FORMATS))}, got {str(fmt)[:40]!r}")
     net = doc.get("networks")
     if not isinstance(net, dict):
         raise CheckpointError(f"checkpoint {where!r}: metadata field 'networks' must be an object")
@@ -186,25 +202,30 @@ def validate_meta(doc, where: str = "checkpoint") -> None:
             raise CheckpointError(f"checkpoint {where!r}: networks.experts must be a list of 1..{MAX_EXPERTS} names")
         if not isinstance(doc.get("box"), dict):
             raise CheckpointError(f"checkpoint {where!r}: metadata field 'box' must be an object")
-    if doc["format"] == FORMAT_VERSION and not isinstance(doc.get("checksum"), str):
+    if doc["format"] >= 2 and not isinstance(doc.get("checksum"), str):
         raise CheckpointError(f"checkpoint {where!r}: metadata field 'checksum' is missing")
 
 
 def read_tensors(path: Path, doc: dict) -> dict[str, torch.Tensor]:
-    """The checkpoint's tensors, verified against the checksum in its metadata."""
+    """The checkpoint's tensors, verified against the checksum in its metadata (format 3: of the
+    tensors and the metadata; format 2: of the tensors)."""
     try:
         tensors = load_file(str(path))
     except (SafetensorError, OSError, ValueError, RuntimeError) as exc:
         raise CheckpointError(f"checkpoint {str(path)!r} has corrupt weights ({_short(exc)})") from None
-    if "checksum" in doc and checksum(tensors) != doc["checksum"]:
-        raise CheckpointError(f"checkpoint {str(path)!r} fails its checksum: the weights were changed or corrupted")
+    if "checksum" in doc and checksum(tensors, doc if doc["format"] >= 3 else None) != doc["checksum"]:
+        what = "weights or metadata" if doc["format"] >= 3 else "weights"
+        raise CheckpointError(f"checkpoint {str(path)!r} fails its checksum: the {what} were changed or corrupted")
     return tensors
 
 
-def load_part(path: Path, prefix: str, module: torch.nn.Module, tensors: dict) -> None:
-    """Load ``module``'s state from the tensors named ``prefix...``, checking names, shapes, dtypes and values."""
+def load_part(path: Path, prefix: str, build: Callable[[], torch.nn.Module], tensors: dict) -> torch.nn.Module:
+    """``build()``'s module with its state from the tensors named ``prefix...``, checking names, shapes,
+    dtypes and values first, against a skeleton built on the meta device: the sizes the metadata
+    declares are allocated only once the file's tensors fit them."""
     part = {k[len(prefix):]: v for k, v in tensors.items() if k.startswith(prefix)}
-    expected = module.state_dict()
+    with torch.device("meta"):
+        expected = build().state_dict()
     missing = sorted(k for k in set(expected) - set(part) if prefix + k not in OPTIONAL_TENSORS)
     if missing:
         raise CheckpointError(f"checkpoint {str(path)!r} lacks {prefix}{missing[0]}")
@@ -218,4 +239,6 @@ def load_part(path: Path, prefix: str, module: torch.nn.Module, tensors: dict) -
             raise CheckpointError(f"checkpoint {str(path)!r}: {prefix}{k} contains NaN or inf")
     if "e_scale" in part and not (part["e_scale"] > 0).all() or "x_scale" in part and not (part["x_scale"] > 0).all():
         raise CheckpointError(f"checkpoint {str(path)!r}: {prefix}e_scale/x_scale must be positive")
-    module.load_state_dict({**expected, **part})
+    module = build()
+    module.load_state_dict({**module.state_dict(), **part})
+    return module

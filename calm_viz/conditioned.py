@@ -38,7 +38,7 @@ import torch
 from torch import nn
 
 from .baselines import LINEAR_START
-from .checkpoint_file import FORMAT_VERSION, RESERVED, CheckpointError, checksum, load_part, versions, write_checkpoint
+from .checkpoint_file import FORMAT_VERSION, RESERVED, CheckpointError, load_part, versions, write_checkpoint
 from .config import LAM_MAX, describe_box
 from .policies import (AOI_CAP, AOI_ONEHOT, BOUND, THRESHOLD_SHARPNESS, LearnedScheduler, Pair, ResidualEstimator,
                        aoi_features, forward_linears, mlp, resolve_inputs)
@@ -395,7 +395,7 @@ def save_conditioned(pair: ConditionedPair, path, *, overwrite: bool = True):
            "networks": {"dim": pair.dim, "scheduler": {"hidden": pair.hidden, "layers": pair.layers},
                         "estimator": {"hidden": pair.hidden, "layers": pair.layers, "inputs": pair.inputs},
                         "heads": {"hidden": pair.head_hidden}, "experts": list(pair.experts)},
-           "checksum": checksum(tensors), "versions": versions(),
+           "versions": versions(),
            **{k: v for k, v in getattr(pair, "meta", {}).items() if k not in RESERVED}}
     return write_checkpoint(tensors, doc, path, overwrite=overwrite)
 
@@ -405,14 +405,18 @@ def from_checkpoint(path, doc: dict, scenario: Scenario, tensors: dict) -> Condi
     net = doc["networks"]
     try:
         box = Box.from_dict(doc["box"])
-        pair = ConditionedPair(scenario, box, tuple(net["experts"]), net["scheduler"]["hidden"],
-                               net["scheduler"]["layers"], net["heads"]["hidden"], inputs=net["estimator"]["inputs"])
+        sizes = (tuple(net["experts"]), net["scheduler"]["hidden"], net["scheduler"]["layers"], net["heads"]["hidden"])
+
+        def build() -> ConditionedPair:
+            return ConditionedPair(scenario, box, *sizes, inputs=net["estimator"]["inputs"])
+        with torch.device("meta"):  # the record's errors, before anything is allocated
+            build()
     except (ValueError, TypeError, KeyError) as exc:
         raise CheckpointError(f"checkpoint {str(path)!r} has an invalid conditioned record ({str(exc)[:200]})") from None
-    if pair.dim != net["dim"]:
+    if scenario.system.dim != net["dim"]:
         raise CheckpointError(f"checkpoint {str(path)!r}: networks.dim {net['dim']} does not match its system's "
-                              f"dimension {pair.dim}")
-    load_part(path, "conditioned.", pair, tensors)
+                              f"dimension {scenario.system.dim}")
+    pair = load_part(path, "conditioned.", build, tensors)
     pair.meta = {k: v for k, v in doc.items() if k not in ("format", "scenario", "networks", "checksum")}
     pair.eval()
     return pair

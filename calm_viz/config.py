@@ -59,7 +59,10 @@ class Bound:
 
     def check(self, name: str, value):
         """``value`` if it is in bounds (ints accepted for floats, as floats); ValueError naming ``name``."""
-        shown = repr(value)[:SHOWN_CHARS]
+        try:
+            shown = repr(value)[:SHOWN_CHARS]
+        except ValueError:  # an integer beyond Python's 4300-digit printing limit
+            shown = "an integer of more than 4300 digits"
         if self.kind is bool:
             if not isinstance(value, bool):
                 raise self.fail(name, shown)
@@ -71,13 +74,16 @@ class Bound:
         if isinstance(value, bool) or not isinstance(value, (int, float) if self.kind is float else int):
             raise self.fail(name, shown)
         if self.kind is float:
-            value = float(value)
+            try:
+                value = float(value)
+            except OverflowError:  # an integer beyond float64 (a 400-digit lam in a file)
+                raise self.fail(name, f"an integer of {digit_count(value)} digits") from None
             if not math.isfinite(value):
                 raise self.fail(name, shown)
         low_ok = self.lo is None or (value > self.lo if self.lo_open else value >= self.lo)
         if not (low_ok and (self.hi is None or value <= self.hi)):
             if self.kind is int and len(shown) >= SHOWN_CHARS:
-                shown = f"a {len(str(value))}-digit number"
+                shown = f"a {digit_count(value)}-digit number"
             raise self.fail(name, shown)
         return value
 
@@ -107,6 +113,14 @@ class Bound:
             except ValueError as exc:
                 raise argparse.ArgumentTypeError(str(exc)) from None
         return parse
+
+
+def digit_count(value: int) -> str:
+    """How many decimal digits ``value`` has (Python prints at most 4300)."""
+    try:
+        return str(len(str(abs(value))))
+    except ValueError:
+        return "more than 4300"
 
 
 def knob(default, bound: Bound, doc: str):

@@ -93,7 +93,8 @@ class Scenario:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Scenario":
-        """A scenario from :meth:`to_dict`'s record; records without ``system_spec`` name a built-in system."""
+        """A scenario from :meth:`to_dict`'s record; records without ``system_spec`` name a built-in system.
+        A nonlinear step must be trusted (:func:`calm_viz.steps.check_trusted`): a record runs no other code."""
         if not isinstance(d, dict):
             raise ValueError(f"scenario record must be an object, got {type(d).__name__}")
         for key in ("name", "system", "lam", "noise"):
@@ -207,7 +208,8 @@ SCENARIO_FIELDS = ("name", "lam", "description", "system", "noise", "conditioned
 
 def scenario_from_doc(doc: dict, source: str = "scenario") -> Scenario:
     """A scenario from a document with ``name``, ``lam``, ``system`` (a built-in name or a definition)
-    and ``noise`` (``weights``, ``means``, ``covs``); errors name the field."""
+    and ``noise`` (``weights``, ``means``, ``covs``); errors name the field. The document vouches for
+    its own step function (:mod:`calm_viz.steps`: it runs, and says so once)."""
     unknown = sorted(set(doc) - set(SCENARIO_FIELDS))
     if unknown:
         raise ValueError(f"{source}: unknown field(s) {', '.join(unknown)}; allowed: {', '.join(SCENARIO_FIELDS)}")
@@ -224,7 +226,7 @@ def scenario_from_doc(doc: dict, source: str = "scenario") -> Scenario:
                 system = get_system(doc["system"])
             else:
                 system = system_from_spec({"name": name, **doc["system"]} if isinstance(doc["system"], dict)
-                                          else doc["system"])
+                                          else doc["system"], vouched_by=source)
     except SystemError_ as exc:
         raise ValueError(f"{source}: {exc}") from None
     for w in caught:

@@ -196,10 +196,14 @@ def execute_run(payload: dict) -> dict:
     import torch
 
     from .scenarios import Scenario
+    from .steps import trust_step
     from .train import get_budget, train_and_save
 
     torch.set_num_threads(1)
     run = payload["run"]
+    step = (run["scenario"].get("system_spec") or {}).get("function")
+    if step is not None:  # the driver built this run from the scenario (file) it was given
+        trust_step(step)
     scenario = Scenario.from_dict(run["scenario"])
     cfg = get_budget(run["budget"], **run["overrides"])
     rel = Path(CHECKPOINT_DIR) / f"{run['name']}.safetensors"

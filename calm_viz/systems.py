@@ -23,7 +23,6 @@ Readings of the paper used here (see ``docs/paper-notes.md``):
 from __future__ import annotations
 
 import functools
-import importlib
 import json
 import math
 import warnings
@@ -33,6 +32,8 @@ from typing import Callable
 import numpy as np
 import scipy.linalg
 import torch
+
+from .steps import SystemError_, check_trusted, load_step
 
 LQR_DISCOUNT = 0.9999
 """Discount of the LQR cost that closes the controlled benchmarks (paper appendix)."""
@@ -47,10 +48,6 @@ MAX_DIM = 64
 """Largest state dimension accepted from a system definition."""
 
 StepFn = Callable[[torch.Tensor, torch.Tensor], torch.Tensor]
-
-
-class SystemError_(ValueError):
-    """A system definition that cannot be built (the message names the field)."""
 
 
 @dataclass(frozen=True, eq=False)
@@ -136,7 +133,16 @@ def discounted_lqr(A, B, Q=None, R=None, discount: float = LQR_DISCOUNT):
     return K, P
 
 
+def _has_bool(value, depth: int = 0) -> bool:
+    """A boolean anywhere in nested lists (``true`` is not the number 1 in a matrix)."""
+    if isinstance(value, bool):
+        return True
+    return isinstance(value, (list, tuple)) and depth < 3 and any(_has_bool(v, depth + 1) for v in value)
+
+
 def _matrix(value, name: str, rows: int | None = None, cols: int | None = None) -> np.ndarray:
+    if _has_bool(value):
+        raise SystemError_(f"system.{name} must be a numeric matrix: it holds a boolean (true/false)")
     try:
         m = np.asarray(value, dtype=np.float64)
     except (TypeError, ValueError, OverflowError) as exc:
@@ -150,6 +156,18 @@ def _matrix(value, name: str, rows: int | None = None, cols: int | None = None) 
                            f"{cols if cols is not None else 'any'}), got {m.shape}")
     if not np.isfinite(m).all() or np.abs(m).max() > 1e12:
         raise SystemError_(f"system.{name} must hold finite numbers of magnitude <= 1e12")
+    return m
+
+
+def _definite(m: np.ndarray, name: str, strict: bool) -> np.ndarray:
+    """``m`` if it is symmetric and positive definite (``strict``: R) or semi-definite (Q, as LQR needs)."""
+    scale = max(1.0, float(np.abs(m).max()))
+    if np.abs(m - m.T).max() > 1e-9 * scale:
+        raise SystemError_(f"system.{name} must be a symmetric matrix")
+    low = float(np.linalg.eigvalsh(m).min())
+    if low <= 1e-12 * scale if strict else low < -1e-9 * scale:
+        kind = "positive definite (every eigenvalue > 0)" if strict else "positive semi-definite (eigenvalues >= 0)"
+        raise SystemError_(f"system.{name} must be {kind}; its smallest eigenvalue is {low:.4g}")
     return m
 
 
@@ -179,8 +197,8 @@ def linear_system(
         Acl, K = A, None
     else:
         B = _matrix(B, "B", rows=n)
-        Qm = None if Q is None else _matrix(Q, "Q", n, n)
-        Rm = None if R is None else _matrix(R, "R", B.shape[1], B.shape[1])
+        Qm = None if Q is None else _definite(_matrix(Q, "Q", n, n), "Q", strict=False)
+        Rm = None if R is None else _definite(_matrix(R, "R", B.shape[1], B.shape[1]), "R", strict=True)
         try:
             K, _ = discounted_lqr(A, B, Qm, Rm, discount)
         except (np.linalg.LinAlgError, ValueError) as exc:
@@ -224,41 +242,33 @@ def nonlinear_system(name: str, dim: int, step_fn: StepFn, *, noise_gain=None,
                   may_diverge=may_diverge, description=description, spec=spec or {})
 
 
-def import_function(path: str) -> Callable:
-    """``package.module:function`` -> the function (errors name the path)."""
-    if not isinstance(path, str) or path.count(":") != 1:
-        raise SystemError_(f"system.function must be 'package.module:function', got {path!r}")
-    module, _, attr = path.partition(":")
-    try:
-        fn = getattr(importlib.import_module(module), attr)
-    except (ImportError, AttributeError) as exc:
-        raise SystemError_(f"system.function {path!r} cannot be imported ({exc})") from None
-    if not callable(fn):
-        raise SystemError_(f"system.function {path!r} is not callable")
-    return fn
-
-
 def function_system(name: str, dim: int, function: str, *, args: dict | None = None, noise_gain=None,
                     state_labels: tuple[str, ...] = (), may_diverge: bool = False,
                     description: str = "") -> System:
     """A nonlinear system whose batched step ``f(x, w, **args)`` is named by an import path, so it can be
-    rebuilt anywhere from its spec. The step is checked once on a small batch (shape and finiteness)."""
+    rebuilt anywhere from its spec. The step is loaded by :func:`calm_viz.steps.load_step` and checked
+    once on a small batch (its shape); calling this trusts ``function`` (a definition read from data is
+    checked first: :func:`system_from_spec`)."""
     if not isinstance(dim, int) or isinstance(dim, bool) or not 1 <= dim <= MAX_DIM:
         raise SystemError_(f"system.dim must be an integer in 1..{MAX_DIM}, got {dim!r}")
     args = dict(args or {})
-    fn = import_function(function)
+
+    def probe(fn):
+        try:
+            out = fn(torch.zeros(3, dim), torch.zeros(3, dim), **args)
+        except Exception as exc:  # noqa: BLE001 - the user's function: report, do not crash
+            raise SystemError_(f"system.function {function!r} failed on a (3, {dim}) batch: "
+                               f"{type(exc).__name__}: {exc}"[:400]) from None
+        if not isinstance(out, torch.Tensor) or tuple(out.shape) != (3, dim):
+            got = tuple(out.shape) if isinstance(out, torch.Tensor) else type(out).__name__
+            raise SystemError_(f"system.function {function!r} must return a (N, {dim}) tensor, got {got}")
+
+    gain = None if noise_gain is None else _matrix(noise_gain, "noise_gain", dim, dim)
+    fn, _ = load_step(function, probe)
 
     def step(x: torch.Tensor, w: torch.Tensor) -> torch.Tensor:
         return fn(x, w, **args)
 
-    gain = None if noise_gain is None else _matrix(noise_gain, "noise_gain", dim, dim)
-    try:
-        probe = step(torch.zeros(3, dim), torch.zeros(3, dim))
-    except Exception as exc:  # noqa: BLE001 - the user's function: report, do not crash
-        raise SystemError_(f"system.function {function!r} failed on a (3, {dim}) batch: {type(exc).__name__}: {exc}") from None
-    if not isinstance(probe, torch.Tensor) or tuple(probe.shape) != (3, dim):
-        got = tuple(probe.shape) if isinstance(probe, torch.Tensor) else type(probe).__name__
-        raise SystemError_(f"system.function {function!r} must return a (N, {dim}) tensor, got {got}")
     spec = {"kind": "nonlinear", "name": name, "dim": dim, "function": function, "args": args,
             "may_diverge": bool(may_diverge)}
     if gain is not None:
@@ -274,12 +284,14 @@ def function_system(name: str, dim: int, function: str, *, args: dict | None = N
 SPEC_KINDS = ("linear", "nonlinear")
 
 
-def system_from_spec(spec: dict) -> System:
-    """Build a system from its definition (see docs/scenario-files.md); errors name the field."""
-    return _from_spec_json(json.dumps(_check_spec(spec), sort_keys=True))
+def system_from_spec(spec: dict, *, vouched_by: str | None = None) -> System:
+    """Build a system from its definition (see docs/scenario-files.md); errors name the field. A
+    nonlinear step must be trusted (:func:`calm_viz.steps.check_trusted`), or ``vouched_by`` names the
+    scenario file that defines it."""
+    return _from_spec_json(json.dumps(_check_spec(spec, vouched_by), sort_keys=True))
 
 
-def _check_spec(spec) -> dict:
+def _check_spec(spec, vouched_by: str | None = None) -> dict:
     if not isinstance(spec, dict):
         raise SystemError_(f"system must be a table/object with a 'kind' ({', '.join(SPEC_KINDS)}), got "
                            f"{type(spec).__name__}")
@@ -304,6 +316,8 @@ def _check_spec(spec) -> dict:
         raise SystemError_("system.args must be a table/object of at most 64 keyword arguments")
     for key, value in args.items():
         _check_arg(key, value)
+    if kind == "nonlinear" and "function" in spec:
+        check_trusted(spec["function"], vouched_by)
     return spec
 
 
@@ -321,21 +335,6 @@ def _check_arg(key, value) -> None:
         return
     raise SystemError_(f"system.args.{key} must be a finite number of magnitude <= {ARG_MAX:g}, a boolean or a "
                        f"short string, got {str(value)[:40]!r}")
-
-
-TRUSTED_ENV = "CALM_VIZ_TRUSTED_MODULES"
-"""Comma-separated module prefixes whose step functions a checkpoint may name (besides calm_viz)."""
-
-
-def function_is_trusted(spec: dict) -> bool:
-    """A definition that imports nothing outside calm_viz and the modules in $CALM_VIZ_TRUSTED_MODULES.
-    Loading a checkpoint runs its step function: an untrusted one is code from the file's author."""
-    import os
-    if not isinstance(spec, dict) or spec.get("kind") != "nonlinear":
-        return True
-    module = str(spec.get("function", "")).partition(":")[0]
-    prefixes = ["calm_viz"] + [p.strip() for p in os.environ.get(TRUSTED_ENV, "").split(",") if p.strip()]
-    return any(module == p or module.startswith(p + ".") for p in prefixes)
 
 
 @functools.lru_cache(maxsize=256)

@@ -197,24 +197,44 @@ def test_train_cli_writes_a_checkpoint_with_metrics(tmp_path):
 
 
 def test_a_foreign_step_function_runs_only_when_trusted(tmp_path, monkeypatch):
-    """A checkpoint naming a step outside calm_viz is refused (loading would run the file author's code),
-    unless the user gives the scenario that defines it, or trusts its module."""
+    """A checkpoint naming a step that is not a trusted step function is refused (loading would run the
+    file author's code), unless the user gives the scenario that defines it, or trusts that function."""
     import sys as _sys
     (tmp_path / "mydyn.py").write_text("def step(x, w, a=0.5):\n    return a * x + w\n")
     monkeypatch.syspath_prepend(str(tmp_path))
     from calm_viz.scenarios import scenario_from_doc
-    s = scenario_from_doc({"name": "mine", "lam": 2.0, "system": {"kind": "nonlinear", "dim": 1,
-                                                                  "function": "mydyn:step", "args": {"a": 0.8}},
-                           "noise": {"weights": [1.0], "means": [[0.0]], "covs": [[[1.0]]]}})
+    with pytest.warns(UserWarning, match="runs code: its system imports 'mydyn' and calls 'mydyn:step'"):
+        s = scenario_from_doc({"name": "mine", "lam": 2.0, "system": {"kind": "nonlinear", "dim": 1,
+                                                                      "function": "mydyn:step", "args": {"a": 0.8}},
+                               "noise": {"weights": [1.0], "means": [[0.0]], "covs": [[[1.0]]]}})
     path = save_pair(new_pair(s, hidden=8, layers=1), tmp_path / "mine.safetensors")
     _sys.modules.pop("mydyn", None)
-    with pytest.raises(CheckpointError, match="outside calm_viz; loading it would run that code"):
+    with pytest.raises(CheckpointError, match="'mydyn:step' is not a trusted step function: loading it would import"):
         load_pair(path)
     assert "mydyn" not in _sys.modules  # refused before importing anything
     assert load_pair(path, scenario=s).scenario.system is s.system
-    monkeypatch.setenv("CALM_VIZ_TRUSTED_MODULES", "mydyn")
+    monkeypatch.setenv("CALM_VIZ_TRUSTED_STEPS", "mydyn:step")
     back = load_pair(path)
     assert back.scenario.system.step(torch.ones(1, 1), torch.zeros(1, 1)).item() == pytest.approx(0.8)
+
+
+@pytest.mark.parametrize("function", ["calm_viz.tasks:run_tasks", "calm_viz.sweep:run_sweep", "builtins:print",
+                                      "os:system"])
+def test_a_checkpoint_may_name_only_registered_step_functions(saved, tmp_path, monkeypatch, function):
+    """Issue 21: "trusted" meant all of calm_viz (511 callables; ``calm_viz.sweep:run_tasks`` created
+    directories and a lock file where the file said). Fails if trust is a package prefix again (mutant:
+    ``check_trusted`` accepting any ``calm_viz.`` module) or if the function is called at all."""
+    import calm_viz.steps as steps
+    _, _, path = saved
+    calls = []
+    monkeypatch.setattr(steps, "load_step", lambda *a, **k: calls.append(a) or (_ for _ in ()).throw(AssertionError))
+
+    def evil(d):
+        d["scenario"]["system"] = "evil"
+        d["scenario"]["system_spec"] = {"kind": "nonlinear", "name": "evil", "dim": 2, "function": function, "args": {}}
+    with pytest.raises(CheckpointError, match=f"{function!r} is not a trusted step function"):
+        load_pair(_rewritten(path, tmp_path / "evil.safetensors", edit=evil))
+    assert not calls
 
 
 def test_a_format_2_checkpoint_without_its_checksum_is_refused(saved, tmp_path):
@@ -227,3 +247,95 @@ def test_a_format_2_checkpoint_without_its_checksum_is_refused(saved, tmp_path):
     legacy = load_pair(_with_meta(path, tmp_path, lambda d: (d.pop("checksum"), d.update(format=1))))
     e = torch.randn(8, 2)
     assert torch.equal(legacy.scheduler.transmit_prob(e), pair.scheduler.transmit_prob(e))
+
+
+def _rewritten(path, out, edit=lambda d: None, tensors=lambda t: t, fmt=None):
+    """A copy of ``path`` with its metadata edited and its tensors replaced, the checksum recomputed
+    as the writer does (format ``fmt``, default the file's): so only the loader's own checks can refuse it."""
+    from safetensors.torch import load_file, save_file
+
+    from calm_viz.checkpoint_file import checksum
+    doc = read_meta(path)
+    edit(doc)
+    doc["format"] = fmt or doc["format"]
+    t = tensors(load_file(str(path)))
+    doc["checksum"] = checksum(t, doc if doc["format"] == 3 else None)
+    save_file(t, str(out), metadata={"calm_viz": json.dumps(doc)})
+    return out
+
+
+@pytest.mark.parametrize("edit", [
+    lambda d: d["scenario"].update(lam=1.0),
+    lambda d: d["scenario"]["noise"]["means"][0].__setitem__(0, 9.0),
+    lambda d: d["scenario"]["system_spec"]["A"][0].__setitem__(0, 1.1),
+    lambda d: d.update(metrics={"cost_mean": 0.5}),
+], ids=["lam", "means", "A", "metrics"])
+def test_the_checksum_covers_the_metadata(saved, tmp_path, edit):
+    """Issue 21: an edited lambda, mean or A loaded (J on the pair's own scenario 753.9 -> 1341.9).
+    Fails if the format-3 checksum leaves the metadata out (mutant: ``checksum(tensors, None)`` in
+    ``write_checkpoint`` and ``read_tensors``)."""
+    _, _, path = saved
+    assert read_meta(path)["format"] == 3
+    with pytest.raises(CheckpointError, match="fails its checksum: the weights or metadata were changed"):
+        load_pair(_with_meta(path, tmp_path, edit))
+
+
+def test_format_2_files_load_as_before(saved, tmp_path):
+    """A format-2 file (the shipped pairs) checksums its tensors alone: it loads, an edit of its
+    metadata loads as it always did, a changed weight is still refused."""
+    from calm_viz.pretrained import checkpoint_path, load_index
+    s, pair, path = saved
+    old = _rewritten(path, tmp_path / "old.safetensors", fmt=2)
+    assert read_meta(old)["format"] == 2
+    back = load_pair(old)
+    e = torch.randn(8, 2)
+    assert torch.equal(back.scheduler.transmit_prob(e), pair.scheduler.transmit_prob(e))
+    assert load_pair(_with_meta(old, tmp_path, lambda d: d["scenario"].update(lam=1.0))).scenario.lam == 1.0
+    from safetensors.torch import load_file, save_file
+    tampered = tmp_path / "tampered.safetensors"
+    t = load_file(str(old))
+    save_file({**t, "scheduler.quad": t["scheduler.quad"] + 1}, str(tampered), metadata={"calm_viz": json.dumps(read_meta(old))})
+    with pytest.raises(CheckpointError, match="fails its checksum: the weights were changed"):
+        load_pair(tampered)
+    shipped = checkpoint_path(load_index()[0])
+    assert read_meta(shipped)["format"] == 2
+    assert load_pair(shipped).scenario.name == load_index()[0]["scenario"]
+
+
+@pytest.mark.parametrize("value", [True, 3.0, "3", None])
+def test_format_must_be_an_integer(saved, tmp_path, value):
+    """Issue 21: ``"format": true`` skipped the checksum (True == 1). Fails if the format is compared
+    by value (mutant: ``doc.get("format") not in READ_FORMATS``)."""
+    _, _, path = saved
+    with pytest.raises(CheckpointError, match="'format' must be one of the integers 1, 2, 3"):
+        load_pair(_with_meta(path, tmp_path, lambda d: d.update(format=value)))
+
+
+def test_a_zero_d_tensor_is_named_not_a_traceback(saved, tmp_path):
+    """Issue 21: a checkpoint with a 0-d tensor raised RuntimeError in ``checksum()``."""
+    _, _, path = saved
+    out = _rewritten(path, tmp_path / "scalar.safetensors", tensors=lambda t: {**t, "scheduler.extra": torch.tensor(1.5)})
+    with pytest.raises(CheckpointError, match=r"scheduler.extra has shape \(\), expected no such tensor"):
+        load_pair(out)
+
+
+def test_declared_sizes_are_allocated_only_once_the_tensors_fit(saved, tmp_path, monkeypatch):
+    """Issue 21: a 41 kB file declaring 4096 x 16 networks allocated 2.2 GB for 26 s before the shape
+    check refused it. Fails if a declared network is built on a real device before its tensors'
+    shapes are checked (mutant: the meta-device skeleton in ``load_part`` removed)."""
+    _, _, path = saved
+    built = []
+    init = torch.nn.Linear.__init__
+
+    def spy(self, *args, **kwargs):
+        init(self, *args, **kwargs)
+        built.append((self.weight.numel(), self.weight.device.type))
+    monkeypatch.setattr(torch.nn.Linear, "__init__", spy)
+
+    def huge(d):
+        d["networks"]["scheduler"].update(hidden=4096, layers=16)
+        d["networks"]["estimator"].update(hidden=4096, layers=16)
+    out = _rewritten(path, tmp_path / "huge.safetensors", edit=huge)
+    with pytest.raises(CheckpointError, match=r"lacks scheduler.net|scheduler.net.* has shape"):
+        load_pair(out)
+    assert built and all(device == "meta" or n < 1 << 20 for n, device in built)

@@ -715,7 +715,7 @@ def make_corrupt(kind: str, good, out, rng: random.Random):
             # a consistent checksum, so the loader's own checks must catch it
             from calm_viz.checkpoint import checksum
             from safetensors.torch import load_file
-            _with_meta(out, out, lambda m: {**m, "checksum": checksum(load_file(str(out)))})
+            _with_meta(out, out, lambda m: {**m, "checksum": checksum(load_file(str(out)), m)})
     elif kind == "empty":
         out.write_bytes(b"")
     elif kind == "directory":

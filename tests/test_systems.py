@@ -109,7 +109,7 @@ def test_systems_rebuild_from_their_spec_in_json():
     assert not torch.equal(vdp.step(x, w), get_system("vdp").step(x, w))  # mu = 1, not 0.025
     for bad, field in (({"kind": "linear"}, "system.A"), ({"kind": "quadratic"}, "system.kind"),
                        ({"kind": "linear", "A": [[1, 2]]}, "square"), ({"kind": "linear", "A": [[0.5]], "Z": 1}, "unknown"),
-                       ({"kind": "nonlinear", "dim": 2, "function": "os.path:nope"}, "cannot be imported"),
+                       ({"kind": "nonlinear", "dim": 2, "function": "os.path:nope"}, "not a trusted step function"),
                        ({"kind": "nonlinear", "dim": 3, "function": "calm_viz.systems:van_der_pol_step"}, "(3, 3) batch"),
                        ({"kind": "linear", "A": [[float("nan")]]}, "finite")):
         with pytest.raises(SystemError_, match=re.escape(field)):

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import sys
+import warnings
 
 from . import evaluate, reproduce, serve, sweep, train
 from .args import CliError
@@ -34,10 +35,19 @@ def main(argv=None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
     try:
-        return args.func(args)
+        with warnings.catch_warnings():  # the library's warnings as one line each
+            warnings.showwarning = _warning_line(args.command)
+            return args.func(args)
     except CliError as exc:
         print(f"calm-viz {args.command}: error: {exc}", file=sys.stderr)
         return 2
     except KeyboardInterrupt:  # Ctrl-C outside training (or a second one during it): no traceback
         print(f"\ncalm-viz {args.command}: interrupted", file=sys.stderr)
         return 130
+
+
+def _warning_line(command: str):
+    """A ``warnings.showwarning`` that prints ``calm-viz COMMAND: warning: MESSAGE``."""
+    def show(message, category, filename, lineno, file=None, line=None):
+        print(f"calm-viz {command}: warning: {message}", file=sys.stderr)
+    return show

@@ -72,7 +72,7 @@ class Bench:
         title, text = predict()
         self.page.evaluate(PAINTED_JS, [title, text])
         t_drawn = time.perf_counter()
-        quick = next(t for t in self.dash.session.timings[n:] if t["stage"] == "quick")
+        quick = next(t for t in list(self.dash.session.timings)[n:] if t["stage"] == "quick")
         return {"server": quick["total_s"], "browser": t_drawn - quick["sent_at"], "total": t_drawn - t_press}
 
     def step(self, control: str, i: int) -> dict:

@@ -164,4 +164,6 @@ def fitted_for(scenario: Scenario, seed: int = 0, episodes: int = FIT_EPISODES) 
     return _FITS.get(scenario, (seed, episodes), lambda: fit(scenario, seed=seed, episodes=episodes))
 
 
-_FITS = ScenarioCache(32, lam=True)
+FIT_CACHE_BYTES = 16 << 20
+"""Bytes of offset + threshold fits kept (each is a few tables of per-age offsets; at most 32 kept)."""
+_FITS = ScenarioCache(FIT_CACHE_BYTES, max_items=32, lam=True)

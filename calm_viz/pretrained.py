@@ -23,6 +23,7 @@ from importlib import resources
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from .caches import BoundedCache
 from .config import CONDITIONED_TRAIN
 from .presets import PRESET_NAMES
 
@@ -173,25 +174,27 @@ def entry_named(name: str, entries: list[dict] | None = None) -> dict:
     raise ValueError(f"no pretrained pair {name!r} in {pretrained_dir()}; valid: {', '.join(names) or 'none'}")
 
 
-_PARSED: dict[str, Scenario | None] = {}
+_PARSED = BoundedCache(16 << 20, max_items=4096)
 """Each distinct ``scenario_record`` parsed once (building a system solves its LQR): matching runs on
 every slider move."""
 
 
 def entry_scenario(entry: dict) -> Scenario | None:
-    """The scenario an index entry was trained on (its ``scenario_record``), None if unreadable."""
+    """The scenario an index entry was trained on (its ``scenario_record``), None if unreadable (or
+    its step function is not trusted: :mod:`calm_viz.steps`)."""
     rec = entry.get("scenario_record") if isinstance(entry, dict) else None
     if not isinstance(rec, dict):
         return None
-    key = json.dumps(rec, sort_keys=True)
-    if key not in _PARSED:
-        from .scenarios import Scenario
+    return _PARSED.get(json.dumps(rec, sort_keys=True), lambda: _parsed(rec))
 
-        try:
-            _PARSED[key] = Scenario.from_dict(rec)
-        except (KeyError, TypeError, ValueError):
-            _PARSED[key] = None
-    return _PARSED[key]
+
+def _parsed(rec: dict) -> Scenario | None:
+    from .scenarios import Scenario
+
+    try:
+        return Scenario.from_dict(rec)
+    except (KeyError, TypeError, ValueError, RecursionError):
+        return None
 
 
 def _of_kind(entries: list[dict] | None, kind: str) -> list[tuple[dict, Scenario]]:

@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import json
 import warnings
-from collections import OrderedDict
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
 
+from .caches import BoundedCache
 from .config import LAM
 from .noise import GaussianMixture
 from .presets import PRESET_NAMES, PRESETS
@@ -122,25 +122,31 @@ class Scenario:
 class ScenarioCache:
     """Values computed from scenarios, keyed by the scenario's identity (:meth:`Scenario.key`, with
     lambda when ``lam``) and ``parts`` (whatever else the value depends on: seed, episodes,
-    policies); the least recently used is dropped beyond ``size``."""
+    policies), in a :class:`calm_viz.caches.BoundedCache`: the least recently used are dropped beyond
+    ``max_bytes`` (what the values hold) or ``max_items`` entries."""
 
-    def __init__(self, size: int, *, lam: bool = False):
-        self.size, self.lam = size, lam
-        self._items: OrderedDict = OrderedDict()
-        self.hits = self.misses = 0
+    def __init__(self, max_bytes: int, *, max_items: int | None = None, lam: bool = False):
+        self.lam = lam
+        self.store = BoundedCache(max_bytes, max_items=max_items)
 
     def get(self, scenario: Scenario, parts: tuple, compute: Callable[[], Any]):
         """The cached value for ``(scenario, *parts)``, computed by ``compute()`` on a miss."""
-        key = (scenario.key(lam=self.lam), *parts)
-        if key in self._items:
-            self.hits += 1
-            self._items.move_to_end(key)
-            return self._items[key]
-        self.misses += 1
-        value = self._items[key] = compute()
-        while len(self._items) > self.size:
-            self._items.popitem(last=False)
-        return value
+        return self.store.get((scenario.key(lam=self.lam), *parts), compute)
+
+    def __len__(self) -> int:
+        return len(self.store)
+
+    @property
+    def bytes(self) -> int:
+        return self.store.bytes
+
+    @property
+    def hits(self) -> int:
+        return self.store.hits
+
+    @property
+    def misses(self) -> int:
+        return self.store.misses
 
 
 _USER: dict[str, Scenario] = {}

@@ -127,7 +127,7 @@ def test_worker_latest_request_wins_and_interrupts_the_running_one():
         release.set()
         assert w.wait_idle(60)
         assert seen == [1, 4] and cancels == [True]
-        assert w.handled == ["evaluate", "evaluate"]
+        assert list(w.handled) == ["evaluate", "evaluate"]
     finally:
         w.close()
 
@@ -191,11 +191,11 @@ def test_worker_survives_a_failing_request():
         assert w.wait_idle(60)
         w.post(Episode(Settings("pendulum-2mode")))
         assert w.wait_idle(60)
-        assert errors == [("evaluate", "boom")] and w.handled == ["evaluate", "episode"]
+        assert errors == [("evaluate", "boom")] and list(w.handled) == ["evaluate", "episode"]
     finally:
         w.close()
     w.post(Evaluate(Settings("pendulum-2mode")))  # ignored after close
-    assert w.handled == ["evaluate", "episode"]
+    assert list(w.handled) == ["evaluate", "episode"]
 
 
 # ---------------------------------------------------------------------------------------- session

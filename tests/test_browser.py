@@ -372,7 +372,7 @@ def test_flip_on_pendulum_loads_the_flipped_pair_at_once_and_the_shares_swap(bro
         page.page.get_by_role("button", name="Flip weights", exact=True).click()
         title = page.wait_title("Landscape: CALM (", contains="mode 1 (w 0.70)", timeout=30000)
         elapsed = time.perf_counter() - t0
-        quick = next(t for t in dash.session.timings[n:] if t["stage"] == "quick")
+        quick = next(t for t in list(dash.session.timings)[n:] if t["stage"] == "quick")
         page.wait_text("trained for these settings", timeout=30000)
         assert "nearest" not in title and dash.session.current.source == "pretrained"
         after = _shares(title)

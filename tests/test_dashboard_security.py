@@ -409,11 +409,12 @@ def test_oversized_invalid_values_do_not_grow_memory(dash, client):
     for _ in range(20):  # warm up the path
         client.set(dash.gui_scenario, big)
     wait_for(lambda: g.counts["rejected"] >= start + 20, timeout=20, what="warm-up rejections")
-    rss0, before = rss_mb(), g.counts["rejected"]
+    handled = lambda: g.counts["rejected"] + g.counts["coalesced"]  # noqa: E731 - beyond 60/s, one waits per control
+    rss0, before = rss_mb(), handled()
     messages = len(dash.messages)
     for _ in range(200):
         client.set(dash.gui_scenario, big)
-    wait_for(lambda: g.counts["rejected"] >= before + 200, timeout=30, what="200 rejections")
+    wait_for(lambda: handled() >= before + 200, timeout=30, what="200 rejections")
     grown = rss_mb() - rss0
     assert grown < 20, f"RSS grew by {grown:.1f} MB"
     assert len(g.rejections) <= REJECTION_LOG and all(len(t) <= guard_mod.MESSAGE_CHARS for _, t in g.rejections)

@@ -79,7 +79,7 @@ def test_the_offset_fit_is_cached_by_the_key_with_lambda(files, monkeypatch):
     """Fails if the fit's cache key leaves out the means (or lambda, which sets the fit's taus)."""
     fits = []
     monkeypatch.setattr(baselines, "fit", lambda s, **kw: fits.append(s.name) or object())
-    monkeypatch.setattr(baselines, "_FITS", baselines.ScenarioCache(32, lam=True))
+    monkeypatch.setattr(baselines, "_FITS", baselines.ScenarioCache(baselines.FIT_CACHE_BYTES, max_items=32, lam=True))
     a = baselines.fitted_for(files["a"])
     assert baselines.fitted_for(files["renamed"]) is a
     assert baselines.fitted_for(files["other_means"]) is not a

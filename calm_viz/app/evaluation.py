@@ -161,8 +161,10 @@ class Baselines:
     """always, never, PPO + linear, offset + threshold (those that exist), one policy each."""
 
 
-ROLLOUT_CACHE_SIZE = 96
-"""Lambda-free results the dashboard keeps (least recently used dropped first)."""
+ROLLOUT_CACHE_BYTES = 64 << 20
+"""Bytes of lambda-free results the dashboard keeps (least recently used dropped first): a quick
+stage's pair rollout holds about 1 MB (32 episodes x 500 steps, 2 states), a full stage's about 6 MB,
+the baselines' costs tens of kB."""
 
 
 class Evaluator:
@@ -170,7 +172,7 @@ class Evaluator:
     lambda (:meth:`Scenario.key`: system, weights, means, covariances) and what else they depend on."""
 
     def __init__(self, cache: ScenarioCache | None = None):
-        self.cache = cache or ScenarioCache(ROLLOUT_CACHE_SIZE)
+        self.cache = cache if cache is not None else ScenarioCache(ROLLOUT_CACHE_BYTES)
 
     def pair(self, scenario: Scenario, scheduler, estimator, seed: int, episodes: int,
              ident=None) -> tuple[metrics.Costs, Any]:

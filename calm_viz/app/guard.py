@@ -23,6 +23,10 @@ handle, to any value). This module closes that, for the servers it is told about
   (:data:`BLOCKED_MESSAGES`) are dropped. Rejections are counted and the last
   :data:`REJECTION_LOG` kept, each cut to :data:`MESSAGE_CHARS` characters: memory stays bounded
   however much is sent.
+* **Fair clients.** One connection delivers at most :data:`MESSAGES_PER_S` messages a second to the
+  dashboard (:class:`ClientGate`); beyond that each control's latest value waits its turn and older
+  ones are dropped, and more than :data:`FRAMES_PER_S` frames a second are left unread in its socket,
+  so a client sending thousands of valid updates a second delays only itself.
 
 What upstream lacks (viser 1.1.1, ``viser/infra/_infra.py``): ``ViserServer`` calls
 ``websockets.asyncio.server.serve(ws_handler, host, port, process_request=...)`` without
@@ -63,6 +67,15 @@ MESSAGE_CHARS = 300
 """A rejection message quotes at most this much of the value."""
 MESSAGE_INTERVAL_S = 0.25
 """At most one rejection message per interval is shown in the dashboard (all are counted)."""
+MESSAGES_PER_S = 60.0
+"""Messages a second one connection may deliver to the dashboard (a browser's slider drag sends
+about as many); beyond it they are coalesced per control (:class:`ClientGate`)."""
+MESSAGE_BURST = 60
+"""Messages one connection may deliver at once before :data:`MESSAGES_PER_S` applies."""
+FRAMES_PER_S = 1000.0
+"""Frames a second the server reads from one connection (more wait in its socket)."""
+MAX_WAITING = 256
+"""Controls whose messages may wait on one connection (the dashboard has fewer than 100)."""
 BLOCKED_MESSAGES = frozenset({"ShareUrlRequest", "ShareUrlDisconnect", "FileTransferStartUpload",
                               "FileTransferPart"})
 """Client message types dropped: a client must not open viser's public share tunnel or upload."""
@@ -219,6 +232,73 @@ class Guard:
         client._websock_connection.queue_message(_messages.GuiUpdateMessage(handle._impl.uuid, {"value": value}))
 
 
+# ------------------------------------------------------------------------------ fair clients
+class ClientGate:
+    """What one connection's messages may cost the others: at most :data:`MESSAGES_PER_S` a second
+    (bursts of :data:`MESSAGE_BURST`) reach the dashboard. Beyond that a message waits, and a newer
+    one for the same control (the same type and ``uuid``: a slider's next value, the next camera pose)
+    replaces it, so the latest value of every control still arrives, in order, and a client that
+    sends thousands a second only delays itself. Runs on the server's event loop."""
+
+    def __init__(self, deliver: Callable[[Any], None], rate: float | None = None, burst: int | None = None):
+        self.deliver = deliver
+        self.rate = MESSAGES_PER_S if rate is None else rate
+        self.burst = MESSAGE_BURST if burst is None else burst
+        self.tokens = float(self.burst)
+        self.frames = float(FRAMES_PER_S)
+        self.stamp = time.monotonic()
+        self.waiting: dict[tuple, Any] = {}
+        """Messages held back, the latest per control, in the order their controls first waited."""
+        self._flusher = None
+
+    def _refill(self) -> None:
+        now = time.monotonic()
+        self.tokens = min(float(self.burst), self.tokens + (now - self.stamp) * self.rate)
+        self.frames = min(float(FRAMES_PER_S), self.frames + (now - self.stamp) * FRAMES_PER_S)
+        self.stamp = now
+
+    async def pace(self) -> None:
+        """Before reading the next frame: wait while this connection has sent more than
+        :data:`FRAMES_PER_S` a second (its socket then fills and its sender slows down), so that
+        decoding a flood does not hold the event loop."""
+        import asyncio
+        self._refill()
+        while self.frames < 1.0:
+            await asyncio.sleep((1.0 - self.frames) / FRAMES_PER_S)
+            self._refill()
+        self.frames -= 1.0
+
+    def offer(self, message) -> bool:
+        """Deliver ``message`` now if the budget allows, else hold it; True if it replaced a held one
+        (or was dropped: :data:`MAX_WAITING` controls already wait)."""
+        self._refill()
+        if not self.waiting and self.tokens >= 1.0:
+            self.tokens -= 1.0
+            self.deliver(message)
+            return False
+        uuid = getattr(message, "uuid", None)
+        key = (type(message).__name__, uuid if isinstance(uuid, str) else None)
+        replaced = key in self.waiting
+        if not replaced and len(self.waiting) >= MAX_WAITING:
+            return True  # a flood over more controls than a dashboard has: dropped
+        self.waiting[key] = message
+        if self._flusher is None or self._flusher.done():
+            import asyncio
+            self._flusher = asyncio.get_running_loop().create_task(self._flush())
+        return replaced
+
+    async def _flush(self) -> None:
+        import asyncio
+        while self.waiting:
+            self._refill()
+            if self.tokens < 1.0:
+                await asyncio.sleep((1.0 - self.tokens) / self.rate)
+                continue
+            self.tokens -= 1.0
+            key = next(iter(self.waiting))
+            self.deliver(self.waiting.pop(key))
+
+
 # ------------------------------------------------------------------------ process-wide patches
 _GUARDS: dict[int, tuple[weakref.ref, Guard]] = {}
 _PATCH_LOCK = threading.Lock()
@@ -279,7 +359,9 @@ def _install_patches() -> None:
             if guard is None:
                 return await original_consumer(websocket, handle_message, message_class)
             bad = 0
+            gate = ClientGate(handle_message)
             while True:
+                await gate.pace()
                 raw = await websocket.recv()
                 try:
                     if not isinstance(raw, bytes):
@@ -295,7 +377,8 @@ def _install_patches() -> None:
                 if type(message).__name__ in BLOCKED_MESSAGES:
                     guard.note("blocked", f"dropped a {type(message).__name__} message")
                     continue
-                handle_message(message)
+                if gate.offer(message):
+                    guard.counts["coalesced"] += 1
 
         ServerConnection.handshake = handshake
         infra._message_consumer = message_consumer

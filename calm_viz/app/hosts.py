@@ -54,6 +54,7 @@ class BindCheck:
     """What ``--host`` means: its addresses, and whether other machines could reach it."""
 
     host: str
+    """The address to bind (an IPv6 literal without brackets)."""
     addresses: tuple[str, ...]
     remote: bool
 
@@ -81,30 +82,32 @@ def _resolve(host: str, timeout: float) -> list[str]:
 
 def check_bind_host(host: str, *, allow_remote: bool = False, timeout: float = 3.0) -> BindCheck:
     """Resolve ``host`` before serving: a name that does not resolve, an address that is not this
-    machine's, or (without ``allow_remote``) an address other machines can reach is a ValueError
-    with a one-line reason. Wildcards (``''``, ``0.0.0.0``, ``::``) mean every interface."""
+    machine's (no socket binds it), or (without ``allow_remote``) an address other machines can reach
+    is a ValueError with a one-line reason. Wildcards (``''``, ``0.0.0.0``, ``::``) mean every
+    interface; an IPv6 address may come in brackets (``[::1]``): :attr:`BindCheck.host` is without them,
+    the address to bind."""
     if not isinstance(host, str) or len(host) > 253 or any(c.isspace() for c in host) or "\x00" in host:
         raise ValueError(f"--host must be a host name or IP address, got {short(host)}")
+    if host.startswith("[") and host.endswith("]"):  # an IPv6 literal as a URL writes it: [::1]
+        host = host[1:-1]
     if host in WILDCARD_HOSTS:
         addresses, remote = (host or "0.0.0.0",), True
     else:
-        addresses = tuple(_resolve(host.strip("[]"), timeout))
+        addresses = tuple(_resolve(host, timeout))
         remote = False
         for addr in addresses:
             ip = ipaddress.ip_address(addr.split("%")[0])
-            if ip.is_loopback:
-                continue
             if ip.is_unspecified:
                 remote = True
                 continue
             family = socket.AF_INET6 if ip.version == 6 else socket.AF_INET
-            try:
+            try:  # an address no socket can bind would make viser try 1000 ports and wait forever
                 with socket.socket(family, socket.SOCK_STREAM) as s:
                     s.bind((addr, 0))
             except OSError as exc:
                 raise ValueError(f"--host {host!r} ({addr}) is not an address of this machine "
                                  f"({exc.strerror or exc})") from None
-            remote = True
+            remote = remote or not ip.is_loopback
     if remote and not allow_remote:
         raise ValueError(f"--host {host!r} would let other machines reach the dashboard, which has no "
                          "authentication; pass --allow-remote to bind it anyway (or use 127.0.0.1)")

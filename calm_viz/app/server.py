@@ -22,12 +22,14 @@ from __future__ import annotations
 import math
 import threading
 import time
+from collections import deque
 
 import numpy as np
 import viser
 from viser._messages import GuiUpdateMessage
 
 from .. import figures
+from ..caches import trim_heap
 from ..presets import DEFAULT_SCENARIO
 from ..scenarios import scenario_names
 from .evaluation import Evaluation, Progress, Status
@@ -48,6 +50,8 @@ TRAINING_PLOT_HZ = 1.0
 """The Training plot redraws at most this often (the progress line at the worker's rate)."""
 PANEL_WIDTH = 640
 CONTROL_WIDTH = 330
+MESSAGES_KEPT = 1000
+"""Messages kept in :attr:`Dashboard.messages` (the newest)."""
 MESSAGE_TTL_S = 10.0
 """A message clears this long after it was shown (unless a newer one replaced it)."""
 INTERACTION_PAUSE_S = 3.0
@@ -76,15 +80,15 @@ class Dashboard:
         self._closed = False
         self._seed = 0
         """The last valid seed typed (the box may hold text on its way to one)."""
-        self.messages: list[tuple[str, str]] = []
-        """(level, text) of every message shown, newest last."""
+        self.messages: deque[tuple[str, str]] = deque(maxlen=MESSAGES_KEPT)
+        """(level, text) of the latest messages shown, newest last."""
         self.last_evaluation: Evaluation | None = None
         self._history: list[dict] = []
         self._sent: dict[int, str] = {}
         self._drawn: dict[int, object] = {}
         self._scene_key = None
         self.session = Session(self, **{"prefetch_step": WEIGHT_STEP, **(session_kw or {})})
-        self.worker = Worker(self.session.handle, on_error=self.session.on_error)
+        self.worker = Worker(self.session.handle, on_error=self.session.on_error, on_idle=trim_heap)
         self._build_gui(scenario_name, autoplay, auto_train)
         self.scene = SystemScene(server, autoplay=autoplay, on_frame=self._on_scene_frame)
         self.scene.set_system(base_scenario(scenario_name, None).system_name)
@@ -563,7 +567,7 @@ def serve(host: str = "127.0.0.1", port: int = 8080, scenario: str = DEFAULT_SCE
     from .guard import protect
     from .hosts import check_bind_host, display_url, normalize_origin
 
-    check_bind_host(host, allow_remote=allow_remote)
+    host = check_bind_host(host, allow_remote=allow_remote).host
     allow_origins = [normalize_origin(o) for o in allow_origins]
     set_torch_threads(1)
     with contextlib.redirect_stdout(io.StringIO()):  # viser's banner prints http://::1:PORT for IPv6; ours is below

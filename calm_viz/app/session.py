@@ -21,6 +21,7 @@ from __future__ import annotations
 import math
 import time
 import traceback
+from collections import deque
 from dataclasses import replace
 from typing import Any, Protocol
 
@@ -29,6 +30,7 @@ import torch
 
 from .. import metrics
 from .. import pretrained as pretrained_module
+from ..caches import BoundedCache
 from ..scenarios import Scenario
 from .evaluation import (FULL_EPISODES, QUICK_EPISODES, QUICK_TAUS, Evaluation, Evaluator, Progress, StageInput,
                          Status, landscape, offset_threshold_hook, run_stage)
@@ -42,6 +44,10 @@ FULL_DELAY_S = 0.4
 INDEX_TTL_S = 1.0
 AUTO_BUDGET = "tiny"
 """Budget of an auto-train run from the nearest pair."""
+PAIR_CACHE_BYTES = 64 << 20
+"""Bytes of loaded pretrained and sweep pairs kept (a 64-wide pair holds about 100 kB)."""
+TIMINGS_KEPT = 1000
+"""Stage timings kept in :attr:`Session.timings` (the newest)."""
 
 
 class View(Protocol):
@@ -81,7 +87,7 @@ class Session:
         self.current = Current()
         self.runs = RunLibrary(runs_dir)
         self.evaluator = Evaluator()
-        self._pairs: dict[str, Any] = {}
+        self._pairs = BoundedCache(PAIR_CACHE_BYTES)
         self._index: tuple[float, list] | None = None
         self._land_key, self._land = None, None
         self._serials, self._record_serial = 0, 0
@@ -93,8 +99,8 @@ class Session:
         self._landscape_scheduler = None
         self.stop_latency_s: float | None = None
         """Seconds from the last Stop to training returning."""
-        self.timings: list[dict] = []
-        """Server-side timings of each evaluation stage (request posted -> figures sent)."""
+        self.timings: deque[dict] = deque(maxlen=TIMINGS_KEPT)
+        """Server-side timings of the latest evaluation stages (request posted -> figures sent)."""
 
     # ------------------------------------------------------------------------------------ dispatch
     def handle(self, task: Task) -> None:
@@ -146,10 +152,7 @@ class Session:
 
     def _load_entry(self, entry: dict):
         """The entry's pair, loaded once; CheckpointError (a ValueError) or OSError propagate."""
-        key = f"{entry.get('name')}|{entry.get('checkpoint')}"
-        if key not in self._pairs:
-            self._pairs[key] = self.backend.load_entry(entry)
-        return self._pairs[key]
+        return self._pairs.get(f"{entry.get('name')}|{entry.get('checkpoint')}", lambda: self.backend.load_entry(entry))
 
     def _use_entry(self, entry: dict, nearest: bool = False) -> bool:
         try:

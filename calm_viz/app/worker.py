@@ -16,8 +16,16 @@ from __future__ import annotations
 import threading
 import time
 import traceback
+from collections import deque
 from dataclasses import dataclass, field, replace
 from typing import Any, Callable, ClassVar
+
+
+IDLE_DELAY_S = 0.5
+"""The job thread runs its ``on_idle`` (the dashboard: :func:`calm_viz.caches.trim_heap`) this long
+after its last request, if no newer one came."""
+HANDLED_KEPT = 1000
+"""Kinds of requests kept in :attr:`Worker.handled` (the newest)."""
 
 
 @dataclass(frozen=True)
@@ -97,18 +105,22 @@ class Task:
 
 
 class Worker:
-    """One background thread serving the latest request; see the module docstring."""
+    """One background thread serving the latest request; see the module docstring. ``on_idle`` runs
+    on the thread once it has been idle for IDLE_DELAY_S after a request (a request that comes first
+    is served at once)."""
 
     def __init__(self, handler: Callable[[Task], None], *, on_error: Callable[[Request, BaseException], None] | None = None,
-                 name: str = "calm-viz-worker"):
-        self._handler, self._on_error = handler, on_error
+                 on_idle: Callable[[], None] | None = None, name: str = "calm-viz-worker"):
+        self._handler, self._on_error, self._on_idle = handler, on_error, on_idle
+        self.idle_done = False
+        """``on_idle`` has run since the latest request ended."""
         self._cond = threading.Condition()
         self._pending: Request | None = None
         self._pending_interrupts = False
         self._task: Task | None = None
         self._closed = False
-        self.handled: list[str] = []
-        """Kinds of the requests run so far, in order (for tests and the benchmark)."""
+        self.handled: deque[str] = deque(maxlen=HANDLED_KEPT)
+        """Kinds of the latest requests run, in order (for tests and the benchmark)."""
         self._thread = threading.Thread(target=self._run, name=name, daemon=True)
         self._thread.start()
 
@@ -176,23 +188,41 @@ class Worker:
         self._thread.join(timeout)
 
     def _run(self) -> None:
+        idle_due = None  # when on_idle runs, if no request comes first
         while True:
             with self._cond:
                 while self._pending is None and not self._closed:
-                    self._cond.wait()
+                    left = None if idle_due is None else idle_due - time.monotonic()
+                    if left is not None and left <= 0:
+                        break
+                    self._cond.wait(left)
                 if self._closed:
                     return
-                task = self._task = Task(self, self._pending)
-                self._pending = None
-            try:
-                self._handler(task)
-            except Exception as exc:  # noqa: BLE001 - a failed request must not kill the worker
-                if self._on_error is not None:
-                    self._on_error(task.request, exc)
-                else:
-                    traceback.print_exc()
-            finally:
+                task = None
+                if self._pending is not None:
+                    task = self._task = Task(self, self._pending)
+                    self._pending = None
+            if task is None:
+                idle_due = None
+                self._on_idle()
                 with self._cond:
-                    self.handled.append(task.request.kind)
-                    self._task = None
+                    self.idle_done = self._pending is None
                     self._cond.notify_all()
+                continue
+            self._serve(task)
+            idle_due = None if self._on_idle is None else time.monotonic() + IDLE_DELAY_S
+
+    def _serve(self, task: Task) -> None:
+        try:
+            self._handler(task)
+        except Exception as exc:  # noqa: BLE001 - a failed request must not kill the worker
+            if self._on_error is not None:
+                self._on_error(task.request, exc)
+            else:
+                traceback.print_exc()
+        finally:
+            with self._cond:
+                self.handled.append(task.request.kind)
+                self._task = None
+                self.idle_done = False
+                self._cond.notify_all()

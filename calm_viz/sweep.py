@@ -13,14 +13,20 @@ Output: one directory ::
     DIR/checkpoints/NAME.safetensors
     DIR/sweep.json             the study's runs as last submitted
 
-* **Resumable**: a run whose name already has a finished row is skipped; the name ends in a digest of
-  everything that defines the run, so a changed run is a new run. Failed runs are retried.
+* **Resumable**: a run whose name already has a finished row, and whose checkpoint is there and passes
+  its checksum, is skipped (a missing or corrupt one is named and run again); the name ends in a
+  digest of everything that defines the run, so a changed run is a new run. Failed runs are retried.
+* **Only its own folder**: the lock, the table, ``checkpoints/`` and the manifest are never followed
+  through a symbolic link (one is refused, with its name); the manifest is written once the lock is
+  held. A row that cannot be read (not UTF-8, not JSON, nested too deep, a checkpoint that is not
+  ``checkpoints/NAME.safetensors``) is named and skipped. A local worker ends itself once the sweep
+  that started it is gone (even SIGKILLed).
 * **Isolated failures**: an exception in a run is recorded (status ``failed``, error, traceback); the
   other runs go on. Exit status 1 if any run failed.
 * **Ctrl-C** or SIGTERM, in any phase (the runs being built, the workers starting, runs in flight, a run
   being recorded), stops the sweep the same way: exit status 130, every finished row kept (rows are
-  appended and fsynced one by one; a half-written last line from a killed process is ignored by
-  :func:`load_results`), and the next call runs the rest.
+  appended and fsynced one by one; a half-written last line from a killed process is named and skipped
+  by :func:`load_results`), and the next call runs the rest.
 * **Backends**: ``local`` (default; a process pool, spawn context, no extra dependency) and ``ray``
   (extra ``[ray]``; ``--address`` joins a cluster, default a local instance), both through
   :func:`calm_viz.tasks.run_tasks`, the same submit loop ``calm-viz train --all`` uses.
@@ -38,6 +44,8 @@ import hashlib
 import itertools
 import json
 import os
+import tempfile
+import warnings
 from pathlib import Path
 
 from .config import SEED, Bound
@@ -52,6 +60,8 @@ MANIFEST_FILE = "sweep.json"
 DOC_KEYS = ("scenario", "lam", "weights", "flip", "seed", "budget", "overrides", "system", "eval_episodes", "runs")
 """Keys of a sweep file (and of each entry of its ``runs`` list, except ``runs``)."""
 DEFAULT_EVAL_EPISODES = 200
+NAMED_ROWS = 10
+"""A warning about skipped rows names at most this many."""
 
 
 # ---------------------------------------------------------------------------------------------- runs
@@ -222,15 +232,72 @@ def _write_checkpoint(directory: Path, record: dict) -> dict:
     """Driver side of :func:`execute_run`: write the returned checkpoint atomically, drop the bytes."""
     data = record.pop("checkpoint_bytes", None)
     if data is not None:
-        path = directory / record["checkpoint"]
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        try:
-            tmp.write_bytes(data)
-            os.replace(tmp, path)
-        finally:
-            if tmp.exists():
-                tmp.unlink()
+        path = _checkpoint_path(directory, record.get("checkpoint"))
+        _atomic_write(path, data)
     return record
+
+
+def _atomic_write(path: Path, data: bytes) -> None:
+    """``data`` into ``path`` through a new temporary file beside it (never through a link: the
+    temporary is created exclusively, and the rename replaces a link rather than its target)."""
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=f".{path.name}.", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    finally:
+        if os.path.lexists(tmp):
+            os.unlink(tmp)
+
+
+def _checkpoint_dir(directory: Path, create: bool = False) -> Path:
+    """``DIR/checkpoints`` (created with ``create``); ValueError if it is a symbolic link or not a
+    directory."""
+    path = directory / CHECKPOINT_DIR
+    if path.is_symlink() or (os.path.lexists(path) and not path.is_dir()):
+        raise ValueError(f"{str(path)!r} is a symbolic link or not a directory; a sweep writes only inside its folder")
+    if create:
+        path.mkdir(exist_ok=True)
+    return path
+
+
+def _checkpoint_path(directory: Path, rel) -> Path:
+    """The checkpoint a row names: ``checkpoints/NAME.safetensors`` inside the directory, never a link
+    (ValueError naming what is wrong)."""
+    if not isinstance(rel, str) or Path(rel).parent != Path(CHECKPOINT_DIR) or not rel.endswith(".safetensors") \
+            or Path(rel).name.startswith("."):
+        raise ValueError(f"its checkpoint must be {CHECKPOINT_DIR}/NAME.safetensors, got {str(rel)[:80]!r}")
+    folder = _checkpoint_dir(directory)
+    path = folder / Path(rel).name
+    if path.is_symlink():
+        raise ValueError(f"its checkpoint {str(path)!r} is a symbolic link")
+    return path
+
+
+def checkpoint_problem(directory, row: dict) -> str | None:
+    """What is wrong with a finished row's checkpoint (missing, a link, corrupt: its checksum is
+    verified), or None."""
+    from .checkpoint_file import read_meta, read_tensors
+
+    try:
+        path = _checkpoint_path(Path(directory), row.get("checkpoint"))
+        if not path.is_file():
+            return f"its checkpoint {str(path)!r} is missing"
+        read_tensors(path, read_meta(path))
+    except ValueError as exc:  # CheckpointError too
+        return str(exc)
+    return None
+
+
+def _prepare(directory: Path, runs: list[dict]) -> None:
+    """Under the directory's lock: the checkpoints folder, then the manifest (atomically)."""
+    _checkpoint_dir(directory, create=True)
+    manifest = directory / MANIFEST_FILE
+    if os.path.lexists(manifest) and not manifest.is_file() or manifest.is_symlink():
+        raise ValueError(f"{str(manifest)!r} is a symbolic link or not a file; a sweep writes only inside its folder")
+    _atomic_write(manifest, (json.dumps({"runs": runs}, indent=1) + "\n").encode())
 
 
 # ---------------------------------------------------------------------------------------- sweeps
@@ -239,20 +306,18 @@ def run_sweep(runs: list[dict], directory, *, backend="local", jobs: int = 2, ad
     """Run a study (runs from :func:`expand_grid` / :func:`runs_from_doc`) into ``directory``; see
     :func:`calm_viz.tasks.run_tasks` for ``backend``."""
     directory = Path(directory).resolve()
-    (directory / CHECKPOINT_DIR).mkdir(parents=True, exist_ok=True)
     names = [r["name"] for r in runs]
     if len(set(names)) != len(names):
         raise ValueError("runs must have distinct names")
-    tmp = directory / (MANIFEST_FILE + ".tmp")
-    tmp.write_text(json.dumps({"runs": runs}, indent=1) + "\n")
-    os.replace(tmp, directory / MANIFEST_FILE)
+    directory.mkdir(parents=True, exist_ok=True)
     tasks = [(r["name"], {"run": r}, {k: v for k, v in r.items() if k != "name"}) for r in runs]
 
     def postfix(row):
         return f"{row['name'][:40]} J={row['metrics']['cost_mean']:.1f}"
 
     return run_tasks(execute_run, tasks, directory / RESULTS_FILE, backend=backend, jobs=jobs, address=address,
-                     desc="sweep", quiet=quiet, postfix=postfix, on_result=lambda rec: _write_checkpoint(directory, rec))
+                     desc="sweep", quiet=quiet, postfix=postfix, on_result=lambda rec: _write_checkpoint(directory, rec),
+                     under_lock=lambda: _prepare(directory, runs), verify=lambda row: checkpoint_problem(directory, row))
 
 
 def load_results(directory) -> list[dict]:
@@ -267,22 +332,44 @@ def load_results(directory) -> list[dict]:
 def front_entries(directory, scenario) -> list[dict]:
     """Finished runs of a sweep trained on ``scenario``'s system and mixture, at any lambda, sorted by
     (lambda, seed): index-like entries (name, kind, lam, weights, system, seed, budget, metrics,
-    scenario_record, and ``checkpoint``, an absolute path) that ``pretrained.load_entry`` loads."""
+    scenario_record, and ``checkpoint``, an absolute path) that ``pretrained.load_entry`` loads. A
+    row that cannot be one (its scenario record invalid or naming an untrusted step function, its
+    checkpoint missing, a link or outside ``checkpoints/``, fields of the wrong type) is skipped and
+    named in one warning."""
+    directory = Path(directory).resolve()
+    out, bad = [], []
+    for row in load_results(directory):
+        if row.get("status") != "finished":
+            continue
+        try:
+            entry = _front_entry(directory, row)
+        except ValueError as exc:
+            bad.append(f"{row['name'][:80]} ({exc})")
+            continue
+        if entry["ref"].matches(scenario, lam=False):
+            out.append(entry)
+    if bad:
+        warnings.warn(f"sweep {str(directory)!r}: skipped the row(s) " + "; ".join(bad[:NAMED_ROWS])
+                      + (f" and {len(bad) - NAMED_ROWS} more" if len(bad) > NAMED_ROWS else ""), stacklevel=2)
+    for entry in out:
+        del entry["ref"]
+    return sorted(out, key=lambda e: (e["lam"], e["seed"] if e["seed"] is not None else -1))
+
+
+def _front_entry(directory: Path, row: dict) -> dict:
+    """A finished row as an index-like entry (with ``ref``, its scenario); ValueError naming what is wrong."""
     from .pretrained import entry_scenario  # parses each distinct scenario record once
 
-    directory = Path(directory).resolve()
-    out = []
-    for row in load_results(directory):
-        if row.get("status") != "finished" or "checkpoint" not in row:
-            continue
-        ref = entry_scenario({"scenario_record": row.get("scenario")})
-        if ref is None or not ref.matches(scenario, lam=False):
-            continue
-        path = directory / row["checkpoint"]
-        if not path.is_file():
-            continue
-        out.append({"name": row["name"], "kind": "calm", "source": "sweep", "lam": ref.lam,
-                    "weights": row.get("weights"), "system": ref.system_name, "seed": row.get("seed"),
-                    "budget": row.get("budget"), "metrics": row.get("metrics"), "scenario_record": row["scenario"],
-                    "checkpoint": str(path), "wall_s": row.get("wall_s")})
-    return sorted(out, key=lambda e: (e["lam"], e["seed"] if e["seed"] is not None else -1))
+    ref = entry_scenario({"scenario_record": row.get("scenario")})
+    if ref is None:
+        raise ValueError("its scenario record is invalid or names an untrusted step function")
+    seed, metrics, weights = row.get("seed"), row.get("metrics"), row.get("weights")
+    if not (seed is None or (isinstance(seed, int) and not isinstance(seed, bool))) \
+            or not isinstance(metrics, (dict, type(None))) or not isinstance(weights, (list, type(None))):
+        raise ValueError("its seed, metrics or weights have the wrong type")
+    path = _checkpoint_path(directory, row.get("checkpoint"))
+    if not path.is_file():
+        raise ValueError(f"its checkpoint {str(path)!r} is missing")
+    return {"name": row["name"], "kind": "calm", "source": "sweep", "lam": ref.lam, "weights": weights,
+            "system": ref.system_name, "seed": seed, "budget": row.get("budget"), "metrics": metrics,
+            "scenario_record": row["scenario"], "checkpoint": str(path), "wall_s": row.get("wall_s"), "ref": ref}

@@ -15,11 +15,15 @@ This module imports neither torch nor the extras at import time.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import errno
 import json
 import os
 import socket
+import stat
+import threading
 import time
 import traceback
+import warnings
 from dataclasses import dataclass, field
 from datetime import datetime, timezone
 from pathlib import Path
@@ -44,14 +48,26 @@ def _call(fn: Callable[[Any], dict], payload) -> dict:
             "worker": f"{socket.gethostname()}:{os.getpid()}"}
 
 
-def _ignore_sigint() -> None:
+PARENT_POLL_S = 0.5
+"""A local worker checks this often that the process that started it is still alive."""
+
+
+def _worker_init() -> None:
     """A worker's first act: Ctrl-C is the parent's to handle (it ends the workers). The worker was
     born with SIGINT blocked (:meth:`LocalBackend.submit`), so one sent while it started waits, and is
-    discarded here."""
+    discarded here. Then it watches its parent and ends itself once the parent is gone (a SIGKILLed
+    sweep must not leave a worker training for minutes)."""
     import signal
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)
     signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+    parent = os.getppid()
+
+    def watch() -> None:
+        while os.getppid() == parent:
+            time.sleep(PARENT_POLL_S)
+        os._exit(1)
+    threading.Thread(target=watch, name="calm-viz-parent-watch", daemon=True).start()
 
 
 class LocalBackend:
@@ -68,7 +84,7 @@ class LocalBackend:
         import multiprocessing as mp
 
         return cf.ProcessPoolExecutor(max_workers=self.jobs, mp_context=mp.get_context("spawn"),
-                                      initializer=_ignore_sigint)
+                                      initializer=_worker_init)
 
     def submit(self, fn, payload):
         """Submit (a worker may start here: with SIGINT blocked, which it inherits, so that a Ctrl-C to
@@ -178,8 +194,23 @@ class Summary:
         return 130 if self.interrupted else (1 if self.failed else 0)
 
 
+def open_regular(path: Path, flags: int, mode: str):
+    """``path`` opened without following a symbolic link (``O_NOFOLLOW``, never truncated), as a file
+    object in ``mode``; ValueError if it is a symbolic link or not a regular file."""
+    try:
+        fd = os.open(path, flags | os.O_NOFOLLOW | getattr(os, "O_CLOEXEC", 0), 0o644)
+    except OSError as exc:
+        if exc.errno == errno.ELOOP:
+            raise ValueError(f"{str(path)!r} is a symbolic link; a sweep directory's files are never followed") from None
+        raise
+    if not stat.S_ISREG(os.fstat(fd).st_mode):
+        os.close(fd)
+        raise ValueError(f"{str(path)!r} is not a regular file")
+    return os.fdopen(fd, mode, **({} if "b" in mode else {"encoding": "utf-8"}))
+
+
 def _append(path: Path, row: dict) -> None:
-    with open(path, "a", encoding="utf-8") as f:
+    with open_regular(path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, "a") as f:
         f.write(json.dumps(row, default=str) + "\n")
         f.flush()
         os.fsync(f.fileno())
@@ -188,7 +219,7 @@ def _append(path: Path, row: dict) -> None:
 def _lock(directory: Path):
     import fcntl
 
-    f = open(directory / ".lock", "w")
+    f = open_regular(directory / ".lock", os.O_RDWR | os.O_CREAT, "r+")
     try:
         fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
     except OSError:
@@ -286,9 +317,20 @@ class _TaskLoop:
                        f"({len(done) + len(self.summary.skipped)} in all) kept in {self.results}")
 
 
-def _todo(tasks: list[tuple[str, Any, dict]], results: Path, summary: Summary) -> list[tuple[str, Any, dict]]:
-    """The tasks not finished in ``results`` yet; the others are listed in ``summary.skipped``."""
-    done_names = {r["name"] for r in read_rows(results) if r.get("status") == "finished"}
+def _todo(tasks: list[tuple[str, Any, dict]], results: Path, summary: Summary,
+          verify: Callable[[dict], str | None] | None = None) -> list[tuple[str, Any, dict]]:
+    """The tasks not finished in ``results`` yet; the others are listed in ``summary.skipped``. With
+    ``verify``, a finished row counts only if ``verify(row)`` finds nothing wrong (else it says what,
+    and the task runs again)."""
+    latest = {r["name"]: r for r in read_rows(results) if r.get("status") == "finished"}
+    wanted = {name for name, _, _ in tasks}
+    done_names = set()
+    for name, row in latest.items():
+        problem = verify(row) if verify is not None and name in wanted else None
+        if problem is None:
+            done_names.add(name)
+        else:
+            warnings.warn(f"{name}: {problem}; running it again", stacklevel=2)
     todo = []
     for name, payload, row in tasks:
         if name in done_names:
@@ -301,7 +343,8 @@ def _todo(tasks: list[tuple[str, Any, dict]], results: Path, summary: Summary) -
 def run_tasks(fn: Callable[[Any], dict], tasks: list[tuple[str, Any, dict]], results: Path, *,
               backend: "str | LocalBackend | RayBackend" = "local", jobs: int = 2, address: str | None = None, desc: str = "sweep",
               unit: str = "run", quiet: bool = False, postfix: Callable[[dict], str] | None = None,
-              on_result: Callable[[dict], dict] | None = None) -> Summary:
+              on_result: Callable[[dict], dict] | None = None, under_lock: Callable[[], None] | None = None,
+              verify: Callable[[dict], str | None] | None = None) -> Summary:
     """Run ``fn(payload)`` for each task ``(name, payload, row)`` not already finished in ``results``
     (a JSON-lines table), on ``backend`` (a name, with ``jobs`` workers, or a backend object the caller
     keeps and shuts down: its workers stay warm across calls); append ``{name, status, **row, **fn's
@@ -311,7 +354,9 @@ def run_tasks(fn: Callable[[Any], dict], tasks: list[tuple[str, Any, dict]], res
     stops at once (:class:`calm_viz.signals.StopOnSignals`). ``fn`` must be importable (a module-level
     function).
     ``on_result(record) -> record`` runs in the driver on each finished record before it is written;
-    an exception there turns the record into a failure.
+    an exception there turns the record into a failure. ``under_lock()`` runs once the directory's
+    lock is held, before anything else (a sweep writes its manifest there); ``verify`` (see
+    :func:`_todo`) checks each finished row before it counts as done.
 
     A worker process that dies (killed, out of memory) breaks the local pool and every run on it: the
     runs that had not started are resubmitted to a new pool, the ones that were running are retried
@@ -325,7 +370,9 @@ def run_tasks(fn: Callable[[Any], dict], tasks: list[tuple[str, Any, dict]], res
     summary = Summary()
     try:
         with StopOnSignals(f"{desc}: {{signal}}: stopping; finished {unit}s are kept (again to stop at once)") as signals:
-            todo = _todo(tasks, results, summary)
+            if under_lock is not None:
+                under_lock()
+            todo = _todo(tasks, results, summary, verify)
             if not todo:
                 return summary
             own = isinstance(backend, str)
@@ -350,18 +397,31 @@ def run_tasks(fn: Callable[[Any], dict], tasks: list[tuple[str, Any, dict]], res
 
 
 def read_rows(path: Path) -> list[dict]:
-    rows = []
-    if not path.is_file():
-        return rows
-    with open(path, encoding="utf-8") as f:
-        for line in f:
-            line = line.strip()
-            if not line:
-                continue
+    """The rows of a JSON-lines table ([] when there is none). A line that is not UTF-8, not JSON (a
+    line cut short by a killed writer, or nested too deep), or not an object with a string ``name``
+    is skipped and named, in one warning. A symbolic link is refused (ValueError)."""
+    if not os.path.lexists(path):
+        return []
+    rows, bad = [], []
+    with open_regular(path, os.O_RDONLY, "rb") as f:
+        for number, raw in enumerate(f, 1):
+            reason = None
             try:
-                row = json.loads(line)
+                line = raw.decode("utf-8").strip()
+                row = json.loads(line) if line else None
+                if line and not (isinstance(row, dict) and isinstance(row.get("name"), str)):
+                    reason = "not an object with a name"
+            except UnicodeDecodeError:
+                reason = "not UTF-8"
+            except RecursionError:
+                reason = "nested too deep"
             except ValueError:
-                continue  # a line cut short by a killed writer
-            if isinstance(row, dict) and isinstance(row.get("name"), str):
+                reason = "not JSON" if raw.endswith(b"\n") else "cut short"
+            if reason is not None:
+                bad.append(f"line {number} ({reason})")
+            elif line:
                 rows.append(row)
+    if bad:
+        shown = ", ".join(bad[:10]) + (f" and {len(bad) - 10} more" if len(bad) > 10 else "")
+        warnings.warn(f"{str(path)!r}: skipped {shown}", stacklevel=2)
     return rows

@@ -53,3 +53,15 @@ def gated_run(payload: dict) -> dict:
     pass_gate(f"run-{lam}")
     return {"metrics": {"cost_mean": run["lam"]}, "checkpoint_bytes": b"pair",
             "checkpoint": GatedPath(f"checkpoints/{run['name']}.safetensors", f"record-{lam}")}
+
+
+def block(payload: dict) -> dict:
+    """Write this worker's pid to ``payload["pidfile"]``, then block until the process ends."""
+    import threading
+
+    tmp = payload["pidfile"] + ".tmp"
+    with open(tmp, "w") as f:
+        f.write(str(os.getpid()))
+    os.replace(tmp, payload["pidfile"])
+    threading.Event().wait()
+    return {}

@@ -86,7 +86,8 @@ def _sweep(args) -> int:
             raise ValueError("give --scenario NAME|FILE or a sweep file")
         runs = sweep.runs_from_doc(doc, f"sweep file {args.file!r}" if args.file else "sweep")
         if args.dry_run:
-            done = {r["name"] for r in sweep.load_results(args.out) if r.get("status") == "finished"}
+            done = {r["name"] for r in sweep.load_results(args.out)
+                    if r.get("status") == "finished" and sweep.checkpoint_problem(args.out, r) is None}
             for r in runs:
                 print(f"{'done ' if r['name'] in done else 'todo '} {r['name']}")
             print(f"{len(runs)} runs, {sum(r['name'] in done for r in runs)} done")

@@ -80,6 +80,8 @@ def _number_tensor(value, name: str) -> torch.Tensor:
         raise ValueError(f"{name} must be a number, got {value!r}")
     try:
         t = torch.as_tensor(value)
+        if not isinstance(value, torch.Tensor) and t.is_floating_point():  # -1e-300 stays negative
+            t = torch.as_tensor(value, dtype=torch.float64)
     except (TypeError, ValueError, RuntimeError, OverflowError) as exc:
         raise ValueError(f"{name} must be a number, got {value!r} ({exc})") from None
     if t.dtype == torch.bool or t.is_complex() or not (t.is_floating_point() or t.dtype in
@@ -126,7 +128,7 @@ class ThresholdScheduler:
         raw = _number_tensor(tau, "threshold: tau").double()
         if not torch.isfinite(raw).all() or (raw < 0).any() or (raw > TAU_MAX).any():
             raise ValueError(f"threshold: tau must be a finite number in 0..{TAU_MAX:g}, got {tau}")
-        self.tau = raw.float()
+        self.tau = (raw + 0.0).float()  # -0.0 is 0
         self.spec = f"threshold:{float(self.tau):g}" if self.tau.ndim == 0 else "threshold:sweep"
 
     def transmit_prob(self, e, t, aoi):

@@ -60,11 +60,11 @@ def pretrained_scenario(scheduler: str, estimator: str) -> Scenario | None:
 def parse_scheduler(spec: str, scenario: Scenario):
     from .policies import AlwaysScheduler, NeverScheduler, PeriodicScheduler, ThresholdScheduler
 
-    kind, _, arg = spec.partition(":")
+    kind, sep, arg = spec.partition(":")
     try:
-        if kind == "always" and not arg:
+        if kind == "always" and not sep:
             return AlwaysScheduler()
-        if kind == "never" and not arg:
+        if kind == "never" and not sep:
             return NeverScheduler()
         if kind == "periodic" and arg:
             k = int(arg)
@@ -84,11 +84,11 @@ def parse_scheduler(spec: str, scenario: Scenario):
 def parse_estimator(spec: str, scenario: Scenario):
     from .policies import LinearEstimator, ZeroMeanEstimator
 
-    kind, _, arg = spec.partition(":")
+    kind, sep, arg = spec.partition(":")
     try:
-        if kind == "linear" and not arg:
+        if kind == "linear" and not sep:
             return LinearEstimator(scenario.system, scenario.noise)
-        if kind == "zero-mean" and not arg:
+        if kind == "zero-mean" and not sep:
             return ZeroMeanEstimator(scenario.system)
         if kind == "offset" and arg == "fit":
             from .baselines import offset_threshold

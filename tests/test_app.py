@@ -671,15 +671,32 @@ def test_dashboard_typed_lambda_and_seed_are_parsed_or_refused(dashboard):
     assert d.session.settings.seed == 12 and "seed 12" in d.plot_pareto.figure.layout.title.text
 
 
+def test_exports_are_named_safely(dashboard):
+    """Issue 21: CSV/HTML exports were offered under the raw system name (with ``/``, ``<``, ``>``).
+    Fails if the name reaches the file name (mutant: ``safe_file_name`` not applied in ``export``)."""
+    from dataclasses import replace
+    d = dashboard
+    settle(d)
+    ev = d.last_evaluation
+    d.last_evaluation = replace(ev, scenario=replace(ev.scenario, system_name="../a/<b>"))
+    try:
+        for what, suffix in (("csv", ".csv"), ("html", ".html")):
+            name, data = d.export(what)
+            assert name == f"calm-viz-.._a__b_-lam{ev.scenario.lam:g}-seed{ev.settings.seed}{suffix}" and data
+    finally:
+        d.last_evaluation = ev
+
+
 def test_dashboard_robustness_messages_and_messages_clear(dashboard, monkeypatch):
     import calm_viz.app.server as srv
     d = dashboard
     d.gui_weights[0].value = 1.0  # -> (1, 0)
     settle(d)
-    d.gui_weights[0].value = 0.0  # all zero: refused
+    d.gui_weights[0].value = 0.0  # issue 21: refused ("cannot all be zero"); the other mode takes it all
     settle(d)
-    assert "cannot all be zero" in d.gui_message.content
-    assert [h.value for h in d.gui_weights[:2]] == [1.0, 0.0]
+    assert [h.value for h in d.gui_weights[:2]] == [0.0, 1.0] and d.session.settings.weights == (0.0, 1.0)
+    from calm_viz.app.settings import rebalance
+    assert rebalance([1.0, 0.0, 0.0], 0, 0.0) == [0.0, 0.5, 0.5] and rebalance([1.0], 0, 0.0) is None
     d.gui_lambda.value = float("nan")
     settle(d)
     assert "lambda must be a finite number" in d.gui_message.content

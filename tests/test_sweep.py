@@ -141,7 +141,8 @@ def test_front_entries_load_and_reproduce_the_metrics(local_sweep):
 def test_cut_last_line_is_ignored(tmp_path):
     rows = [{"name": "a", "status": "finished"}, {"name": "b", "status": "failed"}, {"name": "b", "status": "finished"}]
     (tmp_path / sweep.RESULTS_FILE).write_text("".join(json.dumps(r) + "\n" for r in rows) + '{"name": "c", "sta')
-    got = sweep.load_results(tmp_path)
+    with pytest.warns(UserWarning, match=r"skipped line 4 \(cut short\)"):
+        got = sweep.load_results(tmp_path)
     assert [(r["name"], r["status"]) for r in got] == [("a", "finished"), ("b", "finished")]
 
 

@@ -78,7 +78,13 @@ class Run:
     def file_name(self) -> str:
         s = self.scenario
         weights = "-".join(f"{w:.2f}" for w in s.noise.weights.tolist())
-        return re.sub(r"[^A-Za-z0-9_.=-]", "_", f"run{self.id}-{s.system_name}-lam{s.lam:g}-w{weights}.safetensors")
+        return safe_file_name(f"run{self.id}-{s.system_name}-lam{s.lam:g}-w{weights}.safetensors")
+
+
+def safe_file_name(text: str) -> str:
+    """``text`` with every character but letters, digits and ``_.=-`` replaced by ``_`` (a system
+    name from a scenario file may hold ``/``, ``<``, ``>``); never hidden (no leading dot)."""
+    return re.sub(r"[^A-Za-z0-9_.=-]", "_", text).lstrip(".") or "_"
 
 
 class RunLibrary:

@@ -33,6 +33,7 @@ from ..caches import trim_heap
 from ..presets import DEFAULT_SCENARIO
 from ..scenarios import scenario_names
 from .evaluation import Evaluation, Progress, Status
+from .runs import safe_file_name
 from .scene import SystemScene
 from .session import Session, set_torch_threads
 from .settings import (LAMBDA_RANGE, Settings, base_scenario, compatible_systems, lambda_range, rebalance,
@@ -527,7 +528,7 @@ class Dashboard:
         ev = self.last_evaluation
         if ev is None:
             return None
-        stem = f"calm-viz-{ev.scenario.system_name}-lam{ev.scenario.lam:g}-seed{ev.settings.seed}"
+        stem = safe_file_name(f"calm-viz-{ev.scenario.system_name}-lam{ev.scenario.lam:g}-seed{ev.settings.seed}")
         if what == "csv":
             name, data = f"{stem}.csv", figures.results_csv(ev.table).encode()
         else:

@@ -64,12 +64,13 @@ class Settings:
 def rebalance(weights: list[float], k: int, value: float) -> list[float] | None:
     """Weights with mode ``k`` set to ``value`` and the others rescaled to sum to 1 - value.
 
-    Others at zero share 1 - value equally. None if that would leave every weight at zero.
+    Others at zero share 1 - value equally (from (1, 0), weight 1 to 0 gives (0, 1)). None if that
+    would leave every weight at zero (a one-mode mixture's weight set to 0).
     """
     value = min(max(float(value), 0.0), 1.0)
     others = [w for i, w in enumerate(weights) if i != k]
     rest = sum(others)
-    if value == 0.0 and rest == 0.0:
+    if value == 0.0 and not others:
         return None
     if rest > 0:
         scaled = [w * (1.0 - value) / rest for w in others]

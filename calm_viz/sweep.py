@@ -266,6 +266,7 @@ def _checkpoint_dir(directory: Path, create: bool = False) -> Path:
 def _checkpoint_path(directory: Path, rel) -> Path:
     """The checkpoint a row names: ``checkpoints/NAME.safetensors`` inside the directory, never a link
     (ValueError naming what is wrong)."""
+    rel = os.fspath(rel) if isinstance(rel, os.PathLike) else rel
     if not isinstance(rel, str) or Path(rel).parent != Path(CHECKPOINT_DIR) or not rel.endswith(".safetensors") \
             or Path(rel).name.startswith("."):
         raise ValueError(f"its checkpoint must be {CHECKPOINT_DIR}/NAME.safetensors, got {str(rel)[:80]!r}")

@@ -7,6 +7,8 @@ from pathlib import Path
 
 GATES_ENV = "SWEEP_TEST_GATES"
 """A folder: a file ``hold-NAME`` in it holds gate NAME closed."""
+PAIR_ENV = "SWEEP_TEST_PAIR"
+"""A checkpoint whose bytes :func:`gated_run` returns (a resumed sweep verifies them); else ``b"pair"``."""
 
 
 def echo_or_crash(payload: dict) -> dict:
@@ -51,7 +53,8 @@ def gated_run(payload: dict) -> dict:
     run = payload["run"]
     lam = f"{run['lam']:g}"
     pass_gate(f"run-{lam}")
-    return {"metrics": {"cost_mean": run["lam"]}, "checkpoint_bytes": b"pair",
+    pair = os.environ.get(PAIR_ENV)
+    return {"metrics": {"cost_mean": run["lam"]}, "checkpoint_bytes": Path(pair).read_bytes() if pair else b"pair",
             "checkpoint": GatedPath(f"checkpoints/{run['name']}.safetensors", f"record-{lam}")}
 
 

@@ -138,3 +138,21 @@ def test_trust_is_an_explicit_list_of_step_functions(monkeypatch):
     for bad in ("no-colon", "a:b:c", "os.path:", ":f", "a b:c", 5):
         with pytest.raises(steps.SystemError_, match="must be 'package.module:function'"):
             steps.check_trusted(bad)
+
+
+def test_the_pretrained_index_names_only_trusted_steps(tmp_path, monkeypatch):
+    """Issue 21: ``pretrained/index.json`` entries took the same path as sweep rows (their scenario
+    record's step imported and called). An entry naming an untrusted step is never matched, and its
+    module is never imported. Fails if ``entry_scenario`` builds the record without the trust check."""
+    from calm_viz import pretrained
+    from calm_viz.scenarios import get_scenario
+    name = step_module(tmp_path, monkeypatch, "raise SystemExit('imported')\n")
+    vdp = get_scenario("vdp-2mode")
+    record = vdp.to_dict()
+    record["system_spec"] = {**record["system_spec"], "function": f"{name}:van_der_pol_step"}
+    entry = {"name": "sent-to-you", "kind": "calm", "checkpoint": "x.safetensors", "scenario_record": record}
+    shipped = {"name": "vdp", "kind": "calm", "checkpoint": "y.safetensors", "scenario_record": vdp.to_dict()}
+    assert pretrained.entry_scenario(entry) is None and pretrained.entry_scenario(shipped).matches(vdp)
+    assert pretrained.nearest_pretrained(vdp, entries=[entry]) is None
+    assert pretrained.find_pretrained(vdp, entries=[entry, shipped]) is shipped
+    assert name not in sys.modules

@@ -187,7 +187,9 @@ class GatedSweep:
         cmd = ["sh", "-c", 'trap "" INT; exec "$0" "$@"', sys.executable, str(Path(__file__).with_name("sweep_cli.py")),
                *args]
         path = os.pathsep.join(filter(None, [str(REPO), os.environ.get("PYTHONPATH")]))
-        env = {**os.environ, "PYTHONPATH": path, sweep_tasks.GATES_ENV: str(self.gates)}
+        from calm_viz.checkpoint import new_pair, save_pair
+        self.pair = save_pair(new_pair(get_scenario("pendulum-2mode"), hidden=4, layers=1), out.parent / "pair.safetensors")
+        env = {**os.environ, "PYTHONPATH": path, sweep_tasks.GATES_ENV: str(self.gates), sweep_tasks.PAIR_ENV: str(self.pair)}
         self.proc = subprocess.Popen(cmd, start_new_session=True, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                                      text=True, env=env)
         self.err: list[str] = []
@@ -278,7 +280,7 @@ def test_ctrl_c_keeps_finished_runs_and_resume_completes(phase, sig, tmp_path, p
     assert "Traceback" not in err and ("; interrupted" in err or not cli), err
     rows = sweep.load_results(out)
     assert [r["lam"] for r in rows] == kept and all(r["status"] == "finished" for r in rows)
-    assert all((out / r["checkpoint"]).read_bytes() == b"pair" for r in rows)
+    assert all((out / r["checkpoint"]).read_bytes() == job.pair.read_bytes() for r in rows)  # resume verifies them
     monkeypatch.setattr(sweep, "execute_run", sweep_tasks.gated_run)
     second = sweep.run_sweep(_signal_runs(), out, backend=pool, quiet=True)
     assert sorted(second.skipped) == sorted(r["name"] for r in rows)

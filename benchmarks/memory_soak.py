@@ -30,15 +30,6 @@ GOAL_MB = 100.0
 SCENARIOS = ("pendulum-2mode", "vdp-2mode", "pendulum-2mode", "boeing747-2mode")
 
 
-def rss_mb() -> float:
-    """This process's resident memory, in MB (Linux)."""
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    return float("nan")
-
-
 def connect(port: int):
     """A websocket as the browser opens it (viser's subprotocol, this page's Origin), registered by
     a camera message; nothing is read (the server's sends are dropped with the connection)."""
@@ -99,6 +90,7 @@ def soak(rounds: int = 5, updates: int = 1000, connections: int = 50, rate: floa
          session_kw: dict | None = None, quiet: bool = False) -> list[float]:
     """Run the soak; the resident memory (MB) after each round."""
     from calm_viz.app.server import serve
+    from calm_viz.caches import resident_mb
 
     server, dash = serve("127.0.0.1", 0, "pendulum-2mode", block=False, session_kw=session_kw)
     port = server.get_port()
@@ -119,7 +111,7 @@ def soak(rounds: int = 5, updates: int = 1000, connections: int = 50, rate: floa
                 connect(port).close()
             wait_settled(dash, server)
             gc.collect()
-            out.append(rss_mb())
+            out.append(resident_mb())
             if not quiet:
                 print(f"round {r + 1}: {out[-1]:7.0f} MB resident after {updates} updates + {connections} connections "
                       f"({time.perf_counter() - t0:.0f} s; {cache_report(dash)}; {len(dash.session.runs.all())} runs, "

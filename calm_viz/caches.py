@@ -155,3 +155,15 @@ def trim_heap() -> bool:
         return False
     _MALLOC_TRIM[0](0)
     return True
+
+
+def resident_mb() -> float:
+    """This process's resident memory in MB (Linux ``/proc``; NaN elsewhere)."""
+    try:
+        with open("/proc/self/status") as f:
+            for line in f:
+                if line.startswith("VmRSS:"):
+                    return int(line.split()[1]) / 1024
+    except OSError:
+        pass
+    return float("nan")

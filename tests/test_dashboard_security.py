@@ -7,6 +7,7 @@ import base64
 import collections
 import os
 import socket
+import threading
 import time
 
 import pytest
@@ -17,19 +18,12 @@ from conditions import drain_callbacks, wait_for
 from viser_client import CAMERA, Client
 
 from calm_viz.app import guard as guard_mod  # noqa: E402
+from calm_viz.caches import resident_mb  # noqa: E402
 from calm_viz.config import SEED_MAX  # noqa: E402
 from calm_viz.app.guard import REJECTION_LOG  # noqa: E402
 from calm_viz.app.hosts import OriginPolicy, check_bind_host, display_url, normalize_origin  # noqa: E402
 
 FAST = dict(quick_episodes=8, full_episodes=16, quick_front_episodes=4, full_front_episodes=4, full_delay=0.0)
-
-def rss_mb() -> float:
-    with open("/proc/self/status") as f:
-        for line in f:
-            if line.startswith("VmRSS:"):
-                return int(line.split()[1]) / 1024
-    return float("nan")
-
 
 def handshake_status(port: int, headers: dict, path: str = "/", upgrade: bool = True) -> int:
     """Send a raw HTTP request (a websocket upgrade by default) and return the status code."""
@@ -305,7 +299,11 @@ class StubDashboard:
         pass
 
 
-def test_serve_prints_a_bracketed_ipv6_url(capsys, monkeypatch):
+@pytest.mark.parametrize("host", ["::1", "[::1]"])
+def test_serve_prints_a_bracketed_ipv6_url(capsys, monkeypatch, host):
+    """``[::1]`` as a URL writes it works as ``::1`` does (issue 21: it hung with no output, viser
+    trying 1000 ports on an address it cannot bind; mutant: ``check_bind_host`` returning the host
+    as given)."""
     if not socket.has_ipv6:
         pytest.skip("no IPv6")
     try:
@@ -315,7 +313,13 @@ def test_serve_prints_a_bracketed_ipv6_url(capsys, monkeypatch):
         pytest.skip("::1 is not available here")
     import calm_viz.app.server as server_mod
     monkeypatch.setattr(server_mod, "Dashboard", StubDashboard)
-    server, d = server_mod.serve("::1", 0, "vdp-2mode", block=False)
+    served = {}
+    thread = threading.Thread(target=lambda: served.update(out=server_mod.serve(host, 0, "vdp-2mode", block=False)),
+                              daemon=True)
+    thread.start()
+    thread.join(60)
+    assert not thread.is_alive(), f"serve({host!r}) did not return within 60 s"
+    server, d = served["out"]
     try:
         port = server.get_port()
         printed = capsys.readouterr().out
@@ -410,12 +414,12 @@ def test_oversized_invalid_values_do_not_grow_memory(dash, client):
         client.set(dash.gui_scenario, big)
     wait_for(lambda: g.counts["rejected"] >= start + 20, timeout=20, what="warm-up rejections")
     handled = lambda: g.counts["rejected"] + g.counts["coalesced"]  # noqa: E731 - beyond 60/s, one waits per control
-    rss0, before = rss_mb(), handled()
+    rss0, before = resident_mb(), handled()
     messages = len(dash.messages)
     for _ in range(200):
         client.set(dash.gui_scenario, big)
     wait_for(lambda: handled() >= before + 200, timeout=30, what="200 rejections")
-    grown = rss_mb() - rss0
+    grown = resident_mb() - rss0
     assert grown < 20, f"RSS grew by {grown:.1f} MB"
     assert len(g.rejections) <= REJECTION_LOG and all(len(t) <= guard_mod.MESSAGE_CHARS for _, t in g.rejections)
     assert len(dash.messages) - messages <= 20  # shown at most every MESSAGE_INTERVAL_S
@@ -468,7 +472,7 @@ def test_five_tabs_two_hundred_changes_then_everything_works(dash):
         clients[0].set(dash.gui_system, system)
         wait_for(lambda: dash.gui_system.value == system)
         settle(dash)
-    rss0 = rss_mb()
+    rss0 = resident_mb()
     big = "z" * 200_000  # an oversized invalid value, sent again and again
     last = {}
     t0 = time.monotonic()
@@ -509,7 +513,7 @@ def test_five_tabs_two_hundred_changes_then_everything_works(dash):
     finally:
         for c in clients:
             c.close()
-    grown = rss_mb() - rss0
+    grown = resident_mb() - rss0
     assert grown < 50, f"RSS grew by {grown:.1f} MB"
 
     # a new tab: every control it may use reaches the dashboard (its callbacks run)

@@ -70,7 +70,7 @@ MESSAGE_INTERVAL_S = 0.25
 MESSAGES_PER_S = 60.0
 """Messages a second one connection may deliver to the dashboard (a browser's slider drag sends
 about as many); beyond it they are coalesced per control (:class:`ClientGate`)."""
-MESSAGE_BURST = 60
+MESSAGE_BURST = 20
 """Messages one connection may deliver at once before :data:`MESSAGES_PER_S` applies."""
 FRAMES_PER_S = 1000.0
 """Frames a second the server reads from one connection (more wait in its socket)."""

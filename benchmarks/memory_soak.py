@@ -38,7 +38,8 @@ def connect(port: int):
     from websockets.sync.client import connect as ws_connect
 
     ws = ws_connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"],
-                    origin=f"http://127.0.0.1:{port}", compression=None, max_size=None, open_timeout=30)
+                    origin=f"http://127.0.0.1:{port}", compression=None, max_size=None, open_timeout=30,
+                    ping_interval=None)  # nothing is read: no keepalive to time out
     ws.send(msgspec.msgpack.encode({
         "type": "ViewerCameraMessage", "wxyz": [1.0, 0.0, 0.0, 0.0], "position": [0.0, 0.0, 3.0], "fov": 1.0,
         "near": 0.01, "far": 100.0, "image_height": 600, "image_width": 800, "look_at": [0.0, 0.0, 0.0],

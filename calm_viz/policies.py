@@ -135,7 +135,7 @@ class ThresholdScheduler:
         raw = _number_tensor(tau, "threshold: tau").double()
         if not torch.isfinite(raw).all() or (raw < 0).any() or (raw > TAU_MAX).any():
             raise ValueError(f"threshold: tau must be a finite number in 0..{TAU_MAX:g}, got {tau}")
-        self.tau = raw.float()
+        self.tau = (raw + 0.0).float()  # -0.0 is 0
         self.spec = f"threshold:{float(self.tau):g}" if self.tau.ndim == 0 else "threshold:sweep"
 
     def transmit_prob(self, e, t, aoi):

@@ -11,11 +11,11 @@ from __future__ import annotations
 
 import json
 import warnings
-from collections import OrderedDict
 from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any, Callable
 
+from .caches import BoundedCache
 from .config import LAM, check_type, from_array_library, show_value
 from .noise import GaussianMixture, check_noise
 from .presets import PRESET_NAMES, PRESETS
@@ -95,7 +95,8 @@ class Scenario:
 
     @classmethod
     def from_dict(cls, d: dict) -> "Scenario":
-        """A scenario from :meth:`to_dict`'s record; records without ``system_spec`` name a built-in system."""
+        """A scenario from :meth:`to_dict`'s record; records without ``system_spec`` name a built-in system.
+        A nonlinear step must be trusted (:func:`calm_viz.steps.check_trusted`): a record runs no other code."""
         if not isinstance(d, dict):
             raise ValueError(f"scenario record must be an object, got {type(d).__name__}")
         for key in ("name", "system", "lam", "noise"):
@@ -123,25 +124,31 @@ class Scenario:
 class ScenarioCache:
     """Values computed from scenarios, keyed by the scenario's identity (:meth:`Scenario.key`, with
     lambda when ``lam``) and ``parts`` (whatever else the value depends on: seed, episodes,
-    policies); the least recently used is dropped beyond ``size``."""
+    policies), in a :class:`calm_viz.caches.BoundedCache`: the least recently used are dropped beyond
+    ``max_bytes`` (what the values hold) or ``max_items`` entries."""
 
-    def __init__(self, size: int, *, lam: bool = False):
-        self.size, self.lam = size, lam
-        self._items: OrderedDict = OrderedDict()
-        self.hits = self.misses = 0
+    def __init__(self, max_bytes: int, *, max_items: int | None = None, lam: bool = False):
+        self.lam = lam
+        self.store = BoundedCache(max_bytes, max_items=max_items)
 
     def get(self, scenario: Scenario, parts: tuple, compute: Callable[[], Any]):
         """The cached value for ``(scenario, *parts)``, computed by ``compute()`` on a miss."""
-        key = (scenario.key(lam=self.lam), *parts)
-        if key in self._items:
-            self.hits += 1
-            self._items.move_to_end(key)
-            return self._items[key]
-        self.misses += 1
-        value = self._items[key] = compute()
-        while len(self._items) > self.size:
-            self._items.popitem(last=False)
-        return value
+        return self.store.get((scenario.key(lam=self.lam), *parts), compute)
+
+    def __len__(self) -> int:
+        return len(self.store)
+
+    @property
+    def bytes(self) -> int:
+        return self.store.bytes
+
+    @property
+    def hits(self) -> int:
+        return self.store.hits
+
+    @property
+    def misses(self) -> int:
+        return self.store.misses
 
 
 _USER: dict[str, Scenario] = {}
@@ -220,7 +227,8 @@ SCENARIO_FIELDS = ("name", "lam", "description", "system", "noise", "conditioned
 
 def scenario_from_doc(doc: dict, source: str = "scenario") -> Scenario:
     """A scenario from a document with ``name``, ``lam``, ``system`` (a built-in name or a definition)
-    and ``noise`` (``weights``, ``means``, ``covs``); errors name the field."""
+    and ``noise`` (``weights``, ``means``, ``covs``); errors name the field. The document vouches for
+    its own step function (:mod:`calm_viz.steps`: it runs, and says so once)."""
     unknown = sorted(set(doc) - set(SCENARIO_FIELDS))
     if unknown:
         raise ValueError(f"{source}: unknown field(s) {', '.join(unknown)}; allowed: {', '.join(SCENARIO_FIELDS)}")
@@ -235,7 +243,7 @@ def scenario_from_doc(doc: dict, source: str = "scenario") -> Scenario:
                 system = get_system(doc["system"])
             else:
                 system = system_from_spec({"name": name, **doc["system"]} if isinstance(doc["system"], dict)
-                                          else doc["system"])
+                                          else doc["system"], vouched_by=source)
     except SystemError_ as exc:
         raise ValueError(f"{source}: {exc}") from None
     for w in caught:

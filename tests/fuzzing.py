@@ -842,14 +842,19 @@ def checkpoint_files(root) -> tuple:
     return save_pair(pair, root / "pair.safetensors"), save_conditioned(conditioned, root / "conditioned.safetensors")
 
 
-def rewrite_checkpoint(path, out, *, tensors=None, meta_text=None):
-    """``path`` copied to ``out`` with tensors replaced and the checksum recomputed (a forgery the checksum
-    passes), or with the metadata text replaced."""
+def rewrite_checkpoint(path, out, *, tensors=None, meta_text=None, edit=None, fmt=None):
+    """``path`` copied to ``out`` with tensors replaced or added, its metadata edited (``edit(doc)``) and
+    its format set (``fmt``, default the file's), the checksum recomputed as the writer does (format 3:
+    over the metadata too), so only the loader's own checks can refuse it; or with the metadata text
+    replaced by ``meta_text``."""
     from safetensors.torch import load_file, save_file
     from calm_viz.checkpoint import checksum, read_meta
     weights = {**load_file(str(path)), **(tensors or {})}
     doc = read_meta(path)
-    doc["checksum"] = checksum(weights)
+    if edit is not None:
+        edit(doc)
+    doc["format"] = fmt or doc["format"]
+    doc["checksum"] = checksum(weights, doc if doc["format"] == 3 else None)
     save_file(weights, str(out), metadata={"calm_viz": meta_text or json.dumps(doc)})
     return out
 
@@ -903,7 +908,10 @@ def _checkpoint_case(draw, root):
         else:
             doc[draw(st.sampled_from(["notes", "metrics2"]))] = {"value": "@@"}
         text = json.dumps(doc).replace('"@@"', draw(st.sampled_from(["NaN", "Infinity", "-Infinity", "1e400", "-1e999"])))
-        make = lambda: rewrite_checkpoint(path, out, meta_text=text)  # noqa: E731
+        if "non-finite" in kind:  # refused by name before the checksum is read
+            make = lambda: rewrite_checkpoint(path, out, meta_text=text)  # noqa: E731
+        else:  # a valid edit, its checksum recomputed (format 3 covers the metadata)
+            make = lambda: rewrite_checkpoint(path, out, edit=lambda d: (d.clear(), d.update(json.loads(text))))  # noqa: E731
         bad, names = (None, ()) if "non-finite" not in kind else ("metadata", ("finite numbers only",))
 
     def load():

@@ -27,8 +27,9 @@ from typing import Mapping, Sequence
 import numpy as np
 import plotly.graph_objects as go
 
-MODE_COLORS = ("#08306b", "#7f2704", "#00602b", "#54278f", "#8c564b", "#e377c2")
-"""One colour per noise mode (visited errors), dark so they read on both landscape colours."""
+MODE_COLORS = ("#4b2991", "#7a6a00", "#00602b", "#111111", "#543005", "#4d4d4d")
+"""One colour per noise mode (visited errors): purple, olive, green, black, brown, grey; dark, so they
+read on both landscape colours, and none of them a red or a cyan (the transmit and silent colours)."""
 TRUE_COLOR = "#222222"
 ESTIMATE_COLOR = "#ff7f0e"
 TRANSMIT_COLOR = "#d62728"
@@ -47,15 +48,18 @@ STYLES = {
     "pair": dict(color="#d62728", symbol="star", size=14),
     "threshold": dict(color="#1f77b4"),
     "periodic": dict(color="#2ca02c"),
-    "best threshold": dict(color="#1f77b4", symbol="diamond", size=11),
-    "offset threshold": dict(color="#17becf", symbol="cross", size=11),
-    "ppo": dict(color="#9467bd", symbol="square", size=11),
-    "always": dict(color="#7f7f7f", symbol="triangle-up", size=10),
-    "never": dict(color="#7f7f7f", symbol="triangle-down", size=10),
+    "best threshold": dict(color="#1f77b4", symbol="diamond-open", size=15),
+    "offset threshold": dict(color="#17becf", symbol="cross-thin-open", size=15),
+    "ppo": dict(color="#9467bd", symbol="square-open", size=11),
+    "always": dict(color="#7f7f7f", symbol="triangle-up-open", size=11),
+    "never": dict(color="#7f7f7f", symbol="triangle-down-open", size=11),
     "sweep": dict(color="#d62728", dash="dot"),
+    "conditioned": dict(color="#8b0000", dash="solid"),
     "iso": dict(color="#d62728", dash="dash"),
 }
-"""Colour, marker symbol and size (points) or dash (curves) of each method, everywhere."""
+"""Colour, marker symbol and size (points) or dash (curves) of each method, everywhere. Only the pair's
+star is filled and it is drawn first: every other point is an outline of its own size on top, so two
+points at the same place never hide each other (the best threshold's diamond around PPO's square)."""
 
 
 def style(kind: str, **extra) -> dict:
@@ -74,12 +78,46 @@ LEGEND_BELOW = dict(orientation="h", yanchor="top", y=-0.14, x=0, font=dict(size
 AXIS = dict(gridcolor=GRID_COLOR, zerolinecolor="#cccccc", linecolor="#999999", showline=True)
 FAST = True
 """Skip plotly's property validation when wrapping the dicts (see the module docstring)."""
+TITLE_CHARS = 80
+"""A title line longer than this is wrapped (at ``, ``, ``; `` or `` · ``): it fits the 640 px panel."""
+LOG_TICKS = ".3~g"
+"""Tick labels of a log axis: every label with its magnitude (2000, 3000, 1e+04), not plotly's bare
+minor digits (2, 3, 4)."""
+
+
+def wrap_title(text: str, width: int = TITLE_CHARS) -> str:
+    """``text`` with each line longer than ``width`` broken (``<br>``) after a ``, ``, ``; `` or
+    `` · `` (never inside parentheses, so ``weights (0.30, 0.70)`` stays on one line)."""
+    out = []
+    for line in text.split("<br>"):
+        while len(line) > width:
+            cut, depth = -1, 0
+            for i, ch in enumerate(line[:width]):
+                depth += (ch == "(") - (ch == ")")
+                if depth == 0 and line[i:i + 2] in (", ", "; ", "· ") and i > 0:
+                    cut = i + 1
+            if cut <= 0:
+                break
+            out.append(line[:cut].rstrip())
+            line = line[cut:].lstrip()
+        out.append(line)
+    return "<br>".join(out)
 
 
 def figure(data: list[dict], layout: dict) -> go.Figure:
-    """Wrap trace and layout dicts in a Figure (unvalidated if ``FAST``)."""
+    """Wrap trace and layout dicts in a Figure (unvalidated if ``FAST``); the title is wrapped
+    (:func:`wrap_title`) and the top margin holds all its lines."""
     layout = {**LAYOUT, **layout}
-    layout["title"] = {**TITLE, **layout.get("title", {})}
+    title = {**TITLE, **layout.get("title", {})}
+    if title.get("text"):
+        title["text"] = wrap_title(title["text"])
+        extra = title["text"].count("<br>")
+        # plotly places a multi-line title by its first line: push it down by the lines below it
+        title.update(y=1.0, yanchor="top", pad=dict(t=4 + 16 * extra))
+        margin = dict(layout.get("margin", LAYOUT["margin"]))
+        margin["t"] = max(margin.get("t", 0), 48 + 18 * extra)
+        layout["margin"] = margin
+    layout["title"] = title
     return go.Figure(data=data, layout=layout, _validate=not FAST)
 
 
@@ -178,11 +216,15 @@ def landscape_figure(land: Mapping, visited: Mapping | None = None, *, labels: S
     :func:`calm_viz.metrics.visited_errors` (points outside the plotted range are dropped).
     ``projected``: the visited errors are projections of higher-dimensional ones onto this slice, so
     each point shows the decision actually taken (filled = sent, open = silent) rather than the slice's.
+    A 1-D landscape (``dims`` (0, 0), one row) is drawn as :func:`landscape_line`.
     """
     e1, e2 = as_numpy(land["e1"]).astype(np.float32), as_numpy(land["e2"]).astype(np.float32)
     prob = as_numpy(land["prob"]).astype(np.float32)
     if prob.shape != (e2.size, e1.size):
         raise ValueError(f"landscape_figure: prob must be ({e2.size}, {e1.size}), got {prob.shape}")
+    if tuple(land.get("dims", (0, 1))) == (0, 0):
+        return landscape_line(land, visited, label=(list(labels) if labels else ["x1"])[0], mode_weights=mode_weights,
+                              title=title)
     i, j = land.get("dims", (0, 1))
     labels = list(labels) if labels else None
     name_i = f"e[{labels[i]}]" if labels else f"e{i + 1}"
@@ -208,14 +250,52 @@ def landscape_figure(land: Mapping, visited: Mapping | None = None, *, labels: S
                 data.append(dict(type="scattergl", x=e[part, i], y=e[part, j], mode="markers",
                                  name=f"mode {k + 1}{weight} {what} (projected)",
                                  marker=dict(size=4, opacity=0.6, color=color, symbol=symbol)))
-    extra = title.count("<br>")
-    top = 48 + 18 * extra
-    # plotly anchors a multi-line title by its first line: push it down by the lines above the last
-    layout = dict(title=dict(text=title or "Scheduling landscape", y=1.0, yanchor="top", pad=dict(t=4 + 16 * extra)),
-                  legend=LEGEND_BELOW,
-                  margin=dict(l=60, r=20, t=top, b=110),
+    layout = dict(title=dict(text=title or "Scheduling landscape"), legend=LEGEND_BELOW,
+                  margin=dict(l=60, r=20, t=48, b=110),
                   xaxis=dict(AXIS, title=dict(text=name_i), range=[float(e1[0]), float(e1[-1])]),
                   yaxis=dict(AXIS, title=dict(text=name_j), range=[float(e2[0]), float(e2[-1])]))
+    return figure(data, layout)
+
+
+RUG_STEP = 0.12
+"""1-D landscape: each mode's visited errors on their own row this far below P = 0 (mode k at -(k+1) x)."""
+
+
+def landscape_line(land: Mapping, visited: Mapping | None = None, *, label: str = "x1",
+                   mode_weights: Sequence[float] | None = None, title: str = "") -> go.Figure:
+    """A 1-D scheduling landscape: P(transmit) against the error e, the transmit side shaded, and
+    below it one row per noise mode of the errors met (filled = sent, open = silent)."""
+    e1, prob = as_numpy(land["e1"]).astype(np.float32), as_numpy(land["prob"]).astype(np.float32).reshape(-1)
+    name = f"e[{label}]"
+    data = [dict(type="scatter", x=e1, y=prob, mode="lines", name="P(transmit)", fill="tozeroy",
+                 fillcolor=TRANSMIT_RGB.replace("rgb", "rgba").replace(")", ", 0.45)"),
+                 line=dict(color=TRANSMIT_COLOR, width=2),
+                 hovertemplate=f"{name}=%{{x:.3g}}<br>P=%{{y:.2f}}<extra></extra>")]
+    modes = 0
+    if visited is not None and len(as_numpy(visited["e"])):
+        e = as_numpy(visited["e"]).astype(np.float32)[:, 0]
+        mode = as_numpy(visited["mode"]).astype(int)
+        sent = as_numpy(visited["delta"]).astype(np.float64) > 0.5
+        inside = (e >= e1[0]) & (e <= e1[-1])
+        modes = int(mode.max()) + 1
+        for k in range(modes):
+            weight = f" (w={mode_weights[k]:.2f})" if mode_weights is not None and k < len(mode_weights) else ""
+            color = MODE_COLORS[k % len(MODE_COLORS)]
+            for was_sent, symbol, what in ((True, "circle", "sent"), (False, "circle-open", "silent")):
+                part = inside & (mode == k) & (sent == was_sent)
+                data.append(dict(type="scatter", x=e[part], y=np.full(int(part.sum()), -RUG_STEP * (k + 1), np.float32),
+                                 mode="markers", name=f"mode {k + 1}{weight} {what}",
+                                 marker=dict(size=6, opacity=0.5, color=color, symbol=symbol)))
+    bottom = -RUG_STEP * (modes + 0.5)
+    rows = [-RUG_STEP * (k + 1) for k in range(modes)]
+    layout = dict(title=dict(text=title or "Scheduling landscape"), legend=LEGEND_BELOW,
+                  margin=dict(l=70, r=20, t=48, b=110),
+                  shapes=[dict(type="line", xref="paper", x0=0, x1=1, y0=0.5, y1=0.5,
+                               line=dict(color="#999999", width=1, dash="dot"))],
+                  xaxis=dict(AXIS, title=dict(text=name), range=[float(e1[0]), float(e1[-1])]),
+                  yaxis=dict(AXIS, title=dict(text="P(transmit); below: errors met"), range=[bottom, 1.05],
+                             tickvals=[*rows, 0.0, 0.5, 1.0],
+                             ticktext=[f"mode {k + 1}" for k in range(modes)] + ["0", "0.5", "1"]))
     return figure(data, layout)
 
 
@@ -266,9 +346,11 @@ def pareto_figure(curves: Sequence[Mapping] = (), points: Sequence[Mapping] = ()
             trace["hovertemplate"] = "%{text}<br>tx=%{x:.1f}, y=%{y:.4g}<extra>" + c["name"] + "</extra>"
         data.append(trace)
     for p in points:
+        symbol = p.get("symbol", "star")
+        outline = dict(width=2, color=p.get("color", "#333333")) if symbol.endswith("-open") else \
+            dict(width=1, color="#333333")
         trace = dict(type="scatter", x=[float(p["transmissions"])], y=[float(p[y])], mode="markers",
-                     name=p["name"], marker=dict(symbol=p.get("symbol", "star"), size=p.get("size", 14),
-                                                 line=dict(width=1, color="#333333")))
+                     name=p["name"], marker=dict(symbol=symbol, size=p.get("size", 14), line=outline))
         if p.get("color"):
             trace["marker"]["color"] = p["color"]
         if p.get("hover"):
@@ -285,8 +367,8 @@ def pareto_figure(curves: Sequence[Mapping] = (), points: Sequence[Mapping] = ()
                          line=dict(dash=ln.get("dash", "dash"), width=1.2, color=ln.get("color", "#555555"))))
     layout = dict(title=dict(text=title or "Pareto"), xaxis=dict(AXIS, title=dict(text=xaxis_title)),
                   yaxis=dict(AXIS, title=dict(text=yaxis_title + (" (log)" if log_y else "")),
-                             type="log" if log_y else "linear"), legend=LEGEND_BELOW,
-                  margin=dict(l=60, r=20, t=40, b=150))
+                             type="log" if log_y else "linear", **(dict(tickformat=LOG_TICKS) if log_y else {})),
+                  legend=LEGEND_BELOW, margin=dict(l=60, r=20, t=40, b=150))
     return figure(data, layout)
 
 
@@ -321,7 +403,8 @@ def training_figure(history: Sequence[Mapping], *, title: str = "",
     ``history``: progress dicts (keys of :data:`TRAINING_PANELS`, ``phase``, ``done_iterations``);
     missing or None values are left out, and the PPO diagnostics are drawn only for the PPO phases
     (:data:`PPO_PHASES`; the estimator phases, shaded, do not measure them). ``baselines``: name ->
-    validation-scale J drawn as horizontal lines on the J panel. The x axis counts finished iterations.
+    validation-scale J drawn as horizontal lines on the J panel where they fall on its axis (which spans the
+    curve), else named in a note. The x axis counts finished iterations.
     """
     layout, refs = grid(2, 3, titles=[t for _, t in TRAINING_PANELS], vspace=0.16, hspace=0.1)
     steps = np.array([h.get("done_iterations", k) for k, h in enumerate(history)], dtype=np.float64)
@@ -340,15 +423,29 @@ def training_figure(history: Sequence[Mapping], *, title: str = "",
         for xa, ya in refs:
             shapes.append(dict(type="rect", xref=xa, yref=f"{ya} domain", x0=lo, x1=hi, y0=0, y1=1,
                                fillcolor=ESTIMATOR_SHADE, line=dict(width=0), layer="below"))
+    Js = np.array([float(h["J"]) for h in history if h.get("J") is not None and np.isfinite(h["J"])])
+    if len(Js):  # the J axis spans the curve (a flat line at the baselines' scale says nothing)
+        lo, hi = float(Js.min()), float(Js.max())
+        pad = max(0.08 * (hi - lo), 0.005 * max(abs(hi), 1e-9))
+        layout["yaxis"]["range"] = [lo - pad, hi + pad]
+    off_scale = []
     for k, (name, J) in enumerate((baselines or {}).items()):
-        if J is not None and np.isfinite(J) and len(steps):
-            color = MODE_COLORS[(k + 2) % len(MODE_COLORS)]
-            data.append(dict(type="scatter", x=[float(steps.min()), float(max(steps.max(), steps.min() + 1))],
-                             y=[float(J)] * 2, mode="lines", name=name, showlegend=False, hoverinfo="name+y",
-                             line=dict(dash="dash", width=1, color=color), xaxis=refs[0][0], yaxis=refs[0][1]))
-            layout["annotations"].append(dict(text=name, x=float(steps.max()), y=float(J), xref=refs[0][0],
-                                              yref=refs[0][1], xanchor="right", yanchor="bottom", showarrow=False,
-                                              font=dict(size=9, color=color)))
+        if J is None or not np.isfinite(J) or not len(steps):
+            continue
+        if len(Js) and not (layout["yaxis"]["range"][0] <= J <= layout["yaxis"]["range"][1]):
+            off_scale.append(f"{name} {J:.4g} ({'above' if J > layout['yaxis']['range'][1] else 'below'})")
+            continue
+        color = MODE_COLORS[(k + 2) % len(MODE_COLORS)]
+        data.append(dict(type="scatter", x=[float(steps.min()), float(max(steps.max(), steps.min() + 1))],
+                         y=[float(J)] * 2, mode="lines", name=name, showlegend=False, hoverinfo="name+y",
+                         line=dict(dash="dash", width=1, color=color), xaxis=refs[0][0], yaxis=refs[0][1]))
+        layout["annotations"].append(dict(text=name, x=float(steps.max()), y=float(J), xref=refs[0][0],
+                                          yref=refs[0][1], xanchor="right", yanchor="bottom", showarrow=False,
+                                          font=dict(size=9, color=color)))
+    if off_scale:
+        layout["annotations"].append(dict(text="off this scale: " + "<br>".join(off_scale), x=0.99, y=0.99,
+                                          xref=f"{refs[0][0]} domain", yref=f"{refs[0][1]} domain", xanchor="right",
+                                          yanchor="top", showarrow=False, align="right", font=dict(size=9, color="#555")))
     layout["shapes"] = shapes
     for idx in range(3, 6):
         layout[f"xaxis{_axis_id(idx + 1)}"]["title"] = dict(text="iteration")

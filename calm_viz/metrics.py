@@ -329,6 +329,22 @@ def pairs_front(scenario: Scenario, pairs, values, *, episodes: int = 100, seed:
                  cat("diverged"), np.asarray(values), seed, horizon, discount)
 
 
+def conditioned_front(scenario: Scenario, pair, lams, *, episodes: int = 100, seed: int = 0,
+                      horizon: int = EVAL_HORIZON, discount: float = EVAL_DISCOUNT) -> Costs:
+    """A conditioned pair (:class:`calm_viz.conditioned.ConditionedPair`) at each of ``lams`` and the
+    scenario's weights, on the same episodes, stacked as one :class:`Costs` with ``values`` = ``lams``:
+    :func:`pairs_front` of the pair bound at each lambda, in one batched rollout (one setting per block
+    of episodes, :meth:`ConditionedPair.batch`)."""
+    lams = np.asarray(lams, dtype=np.float64)
+    draws = draw(scenario, episodes, horizon, seed).repeat(len(lams))
+    lam = torch.as_tensor(lams).repeat_interleave(episodes)
+    weights = scenario.noise.weights.double().expand(len(lam), -1)
+    with torch.inference_mode():
+        batch = pair.batch(lam, weights)
+        record = simulate(scenario, batch.scheduler, batch.estimator, draws)
+    return Costs.of(record, len(lams), values=lams, discount=discount, seed=seed)
+
+
 def best_of(front: dict) -> dict:
     """The point of a front (as from :meth:`Costs.front`) with the lowest mean cost."""
     i = int(np.argmin(front["cost_mean"]))

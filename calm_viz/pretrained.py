@@ -221,6 +221,18 @@ def find_conditioned(scenario: Scenario, entries: list[dict] | None = None) -> d
     return None
 
 
+def dedicated_is_better(dedicated: dict, conditioned: dict) -> bool:
+    """At a dedicated entry's own setting, whether it is better than the conditioned entry there: its
+    recorded J_500 (``metrics.cost_mean``) below the conditioned pair's J_500 at that setting
+    (``metrics.at_dedicated[name]``, the same 200 episodes). Where either is not recorded, the
+    dedicated pair (trained for exactly that setting) is taken as the better."""
+    own = (dedicated.get("metrics") or {}).get("cost_mean")
+    cond = ((conditioned.get("metrics") or {}).get("at_dedicated") or {}).get(dedicated.get("name"))
+    if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in (own, cond)):
+        return True
+    return own < cond
+
+
 def dedicated_in(box, scenario: Scenario, entries: list[dict] | None = None) -> list[tuple[dict, Scenario]]:
     """(entry, its scenario) of the dedicated CALM pairs on this system and mixture modes whose setting
     lies inside ``box`` (a :class:`~calm_viz.conditioned.Box`)."""

@@ -12,15 +12,17 @@ from types import SimpleNamespace
 
 import numpy as np
 import pytest
+import torch
 
 from calm_viz import metrics, pretrained
 from calm_viz.app.session import Session
-from calm_viz.app.settings import Settings
+from calm_viz.app.settings import THROUGH_LIKELY, Settings
 from calm_viz.app.worker import Episode, Evaluate, Landscape, Load, Select, Task, Train, Worker
 from calm_viz.checkpoint import load_pair, new_pair, save_pair
 from calm_viz.scenarios import get_scenario
 from conditions import wait_for
 
+ROOT = __import__("pathlib").Path(__file__).resolve().parent.parent
 FAST = dict(quick_episodes=8, full_episodes=16, full_delay=0.0)
 """Small evaluations: these tests check plumbing, not numbers."""
 
@@ -84,6 +86,11 @@ class FakeIndex:
         pair.meta["pretrained_name"] = entry["name"]
         return pair
 
+    def load_conditioned_entry(self, entry):
+        from calm_viz.checkpoint import load_conditioned
+        self.loads += 1
+        return load_conditioned(entry["checkpoint"])
+
 
 @pytest.fixture
 def vdp_index(tmp_path):
@@ -97,6 +104,22 @@ def vdp_index(tmp_path):
         e["scenario"] = name
         entries.append(e)
     return FakeIndex(entries)
+
+
+def conditioned_entries(tmp_path, name="pendulum-3mode", at_dedicated=200.0, dedicated_J=100.0):
+    """A dedicated pair at the preset's setting (recorded J ``dedicated_J``) and an (untrained) conditioned
+    pair for lambda 0.5..450 and any weights, whose J at the dedicated setting is ``at_dedicated``."""
+    from calm_viz.baselines import start_offsets
+    from calm_viz.conditioned import Box, ConditionedPair, save_conditioned
+    s = get_scenario(name)
+    dedicated = entry_for(name, save_pair(new_pair(s, hidden=16, layers=1), tmp_path / f"{name}.safetensors"), s)
+    dedicated["metrics"] = {"cost_mean": dedicated_J}
+    box = Box.full((0.5, 450.0), s.noise.n_modes)
+    cond = ConditionedPair(s, box, start_offsets(s)[0], hidden=16, layers=1, head_hidden=16)
+    path = save_conditioned(cond, tmp_path / f"{name}-conditioned.safetensors")
+    entry = entry_for(f"{name}-conditioned", path, s, kind="conditioned")
+    entry.update(box=box.to_dict(), metrics={"at_dedicated": {name: at_dedicated}})
+    return [dedicated, entry]
 
 
 def run(session: Session, request, worker=None):
@@ -199,7 +222,11 @@ def test_worker_survives_a_failing_request():
 
 
 # ---------------------------------------------------------------------------------------- session
-def test_session_without_pairs_shows_the_baselines_and_says_not_trained():
+def test_session_without_pairs_opens_on_offset_threshold_and_says_so():
+    """No pair at all (a scenario file of your own): the closed form offset + threshold, fitted at the
+    settings, stands in for the pair (its row is metrics.evaluate's numbers) and the status says so."""
+    from calm_viz.baselines import offset_threshold
+    from calm_viz.app.views import format_status
     view = RecordingView()
     session = Session(view, pretrained=FakeIndex([]), **FAST)
     run(session, Evaluate(Settings.preset("pendulum-2mode")))
@@ -208,8 +235,14 @@ def test_session_without_pairs_shows_the_baselines_and_says_not_trained():
     assert quick.status.source == "none" and not quick.status.trained_for_settings
     assert quick.status.episodes == 8 and full.status.episodes == 16
     assert [c["name"] for c in quick.curves] == ["threshold + linear", "periodic + linear"]
+    assert "threshold + CALM estimator" not in [c["name"] for c in full.curves]  # no CALM estimator here
     names = [p["name"] for p in quick.points]
-    assert names[0].startswith("best threshold + linear") and "always + linear" in names and "never + linear" in names
+    assert names[0] == "offset + threshold (closed form)" and "always + linear" in names and "never + linear" in names
+    assert any(n.startswith("best threshold + linear") for n in names)
+    fitted = offset_threshold(get_scenario("pendulum-2mode"))
+    ref = metrics.evaluate(get_scenario("pendulum-2mode"), fitted.scheduler, fitted.estimator, episodes=16, seed=0)
+    assert full.table[0]["J_500"] == pytest.approx(ref["cost_mean"], rel=1e-6)
+    assert "offset + threshold" in format_status(full.status) and "closed form" in format_status(full.status)
     assert quick.episode["x"].shape == (500, 2) and quick.landscape["prob"].shape == (81, 81)
     assert math.isfinite(full.status.J) and session.timings[0]["stage"] == "quick"
 
@@ -322,6 +355,114 @@ def test_session_loads_the_exact_match_and_labels_the_nearest(vdp_index):
     assert "no pretrained pair" in view.texts("warning")[-1]
 
 
+def _decisions(pair, n=2, count=256):
+    e = torch.randn(count, n, generator=torch.Generator().manual_seed(5)) * 6
+    return pair.scheduler.transmit_prob(e).detach()
+
+
+def test_inside_its_box_the_conditioned_pair_answers_at_once_unless_the_dedicated_pair_is_better(tmp_path):
+    """Inside the box: the conditioned pair bound at the setting (exactly cond.at), labelled with its box,
+    no auto-train; at the dedicated pair's own setting the dedicated pair where its recorded J is lower;
+    outside the box the nearest pair and auto-train; the conditioned front over the box in the full stage."""
+    from calm_viz.app.views import format_status
+    from calm_viz.checkpoint import load_conditioned
+    index = FakeIndex(conditioned_entries(tmp_path))
+    cond = load_conditioned(index.entries[1]["checkpoint"])
+    view, fake = RecordingView(), FakeTrain()
+    session = Session(view, pretrained=index, train_fn=fake, get_budget=budget, **FAST)
+    run(session, Evaluate(Settings.preset("pendulum-3mode", auto_train=True)))
+    st = view.evaluations[-1].status
+    assert (st.source, st.name, st.box, st.trained_for_settings) == ("pretrained", "pendulum-3mode", None, True)
+    moved = Settings("pendulum-3mode", "pendulum", 45.0, (0.2, 0.3, 0.5), auto_train=True)
+    run(session, Evaluate(moved))
+    full = view.evaluations[-1]
+    st = full.status
+    assert (st.source, st.name, st.nearest) == ("conditioned", "pendulum-3mode-conditioned", False)
+    assert st.box == "lambda 0.5..450, any weights" and fake.calls == []  # answered at once: no training
+    text = format_status(st)
+    assert "conditioned `pendulum-3mode-conditioned`, bound at these settings (box: lambda 0.5..450" in text
+    assert full.table[0]["method"] == "CALM conditioned (pendulum-3mode-conditioned)"
+    shown = session.current.pair
+    assert torch.equal(_decisions(shown), _decisions(cond.at(45.0, [0.2, 0.3, 0.5])))
+    assert not torch.equal(_decisions(shown), _decisions(cond.at(45.0, [0.5, 0.3, 0.2])))
+    (front,) = [c for c in full.curves if c["name"].startswith("CALM conditioned front")]
+    assert len(front["transmissions"]) == 9 and front["labels"][0] == "bound at lambda=0.5"
+    here = get_scenario("pendulum-3mode", weights=[0.2, 0.3, 0.5])
+    for i, lam in ((0, 0.5), (8, 450.0)):  # each point: the pair bound at its lambda, priced at lambda 45
+        bound = cond.at(lam, [0.2, 0.3, 0.5])
+        ref = metrics.evaluate(here, bound.scheduler, bound.estimator, episodes=16, seed=0)
+        assert front["transmissions"][i] == pytest.approx(ref["transmissions_mean"], rel=1e-3)
+        assert front["cost"][i] == pytest.approx(ref["cost_mean"], rel=1e-3)
+    run(session, Evaluate(replace(moved, weights=(0.3, 0.3, 0.4))))
+    misses = session.evaluator.cache.misses
+    run(session, Evaluate(moved))  # back: the same bound pair, its rollouts and its front looked up
+    assert session.current.pair is shown and session.evaluator.cache.misses == misses
+    run(session, Evaluate(replace(moved, lam=0.2)))  # outside the box: the nearest pair, auto-trained
+    assert view.evaluations[-1].status.box is None and len(fake.calls) == 1
+    better = FakeIndex(conditioned_entries(tmp_path, at_dedicated=50.0))  # the conditioned pair is better there
+    session = Session(RecordingView(), pretrained=better, **FAST)
+    run(session, Evaluate(Settings.preset("pendulum-3mode")))
+    assert session.current.source == "conditioned" and session.current.pair.meta["kind"] == "conditioned"
+
+
+TINY_CONDITIONED = dict(anchor_lams=3, anchor_taus=8, distill_steps=20, refine_rounds=1, refine_settings=2,
+                        refine_episodes=4, refine_steps=5, val_settings=2, val_episodes=8, head_hidden=8)
+"""The dashboard's conditioned run shrunk to seconds (the plumbing is tested, not the quality)."""
+
+
+def test_a_conditioned_run_of_the_session_answers_every_setting_in_its_box(tmp_path, monkeypatch):
+    """Train with the ``conditioned`` budget on a scenario file with no pair: a real (tiny) conditioned
+    run, kept in the runs, answers every setting of its box (lambda 0.1x..10x, any weights) without
+    training; Save writes a conditioned checkpoint that ``checkpoint:PATH`` binds at another setting."""
+    import calm_viz.app.training as training
+    from calm_viz.checkpoint import load_pair
+    from calm_viz.scenarios import load_scenario_file, register_scenario
+    monkeypatch.setattr(training, "CONDITIONED_CONFIG", TINY_CONDITIONED)
+    monkeypatch.setattr(training, "CONDITIONED_ANCHOR_STEPS", {2: 1})
+    monkeypatch.setattr(training, "CONDITIONED_TRAIN", dict(outer_iters=1, ppo_iters=1, est_iters=1, n_envs=16,
+                                                           est_batch=16, hidden=8, val_episodes=8))
+    user = load_scenario_file(ROOT / "examples/cases/scalar-bimodal.toml")
+    register_scenario(user)
+    view, fake = RecordingView(), FakeTrain()
+    session = Session(view, pretrained=FakeIndex([]), train_fn=fake, get_budget=budget, runs_dir=tmp_path, **FAST)
+    one_d = dict(dims=(0, 0), auto_train=True)
+    run(session, Evaluate(Settings("scalar-bimodal", lam=10.0, weights=(0.3, 0.7), **one_d)))
+    assert view.evaluations[-1].status.source == "none"
+    run(session, Train(Settings("scalar-bimodal", lam=10.0, weights=(0.3, 0.7), budget="conditioned", **one_d)))
+    (r,) = session.runs.all()
+    assert r.conditioned is not None and r.conditioned.box.lam == (1.0, 100.0) and r.status == "finished"
+    assert "conditioned on" in r.label and "validation J / offset + threshold" in r.label
+    assert view.progress[-1][0].state == "finished" and view.progress[-1][0].done == view.progress[-1][0].total
+    for lam, w in ((10.0, (0.3, 0.7)), (3.0, (0.8, 0.2)), (90.0, (0.5, 0.5))):
+        run(session, Evaluate(Settings("scalar-bimodal", lam=lam, weights=w, **one_d)))
+        st = view.evaluations[-1].status
+        assert (st.source, st.name, st.box) == ("trained now", "run #1", "lambda 1..100, any weights"), lam
+    assert fake.calls == []  # inside the box nothing is trained
+    run(session, Evaluate(Settings("scalar-bimodal", lam=500.0, weights=(0.5, 0.5), **one_d)))
+    assert view.evaluations[-1].status.box is None  # outside: the run's pair at its own setting, nearest
+    path = session.runs.save(1)
+    other = user.with_lam(3.0).with_weights([0.8, 0.2])
+    loaded = load_pair(path, other)
+    assert torch.equal(_decisions(loaded, n=1), _decisions(r.conditioned.at(3.0, [0.8, 0.2]), n=1))
+
+
+def test_stop_during_a_conditioned_run_keeps_no_unusable_pair(monkeypatch):
+    import calm_viz.app.training as training
+    monkeypatch.setattr(training, "CONDITIONED_CONFIG", TINY_CONDITIONED)
+    view = RecordingView()
+    session = Session(view, pretrained=FakeIndex([]), **FAST)
+    worker = Worker(session.handle, on_error=session.on_error)
+    try:
+        worker.post(Train(Settings.preset("pendulum-2mode", budget="conditioned")))
+        while not view.progress:  # the anchors stage reports
+            time.sleep(0.01)
+        assert worker.stop() and worker.wait_idle(60)
+        assert session.runs.all() == [] and "no pair kept" in view.texts("warning")[-1]
+        assert view.progress[-1][0].state == "stopped"
+    finally:
+        worker.close()
+
+
 def test_session_rejects_bad_settings_and_keeps_the_last_good_ones(vdp_index):
     view = RecordingView()
     session = Session(view, pretrained=vdp_index, **FAST)
@@ -384,6 +525,28 @@ def test_session_next_episode_and_landscape_slices(vdp_index):
     land, visited = view.landscapes[-1].landscape, view.landscapes[-1].visited
     assert land["dims"] == (0, 2) and land["through"] == 1
     np.testing.assert_allclose(land["fixed"], visited["e"][visited["mode"] == 1].mean(0), rtol=1e-5)
+    run(session, Landscape(Settings.preset("boeing747-2mode", dims=(0, 2), through=THROUGH_LIKELY)))
+    assert view.landscapes[-1].landscape["through"] == 1  # the likely mode at (0.3, 0.7)
+    flipped = Settings("boeing747-2mode", weights=(0.7, 0.3), through=THROUGH_LIKELY)
+    assert flipped.slice_mode(flipped.scenario()) == 0 and replace(flipped, through=1).slice_mode(None) == 1
+
+
+def test_the_landscape_keeps_its_axes_across_a_flip(vdp_index):
+    """The axes are symmetric about 0 and kept for the system and modes: a Flip (another pair, other
+    errors) redraws the landscape on the same grid, so the inversion shows cell for cell."""
+    view = RecordingView()
+    session = Session(view, pretrained=vdp_index, **FAST)
+    grids, names = [], []
+    for w in ((0.3, 0.7), (0.7, 0.3), (0.3, 0.7)):
+        run(session, Evaluate(Settings("vdp-2mode", "vdp", 0.7, w)))
+        land = view.evaluations[-1].landscape
+        grids.append((land["e1"].copy(), land["e2"].copy()))
+        names.append(view.evaluations[-1].status.name)
+        assert land["e1"][0] == pytest.approx(-land["e1"][-1]) and land["e2"][0] == pytest.approx(-land["e2"][-1])
+    assert names == ["vdp-2mode", "vdp-2mode-flipped", "vdp-2mode"]
+    for a, b in zip(grids[1:], grids[:-1]):
+        np.testing.assert_array_equal(a[0], b[0])
+        np.testing.assert_array_equal(a[1], b[1])
 
 
 class FakeTrain:
@@ -712,8 +875,12 @@ def test_dashboard_scenario_switch_resets_the_controls(dashboard):
     d.gui_scenario.value = "tracking-4mode-lam30"
     settle(d)
     assert d.gui_lambda.value == 30.0 and d.gui_lambda.max >= 300
-    assert [h.visible for h in d.gui_weights] == [True] * 4 and not d.gui_flip.visible
+    assert [h.visible for h in d.gui_weights] == [True] * 4 and d.gui_flip.visible
     assert [round(h.value, 6) for h in d.gui_weights] == [0.4, 0.3, 0.2, 0.1]
+    d._control(d._on_flip)  # any number of modes: the weights reversed
+    settle(d)
+    assert [round(h.value, 6) for h in d.gui_weights] == [0.1, 0.2, 0.3, 0.4]
+    assert d.session.settings.weights == (0.1, 0.2, 0.3, 0.4)
     assert "no CALM pair" not in d.gui_status.content and "pair**: none" in d.gui_status.content
     d.gui_scenario.value = "boeing747-2mode"
     settle(d)
@@ -730,7 +897,7 @@ def test_dashboard_system_variant(dashboard):
     d.gui_system.value = "vdp-literal"
     settle(d)
     assert "settings: vdp-literal, lambda 0.7" in d.gui_status.content
-    assert "not trained for these settings" in d.gui_status.content
+    assert "none yet — showing **offset + threshold**" in d.gui_status.content  # no pair on that system
 
 
 class ReplayWatch:

@@ -214,3 +214,74 @@ def test_figures_are_fast_to_build_and_serialise(episode):
     figures.landscape_figure(land, visited).to_json()
     figures.pareto_figure([{"name": "a", "transmissions": np.arange(14.0), "cost": np.arange(14.0)}]).to_json()
     assert time.thread_time() - t0 < 0.25
+
+
+def test_titles_wrap_to_fit_and_keep_parentheses_whole():
+    long = "Pareto: error vs transmissions, iso-cost line at lambda = 30, weights (0.40, 0.30, 0.20, 0.10), seed 0"
+    wrapped = figures.wrap_title(long, width=60)
+    lines = wrapped.split("<br>")
+    assert len(lines) >= 2 and all(len(line) <= 60 for line in lines)
+    assert "weights (0.40, 0.30, 0.20, 0.10)" in wrapped and wrapped.replace("<br>", " ") == long
+    fig = valid(figures.pareto_figure([], [], title=long + " and more words to wrap, again and again, once more"))
+    extra = fig.layout.title.text.count("<br>")
+    assert extra >= 1 and fig.layout.margin.t >= 48 + 18 * extra  # the margin holds every line
+
+
+def test_pareto_points_never_hide_each_other_and_log_ticks_carry_their_magnitude():
+    pts = [dict(name=name, transmissions=100.0, cost=5000.0, **figures.style(kind))
+           for name, kind in (("pair", "pair"), ("best threshold", "best threshold"), ("PPO", "ppo"),
+                              ("offset", "offset threshold"), ("always", "always"), ("never", "never"))]
+    fig = valid(figures.pareto_figure([], pts))
+    markers = [t.marker for t in fig.data]
+    assert markers[0].symbol == "star"  # the pair, drawn first, under every other point
+    assert all(m.symbol.endswith("-open") for m in markers[1:])  # outlines: what lies below shows through
+    assert figures.style("best threshold")["size"] > figures.style("ppo")["size"]  # the diamond around the square
+    assert fig.layout.yaxis.type == "log" and fig.layout.yaxis.tickformat == figures.LOG_TICKS
+    lin = valid(figures.pareto_figure([], pts, log_y=False))
+    assert lin.layout.yaxis.tickformat is None
+
+
+def test_mode_colours_stand_apart_from_the_transmit_and_silent_colours():
+    def rgb(c):
+        c = c.strip()
+        if c.startswith("#"):
+            return np.array([int(c[k:k + 2], 16) for k in (1, 3, 5)], float)
+        return np.array([float(v) for v in c[c.index("(") + 1:-1].split(",")])
+    landscape = [rgb(figures.SILENT_RGB), rgb(figures.TRANSMIT_RGB), rgb(figures.TRANSMIT_COLOR)]
+    for mode in figures.MODE_COLORS:
+        m = rgb(mode)
+        assert min(np.linalg.norm(m - c) for c in landscape) > 120, mode
+        r, g, b = m
+        red = r > 1.4 * max(g, b) + 30
+        cyan = min(g, b) > 1.5 * r + 40 and 0.7 < b / max(g, 1.0) < 1.4
+        assert not red and not cyan, f"{mode} is a red or a cyan"
+
+
+def test_a_1d_landscape_is_p_transmit_against_e_with_each_modes_errors():
+    e1 = np.linspace(-4, 4, 41, dtype=np.float32)
+    land = {"e1": e1, "e2": np.zeros(1, np.float32), "prob": (np.abs(e1) > 2).astype(np.float32)[None], "dims": (0, 0)}
+    visited = {"e": np.array([[-3.0], [0.5], [1.0], [3.5], [9.0]], np.float32), "mode": np.array([0, 1, 1, 0, 0]),
+               "delta": np.array([1, 0, 0, 1, 1])}
+    fig = valid(figures.landscape_figure(land, visited, labels=["x"], mode_weights=[0.3, 0.7], title="1-D"))
+    assert not traces(fig, "heatmap")  # no fake second axis
+    (line,) = traces(fig, name="P(transmit)")
+    np.testing.assert_array_equal(line.x, e1)
+    np.testing.assert_array_equal(line.y, land["prob"][0])
+    assert fig.layout.xaxis.title.text == "e[x]" and "P(transmit)" in fig.layout.yaxis.title.text
+    sent1 = traces(fig, name="mode 1 (w=0.30) sent")[0]
+    np.testing.assert_allclose(sent1.x, [-3.0, 3.5])  # 9.0 is off the axis
+    np.testing.assert_allclose(sent1.y, [-figures.RUG_STEP] * 2, rtol=1e-6)
+    silent2 = traces(fig, name="mode 2 (w=0.70) silent")[0]
+    np.testing.assert_allclose(silent2.x, [0.5, 1.0])
+    np.testing.assert_allclose(silent2.y, [-2 * figures.RUG_STEP] * 2, rtol=1e-6)
+    assert "mode 2" in list(fig.layout.yaxis.ticktext) and fig.layout.yaxis.range[0] < -2 * figures.RUG_STEP
+
+
+def test_the_training_axis_spans_the_curve_and_names_baselines_off_its_scale():
+    history = [{"done_iterations": k, "phase": "scheduler", "J": 7500.0 - 10 * k} for k in range(1, 6)]
+    fig = valid(figures.training_figure(history, baselines={"best threshold": 12211.0, "near": 7470.0}))
+    lo, hi = fig.layout.yaxis.range
+    assert lo < 7450 and 7500 < hi < 7600  # the curve fills its panel, not 7450..12211
+    names = [t.name for t in fig.data]
+    assert "near" in names and "best threshold" not in names
+    assert any("best threshold 1.221e+04 (above)" in a.text for a in fig.layout.annotations)

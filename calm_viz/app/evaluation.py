@@ -44,7 +44,7 @@ class Status:
     """The status line: where the pair came from and its numbers at the current lambda."""
 
     source: str
-    """``pretrained``, ``trained now`` or ``none``."""
+    """``pretrained``, ``conditioned``, ``trained now`` or ``none``."""
     name: str
     state: str
     """``idle``, ``evaluating`` (a refinement follows), ``training``."""
@@ -54,6 +54,8 @@ class Status:
     trained_for: str | None = None
     nearest: bool = False
     """The pair is the nearest one available, trained for other settings."""
+    box: str | None = None
+    """A conditioned pair bound at these settings: its box (it was trained for every setting in it)."""
     J: float | None = None
     J_ci95: float | None = None
     transmissions: float | None = None
@@ -203,6 +205,11 @@ class Evaluator:
             out["PPO + linear"] = ppo
         return out
 
+    def conditioned_front(self, scenario: Scenario, pair, ident, lams: tuple, seed: int, episodes: int) -> metrics.Costs:
+        """A conditioned pair's front over ``lams`` at the scenario's weights (``ident`` names the pair)."""
+        return self.cache.get(scenario, (seed, "conditioned", ident, lams, episodes),
+                              lambda: metrics.conditioned_front(scenario, pair, lams, episodes=episodes, seed=seed))
+
     def pairs_front(self, scenario: Scenario, pairs: list, values: list, seed: int, episodes: int) -> metrics.Costs:
         parts = (seed, "pairs", tuple((p.scheduler, p.estimator) for p in pairs), episodes)
         return self.cache.get(scenario, parts,
@@ -216,17 +223,19 @@ def iso_line(costs: metrics.Costs, lam: float, tx_range: tuple[float, float]) ->
     return figures.iso_cost_line(lam, float(costs.costs(lam)[0].mean()), ratio, tx_range)
 
 
-def landscape(scheduler, record, dims: tuple[int, int], dim: int, through: int = -1) -> tuple[dict, dict]:
-    """The scheduling landscape over the visited errors' range (:func:`metrics.error_extent`) and the
-    visited errors. For n > 2 the slice holds the other coordinates at 0 (``through`` -1) or at the
-    mean of the visited errors of mode ``through``."""
+def landscape(scheduler, record, dims: tuple[int, int], dim: int, through: int = -1,
+              extent: tuple | None = None) -> tuple[dict, dict]:
+    """The scheduling landscape over ``extent`` (default: the visited errors' range,
+    :func:`metrics.error_extent`) and the visited errors. For n > 2 the slice holds the other
+    coordinates at 0 (``through`` -1) or at the mean of the visited errors of mode ``through``."""
     visited = metrics.visited_errors(record, max_points=VISITED_POINTS)
     fixed = None
     if dim > 2 and through >= 0:
         sel = visited["mode"] == through
         if sel.any():
             fixed = visited["e"][sel].mean(0)
-    land = metrics.landscape(scheduler, extent=metrics.error_extent(record, dims), resolution=LANDSCAPE_RESOLUTION,
+    extent = metrics.error_extent(record, dims) if extent is None else extent
+    land = metrics.landscape(scheduler, extent=extent, resolution=LANDSCAPE_RESOLUTION,
                              dims=dims, dim=dim, fixed=None if fixed is None else torch.as_tensor(fixed))
     land["through"] = through if fixed is not None else -1
     land["fixed"] = None if fixed is None else np.asarray(fixed)
@@ -251,6 +260,12 @@ class StageInput:
     """(pair, lambda it was trained at) of the pretrained pairs on this mixture at any lambda (full stage only)."""
     sweep_runs: list = field(default_factory=list)
     """(pair, lambda it was trained at) of a ``calm-viz sweep`` directory's runs (``serve --sweep``)."""
+    conditioned_front: tuple | None = None
+    """(label, networks, their name in the cache, lambdas): the conditioned pair's front over its box at
+    the scenario's weights (full stage only)."""
+    standin: bool = False
+    """``pair`` is the offset + threshold baseline standing in for a missing CALM pair (no CALM-estimator
+    families then)."""
 
 
 @dataclass
@@ -284,16 +299,17 @@ def run_stage(ev: Evaluator, inp: StageInput, episodes: int, *, full: bool, stal
     rows = [(inp.pair_label if inp.pair is not None else f"best threshold + linear (tau {tau:.3g})", costs, 0, "pair"),
             (f"best threshold + linear (tau {tau:.3g})", base.threshold, best, "best threshold")]
     if inp.offset is not None:
-        off, _ = ev.pair(s, inp.offset[0], inp.offset[1], seed, episodes, ident=("offset", id(inp.offset[0])))
+        off, _ = ev.pair(s, inp.offset[0], inp.offset[1], seed, episodes)
         rows.append(("offset + threshold", off, 0, "offset threshold"))
     kinds = {"always + linear": "always", "never + linear": "never", "PPO + linear": "ppo"}
     for name, c in base.singles.items():
         rows.append((inp.ppo_label if name == "PPO + linear" else name, c, 0, kinds[name]))
     if inp.pair is None:
         rows = rows[1:]
-    points = [point(name, c, lam, i, **figures.style(kind)) for name, c, i, kind in rows]
+    look = lambda kind: "offset threshold" if inp.standin and kind == "pair" else kind  # noqa: E731
+    points = [point(name, c, lam, i, **figures.style(look(kind))) for name, c, i, kind in rows]
     table = [table_row(name, c, lam, i, None if kind == "pair" else costs) for name, c, i, kind in rows]
-    if full and inp.pair is not None and not stale():
+    if full and inp.pair is not None and not inp.standin and not stale():
         fam = ev.baselines(s, inp.taus, seed, episodes, estimator=inp.pair.estimator, singles=False)
         curves += [curve("threshold + CALM estimator", fam.threshold, lam, "tau", **figures.style("threshold", dash="dash")),
                    curve("periodic + CALM estimator", fam.periodic, lam, "k", **figures.style("periodic", dash="dash"))]
@@ -302,6 +318,10 @@ def run_stage(ev: Evaluator, inp: StageInput, episodes: int, *, full: bool, stal
         if full and pairs and not stale():
             front = ev.pairs_front(s, [p for p, _ in pairs], [lam_ for _, lam_ in pairs], seed, episodes)
             curves.append(curve(label, front, lam, "trained at lambda", **figures.style("sweep", dash=dash)))
+    if full and inp.conditioned_front is not None and not stale():
+        label, cond, ident, lams = inp.conditioned_front
+        front = ev.conditioned_front(s, cond, ident, lams, seed, episodes)
+        curves.append(curve(label, front, lam, "bound at lambda", **figures.style("conditioned")))
     if stale():
         return None
     tx_hi = max(float(np.max(c["transmissions"])) for c in curves)

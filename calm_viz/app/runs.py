@@ -14,24 +14,26 @@ import math
 import os
 import re
 import threading
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 from ..checkpoint import save_pair
+from ..conditioned import save_conditioned
+from ..pretrained import scenario_distance
 from ..scenarios import Scenario
 
 RUNS_DIR = Path(os.environ.get("CALM_VIZ_RUNS", "runs"))
 """Where saved runs go (override with the CALM_VIZ_RUNS environment variable)."""
 
 
-SOURCE_PRETRAINED, SOURCE_TRAINED, SOURCE_NONE = "pretrained", "trained now", "none"
-"""Where the shown pair came from."""
+SOURCE_PRETRAINED, SOURCE_CONDITIONED, SOURCE_TRAINED, SOURCE_NONE = "pretrained", "conditioned", "trained now", "none"
+"""Where the shown pair came from (a conditioned run of this session is ``trained now`` with a ``box``)."""
 
 
 @dataclass
 class Current:
-    """The pair the session shows (None: the best threshold + linear baseline stands in)."""
+    """The pair the session shows (None: the offset + threshold baseline stands in)."""
 
     pair: Any = None
     source: str = SOURCE_NONE
@@ -39,6 +41,8 @@ class Current:
     """The pretrained entry, or ``run #k``."""
     nearest: bool = False
     """Chosen as the nearest pair: trained for other settings."""
+    box: str | None = None
+    """For a conditioned pair bound at the settings: its box (:meth:`calm_viz.conditioned.Box.describe`)."""
 
 
 def describe(scenario: Scenario) -> str:
@@ -69,16 +73,34 @@ class Run:
     adopted: bool = True
     """False for an auto-train run that did not beat the pair it started from: listed, but never chosen
     on its own."""
+    history: list = field(default_factory=list)
+    """Its progress reports (the Training plot of the pair on display)."""
+    conditioned: Any = None
+    """A conditioned run's networks (:class:`calm_viz.conditioned.ConditionedPair`; ``pair`` is them
+    bound at ``scenario``); its ``J`` is the validation score (a ratio to offset + threshold)."""
 
     @property
     def label(self) -> str:
         J = "-" if self.J is None or not math.isfinite(self.J) else f"{self.J:.4g}"
-        return f"#{self.id} {describe(self.scenario)} · {self.budget} seed {self.seed} · {self.status} · J {J}"
+        if self.conditioned is not None:
+            return (f"#{self.id} conditioned on {self.conditioned.scenario.system_name} "
+                    f"({self.conditioned.box.describe()}) · seed {self.seed} · {self.status} · "
+                    f"validation J / offset + threshold {J}")
+        return (f"#{self.id} {describe(self.scenario)} · {self.budget} seed {self.seed} · {self.status} · "
+                f"validation J {J}")
+
+    def covers(self, scenario: Scenario) -> bool:
+        """A conditioned run whose box holds the scenario's setting, on its system and mixture modes."""
+        cond = self.conditioned
+        return (cond is not None and math.isfinite(scenario_distance(scenario, cond.scenario))
+                and cond.box.contains(scenario.lam, scenario.noise.weights.tolist()))
 
     def file_name(self) -> str:
         s = self.scenario
         weights = "-".join(f"{w:.2f}" for w in s.noise.weights.tolist())
-        return re.sub(r"[^A-Za-z0-9_.=-]", "_", f"run{self.id}-{s.system_name}-lam{s.lam:g}-w{weights}.safetensors")
+        stem = (f"run{self.id}-{s.system_name}-conditioned" if self.conditioned is not None
+                else f"run{self.id}-{s.system_name}-lam{s.lam:g}-w{weights}")
+        return re.sub(r"[^A-Za-z0-9_.=-]", "_", f"{stem}.safetensors")
 
 
 class RunLibrary:
@@ -90,9 +112,10 @@ class RunLibrary:
         self._lock = threading.Lock()
 
     def add(self, pair, scenario: Scenario, *, budget: str, seed: int, done: int, total: int, status: str,
-            J: float | None, auto: bool = False) -> Run:
+            J: float | None, auto: bool = False, conditioned=None, history: list | None = None) -> Run:
         with self._lock:
-            run = Run(len(self._runs) + 1, pair, scenario, budget, seed, done, total, status, J, auto)
+            run = Run(len(self._runs) + 1, pair, scenario, budget, seed, done, total, status, J, auto,
+                      history=list(history or []), conditioned=conditioned)
             self._runs.append(run)
         return run
 
@@ -110,6 +133,11 @@ class RunLibrary:
                 return run
         raise KeyError(f"no run #{run_id} in this session")
 
+    def covering(self, scenario: Scenario) -> Run | None:
+        """The newest conditioned run (not failed) whose box holds the scenario's setting."""
+        fits = [r for r in self.all() if r.status != "failed" and r.covers(scenario)]
+        return fits[-1] if fits else None
+
     def matching(self, scenario: Scenario) -> Run | None:
         """The best (lowest validation J) run trained for exactly ``scenario``; the latest on a tie."""
         fits = [r for r in self.all() if r.scenario.matches(scenario) and r.status != "failed" and r.adopted]
@@ -119,10 +147,14 @@ class RunLibrary:
     def save(self, run_id: int, directory: str | os.PathLike | None = None) -> Path:
         """Write run ``run_id`` as a checkpoint in ``directory`` (default :attr:`runs_dir`)."""
         run = self.get(run_id)
-        pair = run.pair
+        pair = run.pair if run.conditioned is None else run.conditioned
         pair.meta.update({"run": run.id, "budget": run.budget, "seed": run.seed, "iterations_done": run.done,
                           "iterations_total": run.total, "status": run.status, "validation_J": run.J,
                           "source": "dashboard"})
-        path = save_pair(pair, Path(directory if directory is not None else self.runs_dir) / run.file_name())
+        path = Path(directory if directory is not None else self.runs_dir) / run.file_name()
+        if run.conditioned is None:
+            path = save_pair(pair, path)
+        else:
+            path = save_conditioned(pair, path)
         run.saved_to = path
         return path

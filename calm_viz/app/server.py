@@ -5,7 +5,7 @@ landscape, the trajectories, the Pareto fronts and the results table follow, whi
 the background.
 
 * Controls (shared by every browser tab): scenario and system, lambda (slider, and a text box that
-  takes any value such as ``1e-3``), one weight per mixture mode (kept normalised) and a Flip for two
+  takes any value such as ``1e-3``), one weight per mixture mode (kept normalised) and a Flip (reverses them) for two or more
   modes, the seed (text, 0 .. 2**32 - 1), auto-train; Load pretrained, Train (warm-started from the
   current pair), Stop; a progress line, a status line; this session's runs (select, save, download).
 * Views, in a docked panel with tabs: Trajectories, Landscape, Pareto (discounted error against
@@ -23,7 +23,6 @@ import math
 import threading
 import time
 
-import numpy as np
 import viser
 from viser._messages import GuiUpdateMessage
 
@@ -33,13 +32,16 @@ from ..scenarios import scenario_names
 from .evaluation import Evaluation, Progress, Status
 from .scene import SystemScene
 from .session import Session, set_torch_threads
-from .settings import (LAMBDA_RANGE, Settings, base_scenario, compatible_systems, lambda_range, rebalance,
-                       slice_options, weight_sliders)
+from .training import CONDITIONED_BUDGET
+from .settings import (LAMBDA_RANGE, SLICE_LIKELY, Settings, base_scenario, compatible_systems, lambda_range,
+                       rebalance, slice_options, slice_through, weight_sliders)
 from .views import (VIEW_COST, VIEW_ERROR, format_progress, format_runs, format_status, landscape_figure, pareto_figure,
                     parse_lambda, parse_seed, trajectory_figure, training_baselines, weights_label)
 from .worker import Episode, Evaluate, Landscape, Load, Request, Select, Train, Worker
 
-BUDGETS = ("tiny", "fast", "paper")
+BUDGETS = ("tiny", "fast", "paper", CONDITIONED_BUDGET)
+"""The Train budgets: a dedicated pair (calm_viz.config.BUDGETS), or a conditioned pair for the box around
+the settings (calm_viz.app.training)."""
 WEIGHT_STEP = 0.01
 """Step of the weight sliders (the session prefetches one step either side)."""
 PLOT_ASPECT = 1.0
@@ -79,7 +81,6 @@ class Dashboard:
         self.messages: list[tuple[str, str]] = []
         """(level, text) of every message shown, newest last."""
         self.last_evaluation: Evaluation | None = None
-        self._history: list[dict] = []
         self._sent: dict[int, str] = {}
         self._drawn: dict[int, object] = {}
         self._scene_key = None
@@ -121,8 +122,8 @@ class Dashboard:
         self.gui_weights = [gui.add_slider(f"weight {k + 1}", 0.0, 1.0, WEIGHT_STEP,
                                            weights[k] if k < len(weights) else 0.0,
                                            visible=k < len(weights)) for k in range(weight_sliders())]
-        self.gui_flip = gui.add_button("Flip weights", visible=len(weights) == 2,
-                                       hint="swap the two mixture weights")
+        self.gui_flip = gui.add_button("Flip weights", visible=len(weights) >= 2,
+                                       hint="reverse the mixture weights: (w1, ..., wn) becomes (wn, ..., w1)")
         self.gui_seed = gui.add_text("Seed", "0", hint="an integer 0 .. 4294967295 (2**32 - 1)")
         self.gui_auto = gui.add_checkbox("Auto-train nearest", auto_train,
                                          hint="off the pretrained grid: warm-start a short run from the nearest "
@@ -156,9 +157,9 @@ class Dashboard:
         self.gui_dim_y = gui.add_dropdown("Landscape y", labels, initial_value=labels[min(1, len(labels) - 1)],
                                           visible=many)
         options = slice_options(preset.noise.n_modes)
-        likely = int(np.argmax(preset.noise.weights.numpy()))
-        self.gui_slice = gui.add_dropdown("Slice", options, initial_value=options[1 + likely], visible=many,
-                                          hint="the other coordinates of the 4-D landscape slice")
+        self.gui_slice = gui.add_dropdown("Slice", options, initial_value=SLICE_LIKELY, visible=many,
+                                          hint="the other coordinates of the 4-D landscape slice (by default "
+                                               "through the likely mode's mean visited error: it follows a Flip)")
         self.gui_pareto = gui.add_dropdown("Pareto view", (VIEW_ERROR, VIEW_COST), initial_value=VIEW_ERROR)
         self.gui_play = gui.add_checkbox("Replay", autoplay)
         self.gui_frame = gui.add_slider("Frame", 0, 499, 1, 0)
@@ -217,11 +218,11 @@ class Dashboard:
         k = base_scenario(name, None).noise.n_modes
         labels = list(self.gui_dim_x.options)
         dims = (labels.index(self.gui_dim_x.value), labels.index(self.gui_dim_y.value))
-        options = list(self.gui_slice.options)
-        through = options.index(self.gui_slice.value) - 1 if self.gui_slice.value in options else -1
+        through = slice_through(self.gui_slice.value, list(self.gui_slice.options))
         return Settings(name, self.gui_system.value, float(self.gui_lambda.value),
                         tuple(float(h.value) for h in self.gui_weights[:k]), self._seed,
-                        self.gui_budget.value, dims, through, bool(self.gui_auto.value), bool(self.gui_offset.value))
+                        self.gui_budget.value, dims, through, bool(self.gui_auto.value), bool(self.gui_offset.value),
+                        float(self.gui_lambda.step))
 
     def _control(self, fn) -> None:
         """Run a control's update ``fn`` under the one lock; it returns the request type to post (or
@@ -279,7 +280,7 @@ class Dashboard:
             self.gui_dim_x.value, self.gui_dim_y.value = labels[0], labels[min(1, len(labels) - 1)]
             options = slice_options(preset.noise.n_modes)
             self.gui_slice.options = options
-            self.gui_slice.value = options[1 + int(np.argmax(preset.noise.weights.numpy()))]
+            self.gui_slice.value = SLICE_LIKELY
             self.gui_dim_x.visible = self.gui_dim_y.visible = self.gui_slice.visible = len(labels) > 2
         self._sync(apply)
         return Evaluate
@@ -326,7 +327,7 @@ class Dashboard:
             handle.visible = k < len(weights)
             if k < len(weights):
                 handle.value = float(weights[k])
-        self.gui_flip.visible = len(weights) == 2
+        self.gui_flip.visible = len(weights) >= 2
 
     def _on_weight(self, k: int) -> type[Request] | None:
         n = base_scenario(self.gui_scenario.value, None).noise.n_modes
@@ -347,10 +348,10 @@ class Dashboard:
 
     def _on_flip(self) -> type[Request] | None:
         n = base_scenario(self.gui_scenario.value, None).noise.n_modes
-        if n != 2:
-            self.show_message("Flip swaps the weights of a two-mode mixture", "warning")
+        if n < 2:
+            self.show_message("Flip reverses the weights of a mixture of two or more modes", "warning")
             return None
-        w = [float(h.value) for h in self.gui_weights[:2]]
+        w = [float(h.value) for h in self.gui_weights[:n]]
         self._sync(lambda: self._write_weights(w[::-1]))
         return Evaluate
 
@@ -407,6 +408,11 @@ class Dashboard:
                                 lambda: landscape_figure(ev, what))
                 self._draw_once(self.plot_trajectories, (ev.episode["key"], ev.episode["seed"]),
                                 lambda: trajectory_figure(ev.episode))
+                if ev.status.state != "training":
+                    title, history = self.session.shown_training()
+                    self._draw_once(self.plot_training, (id(self.session.current.pair), len(history), title),
+                                    lambda: figures.training_figure(history, title=title, baselines=training_baselines(ev))
+                                    if history else figures.message_figure("no training curve to show", title=title))
             self._draw(self.plot_pareto, pareto_figure(ev, self.gui_pareto.value))
             self.gui_table.content = table
             self._write_status(ev.status)
@@ -460,14 +466,14 @@ class Dashboard:
         ended = progress.state != "running"
         redraw = ended or (not progress.auto and (progress.phase == "start"
                                                   or now - self._last_training_plot >= 1.0 / TRAINING_PLOT_HZ))
-        self._history = history
         with self.server.atomic():
             self.gui_progress.value = max(0.0, min(100.0, 100.0 * progress.fraction))
             self.gui_progress.animated = not ended
             self.gui_eta.content = format_progress(progress)
             if redraw:
                 self._last_training_plot = now
-                self.plot_training.figure = figures.training_figure(history, baselines=training_baselines(self.last_evaluation))
+                self._drawn.pop(id(self.plot_training), None)  # the next evaluation draws the pair on display
+                self._draw(self.plot_training, figures.training_figure(history, baselines=training_baselines(self.last_evaluation)))
 
     def show_status(self, status: Status) -> None:
         self._write_status(status)
@@ -529,7 +535,7 @@ class Dashboard:
         else:
             figs = {"Landscape": self.plot_landscape.figure, "Pareto": self.plot_pareto.figure,
                     "Trajectories": self.plot_trajectories.figure,
-                    "Training": figures.training_figure(self._history, baselines=training_baselines(self.last_evaluation))}
+                    "Training": self.plot_training.figure}
             name = f"{stem}.html"
             data = figures.standalone_html(figs, title=stem, table_md=figures.results_markdown(ev.table)).encode()
         if client is not None and hasattr(client, "send_file_download"):

@@ -2,14 +2,20 @@
 the job thread (:mod:`calm_viz.app.worker`) runs for it.
 
 * Tasks: evaluate the current pair and the baselines on new settings (two stages,
-  :mod:`calm_viz.app.evaluation`), load a pretrained pair, train (warm-started from the current
-  pair), select an earlier run, show another episode, redraw the landscape.
+  :mod:`calm_viz.app.evaluation`; the full one adds the conditioned pair's front over its box), load a
+  pretrained pair, train (warm-started from the current pair; or a conditioned pair for the box around
+  the settings), select an earlier run, show another episode, redraw the landscape (on axes kept across
+  a Flip).
 * Which pair is shown (:meth:`Session._select_pair`): the current one if it was trained for exactly
-  these settings; else the best run of this session trained for them; else the pretrained pair trained
-  for them (:func:`calm_viz.pretrained.find_pretrained`); else the *nearest* pair (session runs and
-  pretrained ones, :func:`calm_viz.pretrained.scenario_distance`), labelled as such. With auto-train
-  on, a nearest pair is then warm-started for a short run that replaces it only if it does better on
-  validation.
+  these settings; else the best run of this session trained for them; else, inside the box of a
+  conditioned pair (this session's conditioned run, else :func:`calm_viz.pretrained.find_conditioned`),
+  that pair bound at the setting, unless the dedicated pretrained pair trained for exactly these
+  settings is better there (:func:`calm_viz.pretrained.dedicated_is_better`); else the pretrained pair
+  trained for them (:func:`calm_viz.pretrained.find_pretrained`); else the *nearest* pair (session runs
+  and pretrained ones, :func:`calm_viz.pretrained.scenario_distance`), labelled as such. With
+  auto-train on, a nearest pair is then warm-started for a short run that replaces it only if it does
+  better on validation (a conditioned pair is never "nearest": no auto-train inside its box). Without
+  any pair, offset + threshold fitted at the setting stands in (the closed form, seconds).
 * Every run ends in the session's :class:`~calm_viz.app.runs.RunLibrary` (finished or stopped).
 
 The session only calls the backend and reports to a :class:`View` (the viser GUI, or a recorder in
@@ -22,6 +28,7 @@ import math
 import time
 import traceback
 from dataclasses import replace
+from types import SimpleNamespace
 from typing import Any, Protocol
 
 import numpy as np
@@ -29,19 +36,28 @@ import torch
 
 from .. import metrics
 from .. import pretrained as pretrained_module
-from ..scenarios import Scenario
+from ..scenarios import Scenario, ScenarioCache
 from .evaluation import (FULL_EPISODES, QUICK_EPISODES, QUICK_TAUS, Evaluation, Evaluator, Progress, StageInput,
                          Status, landscape, offset_threshold_hook, run_stage)
 from .worker import Episode, Evaluate, Landscape, Load, Request, Select, Task, Train
-from .runs import SOURCE_PRETRAINED, SOURCE_TRAINED, Current, RunLibrary, describe
+from .runs import SOURCE_CONDITIONED, SOURCE_PRETRAINED, SOURCE_TRAINED, Current, RunLibrary, describe
 from .settings import Settings, base_scenario, weight_steps
-from .training import run_training
+from .training import CONDITIONED_BUDGET, run_conditioned_training, run_training
 
 FULL_DELAY_S = 0.4
 """The full stage starts after this long without a newer request (so a drag does not start it)."""
 INDEX_TTL_S = 1.0
 AUTO_BUDGET = "tiny"
 """Budget of an auto-train run from the nearest pair."""
+BOUND_PAIRS = 64
+"""Conditioned pairs bound at a setting that the session keeps (least recently used dropped first):
+each is a copy of the small networks (tens of kB)."""
+FRONT_LAMBDAS = 9
+"""The conditioned pair's Pareto front: bound at this many lambdas, log-spaced over its box."""
+EXTENTS = 64
+"""Landscape axes kept (one per system, mixture modes and pair of coordinates; oldest dropped first)."""
+STANDINS = 8
+"""Offset + threshold fits kept as the stand-in for settings without a pair (one per setting)."""
 
 
 class View(Protocol):
@@ -60,17 +76,21 @@ class View(Protocol):
 class Session:
     """The dashboard's state and the tasks the job thread runs; see the module docstring.
 
-    ``pretrained``: an object with ``load_index()`` and ``load_entry(entry)`` (default
-    :mod:`calm_viz.pretrained`); ``train_fn`` and ``get_budget`` as in :mod:`calm_viz.train`.
+    ``pretrained``: an object with ``load_index()``, ``load_entry(entry)`` and, for conditioned entries,
+    ``load_conditioned_entry(entry)`` (default :mod:`calm_viz.pretrained`); ``train_fn`` and
+    ``get_budget`` as in :mod:`calm_viz.train`; ``conditioned_fn`` see :attr:`conditioned_fn`.
     """
 
-    def __init__(self, view: View, *, pretrained=None, train_fn=None, get_budget=None,
+    def __init__(self, view: View, *, pretrained=None, train_fn=None, get_budget=None, conditioned_fn=None,
                  quick_episodes: int = QUICK_EPISODES, full_episodes: int = FULL_EPISODES,
                  full_delay: float = FULL_DELAY_S, runs_dir=None, auto_budget: str = AUTO_BUDGET,
                  prefetch_step: float = 0.0, sweep_dir=None):
         self.view = view
         self.backend = pretrained if pretrained is not None else pretrained_module
         self._train_fn, self._get_budget = train_fn, get_budget
+        self.conditioned_fn = conditioned_fn
+        """``(scenario, box, *, seed, callback, stop) -> ConditionedResult`` (default: the dashboard's
+        small :class:`~calm_viz.train_conditioned.ConditionedTrainer` run, :mod:`calm_viz.app.training`)."""
         self.quick_episodes, self.full_episodes, self.full_delay = quick_episodes, full_episodes, full_delay
         self.auto_budget, self.prefetch_step = auto_budget, prefetch_step
         self.sweep_dir = sweep_dir
@@ -82,6 +102,10 @@ class Session:
         self.runs = RunLibrary(runs_dir)
         self.evaluator = Evaluator()
         self._pairs: dict[str, Any] = {}
+        """Loaded pretrained pairs (a handful: the index), by entry."""
+        self._bound_pairs = ScenarioCache(BOUND_PAIRS, lam=True)
+        self._standins = ScenarioCache(STANDINS, lam=True)
+        self._extents: dict[tuple, tuple[float, float]] = {}
         self._index: tuple[float, list] | None = None
         self._land_key, self._land = None, None
         self._serials, self._record_serial = 0, 0
@@ -145,10 +169,13 @@ class Session:
         return entries
 
     def _load_entry(self, entry: dict):
-        """The entry's pair, loaded once; CheckpointError (a ValueError) or OSError propagate."""
+        """The entry's pair (a conditioned entry: its networks, unbound), loaded once; CheckpointError
+        (a ValueError) or OSError propagate."""
         key = f"{entry.get('name')}|{entry.get('checkpoint')}"
         if key not in self._pairs:
-            self._pairs[key] = self.backend.load_entry(entry)
+            conditioned = entry.get("kind") == "conditioned"
+            load = self.backend.load_conditioned_entry if conditioned else self.backend.load_entry
+            self._pairs[key] = load(entry)
         return self._pairs[key]
 
     def _use_entry(self, entry: dict, nearest: bool = False) -> bool:
@@ -160,18 +187,62 @@ class Session:
                                    "kept the current pair", "error")
             return False
 
+    def _covering(self, scenario: Scenario) -> tuple[str, Any, str, str] | None:
+        """(cache key, networks, name, source) of the conditioned pair whose box holds the scenario's
+        setting: this session's newest conditioned run, else the pretrained one; None if there is none
+        (or it does not load: said in a message)."""
+        run = self.runs.covering(scenario)
+        if run is not None:
+            return f"run {run.id}", run.conditioned, f"run #{run.id}", SOURCE_TRAINED
+        entry = pretrained_module.find_conditioned(scenario, entries=self._entries())
+        if entry is None:
+            return None
+        try:
+            cond = self._load_entry(entry)
+        except (ValueError, OSError) as exc:
+            self.view.show_message(f"conditioned pair {entry.get('name', '?')!r} could not be loaded: {exc}", "error")
+            return None
+        return f"entry {entry.get('name')}|{entry.get('checkpoint')}", cond, str(entry.get("name")), SOURCE_CONDITIONED
+
+    def _bound(self, key: str, cond, scenario: Scenario):
+        """The conditioned networks ``cond`` bound at the scenario's setting, cached (BOUND_PAIRS)."""
+        return self._bound_pairs.get(scenario, (key,), lambda: cond.at_scenario(scenario))
+
+    def _use_conditioned(self, scenario: Scenario, exact: dict | None) -> bool:
+        """Show the conditioned pair whose box holds the setting, bound there, unless the dedicated
+        pretrained pair ``exact`` (trained for exactly these settings) is better there
+        (:func:`calm_viz.pretrained.dedicated_is_better`). True if it is shown."""
+        covering = self._covering(scenario)
+        if covering is None:
+            return False
+        key, cond, name, source = covering
+        if source == SOURCE_CONDITIONED and exact is not None:
+            entry = pretrained_module.find_conditioned(scenario, entries=self._entries())
+            if pretrained_module.dedicated_is_better(exact, entry):
+                return False
+        try:
+            pair = self._bound(key, cond, scenario)
+        except ValueError as exc:
+            self.view.show_message(f"conditioned pair {name!r} could not be bound: {exc}", "error")
+            return False
+        self.current = Current(pair, source, name, box=cond.box.describe())
+        return True
+
     def _select_pair(self, scenario: Scenario) -> None:
-        """See the module docstring: exact (current, session run, pretrained), else the nearest."""
+        """See the module docstring: exact (current, session run), conditioned (unless the exact
+        dedicated pretrained pair is better there), exact pretrained, else the nearest."""
         cur = self.current
         if cur.pair is not None and cur.pair.scenario.matches(scenario):
             self.current = replace(cur, nearest=False)
             return
         run = self.runs.matching(scenario)
-        if run is not None:
+        if run is not None and run.conditioned is None:
             self.current = Current(run.pair, SOURCE_TRAINED, f"run #{run.id}")
             return
         entries = self._entries()
         exact = pretrained_module.find_pretrained(scenario, entries=entries)
+        if self._use_conditioned(scenario, exact):
+            return
         if exact is not None and self._use_entry(exact):
             return
         near = pretrained_module.nearest_pretrained(scenario, entries=entries)
@@ -208,8 +279,12 @@ class Session:
         self._evaluate(task, scenario)
 
     def train(self, task: Task, scenario: Scenario) -> None:
-        """Train on the settings, warm-started from the current pair if it is for this system."""
-        run_training(self, task, scenario, task.request.settings.budget)
+        """Train on the settings, warm-started from the current pair if it is for this system; with the
+        ``conditioned`` budget, a conditioned pair for the box around them."""
+        if task.request.settings.budget == CONDITIONED_BUDGET:
+            run_conditioned_training(self, task, scenario)
+        else:
+            run_training(self, task, scenario, task.request.settings.budget)
 
     def select(self, task: Task, scenario: Scenario) -> None:
         """Show run ``task.request.run_id`` (on the current settings, labelled if trained for others)."""
@@ -218,7 +293,11 @@ class Session:
         except (KeyError, TypeError, ValueError) as exc:
             self.view.show_message(str(exc).strip("'\""), "warning")
             return
-        self.current = Current(run.pair, SOURCE_TRAINED, f"run #{run.id}", not run.scenario.matches(scenario))
+        if run.covers(scenario):
+            self.current = Current(self._bound(f"run {run.id}", run.conditioned, scenario), SOURCE_TRAINED,
+                                   f"run #{run.id}", box=run.conditioned.box.describe())
+        else:
+            self.current = Current(run.pair, SOURCE_TRAINED, f"run #{run.id}", not run.scenario.matches(scenario))
         self.view.show_message(f"selected {run.label}", "info")
         self._evaluate(task, scenario)
 
@@ -249,23 +328,61 @@ class Session:
 
     def _landscape(self, scenario: Scenario) -> tuple[dict, dict]:
         """The landscape of the shown scheduler over its record (the same objects again when neither
-        changed: a lambda move does not recompute or resend it)."""
-        key = (self._landscape_scheduler, self.record, self.settings.dims, self.settings.through)
+        changed: a lambda move does not recompute or resend it), on :meth:`_extent`'s axes."""
+        key = (self._landscape_scheduler, self.record, self.settings.dims, self.settings.slice_mode(scenario))
         if self._land_key is None or any(a is not b and a != b for a, b in zip(key[2:], self._land_key[2:])) \
                 or key[0] is not self._land_key[0] or key[1] is not self._land_key[1]:
             self._land_key = key
-            land, visited = landscape(key[0], key[1], key[2], scenario.system.dim, key[3])
+            extent = self._extent(scenario, key[1], key[2])
+            land, visited = landscape(key[0], key[1], key[2], scenario.system.dim, key[3], extent=extent)
             self._land = (dict(land, serial=self._serial()), visited)
         return self._land
+
+    def _extent(self, scenario: Scenario, record, dims) -> tuple[float, ...]:
+        """The landscape's axes: the visited errors' range made symmetric about 0 (Flip mirrors where
+        the errors fall), kept for the system and mixture modes at any weights and lambda and only grown
+        when a record's errors leave it: the axes stay fixed across a Flip (EXTENTS kept)."""
+        lo1, hi1, lo2, hi2 = metrics.error_extent(record, dims)
+        a, b = max(-lo1, hi1), max(-lo2, hi2)
+        key = (scenario.with_weights([1.0] * scenario.noise.n_modes).key(), tuple(dims))
+        old = self._extents.pop(key, (0.0, 0.0))
+        self._extents[key] = a, b = max(a, old[0]), max(b, old[1])
+        while len(self._extents) > EXTENTS:
+            self._extents.pop(next(iter(self._extents)))
+        return (-a, a, -b, b)
 
     def _serial(self) -> int:
         self._serials += 1
         return self._serials
 
+    def shown_training(self) -> tuple[str, list]:
+        """(title, progress reports) of the training of the pair on display: a run of this session has
+        its reports; a pretrained pair was trained offline (its title says how; no reports stored)."""
+        cur = self.current
+        if cur.pair is None:
+            return "Training: no pair on display (offset + threshold stands in); press Train", []
+        if cur.source == SOURCE_TRAINED:
+            run = self.runs.get(int(cur.name.split("#")[1]))
+            what = "conditioned run" if run.conditioned is not None else "run"
+            return (f"Training of the pair on display, {what} #{run.id} ({run.status}, {run.done}/{run.total} "
+                    f"iterations; estimator phases shaded)", run.history)
+        meta = cur.pair.meta or {}
+        parts = [f"budget {(meta.get('config') or {}).get('budget', '?')}", f"seed {meta.get('seed', '?')}"]
+        if meta.get("train_seconds") is not None:
+            parts.append(f"{meta['train_seconds']:.0f} s")
+        score = meta.get("validation_J") if cur.box is None else meta.get("validation_ratio")
+        if isinstance(score, (int, float)) and math.isfinite(score):
+            parts.append(("validation J " if cur.box is None else "validation J / offset + threshold ") + f"{score:.4g}")
+        return (f"Training: {self.pair_label()} was trained offline ({', '.join(parts)});<br>"
+                "its curve is not stored: Train to train (and watch) a pair here", [])
+
     def pair_label(self) -> str:
         cur = self.current
+        if cur.pair is None:
+            return "offset + threshold (closed form)"
         near = ", nearest" if cur.nearest else ""
-        return f"CALM ({cur.name}{near})"
+        kind = " conditioned" if cur.box is not None else ""
+        return f"CALM{kind} ({cur.name}{near})"
 
     def status(self, scenario: Scenario, summary: dict | None = None, *, state: str = "idle",
                episodes: int | None = None) -> Status:
@@ -276,7 +393,7 @@ class Session:
         return Status(cur.source, cur.name, state, describe(scenario), scenario.lam,
                       trained_for_settings=pair is not None and pair.scenario.matches(scenario),
                       trained_for=describe(pair.scenario) if pair is not None else None,
-                      nearest=cur.nearest, episodes=episodes, **numbers)
+                      nearest=cur.nearest, box=cur.box, episodes=episodes, **numbers)
 
     def _stage_input(self, scenario: Scenario, full: bool) -> StageInput:
         entries = self._entries()
@@ -296,9 +413,27 @@ class Session:
         sweep_runs = self._sweep_runs(scenario) if full and self.sweep_dir is not None else []
         preset = base_scenario(self.settings.scenario_name, self.settings.system)
         taus = metrics.default_taus(preset, QUICK_TAUS).astype(np.float32)  # per preset: a lambda move re-uses them
-        offset = offset_threshold_hook(scenario) if full and self.settings.offset else None
-        return StageInput(scenario, self.settings.seed, taus, self.current.pair, self.pair_label(), ppo, ppo_label,
-                          offset, family, sweep_runs)
+        standin = self.current.pair is None
+        offset = self._standin(scenario) if standin or (full and self.settings.offset) else None
+        pair = SimpleNamespace(scheduler=offset[0], estimator=offset[1]) if standin else self.current.pair
+        return StageInput(scenario, self.settings.seed, taus, pair, self.pair_label(), ppo, ppo_label,
+                          None if standin else offset, family, sweep_runs,
+                          conditioned_front=self._conditioned_front(scenario) if full else None, standin=standin)
+
+    def _standin(self, scenario: Scenario) -> tuple:
+        """(scheduler, estimator) of offset + threshold fitted at the setting, kept per setting
+        (:data:`STANDINS`): the answer that takes seconds where no pair exists, and the Offset baseline."""
+        return self._standins.get(scenario, (), lambda: offset_threshold_hook(scenario))
+
+    def _conditioned_front(self, scenario: Scenario) -> tuple | None:
+        """What :class:`StageInput` needs to draw the front of the conditioned pair covering the setting
+        (FRONT_LAMBDAS lambdas over its box at the current weights); None without one."""
+        covering = self._covering(scenario)
+        if covering is None:
+            return None
+        key, cond, name, _ = covering
+        lams = tuple(np.geomspace(cond.box.lam[0], cond.box.lam[1], FRONT_LAMBDAS).tolist())
+        return f"CALM conditioned front ({name}, lambda {cond.box.lam[0]:g}..{cond.box.lam[1]:g})", cond, key, lams
 
     def _sweep_runs(self, scenario: Scenario) -> list:
         """(pair, lambda) of the sweep directory's finished runs on this system and mixture."""
@@ -360,21 +495,28 @@ class Session:
 
     def _prefetch(self, scenario: Scenario, stale) -> None:
         """Simulate (into the cache) the quick stage one weight-slider step either side of each weight
-        (:func:`~calm_viz.app.settings.weight_steps`), so that the next arrow-key step of a weight
-        slider only looks its rollouts up."""
-        if self.prefetch_step <= 0 or scenario.noise.n_modes < 2:
+        (:func:`~calm_viz.app.settings.weight_steps`) and, for a conditioned pair (a new pair at every
+        lambda), one lambda-slider step either side, so that the next arrow-key step of a slider only
+        looks its rollouts up. Nothing is prefetched for the offset + threshold stand-in (a fit each)."""
+        shown = self.current
+        if shown.pair is None:
             return
-        for weights in weight_steps(scenario.noise.weights.tolist(), self.prefetch_step):
+        near = []
+        if self.prefetch_step > 0 and scenario.noise.n_modes >= 2:
+            near += [scenario.with_weights(w) for w in weight_steps(scenario.noise.weights.tolist(), self.prefetch_step)]
+        step = self.settings.lam_step
+        if shown.box is not None and step > 0:
+            near += [scenario.with_lam(lam) for lam in (scenario.lam + step, scenario.lam - step) if lam >= 0]
+        for other in near:
             if stale():
                 return
-            near = scenario.with_weights(weights)
-            shown = self.current
-            self._select_pair(near)  # the pair that step would show
+            self._select_pair(other)  # the pair that step would show
             try:
-                run_stage(self.evaluator, self._stage_input(near, False), self.quick_episodes, full=False, stale=stale)
+                if self.current.pair is not None:
+                    run_stage(self.evaluator, self._stage_input(other, False), self.quick_episodes, full=False,
+                              stale=stale)
             finally:
                 self.current = shown
-
 
 def set_torch_threads(n: int = 1) -> None:
     """Interactive evaluation is many small steps: one thread is fastest (and fair to the machine)."""

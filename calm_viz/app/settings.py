@@ -16,6 +16,10 @@ from ..systems import SYSTEMS
 LAMBDA_RANGE = 10.0
 """The lambda slider spans 0 .. LAMBDA_RANGE x the preset's lambda (the text box goes beyond)."""
 SLICE_ZERO = "other coordinates at 0"
+SLICE_LIKELY = "through the likely mode's errors' mean"
+"""The default slice: it follows the likely mode (after Flip, the other one)."""
+THROUGH_ZERO, THROUGH_LIKELY = -1, -2
+"""``Settings.through`` of the slices at 0 and through the likely mode (a mode k >= 0 otherwise)."""
 
 
 @functools.lru_cache(maxsize=32)
@@ -35,11 +39,14 @@ class Settings:
     seed: int = 0
     budget: str = "fast"
     dims: tuple[int, int] = (0, 1)
-    through: int = -1
-    """Landscape slice of an n > 2 system: other coordinates at 0 (-1) or at mode k's visited-error mean."""
+    through: int = THROUGH_ZERO
+    """Landscape slice of an n > 2 system: other coordinates at 0 (THROUGH_ZERO), at the visited-error
+    mean of mode k (k >= 0) or of the likely mode (THROUGH_LIKELY: :meth:`slice_mode`)."""
     auto_train: bool = False
     offset: bool = False
     """Include the offset + threshold baseline in the full stage (its fit takes seconds)."""
+    lam_step: float = 0.0
+    """The lambda slider's step (the session prefetches one step either side for a conditioned pair)."""
 
     def scenario(self) -> Scenario:
         lam = self.lam if self.lam is None else LAM.check("lambda", self.lam)
@@ -53,6 +60,12 @@ class Settings:
         elif len(self.dims) != 2 or self.dims[0] == self.dims[1] or not all(0 <= d < n for d in self.dims):
             raise ValueError(f"landscape coordinates must be two different ones in 0..{n - 1}, got {self.dims}")
         return scenario
+
+    def slice_mode(self, scenario: Scenario) -> int:
+        """The mode the landscape slice goes through (-1: none, the other coordinates at 0)."""
+        if self.through == THROUGH_LIKELY:
+            return int(scenario.noise.weights.argmax())
+        return self.through
 
     @classmethod
     def preset(cls, name: str, **kw) -> "Settings":
@@ -112,5 +125,12 @@ def compatible_systems(scenario_name: str) -> list[str]:
 
 
 def slice_options(n_modes: int) -> list[str]:
-    """The landscape slices of an n > 2 system: the other coordinates at 0, or through a mode."""
-    return [SLICE_ZERO] + [f"through mode {k + 1}'s errors' mean" for k in range(n_modes)]
+    """The landscape slices of an n > 2 system: the other coordinates at 0, through the likely mode
+    (the default), or through a given mode."""
+    return [SLICE_ZERO, SLICE_LIKELY] + [f"through mode {k + 1}'s errors' mean" for k in range(n_modes)]
+
+
+def slice_through(option: str, options: list[str]) -> int:
+    """``Settings.through`` of a slice option (:func:`slice_options`)."""
+    k = options.index(option) if option in options else 0
+    return {0: THROUGH_ZERO, 1: THROUGH_LIKELY}.get(k, k - 2)

@@ -20,7 +20,7 @@ import numpy as np
 from .. import figures
 from ..config import LAM, SEED
 from .evaluation import Evaluation, Progress, Status
-from .runs import SOURCE_NONE, SOURCE_PRETRAINED
+from .runs import SOURCE_CONDITIONED, SOURCE_NONE, SOURCE_PRETRAINED
 
 VIEW_ERROR, VIEW_COST = "error vs transmissions (no lambda)", "J_500 at lambda"
 """The two Pareto views."""
@@ -39,7 +39,7 @@ def landscape_title(what: str, scenario, visited: dict, note: str = "") -> str:
     parts = [f"{100 * share[k]:.0f}% of mode {k + 1} (w {w[k]:.2f})" for k in sorted(share) if k < len(w)]
     rows = [", ".join(parts[i:i + TITLE_MODES_PER_LINE]) for i in range(0, len(parts), TITLE_MODES_PER_LINE)]
     head = f"Landscape: {what} · transmits on"
-    return head + "<br>" + ",<br>".join(rows) + (f"<br><i>{note}</i>" if note else "")
+    return head + "<br>" + ",<br>".join(rows) + (f"<br>{note}" if note else "")
 
 
 def parse_lambda(text: str) -> float:
@@ -72,8 +72,12 @@ def format_status(status: Status) -> str:
         lines.append(f"**J_500** {figures.format_interval(status.J, status.J_ci95)} · **transmissions** "
                      f"{status.transmissions:.1f}/500 (rate {status.transmission_rate:.3f}) · {status.episodes} episodes")
     if status.source == SOURCE_NONE:
-        lines.append("**pair**: none — showing the best threshold + linear baseline; "
-                     "**not trained for these settings** (press Train)")
+        lines.append("**pair**: none yet — showing **offset + threshold** (the closed form, fitted at these "
+                     "settings); press Train (budget `conditioned`: one pair for every setting nearby)")
+    elif status.box is not None:
+        who = f"conditioned `{status.name}`" if status.source == SOURCE_CONDITIONED else \
+            f"conditioned, trained now ({status.name})"
+        lines.append(f"**pair**: {who}, bound at these settings (box: {status.box})")
     else:
         who = f"pretrained `{status.name}`" if status.source == SOURCE_PRETRAINED else f"trained now ({status.name})"
         if status.trained_for_settings:
@@ -119,13 +123,13 @@ def pareto_figure(ev: Evaluation, view: str = VIEW_ERROR):
     """The Pareto plot of an evaluation: the error against transmissions with the iso-cost line
     (VIEW_ERROR), or J_500 at lambda (VIEW_COST)."""
     s = ev.scenario
-    what = f"lambda = {s.lam:g}, weights {weights_label(s)} ({ev.stage}: {ev.status.episodes} episodes, seed " \
-           f"{ev.settings.seed})"
+    what = f"lambda = {s.lam:g}, weights {weights_label(s)}<br>{ev.stage} stage: {ev.status.episodes} episodes, " \
+           f"seed {ev.settings.seed}"
     if view == VIEW_COST:
-        return figures.pareto_figure(ev.curves, ev.points, title=f"Pareto at {what}")
+        return figures.pareto_figure(ev.curves, ev.points, title=f"Pareto: J_500 at lambda<br>{what}")
     return figures.pareto_figure(ev.curves, ev.points, y="error", lines=[ev.iso] if ev.iso else [],
                                  yaxis_title="discounted error sum (J_500 without lambda)",
-                                 title=f"Pareto, error vs transmissions; iso-cost at {what}")
+                                 title=f"Pareto: error vs transmissions, iso-cost line<br>{what}")
 
 
 def landscape_figure(ev: Evaluation, what: str):
@@ -134,9 +138,13 @@ def landscape_figure(ev: Evaluation, what: str):
     note = ""
     if s.system.dim > 2:
         through = ev.landscape.get("through", -1)
+        w = s.noise.weights.tolist()
+        likely = ", the likely mode" if through == int(np.argmax(w)) else ", not the likely mode"
         note = ("slice with the other coordinates at 0" if through < 0 else
-                f"slice through mode {through + 1}'s mean visited error") + "; dots: visited errors projected " \
-               "(filled = sent, open = silent)"
+                f"slice through mode {through + 1}'s mean visited error (w {w[through]:.2f}{likely})") + \
+            "; dots: visited errors projected (filled = sent, open = silent)"
+    elif s.system.dim == 1:
+        note = "below: each mode's errors met (filled = sent, open = silent)"
     return figures.landscape_figure(ev.landscape, ev.visited, labels=s.system.state_labels,
                                     mode_weights=s.noise.weights.tolist(), projected=s.system.dim > 2,
                                     title=landscape_title(what, s, ev.visited, note))

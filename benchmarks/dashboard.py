@@ -1,23 +1,36 @@
-"""How long each dashboard control takes to reach the screen, in the default configuration (goal < 0.5 s).
+"""How long the dashboard takes to load and each control to reach the screen, in the default setup.
 
-    python benchmarks/dashboard.py                        # every control, 10 timed steps each
+    python benchmarks/dashboard.py                        # page load, then every control, 10 timed steps each
     python benchmarks/dashboard.py --controls lambda flip --steps 5
     python benchmarks/dashboard.py --no-replay            # the same with the 3-D replay off
+    python benchmarks/dashboard.py --markdown             # also print the table as markdown (the README's)
 
-One process runs the dashboard exactly as ``calm-viz serve`` does (pendulum-2mode, replay on, the 3-D
-scene at full size, auto-train on, the shipped pretrained pairs) and drives Debian's Chromium through
-Playwright at 1600 x 1000, so both share one clock. The Pareto tab is the visible one. Per control:
+Goals (issue 20): every control painted within 0.3 s at the median and 0.5 s at the 90th percentile,
+the page interactive within 2 s. One process runs the dashboard exactly as ``calm-viz serve`` does
+(pendulum-2mode, replay on, the 3-D scene at full size, auto-train on, the pretrained pairs of
+``CALM_VIZ_PRETRAINED`` or the shipped ones) and drives Debian's Chromium through Playwright at
+1600 x 1000, so both share one clock.
 
-* ``lambda``: one ArrowRight/ArrowLeft press on the lambda slider (re-prices cached rollouts);
-* ``weight``: one ArrowRight on the first weight (a new mixture: the nearest pair, simulated anew);
+* ``load``: a new browser context opens the page (nothing cached); connected (the client's
+  "Connecting..." gone), controls (the lambda slider rendered), plotted (a figure painted, which needs
+  plotly.js), and the bytes that arrived over the websocket until then. Three loads; the first is
+  the cold one, the others find plotly.js in the browser's HTTP cache (the page's own tabs share it).
+
+Then, on the Pareto tab (the visible one), per control:
+
+* ``lambda``: one ArrowRight/ArrowLeft press on the lambda slider;
+* ``lambda-typed``: a lambda on the pretrained grid typed into the ``lambda =`` box (20 <-> 70);
+* ``weight``: one ArrowRight/ArrowLeft on the first weight slider (0.01);
+* ``weight-jump``: a weight 0.15 away typed into the first weight's number box;
 * ``flip``: the Flip weights button (pendulum-2mode (0.3, 0.7) <-> (0.7, 0.3));
 * ``scenario``: the Scenario dropdown, pendulum-2mode <-> vdp-2mode (new system, scene rebuilt);
-* ``stop``: Stop during a ``paper``-budget training run, until the progress line says stopped.
+* ``stop``: Stop during a ``paper``-budget training run, until the Train button is enabled again.
 
-For each step it prints server (the request reaching the job thread -> the quick stage's figures
+For each step it records server (the request reaching the job thread -> the quick stage's figures
 sent; for Stop: the Stop reaching the server -> training returned), browser (sent -> the Pareto title
-and the status line show the new settings, two animation frames later, i.e. painted) and total (key
-press or click -> painted); then the median of the timed steps (the first, a warm-up, is not counted).
+and the status line show the new settings, two animation frames later, i.e. painted), total (key press
+or click -> painted), the bytes that arrived over the websocket in the step and the 1-minute load
+average; then median and 90th percentile of the timed steps (the first, a warm-up, is not counted).
 Between steps it waits until the job thread is idle (an auto-train run included) and 0.3 s more.
 """
 
@@ -32,12 +45,18 @@ CHROMIUM = "/usr/bin/chromium"
 ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 VIEWPORT = {"width": 1600, "height": 1000}
-GOAL_S = 0.5
-CONTROLS = ("lambda", "weight", "flip", "scenario", "stop")
+GOAL_MEDIAN_S, GOAL_P90_S, GOAL_LOAD_S = 0.3, 0.5, 2.0
+CONTROLS = ("lambda", "lambda-typed", "weight", "weight-jump", "flip", "scenario", "stop")
 PAINTED_JS = """async ([title, text]) => {
     const ok = () => Array.from(document.querySelectorAll('.js-plotly-plot .gtitle'))
         .some(e => e.textContent.includes(title)) && document.body.innerText.includes(text);
     while (!ok()) await new Promise(r => requestAnimationFrame(r));
+    await new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)));
+    return true; }"""
+TRAIN_ENABLED_JS = """async () => {
+    const ready = () => { const b = Array.from(document.querySelectorAll('button')).find(b => b.innerText.trim() == 'Train');
+                          return b && !b.disabled && document.body.innerText.includes('stopped after'); };
+    while (!ready()) await new Promise(r => requestAnimationFrame(r));
     await new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r)));
     return true; }"""
 
@@ -46,9 +65,49 @@ def weights_text(w) -> str:
     return "(" + ", ".join(f"{x:.2f}" for x in w) + ")"
 
 
+def p90(values) -> float:
+    return statistics.quantiles(values, n=10, method="inclusive")[8] if len(values) > 1 else values[0]
+
+
+class Wire:
+    """Bytes the page received over its websocket."""
+
+    def __init__(self, page):
+        self.bytes = 0
+        page.on("websocket", lambda ws: ws.on("framereceived", self._frame))
+
+    def _frame(self, payload) -> None:
+        self.bytes += len(payload) if isinstance(payload, (bytes, str)) else 0
+
+
+def page_load(browser, url: str, loads: int = 3) -> list[dict]:
+    """Open the page ``loads`` times (one browser context: the first load is cold)."""
+    context = browser.new_context(viewport=VIEWPORT)
+    rows = []
+    try:
+        for _ in range(loads):
+            page = context.new_page()
+            wire = Wire(page)
+            t0 = time.perf_counter()
+            page.goto(url)
+            page.wait_for_function("() => !document.body.innerText.includes('Connecting...')", timeout=60000)
+            connected = time.perf_counter() - t0
+            page.wait_for_function("() => document.querySelector('[role=slider]')", timeout=60000)
+            controls = time.perf_counter() - t0
+            page.wait_for_function("() => window.Plotly && document.querySelector('.js-plotly-plot .main-svg')",
+                                   timeout=60000)
+            rows.append({"connected": connected, "controls": controls, "plotted": time.perf_counter() - t0,
+                         "ws_bytes": wire.bytes, "load": os.getloadavg()[0]})
+            page.close()
+    finally:
+        context.close()
+    return rows
+
+
 class Bench:
     def __init__(self, dash, page):
         self.dash, self.page = dash, page
+        self.wire = Wire(page)
 
     def locator(self, handle):
         return self.page.locator(f'[id="{handle._impl.uuid}"]')
@@ -61,21 +120,34 @@ class Bench:
         """(Pareto title needle, status needle) of the settings the controls now show."""
         s = self.dash.settings()
         w = weights_text(s.weights)
-        system = s.system
-        return f"lambda = {s.lam:g}, weights {w}", f"settings: {system}, lambda {s.lam:g}, weights {w}"
+        return f"lambda = {s.lam:g}, weights {w}", f"settings: {s.system}, lambda {s.lam:g}, weights {w}"
 
     def timed(self, act, predict) -> dict:
         """Run ``act`` (the user's input); wait until the page shows ``predict()``'s needles painted."""
         n = len(self.dash.session.timings)
+        b0, load = self.wire.bytes, os.getloadavg()[0]
         t_press = time.perf_counter()
         act()
         title, text = predict()
         self.page.evaluate(PAINTED_JS, [title, text])
         t_drawn = time.perf_counter()
         quick = next(t for t in self.dash.session.timings[n:] if t["stage"] == "quick")
-        return {"server": quick["total_s"], "browser": t_drawn - quick["sent_at"], "total": t_drawn - t_press}
+        return {"server": quick["total_s"], "browser": t_drawn - quick["sent_at"], "total": t_drawn - t_press,
+                "kB": (self.wire.bytes - b0) / 1e3, "load": load}
+
+    def typed(self, box, text: str) -> None:
+        box.fill(text)
+        box.press("Enter")
+
+    def text_box(self, handle):
+        return self.page.locator(f'label[for="{handle._impl.uuid}"]').locator("xpath=ancestor::div[2]").locator(
+            "input").first
+
+    def number_box(self, handle):
+        return self.locator(handle).locator("xpath=..").locator("input:not([type=hidden])").first
 
     def step(self, control: str, i: int) -> dict:
+        from calm_viz.app.settings import rebalance
         d = self.dash
         if control == "lambda":
             slider = self.locator(d.gui_lambda).get_by_role("slider")
@@ -85,12 +157,25 @@ class Bench:
             w = weights_text(d.settings().weights)
             return self.timed(lambda: slider.press(key), lambda: (f"lambda = {lam:g}, weights {w}",
                                                                   f"lambda {lam:g}, weights {w}"))
-        if control == "weight":
-            slider = self.locator(d.gui_weights[0]).get_by_role("slider")
-            slider.focus()
-            w0 = round(d.gui_weights[0].value + 0.01, 6)
-            w = weights_text((w0, 1 - w0))
-            return self.timed(lambda: slider.press("ArrowRight"), lambda: (f"weights {w}", f"weights {w}"))
+        if control == "lambda-typed":
+            lam = 20.0 if d.gui_lambda.value != 20.0 else 70.0
+            w = weights_text(d.settings().weights)
+            box = self.text_box(d.gui_lambda_text)
+            return self.timed(lambda: self.typed(box, f"{lam:g}"), lambda: (f"lambda = {lam:g}, weights {w}",
+                                                                            f"lambda {lam:g}, weights {w}"))
+        if control in ("weight", "weight-jump"):
+            step = 0.01 if control == "weight" else 0.15
+            up = (i % 2 == 0) == (d.gui_weights[0].value + step <= 1.0)
+            w0 = round(d.gui_weights[0].value + (step if up else -step), 6)
+            w = weights_text(rebalance([h.value for h in d.gui_weights[:2]], 0, w0))
+            if control == "weight":
+                slider = self.locator(d.gui_weights[0]).get_by_role("slider")
+                slider.focus()
+                act = lambda: slider.press("ArrowRight" if up else "ArrowLeft")  # noqa: E731
+            else:
+                box = self.number_box(d.gui_weights[0])
+                act = lambda: self.typed(box, f"{w0:g}")  # noqa: E731
+            return self.timed(act, lambda: (f"weights {w}", f"weights {w}"))
         if control == "flip":
             w = weights_text(d.settings().weights[::-1])
             button = self.page.get_by_role("button", name="Flip weights", exact=True)
@@ -109,18 +194,18 @@ class Bench:
         self.page.get_by_role("button", name="Train", exact=True).click()
         self.page.wait_for_function("() => document.body.innerText.includes('iterations, ETA')", timeout=120000)
         time.sleep(0.5)
+        b0, load = self.wire.bytes, os.getloadavg()[0]
         t_press = time.perf_counter()
         self.page.get_by_role("button", name="Stop", exact=True).click()
-        self.page.evaluate("""async () => { while (!document.body.innerText.includes('stopped after'))
-            await new Promise(r => requestAnimationFrame(r));
-            await new Promise(r => requestAnimationFrame(() => requestAnimationFrame(r))); return true; }""")
+        self.page.evaluate(TRAIN_ENABLED_JS)
         total = time.perf_counter() - t_press
         server = d.session.stop_latency_s
         d.gui_budget.value = "fast"
-        return {"server": server, "browser": total - server, "total": total}
+        return {"server": server, "browser": total - server, "total": total, "kB": (self.wire.bytes - b0) / 1e3,
+                "load": load}
 
 
-def run(args) -> list[tuple[str, dict]]:
+def run(args) -> tuple[list[dict], list[tuple[str, list[dict]]], str]:
     import torch
     import viser
     from playwright.sync_api import sync_playwright
@@ -132,20 +217,28 @@ def run(args) -> list[tuple[str, dict]]:
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     dash = Dashboard(server, "pendulum-2mode", autoplay=not args.no_replay)
     assert dash.worker.wait_idle(120)
-    print(f"dashboard on pendulum-2mode ({dash.session.current.source} {dash.session.current.name!r}); replay "
-          f"{'off' if args.no_replay else 'on'}; torch threads {torch.get_num_threads()}; cpus {os.cpu_count()}; "
-          f"load {os.getloadavg()[0]:.2f}", flush=True)
-    medians = []
+    cur = dash.session.current
+    setup = (f"pendulum-2mode ({cur.source} {cur.name!r}); replay {'off' if args.no_replay else 'on'}; plotly.js "
+             f"{'over HTTP' if dash.plotly_over_http else 'over the websocket'}; torch threads "
+             f"{torch.get_num_threads()}; cpus {os.cpu_count()}")
+    print(setup, flush=True)
+    url = f"http://127.0.0.1:{server.get_port()}/"
+    results = []
     try:
         with sync_playwright() as p:
             browser = p.chromium.launch(executable_path=CHROMIUM, headless=True, args=ARGS)
+            loads = page_load(browser, url) if "load" not in args.skip else []
+            for k, row in enumerate(loads):
+                print(f"load {k}: connected {row['connected']:.2f} s, controls {row['controls']:.2f} s, plotted "
+                      f"{row['plotted']:.2f} s, {row['ws_bytes'] / 1e6:.2f} MB over the websocket, load "
+                      f"{row['load']:.1f}", flush=True)
             page = browser.new_page(viewport=VIEWPORT)
-            page.goto(f"http://127.0.0.1:{server.get_port()}/")
+            bench = Bench(dash, page)
+            page.goto(url)
             page.wait_for_function("() => !document.body.innerText.includes('Connecting...')", timeout=60000)
             page.wait_for_function("() => window.Plotly && document.querySelector('.js-plotly-plot .main-svg')",
                                    timeout=60000)
             page.get_by_role("tab", name="Pareto", exact=True).click()
-            bench = Bench(dash, page)
             for control in args.controls:
                 rows = []
                 for i in range(args.steps + 1):  # the first step warms up and is not counted
@@ -153,10 +246,9 @@ def run(args) -> list[tuple[str, dict]]:
                     row = bench.stop_step() if control == "stop" else bench.step(control, i)
                     if i:
                         rows.append(row)
-                        print(f"{control:8s} step {i:2d}: server {row['server']:.3f} s, browser {row['browser']:.3f} s, "
-                              f"total {row['total']:.3f} s", flush=True)
-                med = {k: statistics.median(r[k] for r in rows) for k in ("server", "browser", "total")}
-                medians.append((control, med))
+                        print(f"{control:12s} step {i:2d}: server {row['server']:.3f} s, browser {row['browser']:.3f} s, "
+                              f"total {row['total']:.3f} s, {row['kB']:.0f} kB, load {row['load']:.1f}", flush=True)
+                results.append((control, rows))
                 if control == "scenario" and dash.gui_scenario.value != "pendulum-2mode":
                     bench.settle()
                     bench.step("scenario", 0)
@@ -164,22 +256,49 @@ def run(args) -> list[tuple[str, dict]]:
     finally:
         dash.close()
         server.stop()
-    return medians
+    return loads, results, setup
+
+
+def summary(rows: list[dict]) -> dict:
+    totals = [r["total"] for r in rows]
+    return {"server": statistics.median(r["server"] for r in rows), "browser": statistics.median(r["browser"] for r in rows),
+            "median": statistics.median(totals), "p90": p90(totals), "kB": statistics.median(r["kB"] for r in rows),
+            "load": (min(r["load"] for r in rows), max(r["load"] for r in rows))}
 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--steps", type=int, default=10, help="timed steps per control (default 10)")
     ap.add_argument("--controls", nargs="+", choices=CONTROLS, default=list(CONTROLS))
+    ap.add_argument("--skip", nargs="*", choices=("load",), default=[], help="skip the page-load measurement")
     ap.add_argument("--no-replay", action="store_true", help="turn the 3-D replay off (not the default)")
+    ap.add_argument("--markdown", action="store_true", help="also print the table as markdown")
     args = ap.parse_args()
-    medians = run(args)
-    print(f"\nmedian of {args.steps} steps (replay {'off' if args.no_replay else 'on'}, {VIEWPORT['width']}x"
-          f"{VIEWPORT['height']}, load {os.getloadavg()[0]:.2f}):")
-    for control, m in medians:
-        print(f"  {control:8s} server {m['server']:.3f} s  browser {m['browser']:.3f} s  total {m['total']:.3f} s  "
-              f"{'ok' if m['total'] < GOAL_S else 'OVER the goal'}")
-    return 0 if all(m["total"] < GOAL_S for _, m in medians) else 1
+    loads, results, setup = run(args)
+    ok = True
+    print(f"\n{setup}; {VIEWPORT['width']}x{VIEWPORT['height']}; median and 90th percentile of {args.steps} steps")
+    table = ["| | server (median) | browser (median) | total median | total p90 | kB sent | load average |",
+             "|---|---|---|---|---|---|---|"]
+    for control, rows in results:
+        m = summary(rows)
+        good = m["median"] < GOAL_MEDIAN_S and m["p90"] < GOAL_P90_S
+        ok &= good
+        print(f"  {control:12s} server {m['server']:.3f} s  browser {m['browser']:.3f} s  median {m['median']:.3f} s  "
+              f"p90 {m['p90']:.3f} s  {m['kB']:.0f} kB  load {m['load'][0]:.1f}-{m['load'][1]:.1f}  "
+              f"{'ok' if good else 'OVER a goal'}")
+        table.append(f"| {control} | {m['server']:.3f} s | {m['browser']:.3f} s | **{m['median']:.2f} s** | "
+                     f"{m['p90']:.2f} s | {m['kB']:.0f} | {m['load'][0]:.1f}-{m['load'][1]:.1f} |")
+    for k, row in enumerate(loads):
+        what = "page load, cold" if k == 0 else "page load, plotly.js cached"
+        good = row["controls"] < GOAL_LOAD_S
+        ok &= good or k > 0
+        print(f"  {what}: connected {row['connected']:.2f} s, controls {row['controls']:.2f} s, plotted "
+              f"{row['plotted']:.2f} s, {row['ws_bytes'] / 1e6:.2f} MB websocket  load {row['load']:.1f}")
+        table.append(f"| {what} (controls / plotted) | | | **{row['controls']:.2f} s** | {row['plotted']:.2f} s | "
+                     f"{row['ws_bytes'] / 1e3:.0f} | {row['load']:.1f} |")
+    if args.markdown:
+        print("\n" + "\n".join(table))
+    return 0 if ok else 1
 
 
 if __name__ == "__main__":

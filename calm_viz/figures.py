@@ -191,15 +191,15 @@ def trajectory_figure(x, xhat, delta, *, labels: Sequence[str] | None = None, ti
         xa, ya = refs[i]
         first = i == 0
         data += [
-            dict(type="scattergl", x=t, y=x[:, i], mode="lines", name="true state", legendgroup="true",
+            dict(type="scatter", x=t, y=x[:, i], mode="lines", name="true state", legendgroup="true",
                  showlegend=first, line=dict(color=TRUE_COLOR, width=1.2), xaxis=xa, yaxis=ya),
-            dict(type="scattergl", x=t, y=xhat[:, i], mode="lines", name="estimate", legendgroup="est",
+            dict(type="scatter", x=t, y=xhat[:, i], mode="lines", name="estimate", legendgroup="est",
                  showlegend=first, line=dict(color=ESTIMATE_COLOR, width=1.2, dash="dot"), xaxis=xa, yaxis=ya),
-            dict(type="scattergl", x=t[sent], y=x[sent, i], mode="markers", name="transmission", legendgroup="tx",
+            dict(type="scatter", x=t[sent], y=x[sent, i], mode="markers", name="transmission", legendgroup="tx",
                  showlegend=first, marker=dict(color=TRANSMIT_COLOR, size=4, symbol="triangle-up"), xaxis=xa, yaxis=ya),
         ]
     xa, ya = refs[n]
-    data.append(dict(type="scattergl", x=t, y=err, mode="lines", name="error norm", showlegend=False,
+    data.append(dict(type="scatter", x=t, y=err, mode="lines", name="error norm", showlegend=False,
                      line=dict(color="#555555", width=1), xaxis=xa, yaxis=ya))
     layout[f"xaxis{_axis_id(n + 1)}"]["title"] = dict(text="step t")
     layout["title"] = dict(text=title or f"Trajectory: {int(sent.sum())} transmissions in {T} steps")

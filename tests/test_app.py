@@ -933,7 +933,7 @@ class ReplayWatch:
 
 def test_scene_draws_every_system_and_replays(monkeypatch):
     import viser
-    from calm_viz.app.scene import MAX_SWING, SystemScene, poses
+    from calm_viz.app.scene import MAX_SWING, REPLAY_PASSES, SystemScene, poses
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     scene = SystemScene(server, autoplay=False)
     try:
@@ -962,6 +962,22 @@ def test_scene_draws_every_system_and_replays(monkeypatch):
         watch.now += 0.7
         played = scene.frames_played
         wait_for(lambda: scene.frames_played > played, what="the replay to resume")  # ... and only for 0.6 s
+        # a new episode offered during a hold waits for the hold to end, then replays REPLAY_PASSES times
+        x = rng.normal(size=(12, 2))
+        scene.hold(0.5)
+        watch.idle_turns(scene)
+        shown = []
+        scene.offer({"x": x, "xhat": x, "delta": np.zeros(12), "system": "pendulum"}, lambda: shown.append(1))
+        watch.idle_turns(scene)
+        assert scene.frames == 30 and not shown  # still the old episode
+        played = scene.frames_played
+        watch.now += 0.6
+        wait_for(lambda: shown and scene.frames == 12, what="the offered episode")
+        wait_for(lambda: scene.frames_played - played >= REPLAY_PASSES * 12, what="the capped passes")
+        watch.idle_turns(scene)
+        assert scene.frames_played - played == REPLAY_PASSES * 12  # then it stops: capped
+        scene.play(True)  # the Replay box starts it again
+        wait_for(lambda: scene.frames_played - played > REPLAY_PASSES * 12, what="the replay to start again")
     finally:
         scene.close()
         server.stop()

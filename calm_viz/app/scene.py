@@ -3,9 +3,15 @@
 The true state is drawn solid, the estimate as a translucent ghost of the same body, and a flash
 (a yellow sphere and a line from the ghost to the truth) marks each transmission.
 
-The replay throttles itself: ``FPS`` frames a second, none while no browser is connected, and none for
-a moment after any control input (:meth:`SystemScene.hold`), so a redraw does not compete with it.
-Browsers stop painting hidden tabs on their own; the server cannot see tab visibility.
+The replay throttles itself: ``FPS`` frames a second, none while no browser is connected, none while a
+user interacts (:meth:`SystemScene.hold`: the dashboard holds it for a few seconds after any input), and
+none after ``REPLAY_PASSES`` passes through an episode (a new episode or the Replay box starts it again).
+A new episode offered during a hold (:meth:`SystemScene.offer`) waits for the hold to end, so the plots
+paint first. The cost being capped: without a GPU, any scene update keeps the browser's software WebGL
+rendering for about a third of a second, so a replay at 3 frames a second or more costs a whole core in
+the browser, whatever the canvas size (measured: 6 frames/s, 88-116% of a core in Chromium's GPU process;
+1 update a second, 35%; held, 11%). Browsers stop painting hidden tabs on their own; the server cannot
+see tab visibility.
 
 * ``pendulum``: an inverted pendulum on a cart; the rod's angle is theta.
 * ``tracking``: a robot beside its straight path; lateral offset = distance error, heading = angle error.
@@ -41,6 +47,8 @@ PHASE_RADIUS = 2.0
 """Van der Pol: the largest |x_i| of an episode is drawn at this distance from the origin."""
 FPS = 6.0
 """Replay rate: every frame is a scene update that each open tab must render (in software without a GPU)."""
+REPLAY_PASSES = 2
+"""The replay stops after this many passes through an episode (about three minutes at FPS)."""
 FRAME_SLIDER_HZ = 2.0
 """The GUI's frame slider follows the replay at most this often (each update re-renders the panel)."""
 
@@ -97,6 +105,10 @@ class SystemScene:
         self._frame = 0
         self._playing = autoplay
         self._held_until = 0.0
+        self._offered = None
+        """(episode, callback) waiting for the hold to end."""
+        self._left = 0
+        """Frames the replay may still advance (REPLAY_PASSES passes of the episode)."""
         self.frames_played = 0
         """Frames the replay advanced (for tests: does it pause?)."""
         self._closed = threading.Event()
@@ -190,7 +202,27 @@ class SystemScene:
                 self._orbit = self.server.scene.add_line_segments("/orbit", segs, colors=(180, 180, 180),
                                                                   thickness=0.01)
             self._frame = min(self._frame, len(x) - 1)
+            self._left = REPLAY_PASSES * len(x)
             self.show_frame(self._frame)
+
+    def offer(self, episode: dict, on_shown=None) -> None:
+        """Show ``episode`` now, or, while held, once the hold ends (a newer offer replaces it); then
+        call ``on_shown()``."""
+        with self._lock:
+            self._offered = (episode, on_shown)
+            if self.frames == 0 or not self.held:
+                self._apply_offer()
+
+    def _apply_offer(self) -> None:
+        episode, on_shown = self._offered
+        self._offered = None
+        self.set_episode(episode)
+        if on_shown is not None:
+            on_shown()
+
+    @property
+    def held(self) -> bool:
+        return time.monotonic() < self._held_until
 
     @property
     def frames(self) -> int:
@@ -222,13 +254,15 @@ class SystemScene:
 
     def play(self, on: bool = True) -> None:
         self._playing = bool(on)
+        if on:
+            self._left = REPLAY_PASSES * self.frames
 
     def hold(self, seconds: float) -> None:
         """Pause the replay for ``seconds`` from now (a user is interacting)."""
         self._held_until = max(self._held_until, time.monotonic() + seconds)
 
     def _should_advance(self) -> bool:
-        if not self._playing or self._poses is None or time.monotonic() < self._held_until:
+        if not self._playing or self._poses is None or self.held or self._left <= 0:
             return False
         return bool(self.server.get_clients())
 
@@ -236,12 +270,16 @@ class SystemScene:
         period = 1.0 / FPS
         every = max(1, round(FPS / FRAME_SLIDER_HZ))
         while not self._closed.wait(period):
+            with self._lock:
+                if self._offered is not None and not self.held:
+                    self._apply_offer()
             if not self._should_advance():
                 continue
             with self._lock:
                 t = (self._frame + 1) % max(1, self.frames)
                 self.show_frame(t)
                 self.frames_played += 1
+                self._left -= 1
             if self.on_frame is not None and self.frames_played % every == 0:
                 try:
                     self.on_frame(t)

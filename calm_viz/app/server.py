@@ -29,6 +29,7 @@ from viser._messages import GuiUpdateMessage
 from .. import figures
 from ..presets import DEFAULT_SCENARIO
 from ..scenarios import scenario_names
+from .assets import serve_plotly
 from .evaluation import Evaluation, Progress, Status
 from .scene import SystemScene
 from .session import Session, set_torch_threads
@@ -52,14 +53,14 @@ PANEL_WIDTH = 640
 CONTROL_WIDTH = 330
 MESSAGE_TTL_S = 10.0
 """A message clears this long after it was shown (unless a newer one replaced it)."""
-INTERACTION_PAUSE_S = 3.0
-"""The replay pauses this long after any control input, so the redraw gets the browser."""
-SCENE_DELAY_S = 0.25
-"""A new episode reaches the 3-D scene this long after the figures (software WebGL is slow to rebuild)."""
+INTERACTION_PAUSE_S = 6.0
+"""The replay pauses this long after any control input, and a new episode reaches the 3-D scene only
+then: while a user explores, the browser's (software) WebGL does not compete with the redraws."""
 SCENE_LEGEND = ("**3-D scene**: solid = true state · translucent ghost = estimate · "
                 "yellow flash = a transmission")
 HIDE_NUMBER_BOXES = "div:has(> [id='{uuid}']) input:not([type=hidden]) {{ display: none !important; }}"
-"""CSS that hides a slider's number box (the client mangles typed scientific notation in it)."""
+"""CSS that hides a slider's number box: lambda's (the client mangles typed scientific notation in it; the
+``lambda =`` text box below the slider shows and takes the number instead)."""
 
 
 class Dashboard:
@@ -86,6 +87,7 @@ class Dashboard:
         self._scene_key = None
         self.session = Session(self, **{"prefetch_step": WEIGHT_STEP, **(session_kw or {})})
         self.worker = Worker(self.session.handle, on_error=self.session.on_error)
+        self.plotly_over_http = serve_plotly(server)  # before the first plot: plotly.js once, cacheable
         self._build_gui(scenario_name, autoplay, auto_train)
         self.scene = SystemScene(server, autoplay=autoplay, on_frame=self._on_scene_frame)
         self.scene.set_system(base_scenario(scenario_name, None).system_name)
@@ -128,8 +130,8 @@ class Dashboard:
         self.gui_auto = gui.add_checkbox("Auto-train nearest", auto_train,
                                          hint="off the pretrained grid: warm-start a short run from the nearest "
                                               "pair and use it if it does better on validation")
-        css = "\n".join(HIDE_NUMBER_BOXES.format(uuid=h._impl.uuid) for h in [self.gui_lambda, *self.gui_weights])
-        self.gui_css = gui.add_html(f"<style>{css}</style>")
+        # lambda's number is the "lambda =" box below it; each weight slider keeps its own number box
+        self.gui_css = gui.add_html(f"<style>{HIDE_NUMBER_BOXES.format(uuid=self.gui_lambda._impl.uuid)}</style>")
 
     def _build_pair(self) -> None:
         gui = self.server.gui
@@ -421,9 +423,10 @@ class Dashboard:
         self.last_evaluation = ev
 
     def _draw(self, handle, fig) -> None:
-        """Send ``fig`` unless the browser already has exactly this figure."""
+        """Send ``fig`` unless the browser already has exactly this figure (serialised once: viser's
+        ``figure`` setter would serialise it again)."""
         if self._sent.get(id(handle)) != (json := fig.to_json()):
-            handle.figure = fig
+            handle._figure, handle._plotly_json_str = fig, json
             self._sent[id(handle)] = json
 
     def _draw_once(self, handle, key, build) -> None:
@@ -433,23 +436,17 @@ class Dashboard:
             self._draw(handle, build())
 
     def _show_scene(self, episode: dict) -> None:
-        """Load ``episode`` into the 3-D scene SCENE_DELAY_S after the figures were sent (the plots
-        paint first; a newer episode meanwhile replaces it)."""
+        """Offer ``episode`` to the 3-D scene: shown once the replay's hold after the last input ends
+        (the plots paint first; a newer episode meanwhile replaces it)."""
         key = episode.get("key")
         if key is not None and key == self._scene_key:
             return
         self._scene_key = key
 
-        def apply():
-            if self._scene_key == key and not self._closed:
-                self.scene.set_episode(episode)
+        def shown():
+            if not self._closed:
                 self._sync(lambda: setattr(self.gui_frame, "max", max(1, len(episode["delta"]) - 1)))
-        if self.scene.system is None or self.scene.frames == 0:
-            apply()
-            return
-        timer = threading.Timer(SCENE_DELAY_S, apply)
-        timer.daemon = True
-        timer.start()
+        self.scene.offer(episode, shown)
 
     def show_episode(self, episode: dict) -> None:
         self._drawn.pop(id(self.plot_trajectories), None)

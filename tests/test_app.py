@@ -997,13 +997,36 @@ def test_serve_cli_help_and_errors(capsys):
     assert exc.value.code == 2 and "--port must be an integer" in capsys.readouterr().err
 
 
-def test_serve_binds_localhost_and_prints_the_url(capsys):
+def test_serve_binds_localhost_and_serves_plotly_js_once_over_cacheable_http(capsys):
+    """``serve``: 127.0.0.1 and the URL printed; the page gets plotly.js over HTTP (gzipped, cacheable,
+    revalidated by ETag) instead of a 4.8 MB websocket message per tab, behind the Host policy."""
+    import gzip
+    import http.client
+    from calm_viz.app.assets import PLOTLY_JS, ROUTE
     from calm_viz.app.server import serve
     server, dash = serve(port=0, scenario="pendulum-2mode", block=False, autoplay=False,
                          session_kw=dict(pretrained=FakeIndex([]), **FAST))
     try:
+        port = server.get_port()
         assert server.get_host() == "127.0.0.1"
-        assert f"http://127.0.0.1:{server.get_port()}/" in capsys.readouterr().out
+        assert f"http://127.0.0.1:{port}/" in capsys.readouterr().out
+        assert dash.plotly_over_http and server.gui._setup_plotly_js
+
+        def get(path, headers):
+            conn = http.client.HTTPConnection("127.0.0.1", port, timeout=30)
+            conn.request("GET", path, headers=headers)
+            res = conn.getresponse()
+            return res, res.read()
+        host = {"Host": f"127.0.0.1:{port}"}
+        res, body = get(ROUTE, {**host, "Accept-Encoding": "gzip"})
+        assert res.status == 200 and res.getheader("Content-Encoding") == "gzip"
+        assert "immutable" in res.getheader("Cache-Control")
+        assert res.getheader("Content-Type").startswith("application/javascript")
+        assert gzip.decompress(body) == PLOTLY_JS.read_bytes() and len(body) < len(PLOTLY_JS.read_bytes()) / 2
+        res, body = get(ROUTE, {**host, "If-None-Match": res.getheader("ETag")})
+        assert res.status == 304 and body == b""
+        assert get(ROUTE, {"Host": "evil.example"})[0].status == 403  # the dashboard's Host policy runs first
+        assert get("/", host)[0].status == 200  # viser's own page is still served
         assert dash.worker.wait_idle(60)
     finally:
         dash.close()
@@ -1032,3 +1055,4 @@ def test_a_sweep_directory_adds_its_own_calm_front(tmp_path, vdp_index):
     assert [str(v) for v in study[0]["labels"]] == ["trained at lambda=0.5", "trained at lambda=2"]
     quick = view.evaluations[-2]
     assert not [c for c in quick.curves if c["name"] == "CALM runs of the sweep directory"]
+

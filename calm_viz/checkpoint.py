@@ -95,6 +95,14 @@ def load_conditioned(path: str | os.PathLike, scenario: Scenario | None = None):
     return from_checkpoint(path, doc, _saved_scenario(path, doc, scenario), read_tensors(path, doc))
 
 
+def saved_scenario(path: str | os.PathLike) -> tuple[Scenario, str]:
+    """(the scenario a checkpoint was trained for, its kind): a dedicated pair's own lambda and weights;
+    a conditioned pair's reference scenario (it binds at any setting in its box). No weights are read."""
+    path = Path(path)
+    doc = read_meta(path)
+    return _saved_scenario(path, doc, None), str(doc.get("kind", "calm"))
+
+
 def _saved_scenario(path: Path, doc: dict, scenario: Scenario | None) -> Scenario:
     """The checkpoint's scenario record as a Scenario, checked against ``scenario``'s system."""
     spec = doc["scenario"].get("system_spec")

@@ -77,6 +77,11 @@ class Scenario:
             self._keys[lam] = json.dumps(doc, sort_keys=True)
         return self._keys[lam]
 
+    def summary(self) -> str:
+        """The system and the setting: ``pendulum, lambda 45, weights (0.30, 0.70)``."""
+        weights = ", ".join(f"{w:.2f}" for w in self.noise.weights.tolist())
+        return f"{self.system_name}, lambda {self.lam:g}, weights ({weights})"
+
     def with_lam(self, lam: float) -> "Scenario":
         return replace(self, lam=lam)
 

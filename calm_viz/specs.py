@@ -42,18 +42,28 @@ def _saved_pair(kind: str, arg: str, scenario: Scenario):
                               "(calm-viz scenarios lists them)") from None
 
 
-def pretrained_scenario(scheduler: str, estimator: str) -> Scenario | None:
-    """The scenario the first ``pretrained:NAME`` of the two specs was trained on (None if neither is
-    one): what ``calm-viz evaluate`` runs on when no scenario is given."""
+def saved_scenario(scheduler: str, estimator: str) -> tuple[Scenario, str] | None:
+    """(scenario, what it is) of the first ``pretrained:NAME`` or ``checkpoint:PATH`` of the two specs:
+    the scenario that pair was trained on, its own lambda and weights (None if neither spec names a
+    saved pair). What ``calm-viz evaluate`` runs on when no scenario is given."""
+    from .checkpoint import saved_scenario as checkpoint_scenario
     from .pretrained import entry_named, entry_scenario
 
     for role, spec in (("scheduler", scheduler), ("estimator", estimator)):
         kind, _, arg = spec.partition(":")
-        if kind == "pretrained" and arg:
-            try:
-                return entry_scenario(entry_named(arg))
-            except ValueError as exc:
-                raise SpecError(f"bad {role} spec {spec!r}: {exc}") from None
+        if kind not in ("pretrained", "checkpoint") or not arg:
+            continue
+        try:
+            if kind == "pretrained":
+                entry = entry_named(arg)
+                scenario, saved_kind, what = entry_scenario(entry), entry.get("kind"), f"pretrained pair {arg!r}"
+            else:
+                (scenario, saved_kind), what = checkpoint_scenario(arg), f"checkpoint {arg!r}"
+            if scenario is not None:
+                return scenario, what + (", a conditioned pair (at its reference setting)"
+                                         if saved_kind == "conditioned" else "")
+        except (ValueError, OSError) as exc:
+            raise SpecError(f"bad {role} spec {spec!r}: {exc}") from None
     return None
 
 

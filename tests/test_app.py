@@ -106,6 +106,21 @@ def vdp_index(tmp_path):
     return FakeIndex(entries)
 
 
+def run_printed(command: str, cwd) -> str:
+    """Run a command as the dashboard printed it (through the shell, from ``cwd``); its stdout."""
+    import os
+    import shutil
+    import subprocess
+    if shutil.which("calm-viz") is None:
+        if os.environ.get("CI"):
+            pytest.fail("calm-viz is not on PATH")
+        pytest.skip("calm-viz is not on PATH (pip install -e .)")
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}  # this checkout's calm_viz
+    res = subprocess.run(command, shell=True, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
+    assert res.returncode == 0, f"{command!r} failed: {res.stderr[-2000:]}"
+    return res.stdout
+
+
 def conditioned_entries(tmp_path, name="pendulum-3mode", at_dedicated=200.0, dedicated_J=100.0):
     """A dedicated pair at the preset's setting (recorded J ``dedicated_J``) and an (untrained) conditioned
     pair for lambda 0.5..450 and any weights, whose J at the dedicated setting is ``at_dedicated``."""
@@ -861,13 +876,34 @@ def test_dashboard_runs_are_listed_selectable_and_savable(dashboard, tmp_path):
     settle(d)
     assert "#1 vdp, lambda 0.7" in d.gui_runs.content and d.gui_run.value.startswith("#1 ")
     assert not d.gui_save_run.disabled
+    run_dir = tmp_path / "a dir with spaces"
+    d.session.runs.runs_dir = run_dir
     path = d.save_run()
     assert path is not None and path.exists() and "saved #1" in d.gui_message.content
     assert load_pair(path).meta["status"] == "finished"
+    assert d.last_save_command in d.gui_message.content
+    out = run_printed(d.last_save_command, tmp_path)  # elsewhere, as printed: the pair's own setting
+    assert "(vdp, lambda 0.7, weights (0.30, 0.70)); the checkpoint" in out and "J_500" in out
+    assert "validation J" in d.gui_runs.content and "not the status line's J_500" in d.gui_runs.content
     name, data = d.export("csv")
     assert name.endswith(".csv") and data.decode().splitlines()[0].startswith("method,J_500")
     name, data = d.export("html")
     assert name.endswith(".html") and b"Plotly" in data and len(data) > 1_000_000  # plotly.js inlined: offline
+
+
+def test_auto_train_runs_are_capped_in_the_list_and_the_menu():
+    from calm_viz.app.runs import RunLibrary
+    from calm_viz.app.views import AUTO_RUNS_LISTED, format_runs, listed_runs
+    runs = RunLibrary()
+    s = get_scenario("vdp-2mode")
+    for i in range(12):
+        runs.add(None, s, budget="tiny", seed=0, done=1, total=1, status="finished", J=1.0, auto=i != 5)
+    shown, hidden = listed_runs(runs.all(), current_name="run #2")
+    ids = [r.id for r in shown]
+    assert ids == [12, 11, 10, 6, 2] and hidden == 12 - 5  # the newest autos, the Train run, the one on display
+    assert len([r for r in shown if r.auto and r.id > 2]) == AUTO_RUNS_LISTED
+    text = format_runs(runs.all(), "run #2")
+    assert "and 7 older auto-train runs" in text and text.count("\n- #") == 4
 
 
 def test_dashboard_scenario_switch_resets_the_controls(dashboard):

@@ -158,3 +158,34 @@ def test_version_and_python_dash_m(capsys):
     res = subprocess.run([sys.executable, "-m", "calm_viz", "evaluate", "--scenario", "vdp-2mode", "--scheduler",
                           "always", "--estimator", "pretrained:nope"], capture_output=True, text=True, timeout=120)
     assert res.returncode == 2 and res.stderr.startswith("calm-viz evaluate: error: bad estimator spec")
+
+
+def test_a_checkpoint_alone_is_evaluated_at_its_own_setting_and_a_differing_scenario_is_named(capsys, tmp_path):
+    """A pair saved at lambda 33, weights (0.37, 0.63): ``evaluate`` with the checkpoint alone runs there
+    and says so; with --scenario pendulum-2mode it runs at the preset's lambda 45, weights (0.3, 0.7)
+    as asked, and one line on stderr names the difference; ``reproduce --pair`` alone likewise."""
+    from calm_viz.checkpoint import new_pair, save_pair
+    from calm_viz.scenarios import get_scenario
+
+    own = get_scenario("pendulum-2mode", lam=33.0, weights=[0.37, 0.63])
+    path = save_pair(new_pair(own, hidden=8, layers=1), tmp_path / "run1.safetensors")
+    spec = ["--scheduler", f"checkpoint:{path}", "--estimator", f"checkpoint:{path}", "--episodes", "8",
+            "--horizon", "50"]
+    assert main(["evaluate", *spec, "--json"]) == 0
+    captured = capsys.readouterr()
+    doc = json.loads(captured.out)
+    assert doc["lam"] == 33.0 and doc["noise"]["weights"] == pytest.approx([0.37, 0.63])
+    assert "own scenario (no --scenario given)" in doc["scenario_from"] and captured.err == ""
+    assert main(["evaluate", *spec]) == 0
+    assert "lambda 33, weights (0.37, 0.63)); the checkpoint" in capsys.readouterr().out  # said in the output
+    assert main(["evaluate", "--scenario", "pendulum-2mode", *spec, "--json"]) == 0
+    captured = capsys.readouterr()
+    doc = json.loads(captured.out)
+    assert doc["lam"] == 45.0 and doc["noise"]["weights"] == pytest.approx([0.3, 0.7]) and doc["scenario_from"] is None
+    assert captured.err.count("\n") == 1 and "was trained for pendulum, lambda 33, weights (0.37, 0.63)" in captured.err
+    assert "evaluating it at pendulum, lambda 45, weights (0.30, 0.70) (pendulum-2mode)" in captured.err
+    assert main(["evaluate", "--scenario", "pendulum-2mode", "--lam", "33", "--weights", "0.37", "0.63", *spec]) == 0
+    assert capsys.readouterr().err == ""  # the pair's own setting given: nothing to name
+    assert main(["reproduce", "--pair", str(path), "--episodes", "8"]) == 0
+    out = capsys.readouterr().out
+    assert "the checkpoint's own, pendulum-2mode (pendulum, lambda 33, weights (0.37, 0.63))" in out

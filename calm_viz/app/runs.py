@@ -45,12 +45,6 @@ class Current:
     """For a conditioned pair bound at the settings: its box (:meth:`calm_viz.conditioned.Box.describe`)."""
 
 
-def describe(scenario: Scenario) -> str:
-    """``pendulum, lambda 45, weights (0.30, 0.70)``."""
-    weights = ", ".join(f"{w:.2f}" for w in scenario.noise.weights.tolist())
-    return f"{scenario.system_name}, lambda {scenario.lam:g}, weights ({weights})"
-
-
 @dataclass
 class Run:
     """One training run of this session and the pair it left."""
@@ -86,7 +80,7 @@ class Run:
             return (f"#{self.id} conditioned on {self.conditioned.scenario.system_name} "
                     f"({self.conditioned.box.describe()}) · seed {self.seed} · {self.status} · "
                     f"validation J / offset + threshold {J}")
-        return (f"#{self.id} {describe(self.scenario)} · {self.budget} seed {self.seed} · {self.status} · "
+        return (f"#{self.id} {self.scenario.summary()} · {self.budget} seed {self.seed} · {self.status} · "
                 f"validation J {J}")
 
     def covers(self, scenario: Scenario) -> bool:

@@ -36,8 +36,9 @@ from .session import Session, set_torch_threads
 from .training import CONDITIONED_BUDGET
 from .settings import (LAMBDA_RANGE, SLICE_LIKELY, Settings, base_scenario, compatible_systems, lambda_range,
                        rebalance, slice_options, slice_through, weight_sliders)
-from .views import (VIEW_COST, VIEW_ERROR, format_progress, format_runs, format_status, landscape_figure, pareto_figure,
-                    parse_lambda, parse_seed, trajectory_figure, training_baselines, weights_label)
+from .views import (VIEW_COST, VIEW_ERROR, format_progress, format_runs, format_status, landscape_figure, listed_runs,
+                    pareto_figure, parse_lambda, parse_seed, save_command, trajectory_figure, training_baselines,
+                    weights_label)
 from .worker import Episode, Evaluate, Landscape, Load, Request, Select, Train, Worker
 
 BUDGETS = ("tiny", "fast", "paper", CONDITIONED_BUDGET)
@@ -79,6 +80,8 @@ class Dashboard:
         self._closed = False
         self._seed = 0
         """The last valid seed typed (the box may hold text on its way to one)."""
+        self.last_save_command: str | None = None
+        """The command the last Save message printed (it evaluates the saved run as trained)."""
         self.messages: list[tuple[str, str]] = []
         """(level, text) of every message shown, newest last."""
         self.last_evaluation: Evaluation | None = None
@@ -377,9 +380,11 @@ class Dashboard:
             self.show_message(f"the run could not be saved: {exc}", "error")
             return None
         if client is not None and hasattr(client, "send_file_download"):
-            client.send_file_download(path.name, path.read_bytes())
-        self.show_message(f"saved {value.split(' · ')[0]} to {path} (calm-viz evaluate --scheduler checkpoint:{path} "
-                          f"--estimator checkpoint:{path})", "info")
+            client.send_file_download(path.name, path.read_bytes(), save_immediately=True)
+        run = self.session.runs.get(int(value[1:].split()[0]))
+        self.last_save_command = save_command(path, run.scenario.system.spec)
+        self.show_message(f"saved {value.split(' · ')[0]} to {path}; evaluate it with: `{self.last_save_command}`",
+                          "info")
         self.show_runs(self.session.runs.all())
         return path
 
@@ -476,9 +481,10 @@ class Dashboard:
         self._write_status(status)
 
     def show_runs(self, runs: list) -> None:
-        labels = [r.label for r in reversed(runs)] or ["-"]
+        current = self.session.current.name
+        labels = [r.label for r in listed_runs(runs, current)[0]] or ["-"]
         with self.server.atomic():
-            self.gui_runs.content = format_runs(runs)
+            self.gui_runs.content = format_runs(runs, current)
             self.gui_run.options = labels
             if self.gui_run.value not in labels:
                 self.gui_run.value = labels[0]
@@ -536,7 +542,7 @@ class Dashboard:
             name = f"{stem}.html"
             data = figures.standalone_html(figs, title=stem, table_md=figures.results_markdown(ev.table)).encode()
         if client is not None and hasattr(client, "send_file_download"):
-            client.send_file_download(name, data)
+            client.send_file_download(name, data, save_immediately=True)
         return name, data
 
     def close(self) -> None:

@@ -40,7 +40,7 @@ from ..scenarios import Scenario, ScenarioCache
 from .evaluation import (FULL_EPISODES, QUICK_EPISODES, QUICK_TAUS, Evaluation, Evaluator, Progress, StageInput,
                          Status, landscape, offset_threshold_hook, run_stage)
 from .worker import Episode, Evaluate, Landscape, Load, Request, Select, Task, Train
-from .runs import SOURCE_CONDITIONED, SOURCE_PRETRAINED, SOURCE_TRAINED, Current, RunLibrary, describe
+from .runs import SOURCE_CONDITIONED, SOURCE_PRETRAINED, SOURCE_TRAINED, Current, RunLibrary
 from .settings import Settings, base_scenario, weight_steps
 from .training import CONDITIONED_BUDGET, run_conditioned_training, run_training
 
@@ -146,7 +146,7 @@ class Session:
         try:
             scenario = settings.scenario()
         except ValueError as exc:
-            kept = f"; kept {describe(self.scenario)}" if self.scenario is not None else ""
+            kept = f"; kept {self.scenario.summary()}" if self.scenario is not None else ""
             self.view.show_message(f"{exc}{kept}", "warning")
             if self.settings is not None:
                 self.view.revert_settings(self.settings)
@@ -273,7 +273,7 @@ class Session:
         """Load the pretrained pair matching the settings, replacing the current pair."""
         entry = pretrained_module.find_pretrained(scenario, entries=self._entries())
         if entry is None:
-            self.view.show_message(f"no pretrained pair for {describe(scenario)}; press Train to train one", "warning")
+            self.view.show_message(f"no pretrained pair for {scenario.summary()}; press Train to train one", "warning")
         elif self._use_entry(entry):
             self.view.show_message(f"loaded pretrained pair {entry.get('name')!r}", "info")
         self._evaluate(task, scenario)
@@ -390,9 +390,9 @@ class Session:
         numbers = {} if summary is None else dict(
             J=summary["cost_mean"], J_ci95=summary["cost_ci95"], transmissions=summary["transmissions_mean"],
             transmission_rate=summary["transmission_rate"], diverged=summary["diverged_episodes"])
-        return Status(cur.source, cur.name, state, describe(scenario), scenario.lam,
+        return Status(cur.source, cur.name, state, scenario.summary(), scenario.lam,
                       trained_for_settings=pair is not None and pair.scenario.matches(scenario),
-                      trained_for=describe(pair.scenario) if pair is not None else None,
+                      trained_for=pair.scenario.summary() if pair is not None else None,
                       nearest=cur.nearest, box=cur.box, episodes=episodes, **numbers)
 
     def _stage_input(self, scenario: Scenario, full: bool) -> StageInput:

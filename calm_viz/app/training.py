@@ -23,7 +23,7 @@ from typing import TYPE_CHECKING
 from ..scenarios import Scenario
 from .evaluation import Progress
 from .worker import Task
-from .runs import SOURCE_TRAINED, Current, describe
+from .runs import SOURCE_TRAINED, Current
 
 if TYPE_CHECKING:  # the session runs training; training only reports to it
     from .session import Session
@@ -64,7 +64,7 @@ def _callback(session: Session, auto: bool):
 
 def _outcome(session: Session, run, result, auto: bool, start_J: float | None, superseded: bool) -> tuple[str, str]:
     """Make the run current if it should be; (level, message)."""
-    trained_for = f" (pair trained for {describe(run.scenario)})"
+    trained_for = f" (pair trained for {run.scenario.summary()})"
     if result.status == "failed":
         return "error", (result.message or "training failed; kept the last good pair") + f" — listed as run #{run.id}"
     if auto:
@@ -96,7 +96,7 @@ def run_training(session: Session, task: Task, scenario: Scenario, budget: str, 
     session.view.show_status(session.status(scenario, None, state="training"))
     start = f"warm-started from {cur.name or cur.source}" if init is not None else "from scratch"
     what = "auto-train from the nearest pair" if auto else "training"
-    session.view.show_message(f"{what} on {describe(scenario)} ({config.budget} budget, {start})", "info")
+    session.view.show_message(f"{what} on {scenario.summary()} ({config.budget} budget, {start})", "info")
     result = session._train_fn(scenario, config, seed=seed, init=init, callback=_callback(session, auto), stop=task.cancel)
     if task.cancelled_at is not None:
         session.stop_latency_s = time.perf_counter() - task.cancelled_at

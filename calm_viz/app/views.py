@@ -14,6 +14,7 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 
@@ -107,16 +108,50 @@ def format_progress(p: Progress) -> str:
     return f"{ended} after {p.done}/{p.total} iterations, validation J {J}"
 
 
-def format_runs(runs: list) -> str:
-    """This session's runs as a markdown list (newest first)."""
+AUTO_RUNS_LISTED = 3
+"""Auto-train runs listed (and offered in the Run menu) beyond those in use: the newest ones; the
+others are counted (an exploring user can start dozens)."""
+
+
+def listed_runs(runs: list, current_name: str = "") -> tuple[list, int]:
+    """(runs to list, newest first; auto-train runs left out): every Train run, the newest
+    AUTO_RUNS_LISTED auto-train runs, and any auto-train run adopted or on display."""
+    newest = list(reversed(runs))
+    autos = [r for r in newest if r.auto]
+    keep = {id(r) for r in autos[:AUTO_RUNS_LISTED]} | {id(r) for r in autos if f"run #{r.id}" == current_name}
+    shown = [r for r in newest if not r.auto or id(r) in keep]
+    return shown, len(newest) - len(shown)
+
+
+def format_runs(runs: list, current_name: str = "") -> str:
+    """This session's runs as a markdown list (newest first; auto-train runs capped, :func:`listed_runs`).
+    "validation J" is each run's best J on its own validation episodes (500 steps, another seed than
+    the evaluation's), not the J_500 of the status line."""
     if not runs:
         return "_no runs yet: Train (or auto-train) adds one here_"
+    shown, hidden = listed_runs(runs, current_name)
     lines = []
-    for run in reversed(runs):
+    for run in shown:
         saved = f" · saved `{run.saved_to}`" if run.saved_to else ""
         auto = " · auto" if run.auto else ""
         lines.append(f"- {run.label} · {run.done}/{run.total} iterations{auto}{saved}")
+    if hidden:
+        lines.append(f"- _and {hidden} older auto-train runs (kept, not listed)_")
+    lines.append("\n_validation J: the run's best J on its own validation episodes (not the status line's J_500)_")
     return "\n".join(lines)
+
+
+def save_command(path, system_spec: dict | None = None) -> str:
+    """The command that evaluates a saved run as it was trained (its own scenario, lambda and weights),
+    runnable as printed: the path absolute and quoted for a shell."""
+    import shlex
+
+    from ..systems import function_is_trusted
+    arg = shlex.quote(f"checkpoint:{Path(path).resolve()}")
+    command = f"calm-viz evaluate --scheduler {arg} --estimator {arg}"
+    if system_spec and not function_is_trusted(system_spec):
+        command += " --scenario-file YOUR_SCENARIO_FILE"  # its step function is outside calm_viz
+    return command
 
 
 def pareto_figure(ev: Evaluation, view: str = VIEW_ERROR):

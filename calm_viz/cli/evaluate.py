@@ -81,15 +81,9 @@ def _pair_label(entry: dict) -> str:
 def run_evaluate(args) -> int:
     """Run ``calm-viz evaluate``."""
     from ..metrics import evaluate
-    from ..specs import SpecError, parse_estimator, parse_scheduler, pretrained_scenario
+    from ..specs import SpecError, parse_estimator, parse_scheduler
 
-    try:
-        default = None  # no --scenario: a pretrained pair's own
-        if args.scenario is None and args.scenario_file is None:
-            default = pretrained_scenario(args.scheduler, args.estimator)
-    except SpecError as exc:
-        raise CliError(str(exc)) from None
-    scenario = scenario_from_args(args, default)
+    scenario, origin = scenario_of(args, args.scheduler, args.estimator)
     try:
         estimator = parse_estimator(args.estimator, scenario)  # first: a bad spec fails before a fit
         scheduler = parse_scheduler(args.scheduler, scenario)
@@ -105,6 +99,7 @@ def run_evaluate(args) -> int:
     from ..metrics import beyond_training_range
     out["beyond_training_range"] = beyond_training_range(record, estimator)
     problem = _nonfinite_reason(out, record)
+    out["scenario_from"] = origin
     if args.json:
         doc = _json_safe(out)
         if problem:
@@ -112,7 +107,7 @@ def run_evaluate(args) -> int:
         print(json.dumps(doc, allow_nan=False))
     else:
         ci = lambda key: "n/a (one episode)" if out[key] is None or not math.isfinite(out[key]) else f"{out[key]:.2f}"  # noqa: E731
-        print(f"scenario   {scenario.name} ({scenario.system_name}, lambda {scenario.lam:g})")
+        print(f"scenario   {scenario.name} ({scenario.summary()}){'; ' + origin if origin else ''}")
         print(f"scheduler  {args.scheduler}    estimator  {args.estimator}")
         print(f"episodes   {out['episodes']} x {out['horizon']} steps, seed {out['seed']}, discount {out['discount']}")
         print(f"J_{out['horizon']:<8} {out['cost_mean']:.2f} +- {ci('cost_ci95')} (95% CI)")
@@ -127,6 +122,38 @@ def run_evaluate(args) -> int:
         print(f"calm-viz evaluate: error: {problem}", file=sys.stderr)
         return 1
     return 0
+
+
+def scenario_of(args, scheduler: str, estimator: str):
+    """(scenario, where it came from) of a command that evaluates a saved pair: the scenario the
+    arguments name; or, with none given, the one the ``pretrained:NAME`` or ``checkpoint:PATH`` spec
+    was trained on, its own lambda and weights ("the ... 's own", said in the output). A given scenario
+    other than a dedicated pair's own is named in one line on stderr (a conditioned pair binds at it)."""
+    from ..specs import SpecError, saved_scenario
+
+    given = args.scenario is not None or args.scenario_file is not None
+    try:
+        saved = saved_scenario(scheduler, estimator)
+    except SpecError as exc:
+        if not given:
+            raise CliError(str(exc)) from None
+        saved = None  # loading the spec on the given scenario reports it in full
+    scenario = scenario_from_args(args, None if given or saved is None else saved[0])
+    if saved is None:
+        return scenario, None
+    own, what = saved
+    if not given and not _overridden(args):
+        return scenario, f"the {what}'s own scenario (no --scenario given)"
+    if not given:
+        return scenario, f"the {what}'s scenario, with the overrides given"
+    if scenario.same_system(own) and not scenario.matches(own) and "conditioned" not in what:  # else: refused
+        print(f"note: the {what} was trained for {own.summary()}; evaluating it at {scenario.summary()} "
+              f"({scenario.name}), as given", file=sys.stderr)
+    return scenario, None
+
+
+def _overridden(args) -> bool:
+    return any(getattr(args, k, None) is not None for k in ("lam", "weights", "system", "noise"))
 
 
 def _nonfinite_reason(out: dict, record) -> str | None:

@@ -115,7 +115,7 @@ def figure(data: list[dict], layout: dict) -> go.Figure:
         # plotly places a multi-line title by its first line: push it down by the lines below it
         title.update(y=1.0, yanchor="top", pad=dict(t=4 + 16 * extra))
         margin = dict(layout.get("margin", LAYOUT["margin"]))
-        margin["t"] = max(margin.get("t", 0), 48 + 18 * extra)
+        margin["t"] = max(margin.get("t", 0), 54 + 18 * extra)
         layout["margin"] = margin
     layout["title"] = title
     return go.Figure(data=data, layout=layout, _validate=not FAST)

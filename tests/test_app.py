@@ -13,6 +13,7 @@ from types import SimpleNamespace
 import numpy as np
 import pytest
 import torch
+from commands import run_printed
 
 from calm_viz import metrics, pretrained
 from calm_viz.app.session import Session
@@ -104,21 +105,6 @@ def vdp_index(tmp_path):
         e["scenario"] = name
         entries.append(e)
     return FakeIndex(entries)
-
-
-def run_printed(command: str, cwd) -> str:
-    """Run a command as the dashboard printed it (through the shell, from ``cwd``); its stdout."""
-    import os
-    import shutil
-    import subprocess
-    if shutil.which("calm-viz") is None:
-        if os.environ.get("CI"):
-            pytest.fail("calm-viz is not on PATH")
-        pytest.skip("calm-viz is not on PATH (pip install -e .)")
-    env = {**os.environ, "PYTHONPATH": str(ROOT)}  # this checkout's calm_viz
-    res = subprocess.run(command, shell=True, cwd=cwd, env=env, capture_output=True, text=True, timeout=600)
-    assert res.returncode == 0, f"{command!r} failed: {res.stderr[-2000:]}"
-    return res.stdout
 
 
 def conditioned_entries(tmp_path, name="pendulum-3mode", at_dedicated=200.0, dedicated_J=100.0):

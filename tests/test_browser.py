@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from commands import run_printed
 from conditions import drain_callbacks, wait_for
 
 pytestmark = pytest.mark.browser
@@ -198,9 +199,11 @@ def test_page_loads_offline_and_every_tab_renders(browser, pendulum):
                             ("Training", "Training")):
             page.page.get_by_role("tab", name=tab, exact=True).click()
             title = page.wait_title(prefix)
-            assert page.plot_data(prefix), tab
+            if tab == "Training":  # the pair on display, pretrained: how it was trained, no curve stored
+                assert "CALM (pendulum-2mode) was trained offline (budget fast, seed 0" in title, title
+            else:
+                assert page.plot_data(prefix), tab
             page.shot(f"tab-{tab.lower()}")
-            assert title
         assert "pretrained" in page.text() or "not trained for these settings" in page.text()
         assert page.blocked == []  # nothing was fetched from outside (and it would have failed)
     finally:
@@ -221,8 +224,8 @@ def test_lambda_slider_changes_the_pareto_plot_and_the_status_in_every_tab(brows
         value = f"{45 + step:g}"
         after = a.wait_title("Pareto", contains=f"lambda = {value},", timeout=30000)
         assert after != before
-        a.wait_text("not trained for these settings", timeout=30000)
         a.wait_text(f"lambda {value}, weights", timeout=30000)
+        assert "bound at these settings" in a.text() or "not trained for these settings" in a.text()
         assert a.text() != status_before
         curves = {t["name"]: t for t in a.plot_data("Pareto")}
         assert {"threshold + linear", "periodic + linear"} <= set(curves)
@@ -447,3 +450,175 @@ def test_train_shows_progress_and_stop_stops_it(browser, pendulum):
         run.saved_to.unlink()
     finally:
         page.close()
+
+
+def _heat(traces: list[dict]) -> dict:
+    heat = next(t for t in traces if t["type"] == "heatmap")
+    return {"e1": np.array(heat["x"]), "e2": np.array(heat["y"]), "prob": np.array(heat["z"], dtype=float)}
+
+
+def _at_mode(traces: list[dict], land: dict, mode: int) -> float:
+    """Mean P(transmit) of the heatmap at the (projected) visited errors of ``mode`` (1-based)."""
+    from calm_viz.figures import landscape_at
+    pts = [np.stack([t["x"], t["y"]], axis=1) for t in traces
+           if t["type"] == "scattergl" and t["name"].startswith(f"mode {mode} ") and len(t["x"])]
+    return float(landscape_at(land, np.concatenate(pts)).mean())
+
+
+def test_boeing_slice_follows_the_likely_mode_across_a_flip_on_fixed_axes(browser):
+    """boeing747-2mode: the 4-D landscape is cut through the likely mode's mean visited error and says
+    so; after Flip it cuts through the other mode, now the likely one (its errors sit on the silent side
+    of the slice), on the same axes."""
+    server, dash = start("boeing747-2mode")
+    page = Page(browser, dash)
+    try:
+        page.tab("Landscape")
+        title = page.wait_title("Landscape", contains="slice through mode 2's")
+        assert "(w 0.70, the likely mode)" in title
+        before = page.plot_data("Landscape")
+        land = _heat(before)
+        assert _at_mode(before, land, 2) < 0.5 < _at_mode(before, land, 1)  # the likely mode: silent
+        page.shot("boeing-before-flip")
+        page.settled()
+        page.page.get_by_role("button", name="Flip weights", exact=True).click()
+        title = page.wait_title("Landscape", contains="slice through mode 1's", timeout=30000)
+        assert "(w 0.70, the likely mode)" in title
+        after = page.plot_data("Landscape")
+        flipped = _heat(after)
+        assert _at_mode(after, flipped, 1) < 0.5 < _at_mode(after, flipped, 2)  # the inversion, readable
+        assert (flipped["prob"] > 0.5).mean() < 0.9  # the slice is not all transmit
+        np.testing.assert_array_equal(flipped["e1"], land["e1"])  # the same axes before and after
+        np.testing.assert_array_equal(flipped["e2"], land["e2"])
+        page.shot("boeing-after-flip")
+    finally:
+        page.close()
+        dash.close()
+        server.stop()
+
+
+def test_a_1d_scenario_draws_p_transmit_against_e_with_each_modes_errors(browser):
+    """examples/cases/scalar-bimodal.toml (no pair: offset + threshold stands in): the landscape is
+    P(transmit) against e, no second axis, with each mode's errors below it; the unlikely mode's errors
+    are where it transmits."""
+    from calm_viz.scenarios import load_scenario_file, register_scenario
+    register_scenario(load_scenario_file(Path(__file__).resolve().parent.parent / "examples/cases/scalar-bimodal.toml"))
+    server, dash = start("scalar-bimodal")
+    page = Page(browser, dash)
+    try:
+        page.tab("Landscape")
+        page.wait_title("Landscape: offset + threshold (closed form)")
+        traces = page.plot_data("Landscape")
+        assert not [t for t in traces if t["type"] == "heatmap"]
+        (line,) = [t for t in traces if t["name"] == "P(transmit)"]
+        e, prob = np.array(line["x"]), np.array(line["y"])
+        assert prob.min() < 0.5 < prob.max()
+        layout = page.page.evaluate("""() => { const gd = Array.from(document.querySelectorAll('.js-plotly-plot'))
+            .find(g => g.querySelector('.gtitle').textContent.startsWith('Landscape'));
+            return {x: gd._fullLayout.xaxis.title.text, y: gd._fullLayout.yaxis.title.text,
+                    ticks: gd._fullLayout.yaxis.ticktext}; }""")
+        assert layout["x"] == "e[x1]" and layout["y"].startswith("P(transmit)") and "mode 1" in layout["ticks"]
+        for mode, side in ((1, "sent"), (2, "silent")):  # mode 1 (w 0.30) is the unlikely one
+            rows = [t for t in traces if t["name"].startswith(f"mode {mode} ") and t["x"]]
+            assert rows, mode
+            xs = np.concatenate([t["x"] for t in rows])
+            p_at = np.interp(xs, e, prob)
+            assert (p_at.mean() > 0.5) == (side == "sent"), (mode, p_at.mean())
+        assert "offset + threshold" in page.text() and "closed form" in page.text()
+        page.shot("scalar-bimodal-landscape")
+    finally:
+        page.close()
+        dash.close()
+        server.stop()
+
+
+def test_save_downloads_at_once_and_prints_a_command_that_runs_as_printed(browser, tmp_path):
+    """Save run: the checkpoint arrives as a download (no link to click), and the message's command, run
+    as printed from another folder, evaluates the run at its own settings; the HTML export downloads too."""
+    from types import SimpleNamespace
+
+    from calm_viz.checkpoint import new_pair
+    from calm_viz.policies import Pair
+
+    def quick_train(scenario, config, *, seed=0, init=None, callback=None, stop=None):
+        report = {"phase": "scheduler", "done_iterations": 1, "total_iterations": 1, "fraction": 1.0, "J": 1.0}
+        callback(report)
+        pair = new_pair(scenario, hidden=8, layers=1)
+        return SimpleNamespace(pair=Pair(pair.scheduler, pair.estimator, scenario, {}), history=[report],
+                               status="finished", message="")
+    server, dash = start("pendulum-2mode", session_kw={"train_fn": quick_train, "runs_dir": tmp_path / "runs"})
+    page = Page(browser, dash)
+    try:
+        dash._sync(lambda: dash._write_lambda(33.0))
+        page.settled()
+        page.page.get_by_role("button", name="Train", exact=True).click()
+        wait_for(lambda: len(dash.session.runs.all()) == 1, what="the run")
+        page.settled()
+        page.page.get_by_text("Runs of this session").click()
+        with page.page.expect_download(timeout=30000) as download:
+            page.page.get_by_role("button", name="Save run", exact=True).click()
+        assert download.value.suggested_filename.endswith(".safetensors")
+        wait_for(lambda: dash.last_save_command is not None, what="the save")
+        command = dash.last_save_command
+        page.wait_text(f"evaluate it with: {command}", timeout=30000)  # the message shows it as it runs
+        out = run_printed(command, tmp_path)
+        assert "(pendulum, lambda 33, weights (0.30, 0.70)); the checkpoint" in out
+        with page.page.expect_download(timeout=60000) as download:
+            page.page.get_by_role("button", name="Download figures (HTML)", exact=True).click()
+        assert download.value.suggested_filename.endswith(".html")
+        assert not page.page.locator(".mantine-Notification-root a[download]").count()  # no toast link
+    finally:
+        page.close()
+        dash.close()
+        server.stop()
+
+
+@pytest.fixture(scope="module")
+def conditioned_backend(tmp_path_factory):
+    """The pretrained index with a pendulum-3mode conditioned pair: the shipped one if it has one; else
+    an untrained one made here (it answers every setting in its box all the same)."""
+    from types import SimpleNamespace
+
+    from calm_viz import pretrained
+    from calm_viz.baselines import start_offsets
+    from calm_viz.conditioned import ConditionedPair, save_conditioned
+    from calm_viz.scenarios import get_scenario
+    s = get_scenario("pendulum-3mode")
+    if pretrained.find_conditioned(s.with_weights([0.45, 0.35, 0.2])) is not None:
+        return pretrained
+    box = pretrained.conditioned_box("pendulum-3mode")
+    pair = ConditionedPair(s, box, start_offsets(s)[0], hidden=16, layers=1, head_hidden=16)
+    path = save_conditioned(pair, tmp_path_factory.mktemp("conditioned") / "pendulum-3mode-conditioned.safetensors")
+    extra = {"name": "pendulum-3mode-conditioned", "kind": "conditioned", "checkpoint": str(path),
+             "box": box.to_dict(), "metrics": {"at_dedicated": {}}, "scenario_record": s.to_dict()}
+    return SimpleNamespace(load_index=lambda: pretrained.load_index() + [extra], load_entry=pretrained.load_entry,
+                           load_conditioned_entry=pretrained.load_conditioned_entry)
+
+
+def test_a_weight_change_no_dedicated_pair_matches_is_answered_by_the_conditioned_pair_without_training(
+        browser, conditioned_backend):
+    """pendulum-3mode with auto-train on: a weight no dedicated pair was trained for repaints the landscape
+    from the conditioned pair bound there, at once; the status says so and nothing trains."""
+    server, dash = start("pendulum-3mode", auto_train=True, session_kw={"pretrained": conditioned_backend})
+    page = Page(browser, dash)
+    try:
+        page.tab("Landscape")
+        page.wait_title("Landscape: CALM")
+        page.settled()
+        box = page.number_box(dash.gui_weights[0])
+        box.fill("0.45")
+        box.press("Enter")
+        title = page.wait_title("Landscape: CALM conditioned (pendulum-3mode-conditioned)", contains="(w 0.45)",
+                                timeout=30000)
+        page.wait_text("conditioned pendulum-3mode-conditioned, bound at these settings (box: lambda 0.5..450",
+                       timeout=30000)
+        page.settled()
+        assert "train" not in dash.worker.handled and "iterations, ETA" not in page.text()
+        assert dash.session.current.source == "conditioned" and "mode 1 (w 0.45)" in title
+        w = dash.session.settings.weights
+        bound = dash.session.current.pair
+        assert bound.meta["kind"] == "conditioned" and bound.meta["setting"]["weights"] == pytest.approx(list(w))
+        page.shot("pendulum-3mode-conditioned")
+    finally:
+        page.close()
+        dash.close()
+        server.stop()

@@ -47,7 +47,7 @@ def test_trajectory_figure_plots_each_coordinate_the_transmissions_and_the_error
     (err,) = traces(fig, name="error norm")
     np.testing.assert_allclose(err.y, np.linalg.norm(x - xhat, axis=1), rtol=1e-6)
     # every large series is WebGL; the error panel is its own subplot below the coordinates
-    assert {t.type for t in fig.data} == {"scattergl"}
+    assert {t.type for t in fig.data} == {"scatter"}  # SVG: a hidden tab's WebGL plot cost 70-200 ms per redraw
     assert err.yaxis == "y3" and true[0].yaxis == "y" and true[1].yaxis == "y2"
     titles = [a.text for a in fig.layout.annotations]
     assert titles[:2] == ["theta", "theta_dot"] and "error norm" in titles[2]
@@ -186,7 +186,7 @@ def test_projected_landscape_marks_each_decision():
     pts = {t.name: len(t.x) for t in fig.data if t.type == "scattergl"}
     assert pts == {"mode 1 sent (projected)": 1, "mode 1 silent (projected)": 1, "mode 2 sent (projected)": 1,
                    "mode 2 silent (projected)": 0}
-    assert fig.layout.margin.t == 84  # room for a three-line title
+    assert fig.layout.margin.t == 90  # room for a three-line title
 
 
 def test_message_figure_and_grid():
@@ -224,7 +224,7 @@ def test_titles_wrap_to_fit_and_keep_parentheses_whole():
     assert "weights (0.40, 0.30, 0.20, 0.10)" in wrapped and wrapped.replace("<br>", " ") == long
     fig = valid(figures.pareto_figure([], [], title=long + " and more words to wrap, again and again, once more"))
     extra = fig.layout.title.text.count("<br>")
-    assert extra >= 1 and fig.layout.margin.t >= 48 + 18 * extra  # the margin holds every line
+    assert extra >= 1 and fig.layout.margin.t >= 54 + 18 * extra  # the margin holds every line
 
 
 def test_pareto_points_never_hide_each_other_and_log_ticks_carry_their_magnitude():

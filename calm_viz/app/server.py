@@ -410,7 +410,7 @@ class Dashboard:
                                          "(paired 95% t intervals against the first row)")
         with self.server.atomic():
             if ev.stage == "quick":
-                what = self.session.pair_label() if ev.status.source != "none" else "best threshold + linear"
+                what = self.session.pair_label()
                 self._draw_once(self.plot_landscape, (ev.landscape.get("serial"), what, weights_label(ev.scenario)),
                                 lambda: landscape_figure(ev, what))
                 self._draw_once(self.plot_trajectories, (ev.episode["key"], ev.episode["seed"]),

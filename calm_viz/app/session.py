@@ -54,6 +54,8 @@ BOUND_PAIRS = 64
 each is a copy of the small networks (tens of kB)."""
 FRONT_LAMBDAS = 9
 """The conditioned pair's Pareto front: bound at this many lambdas, log-spaced over its box."""
+EXTENT_SLACK = 0.2
+"""Landscape axes are set this much wider than the visited errors need, so that a Flip's errors fit."""
 EXTENTS = 64
 """Landscape axes kept (one per system, mixture modes and pair of coordinates; oldest dropped first)."""
 STANDINS = 8
@@ -340,13 +342,14 @@ class Session:
 
     def _extent(self, scenario: Scenario, record, dims) -> tuple[float, ...]:
         """The landscape's axes: the visited errors' range made symmetric about 0 (Flip mirrors where
-        the errors fall), kept for the system and mixture modes at any weights and lambda and only grown
-        when a record's errors leave it: the axes stay fixed across a Flip (EXTENTS kept)."""
+        the errors fall) with EXTENT_SLACK to spare, kept for the system and mixture modes at any weights
+        and lambda, and grown only when a record's errors leave it: the axes stay fixed across a Flip."""
         lo1, hi1, lo2, hi2 = metrics.error_extent(record, dims)
-        a, b = max(-lo1, hi1), max(-lo2, hi2)
+        need = (max(-lo1, hi1), max(-lo2, hi2))
         key = (scenario.with_weights([1.0] * scenario.noise.n_modes).key(), tuple(dims))
         old = self._extents.pop(key, (0.0, 0.0))
-        self._extents[key] = a, b = max(a, old[0]), max(b, old[1])
+        a, b = (o if n <= o else n * (1 + EXTENT_SLACK) for n, o in zip(need, old))
+        self._extents[key] = (a, b)
         while len(self._extents) > EXTENTS:
             self._extents.pop(next(iter(self._extents)))
         return (-a, a, -b, b)

@@ -82,8 +82,9 @@ def _outcome(session: Session, run, result, auto: bool, start_J: float | None, s
 
 def run_training(session: Session, task: Task, scenario: Scenario, budget: str, *, auto: bool = False) -> None:
     """Train on ``scenario`` with ``budget``; see the module docstring."""
-    if session._train_fn is None:
-        session._train_fn, session._get_budget = _train_backend()
+    if session._train_fn is None or session._get_budget is None:
+        train_fn, get_budget = _train_backend()
+        session._train_fn, session._get_budget = session._train_fn or train_fn, session._get_budget or get_budget
     try:
         config = session._get_budget(budget)
     except ValueError as exc:

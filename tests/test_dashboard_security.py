@@ -133,9 +133,9 @@ def test_huge_seeds_are_refused_and_every_client_stays_connected(dash, client):
         for value in bad:
             if isinstance(value, str) and is_text(seed) and len(value) <= guard_mod.TEXT_MAX:
                 # text the dashboard parses itself: kept as typed, with a message, the seed unchanged
-                mark = len(dash.messages)
+                mark = dash.message_count
                 client.set(seed, value)
-                wait_for(lambda: any("seed must be an integer" in t for _, t in list(dash.messages)[mark:]),
+                wait_for(lambda: any("seed must be an integer" in t for _, t in dash.messages_since(mark)),
                          what=f"the dashboard to refuse seed {value[:20]!r}")
             else:
                 refused_and_kept(dash, client, seed, value)
@@ -415,14 +415,14 @@ def test_oversized_invalid_values_do_not_grow_memory(dash, client):
     wait_for(lambda: g.counts["rejected"] >= start + 20, timeout=20, what="warm-up rejections")
     handled = lambda: g.counts["rejected"] + g.counts["coalesced"]  # noqa: E731 - beyond 60/s, one waits per control
     rss0, before = resident_mb(), handled()
-    messages = len(dash.messages)
+    messages = dash.message_count
     for _ in range(200):
         client.set(dash.gui_scenario, big)
     wait_for(lambda: handled() >= before + 200, timeout=30, what="200 rejections")
     grown = resident_mb() - rss0
     assert grown < 20, f"RSS grew by {grown:.1f} MB"
     assert len(g.rejections) <= REJECTION_LOG and all(len(t) <= guard_mod.MESSAGE_CHARS for _, t in g.rejections)
-    assert len(dash.messages) - messages <= 20  # shown at most every MESSAGE_INTERVAL_S
+    assert dash.message_count - messages <= 20  # shown at most every MESSAGE_INTERVAL_S
     assert dash.gui_scenario.value == "vdp-2mode" and not client.closed.is_set()
 
 
@@ -509,7 +509,7 @@ def test_five_tabs_two_hundred_changes_then_everything_works(dash):
             wait_for(lambda: c.values_for(dash.gui_lambda)[-1:] == [last["lambda"]], what="a tab's final lambda")
         assert all(not c.closed.is_set() for c in clients)
         assert len(g.rejections) <= REJECTION_LOG
-        assert len(dash.messages) < 100  # rejection messages are rate-limited
+        assert dash.message_count < 100  # rejection messages are rate-limited
     finally:
         for c in clients:
             c.close()

@@ -5,7 +5,7 @@ landscape, the trajectories, the Pareto fronts and the results table follow, whi
 the background.
 
 * Controls (shared by every browser tab): scenario and system, lambda (slider, and a text box that
-  takes any value such as ``1e-3``), one weight per mixture mode (kept normalised) and a Flip for two
+  takes any value such as ``1e-3``), one weight per mixture mode (kept normalised) and a Flip (reverses them) for two or more
   modes, the seed (text, 0 .. 2**32 - 1), auto-train; Load pretrained, Train (warm-started from the
   current pair), Stop; a progress line, a status line; this session's runs (select, save, download).
 * Views, in a docked panel with tabs: Trajectories, Landscape, Pareto (discounted error against
@@ -24,7 +24,6 @@ import threading
 import time
 from collections import deque
 
-import numpy as np
 import viser
 from viser._messages import GuiUpdateMessage
 
@@ -32,17 +31,22 @@ from .. import figures
 from ..caches import trim_heap
 from ..presets import DEFAULT_SCENARIO
 from ..scenarios import scenario_names
+from .assets import serve_plotly
 from .evaluation import Evaluation, Progress, Status
 from .runs import safe_file_name
 from .scene import SystemScene
 from .session import Session, set_torch_threads
-from .settings import (Settings, base_scenario, compatible_systems, lambda_range, rebalance,
-                       slice_options, weight_sliders)
-from .views import (VIEW_COST, VIEW_ERROR, format_progress, format_runs, format_status, landscape_figure, pareto_figure,
-                    parse_lambda, parse_seed, trajectory_figure, training_baselines, weights_label)
+from .training import CONDITIONED_BUDGET
+from .settings import (LAMBDA_RANGE, SLICE_LIKELY, Settings, base_scenario, compatible_systems, lambda_range,
+                       rebalance, slice_options, slice_through, weight_sliders)
+from .views import (VIEW_COST, VIEW_ERROR, format_progress, format_runs, format_status, landscape_figure, listed_runs,
+                    pareto_figure, parse_lambda, parse_seed, save_command, trajectory_figure, training_baselines,
+                    weights_label)
 from .worker import Episode, Evaluate, Landscape, Load, Request, Select, Train, Worker
 
-BUDGETS = ("tiny", "fast", "paper")
+BUDGETS = ("tiny", "fast", "paper", CONDITIONED_BUDGET)
+"""The Train budgets: a dedicated pair (calm_viz.config.BUDGETS), or a conditioned pair for the box around
+the settings (calm_viz.app.training)."""
 WEIGHT_STEP = 0.01
 """Step of the weight sliders (the session prefetches one step either side)."""
 PLOT_ASPECT = 1.0
@@ -55,14 +59,14 @@ MESSAGES_KEPT = 1000
 """Messages kept in :attr:`Dashboard.messages` (the newest)."""
 MESSAGE_TTL_S = 10.0
 """A message clears this long after it was shown (unless a newer one replaced it)."""
-INTERACTION_PAUSE_S = 3.0
-"""The replay pauses this long after any control input, so the redraw gets the browser."""
-SCENE_DELAY_S = 0.25
-"""A new episode reaches the 3-D scene this long after the figures (software WebGL is slow to rebuild)."""
+INTERACTION_PAUSE_S = 6.0
+"""The replay pauses this long after any control input, and a new episode reaches the 3-D scene only
+then: while a user explores, the browser's (software) WebGL does not compete with the redraws."""
 SCENE_LEGEND = ("**3-D scene**: solid = true state · translucent ghost = estimate · "
                 "yellow flash = a transmission")
 HIDE_NUMBER_BOXES = "div:has(> [id='{uuid}']) input:not([type=hidden]) {{ display: none !important; }}"
-"""CSS that hides a slider's number box (the client mangles typed scientific notation in it)."""
+"""CSS that hides a slider's number box: lambda's (the client mangles typed scientific notation in it; the
+``lambda =`` text box below the slider shows and takes the number instead)."""
 
 
 class Dashboard:
@@ -81,15 +85,17 @@ class Dashboard:
         self._closed = False
         self._seed = 0
         """The last valid seed typed (the box may hold text on its way to one)."""
+        self.last_save_command: str | None = None
+        """The command the last Save message printed (it evaluates the saved run as trained)."""
         self.messages: deque[tuple[str, str]] = deque(maxlen=MESSAGES_KEPT)
         """(level, text) of the latest messages shown, newest last."""
         self.last_evaluation: Evaluation | None = None
-        self._history: list[dict] = []
         self._sent: dict[int, str] = {}
         self._drawn: dict[int, object] = {}
         self._scene_key = None
         self.session = Session(self, **{"prefetch_step": WEIGHT_STEP, **(session_kw or {})})
         self.worker = Worker(self.session.handle, on_error=self.session.on_error, on_idle=trim_heap)
+        self.plotly_over_http = serve_plotly(server)  # before the first plot: plotly.js once, cacheable
         self._build_gui(scenario_name, autoplay, auto_train)
         self.scene = SystemScene(server, autoplay=autoplay, on_frame=self._on_scene_frame)
         self.scene.set_system(base_scenario(scenario_name, None).system_name)
@@ -126,14 +132,14 @@ class Dashboard:
         self.gui_weights = [gui.add_slider(f"weight {k + 1}", 0.0, 1.0, WEIGHT_STEP,
                                            weights[k] if k < len(weights) else 0.0,
                                            visible=k < len(weights)) for k in range(weight_sliders())]
-        self.gui_flip = gui.add_button("Flip weights", visible=len(weights) == 2,
-                                       hint="swap the two mixture weights")
+        self.gui_flip = gui.add_button("Flip weights", visible=len(weights) >= 2,
+                                       hint="reverse the mixture weights: (w1, ..., wn) becomes (wn, ..., w1)")
         self.gui_seed = gui.add_text("Seed", "0", hint="an integer 0 .. 4294967295 (2**32 - 1)")
         self.gui_auto = gui.add_checkbox("Auto-train nearest", auto_train,
                                          hint="off the pretrained grid: warm-start a short run from the nearest "
                                               "pair and use it if it does better on validation")
-        css = "\n".join(HIDE_NUMBER_BOXES.format(uuid=h._impl.uuid) for h in [self.gui_lambda, *self.gui_weights])
-        self.gui_css = gui.add_html(f"<style>{css}</style>")
+        # lambda's number is the "lambda =" box below it; each weight slider keeps its own number box
+        self.gui_css = gui.add_html(f"<style>{HIDE_NUMBER_BOXES.format(uuid=self.gui_lambda._impl.uuid)}</style>")
 
     def _build_pair(self) -> None:
         gui = self.server.gui
@@ -161,9 +167,9 @@ class Dashboard:
         self.gui_dim_y = gui.add_dropdown("Landscape y", labels, initial_value=labels[min(1, len(labels) - 1)],
                                           visible=many)
         options = slice_options(preset.noise.n_modes)
-        likely = int(np.argmax(preset.noise.weights.numpy()))
-        self.gui_slice = gui.add_dropdown("Slice", options, initial_value=options[1 + likely], visible=many,
-                                          hint="the other coordinates of the 4-D landscape slice")
+        self.gui_slice = gui.add_dropdown("Slice", options, initial_value=SLICE_LIKELY, visible=many,
+                                          hint="the other coordinates of the 4-D landscape slice (by default "
+                                               "through the likely mode's mean visited error: it follows a Flip)")
         self.gui_pareto = gui.add_dropdown("Pareto view", (VIEW_ERROR, VIEW_COST), initial_value=VIEW_ERROR)
         self.gui_play = gui.add_checkbox("Replay", autoplay)
         self.gui_frame = gui.add_slider("Frame", 0, 499, 1, 0)
@@ -222,11 +228,11 @@ class Dashboard:
         k = base_scenario(name, None).noise.n_modes
         labels = list(self.gui_dim_x.options)
         dims = (labels.index(self.gui_dim_x.value), labels.index(self.gui_dim_y.value))
-        options = list(self.gui_slice.options)
-        through = options.index(self.gui_slice.value) - 1 if self.gui_slice.value in options else -1
+        through = slice_through(self.gui_slice.value, list(self.gui_slice.options))
         return Settings(name, self.gui_system.value, float(self.gui_lambda.value),
                         tuple(float(h.value) for h in self.gui_weights[:k]), self._seed,
-                        self.gui_budget.value, dims, through, bool(self.gui_auto.value), bool(self.gui_offset.value))
+                        self.gui_budget.value, dims, through, bool(self.gui_auto.value), bool(self.gui_offset.value),
+                        float(self.gui_lambda.step))
 
     def _control(self, fn) -> None:
         """Run a control's update ``fn`` under the one lock; it returns the request type to post (or
@@ -287,7 +293,7 @@ class Dashboard:
             self.gui_dim_x.value, self.gui_dim_y.value = labels[0], labels[min(1, len(labels) - 1)]
             options = slice_options(preset.noise.n_modes)
             self.gui_slice.options = options
-            self.gui_slice.value = options[1 + int(np.argmax(preset.noise.weights.numpy()))]
+            self.gui_slice.value = SLICE_LIKELY
             self.gui_dim_x.visible = self.gui_dim_y.visible = self.gui_slice.visible = len(labels) > 2
         self._sync(apply)
         return Evaluate
@@ -334,7 +340,7 @@ class Dashboard:
             handle.visible = k < len(weights)
             if k < len(weights):
                 handle.value = float(weights[k])
-        self.gui_flip.visible = len(weights) == 2
+        self.gui_flip.visible = len(weights) >= 2
 
     def _on_weight(self, k: int) -> type[Request] | None:
         n = base_scenario(self.gui_scenario.value, None).noise.n_modes
@@ -355,10 +361,10 @@ class Dashboard:
 
     def _on_flip(self) -> type[Request] | None:
         n = base_scenario(self.gui_scenario.value, None).noise.n_modes
-        if n != 2:
-            self.show_message("Flip swaps the weights of a two-mode mixture", "warning")
+        if n < 2:
+            self.show_message("Flip reverses the weights of a mixture of two or more modes", "warning")
             return None
-        w = [float(h.value) for h in self.gui_weights[:2]]
+        w = [float(h.value) for h in self.gui_weights[:n]]
         self._sync(lambda: self._write_weights(w[::-1]))
         return Evaluate
 
@@ -382,9 +388,11 @@ class Dashboard:
             self.show_message(f"the run could not be saved: {exc}", "error")
             return None
         if client is not None and hasattr(client, "send_file_download"):
-            client.send_file_download(path.name, path.read_bytes())
-        self.show_message(f"saved {value.split(' · ')[0]} to {path} (calm-viz evaluate --scheduler checkpoint:{path} "
-                          f"--estimator checkpoint:{path})", "info")
+            client.send_file_download(path.name, path.read_bytes(), save_immediately=True)
+        run = self.session.runs.get(int(value[1:].split()[0]))
+        self.last_save_command = save_command(path, run.scenario.system.spec)
+        self.show_message(f"saved {value.split(' · ')[0]} to {path}; evaluate it with: `{self.last_save_command}`",
+                          "info")
         self.show_runs(self.session.runs.all())
         return path
 
@@ -410,11 +418,16 @@ class Dashboard:
                                          "(paired 95% t intervals against the first row)")
         with self.server.atomic():
             if ev.stage == "quick":
-                what = self.session.pair_label() if ev.status.source != "none" else "best threshold + linear"
+                what = self.session.pair_label()
                 self._draw_once(self.plot_landscape, (ev.landscape.get("serial"), what, weights_label(ev.scenario)),
                                 lambda: landscape_figure(ev, what))
                 self._draw_once(self.plot_trajectories, (ev.episode["key"], ev.episode["seed"]),
                                 lambda: trajectory_figure(ev.episode))
+                if ev.status.state != "training":
+                    title, history = self.session.shown_training()
+                    self._draw_once(self.plot_training, (id(self.session.current.pair), len(history), title),
+                                    lambda: figures.training_figure(history, title=title, baselines=training_baselines(ev))
+                                    if history else figures.message_figure("no training curve to show", title=title))
             self._draw(self.plot_pareto, pareto_figure(ev, self.gui_pareto.value))
             self.gui_table.content = table
             self._write_status(ev.status)
@@ -423,9 +436,10 @@ class Dashboard:
         self.last_evaluation = ev
 
     def _draw(self, handle, fig) -> None:
-        """Send ``fig`` unless the browser already has exactly this figure."""
+        """Send ``fig`` unless the browser already has exactly this figure (serialised once: viser's
+        ``figure`` setter would serialise it again)."""
         if self._sent.get(id(handle)) != (json := fig.to_json()):
-            handle.figure = fig
+            handle._figure, handle._plotly_json_str = fig, json
             self._sent[id(handle)] = json
 
     def _draw_once(self, handle, key, build) -> None:
@@ -435,23 +449,17 @@ class Dashboard:
             self._draw(handle, build())
 
     def _show_scene(self, episode: dict) -> None:
-        """Load ``episode`` into the 3-D scene SCENE_DELAY_S after the figures were sent (the plots
-        paint first; a newer episode meanwhile replaces it)."""
+        """Offer ``episode`` to the 3-D scene: shown once the replay's hold after the last input ends
+        (the plots paint first; a newer episode meanwhile replaces it)."""
         key = episode.get("key")
         if key is not None and key == self._scene_key:
             return
         self._scene_key = key
 
-        def apply():
-            if self._scene_key == key and not self._closed:
-                self.scene.set_episode(episode)
+        def shown():
+            if not self._closed:
                 self._sync(lambda: setattr(self.gui_frame, "max", max(1, len(episode["delta"]) - 1)))
-        if self.scene.system is None or self.scene.frames == 0:
-            apply()
-            return
-        timer = threading.Timer(SCENE_DELAY_S, apply)
-        timer.daemon = True
-        timer.start()
+        self.scene.offer(episode, shown)
 
     def show_episode(self, episode: dict) -> None:
         self._drawn.pop(id(self.plot_trajectories), None)
@@ -468,22 +476,23 @@ class Dashboard:
         ended = progress.state != "running"
         redraw = ended or (not progress.auto and (progress.phase == "start"
                                                   or now - self._last_training_plot >= 1.0 / TRAINING_PLOT_HZ))
-        self._history = history
         with self.server.atomic():
             self.gui_progress.value = max(0.0, min(100.0, 100.0 * progress.fraction))
             self.gui_progress.animated = not ended
             self.gui_eta.content = format_progress(progress)
             if redraw:
                 self._last_training_plot = now
-                self.plot_training.figure = figures.training_figure(history, baselines=training_baselines(self.last_evaluation))
+                self._drawn.pop(id(self.plot_training), None)  # the next evaluation draws the pair on display
+                self._draw(self.plot_training, figures.training_figure(history, baselines=training_baselines(self.last_evaluation)))
 
     def show_status(self, status: Status) -> None:
         self._write_status(status)
 
     def show_runs(self, runs: list) -> None:
-        labels = [r.label for r in reversed(runs)] or ["-"]
+        current = self.session.current.name
+        labels = [r.label for r in listed_runs(runs, current)[0]] or ["-"]
         with self.server.atomic():
-            self.gui_runs.content = format_runs(runs)
+            self.gui_runs.content = format_runs(runs, current)
             self.gui_run.options = labels
             if self.gui_run.value not in labels:
                 self.gui_run.value = labels[0]
@@ -496,6 +505,16 @@ class Dashboard:
         self.gui_episode.disabled = training
         self.gui_stop.disabled = not training
         self.gui_status.content = format_status(status)
+
+    @property
+    def message_count(self) -> int:
+        """How many messages have been shown (:attr:`messages` keeps the newest MESSAGES_KEPT)."""
+        return self._message_serial
+
+    def messages_since(self, count: int) -> list[tuple[str, str]]:
+        """The messages shown after the first ``count`` (those still kept)."""
+        new = self._message_serial - count
+        return list(self.messages)[-new:] if new > 0 else []
 
     def show_message(self, text: str, level: str = "info") -> None:
         """Show ``text`` in the message line; it clears after MESSAGE_TTL_S unless replaced."""
@@ -537,11 +556,11 @@ class Dashboard:
         else:
             figs = {"Landscape": self.plot_landscape.figure, "Pareto": self.plot_pareto.figure,
                     "Trajectories": self.plot_trajectories.figure,
-                    "Training": figures.training_figure(self._history, baselines=training_baselines(self.last_evaluation))}
+                    "Training": self.plot_training.figure}
             name = f"{stem}.html"
             data = figures.standalone_html(figs, title=stem, table_md=figures.results_markdown(ev.table)).encode()
         if client is not None and hasattr(client, "send_file_download"):
-            client.send_file_download(name, data)
+            client.send_file_download(name, data, save_immediately=True)
         return name, data
 
     def close(self) -> None:

@@ -15,13 +15,14 @@
 from __future__ import annotations
 
 import math
+from pathlib import Path
 
 import numpy as np
 
 from .. import figures
 from ..config import LAM_MAX, SEED, Bound
 from .evaluation import Evaluation, Progress, Status
-from .runs import SOURCE_NONE, SOURCE_PRETRAINED
+from .runs import SOURCE_CONDITIONED, SOURCE_NONE, SOURCE_PRETRAINED
 
 VIEW_ERROR, VIEW_COST = "error vs transmissions (no lambda)", "J_500 at lambda"
 """The two Pareto views."""
@@ -76,8 +77,12 @@ def format_status(status: Status) -> str:
         lines.append(f"**J_500** {figures.format_interval(status.J, status.J_ci95)} · **transmissions** "
                      f"{status.transmissions:.1f}/500 (rate {status.transmission_rate:.3f}) · {status.episodes} episodes")
     if status.source == SOURCE_NONE:
-        lines.append("**pair**: none — showing the best threshold + linear baseline; "
-                     "**not trained for these settings** (press Train)")
+        lines.append("**pair**: none yet — showing **offset + threshold** (the closed form, fitted at these "
+                     "settings); press Train (budget `conditioned`: one pair for every setting nearby)")
+    elif status.box is not None:
+        who = f"conditioned `{status.name}`" if status.source == SOURCE_CONDITIONED else \
+            f"conditioned, trained now ({status.name})"
+        lines.append(f"**pair**: {who}, bound at these settings (box: {status.box})")
     else:
         who = f"pretrained `{status.name}`" if status.source == SOURCE_PRETRAINED else f"trained now ({status.name})"
         if status.trained_for_settings:
@@ -107,29 +112,63 @@ def format_progress(p: Progress) -> str:
     return f"{ended} after {p.done}/{p.total} iterations, validation J {J}"
 
 
-def format_runs(runs: list) -> str:
-    """This session's runs as a markdown list (newest first)."""
+AUTO_RUNS_LISTED = 3
+"""Auto-train runs listed (and offered in the Run menu) beyond those in use: the newest ones; the
+others are counted (an exploring user can start dozens)."""
+
+
+def listed_runs(runs: list, current_name: str = "") -> tuple[list, int]:
+    """(runs to list, newest first; auto-train runs left out): every Train run, the newest
+    AUTO_RUNS_LISTED auto-train runs, and any auto-train run adopted or on display."""
+    newest = list(reversed(runs))
+    autos = [r for r in newest if r.auto]
+    keep = {id(r) for r in autos[:AUTO_RUNS_LISTED]} | {id(r) for r in autos if f"run #{r.id}" == current_name}
+    shown = [r for r in newest if not r.auto or id(r) in keep]
+    return shown, len(newest) - len(shown)
+
+
+def format_runs(runs: list, current_name: str = "") -> str:
+    """This session's runs as a markdown list (newest first; auto-train runs capped, :func:`listed_runs`).
+    "validation J" is each run's best J on its own validation episodes (500 steps, another seed than
+    the evaluation's), not the J_500 of the status line."""
     if not runs:
         return "_no runs yet: Train (or auto-train) adds one here_"
+    shown, hidden = listed_runs(runs, current_name)
     lines = []
-    for run in reversed(runs):
+    for run in shown:
         saved = f" · saved `{run.saved_to}`" if run.saved_to else ""
         auto = " · auto" if run.auto else ""
         lines.append(f"- {run.label} · {run.done}/{run.total} iterations{auto}{saved}")
+    if hidden:
+        lines.append(f"- _and {hidden} older auto-train runs (kept, not listed)_")
+    lines.append("\n_validation J: the run's best J on its own validation episodes (not the status line's J_500)_")
     return "\n".join(lines)
+
+
+def save_command(path, system_spec: dict | None = None) -> str:
+    """The command that evaluates a saved run as it was trained (its own scenario, lambda and weights),
+    runnable as printed: the path absolute and quoted for a shell."""
+    import shlex
+
+    from ..systems import function_is_trusted
+    arg = shlex.quote(f"checkpoint:{Path(path).resolve()}")
+    command = f"calm-viz evaluate --scheduler {arg} --estimator {arg}"
+    if system_spec and not function_is_trusted(system_spec):
+        command += " --scenario-file YOUR_SCENARIO_FILE"  # its step function is outside calm_viz
+    return command
 
 
 def pareto_figure(ev: Evaluation, view: str = VIEW_ERROR):
     """The Pareto plot of an evaluation: the error against transmissions with the iso-cost line
     (VIEW_ERROR), or J_500 at lambda (VIEW_COST)."""
     s = ev.scenario
-    what = f"lambda = {s.lam:g}, weights {weights_label(s)} ({ev.stage}: {ev.status.episodes} episodes, seed " \
-           f"{ev.settings.seed})"
+    what = f"lambda = {s.lam:g}, weights {weights_label(s)}<br>{ev.stage} stage: {ev.status.episodes} episodes, " \
+           f"seed {ev.settings.seed}"
     if view == VIEW_COST:
-        return figures.pareto_figure(ev.curves, ev.points, title=f"Pareto at {what}")
+        return figures.pareto_figure(ev.curves, ev.points, title=f"Pareto: J_500 at lambda<br>{what}")
     return figures.pareto_figure(ev.curves, ev.points, y="error", lines=[ev.iso] if ev.iso else [],
                                  yaxis_title="discounted error sum (J_500 without lambda)",
-                                 title=f"Pareto, error vs transmissions; iso-cost at {what}")
+                                 title=f"Pareto: error vs transmissions, iso-cost line<br>{what}")
 
 
 def landscape_figure(ev: Evaluation, what: str):
@@ -138,9 +177,13 @@ def landscape_figure(ev: Evaluation, what: str):
     note = ""
     if s.system.dim > 2:
         through = ev.landscape.get("through", -1)
+        w = s.noise.weights.tolist()
+        likely = ", the likely mode" if through == int(np.argmax(w)) else ", not the likely mode"
         note = ("slice with the other coordinates at 0" if through < 0 else
-                f"slice through mode {through + 1}'s mean visited error") + "; dots: visited errors projected " \
-               "(filled = sent, open = silent)"
+                f"slice through mode {through + 1}'s mean visited error (w {w[through]:.2f}{likely})") + \
+            "; dots: visited errors projected (filled = sent, open = silent)"
+    elif s.system.dim == 1:
+        note = "below: each mode's errors met (filled = sent, open = silent)"
     return figures.landscape_figure(ev.landscape, ev.visited, labels=s.system.state_labels,
                                     mode_weights=s.noise.weights.tolist(), projected=s.system.dim > 2,
                                     title=landscape_title(what, s, ev.visited, note))

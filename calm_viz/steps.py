@@ -53,6 +53,12 @@ def trusted_steps() -> frozenset[str]:
     return STEP_FUNCTIONS | extra | _REGISTERED
 
 
+def spec_is_trusted(spec) -> bool:
+    """Whether a system definition loads without a scenario file to vouch for it: linear, or a step
+    function in :func:`trusted_steps`."""
+    return not isinstance(spec, dict) or spec.get("kind") != "nonlinear" or spec.get("function") in trusted_steps()
+
+
 def trust_step(path: str) -> None:
     """Trust the step function ``module:function`` in this process (every source may name it)."""
     _check_path(path)

@@ -77,6 +77,12 @@ def settle(d):
     assert d.worker.wait_idle(60)
 
 
+def trimmed(d):
+    """Settled, and the job thread has handed freed memory back to the OS (its idle trim has run)."""
+    settle(d)
+    wait_for(lambda: d.worker.idle_done, what="the job thread's idle trim")
+
+
 def rejected_with_snap_back(d, c, handle, value=None, raw=None, **updates):
     """Send a bad update; the control keeps its value, the sender gets it back, a message is kept."""
     before = handle.value
@@ -471,7 +477,10 @@ def test_five_tabs_two_hundred_changes_then_everything_works(dash):
     for system in ("vdp-literal", "vdp"):  # warm up: the first evaluation of each system fills caches
         clients[0].set(dash.gui_system, system)
         wait_for(lambda: dash.gui_system.value == system)
+        clients[0].set(dash.gui_lambda, 1.0)  # and a lambda the conditioned pair is bound at
+        wait_for(lambda: dash.gui_lambda.value == 1.0)
         settle(dash)
+    trimmed(dash)
     rss0 = resident_mb()
     big = "z" * 200_000  # an oversized invalid value, sent again and again
     last = {}
@@ -513,6 +522,7 @@ def test_five_tabs_two_hundred_changes_then_everything_works(dash):
     finally:
         for c in clients:
             c.close()
+    trimmed(dash)
     grown = resident_mb() - rss0
     assert grown < 50, f"RSS grew by {grown:.1f} MB"
 

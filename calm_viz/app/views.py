@@ -150,11 +150,11 @@ def save_command(path, system_spec: dict | None = None) -> str:
     runnable as printed: the path absolute and quoted for a shell."""
     import shlex
 
-    from ..systems import function_is_trusted
+    from ..steps import spec_is_trusted
     arg = shlex.quote(f"checkpoint:{Path(path).resolve()}")
     command = f"calm-viz evaluate --scheduler {arg} --estimator {arg}"
-    if system_spec and not function_is_trusted(system_spec):
-        command += " --scenario-file YOUR_SCENARIO_FILE"  # its step function is outside calm_viz
+    if system_spec and not spec_is_trusted(system_spec):
+        command += " --scenario-file YOUR_SCENARIO_FILE"  # its step function is not a trusted one
     return command
 
 

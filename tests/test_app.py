@@ -603,6 +603,10 @@ def test_training_warm_starts_from_the_current_pair(vdp_index):
     assert view.statuses[0].state == "training"
     progress, history = view.progress[-1]
     assert (progress.state, progress.done, progress.total) == ("finished", 5, 5) and len(history) == 5
+    # the status after training enables Train at once, before the new pair's evaluation gives its J_500
+    # (fails if the session waits for the evaluation: issue 20's Stop -> Train enabled took 0.46 s)
+    after = view.statuses[[s.state for s in view.statuses].index("training") + 1]
+    assert after.state != "training" and after.J is None and (after.source, after.name) == ("trained now", "run #1")
     # a pair on another system is not a warm start
     run(session, Train(Settings.preset("pendulum-2mode", budget="tiny")))
     assert fake.calls[-1].init is None and any("from scratch" in t for t in view.texts("info"))

@@ -119,10 +119,9 @@ def run_training(session: Session, task: Task, scenario: Scenario, budget: str, 
     else:
         level, text = "error", result.message or "training failed; kept the last good pair"
     session.view.show_message(text, level)
+    session.view.show_status(session.status(scenario, None))  # Train enabled at once; the J_500 follows
     if not superseded:
         session._evaluate(task, scenario, allow_cancel=False)
-    else:
-        session.view.show_status(session.status(scenario, None))
 
 
 # -------------------------------------------------------------------------------- conditioned runs

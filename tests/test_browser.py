@@ -556,9 +556,21 @@ def _lambda_fuzz(browser, dash, corpus: list[str], capfd) -> None:
     tally.assert_clean("lambda box", at_least=len(corpus))
 
 
+LAMBDA_QUICK = ["45", "1e-3", "4.5E2", " 12.5 ", "-0", "500", "１２", "1e9", "501", "1e400", "inf", "-1", "nan", "",
+                "abc", "1e", "0x10", "٤٥٠٠", "<script>alert(1)</script>", "7" * 1001]
+"""A corpus of each kind (in the slider's range, beyond it, not a number, too long) for the default
+suite; the whole :data:`LAMBDA_CORPUS` runs under ``slow``."""
+
+
 def test_lambda_box_fuzz_corpus(browser, pendulum, capfd):
     """The corpus typed into the real page: what is in the slider's range is applied, everything else
     is refused with a message, the slider's range never changes, and nothing prints a traceback."""
+    assert set(LAMBDA_QUICK) <= set(LAMBDA_CORPUS)
+    _lambda_fuzz(browser, pendulum, LAMBDA_QUICK, capfd)
+
+
+@pytest.mark.slow
+def test_lambda_box_fuzz_whole_corpus(browser, pendulum, capfd):
     _lambda_fuzz(browser, pendulum, LAMBDA_CORPUS, capfd)
 
 

@@ -8,6 +8,7 @@ min(J(offset + threshold), J(dedicated)); the interval is that of the paired dif
 
     python benchmarks/conditioned.py                       # every system, 1000 episodes
     python benchmarks/conditioned.py --only vdp-2mode --episodes 200 --rows
+    python benchmarks/conditioned.py --refine              # also refined at each setting (a second line per system)
 """
 
 from __future__ import annotations
@@ -34,6 +35,8 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--settings", type=int, default=HELDOUT_SETTINGS, help="held-out settings per system")
     ap.add_argument("--rows", action="store_true", help="print every setting")
+    ap.add_argument("--refine", action="store_true",
+                    help="also the pair refined at each setting (train_conditioned.refined_at), same episodes")
     args = ap.parse_args()
     torch.set_num_threads(1)
     print(f"| system | box | settings (held-out + dedicated) | worst ratio | median ratio | best ratio | "
@@ -47,7 +50,7 @@ def main() -> None:
             continue
         pair = pretrained.load_conditioned_entry(entry)
         t0 = time.perf_counter()
-        rows = check(pair, settings_for(entry, pair.box, args.settings), episodes=args.episodes)
+        rows = check(pair, settings_for(entry, pair.box, args.settings), episodes=args.episodes, refine=args.refine)
         sm = summary(rows)
         worst = max(rows, key=lambda r: r.ratio)
         held = sum(r.source == "held-out" for r in rows)
@@ -55,6 +58,13 @@ def main() -> None:
               f"{sm['ratio_median']:.4f} | {sm['ratio_best']:.4f} | lambda {worst.lam:.3g}, w "
               f"({', '.join(f'{v:.2f}' for v in worst.weights)}): {worst.diff_mean:+.1f} ± {worst.diff_ci95:.1f} | "
               f"{entry.get('train_seconds', float('nan')):.0f} | {time.perf_counter() - t0:.0f} |", flush=True)
+        if args.refine:
+            sr = summary(rows, refined=True)
+            w2 = max(rows, key=lambda r: r.ratio_refined)
+            kept = sum(r.kept == "refined" for r in rows)
+            print(f"| {preset}, refined at each setting ({kept}/{len(rows)} kept) | | | {sr['ratio_worst']:.4f} | "
+                  f"{sr['ratio_median']:.4f} | {sr['ratio_best']:.4f} | lambda {w2.lam:.3g}, w "
+                  f"({', '.join(f'{v:.2f}' for v in w2.weights)}) | | |", flush=True)
         details.append((preset, rows))
     if args.rows:
         for preset, rows in details:
@@ -62,8 +72,9 @@ def main() -> None:
                   f"diff to best (95%) |\n|---|---|---|---|---|---|---|---|---|")
             for r in rows:
                 ded = "" if r.J_dedicated is None else f"{r.J_dedicated:.1f}"
+                refined = "" if r.J_refined is None else f" refined ({r.kept} kept): {r.J_refined:.1f}, {r.ratio_refined:.4f}"
                 print(f"| {r.lam:.4g} | ({', '.join(f'{v:.3f}' for v in r.weights)}) | {r.source} | {r.expert} | "
-                      f"{r.J:.1f} | {r.J_offset:.1f} | {ded} | {r.ratio:.4f} | {r.diff_mean:+.1f} ± {r.diff_ci95:.1f} |")
+                      f"{r.J:.1f} | {r.J_offset:.1f} | {ded} | {r.ratio:.4f}{refined} | {r.diff_mean:+.1f} ± {r.diff_ci95:.1f} |")
 
 
 if __name__ == "__main__":

@@ -264,24 +264,27 @@ class ConditionedPair(nn.Module):
     def scenario_at(self, lam: float, weights) -> Scenario:
         return self.scenario.with_lam(float(lam)).with_weights([float(w) for w in weights])
 
-    def at(self, lam: float, weights, name: str | None = None) -> Pair:
-        """The ordinary pair this conditioned pair is at one setting (exactly: see the module docstring)."""
+    def at(self, lam: float, weights, name: str | None = None, *, expert: int | None = None,
+           tau_shift: float = 0.0, table: torch.Tensor | None = None) -> Pair:
+        """The ordinary pair this conditioned pair is at one setting (exactly: see the module docstring).
+        ``expert`` overrides the gate's choice, ``tau_shift`` moves the log threshold and ``table``
+        (AOI_CAP + 1, n) replaces the per-age offsets (whole offsets; :func:`calm_viz.train_conditioned.refined_at`)."""
         scenario = self.scenario_at(lam, weights)
         if name is not None:
             from dataclasses import replace
             scenario = replace(scenario, name=name)
         w = scenario.noise.weights
         with torch.no_grad():
-            ctx, expert = self.context(torch.tensor(scenario.lam), w)
+            ctx, expert = self.context(torch.tensor(scenario.lam), w, None if expert is None else torch.tensor(expert))
             n = self.dim
             sched = LearnedScheduler(n, self.hidden, self.layers, self.e_scale.clone())
             _bind_first(sched.net, self.sched_net, n, ctx)
-            sched.quad.copy_(self.quad(ctx, expert))
+            sched.quad.copy_(self.quad(ctx, expert, torch.tensor(float(tau_shift)) if tau_shift else None))
             est = ResidualEstimator(scenario.system, scenario.noise, self.hidden, self.layers, self.x_scale.clone(),
                                     self.inputs)
             n_in = est.net.linears[0].in_features
             _bind_first(est.net, self.est_net, n_in, ctx)
-            est.age_offset.copy_(self.table(ctx, expert, w))
+            est.age_offset.copy_(self.table(ctx, expert, w) if table is None else table - self.mean_offset(w))
             est.x_seen.copy_(self.x_seen)
         sched.eval()
         est.eval()

@@ -40,6 +40,10 @@ class Row:
     J_dedicated: float | None
     diff_mean: float
     diff_ci95: float
+    J_refined: float | None = None
+    """The pair refined at the setting (``check(refine=True)``), on the same episodes."""
+    kept: str | None = None
+    """``refined`` or ``plain``: which binding the refinement kept."""
 
     @property
     def reference(self) -> float:
@@ -49,6 +53,10 @@ class Row:
     def ratio(self) -> float:
         return self.J / self.reference
 
+    @property
+    def ratio_refined(self) -> float | None:
+        return None if self.J_refined is None else self.J_refined / self.reference
+
 
 def heldout_settings(box, count: int = HELDOUT_SETTINGS) -> list[tuple[float, tuple[float, ...]]]:
     lam, w = box.sample(count, make_generator(HELDOUT_SEED))
@@ -56,8 +64,11 @@ def heldout_settings(box, count: int = HELDOUT_SETTINGS) -> list[tuple[float, tu
 
 
 def check(pair, settings: list[tuple[float, tuple[float, ...], str, object]], *, episodes: int = 1000,
-          seed: int = 0) -> list[Row]:
-    """``settings``: (lambda, weights, source, dedicated pair or None). One row each."""
+          seed: int = 0, refine: bool = False) -> list[Row]:
+    """``settings``: (lambda, weights, source, dedicated pair or None). One row each. ``refine``: also
+    the pair refined at each setting (:func:`calm_viz.train_conditioned.refined_at`, on its own
+    episodes), evaluated on the same episodes as the plain binding."""
+    from .train_conditioned import refined_at
     rows = []
     for lam, weights, source, dedicated in settings:
         bound = pair.at(lam, weights)
@@ -74,12 +85,18 @@ def check(pair, settings: list[tuple[float, tuple[float, ...], str, object]], *,
             refs.append(ded)
         best = min(refs, key=lambda c: c.summary(lam)["cost_mean"])
         diff = ours.paired(lam, best)
+        J_refined = kept = None
+        if refine:
+            tuned = refined_at(pair, lam, weights)
+            J_refined = measure(s, tuned.scheduler, tuned.estimator, draws=draws)[0].summary(lam)["cost_mean"]
+            kept = tuned.meta["refined"]["kept"]
         rows.append(Row(lam, tuple(weights), source, bound.meta["expert"], ours.summary(lam)["cost_mean"],
-                        base.summary(lam)["cost_mean"], J_ded, diff["diff_mean"], diff["diff_ci95"]))
+                        base.summary(lam)["cost_mean"], J_ded, diff["diff_mean"], diff["diff_ci95"], J_refined, kept))
     return rows
 
 
-def summary(rows: list[Row]) -> dict:
-    ratios = np.array([r.ratio for r in rows])
+def summary(rows: list[Row], refined: bool = False) -> dict:
+    """Worst, median and best ratio over the rows (``refined``: of the refined pair's J)."""
+    ratios = np.array([r.ratio_refined if refined else r.ratio for r in rows])
     return {"settings": len(rows), "ratio_worst": float(ratios.max()), "ratio_median": float(np.median(ratios)),
             "ratio_best": float(ratios.min())}

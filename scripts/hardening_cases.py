@@ -77,7 +77,7 @@ def sweep_dir():
 def tiny_runs(n=1):
     from calm_viz import sweep
     small = {"pretrain_iters": 1, "ppo_iters": 1, "est_iters": 1, "n_envs": 8, "est_batch": 8, "horizon": 10,
-             "val_episodes": 8, "val_horizon": 20, "hidden": 4, "outer_iters": 0}
+             "val_episodes": 8, "val_horizon": 40, "hidden": 4, "outer_iters": 0}
     return sweep.expand_grid("pendulum-2mode", lam=[float(v) for v in range(1, n + 1)], overrides=small, eval_episodes=2)
 def finished_sweep(n=2):
     from calm_viz import sweep
@@ -215,7 +215,8 @@ def run_case(code_root: Path, case: tuple, timeout: float) -> tuple[str, str]:
     surface, name, expect, body = case
     with tempfile.TemporaryDirectory(prefix="calm-viz-case-") as tmp:
         script = Path(tmp) / "case.py"
-        script.write_text(PRELUDE + "\n" + textwrap.dedent(body) + "\n")
+        # the case under a main guard: a sweep's pool workers are spawned, and re-import the script
+        script.write_text(PRELUDE + "\nif __name__ == '__main__':\n" + textwrap.indent(textwrap.dedent(body), "    ") + "\n")
         env = {**os.environ, "PYTHONPATH": str(code_root)}
         try:
             proc = subprocess.run([sys.executable, str(script), tmp], capture_output=True, text=True, timeout=timeout,

@@ -206,6 +206,12 @@ def test_page_loads_offline_and_every_tab_renders(browser, pendulum):
                 assert page.plot_data(prefix), tab
             page.shot(f"tab-{tab.lower()}")
         assert "pretrained" in page.text() or "not trained for these settings" in page.text()
+        # a number beside every weight slider, showing its weight; lambda's is the "lambda =" box
+        for handle in pendulum.gui_weights[:2]:
+            box = page.number_box(handle)
+            assert box.is_visible() and float(box.input_value()) == pytest.approx(handle.value)
+        assert not page.number_box(pendulum.gui_lambda).is_visible()
+        assert page.text_box(pendulum.gui_lambda_text).input_value() == f"{pendulum.gui_lambda.value:g}"
         assert page.blocked == []  # nothing was fetched from outside (and it would have failed)
     finally:
         page.close()
@@ -575,6 +581,7 @@ def test_lambda_box_fuzz_whole_corpus(browser, pendulum, capfd):
 
 
 @pytest.mark.slow
+@pytest.mark.timeout(3600)  # 1,000 strings typed, about 0.6 s each
 def test_lambda_box_fuzz_generated(browser, pendulum, capfd):
     _lambda_fuzz(browser, pendulum, LAMBDA_CORPUS + _lambda_generated(1000 - len(LAMBDA_CORPUS)), capfd)
 def _heat(traces: list[dict]) -> dict:

@@ -340,3 +340,23 @@ def test_the_held_out_check_of_every_shipped_conditioned_pair(preset):
                  for e, ref in pretrained.dedicated_in(cond.box, pretrained.entry_scenario(entry))]
     sm = summary(check(cond, settings, episodes=1000))
     assert sm["ratio_worst"] <= 1.01 and sm["ratio_median"] <= 1.003, sm
+
+
+def test_refining_at_a_setting_fixes_a_threshold_the_networks_miss():
+    """At a held-out setting where the shipped pendulum-2mode pair's threshold is off (lambda 0.517,
+    weights (0.707, 0.293): 1.6% above offset + threshold fitted there, benchmarks/conditioned.py),
+    refining it there (``refined_at``: one probe round at that setting, kept only if better on other
+    episodes) is better on fresh episodes by a margin; deterministic in its seed. Fails if the refined
+    threshold or offsets are not used (mutation: ``tau_shift=0``, ``table=None`` in refined_at)."""
+    from calm_viz.train_conditioned import refined_at
+    _, cond = _shipped("pendulum-2mode")
+    lam, w = 0.517, (0.707, 0.293)
+    plain, tuned = cond.at(lam, w), refined_at(cond, lam, w)
+    assert tuned.meta["refined"]["kept"] == "refined", tuned.meta["refined"]
+    s = plain.scenario
+    fresh = draw(s, 200, 500, 0)
+    J = [measure(s, p.scheduler, p.estimator, draws=fresh)[0].summary(lam)["cost_mean"] for p in (plain, tuned)]
+    assert J[1] < 0.995 * J[0], J
+    again = refined_at(cond, lam, w)
+    assert torch.equal(again.scheduler.quad, tuned.scheduler.quad)
+    assert torch.equal(again.estimator.age_offset, tuned.estimator.age_offset)

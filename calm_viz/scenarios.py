@@ -140,6 +140,14 @@ class ScenarioCache:
         """The cached value for ``(scenario, *parts)``, computed by ``compute()`` on a miss."""
         return self.store.get((scenario.key(lam=self.lam), *parts), compute)
 
+    def peek(self, scenario: Scenario, parts: tuple):
+        """The cached value for ``(scenario, *parts)``, or None (nothing computed)."""
+        key = (scenario.key(lam=self.lam), *parts)
+        return self.store.get(key, lambda: None) if key in self.store else None
+
+    def put(self, scenario: Scenario, parts: tuple, value) -> None:
+        self.store.put((scenario.key(lam=self.lam), *parts), value)
+
     def __len__(self) -> int:
         return len(self.store)
 

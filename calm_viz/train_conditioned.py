@@ -294,17 +294,19 @@ TAU_PROBES = (-0.6, -0.4, -0.2, 0.0, 0.2, 0.4, 0.6)
 
 
 def probe(pair: ConditionedPair, scenario: Scenario, lam: torch.Tensor, weights: torch.Tensor, episodes: int,
-          generator: torch.Generator) -> Targets:
+          generator: torch.Generator, experts: list[int] | None = None) -> Targets:
     """One round of the closed form, amortised over the box: at B settings, every expert with its
     threshold moved by each of TAU_PROBES (common episodes within a setting, greedy, 500 steps). New
     targets: each expert's regret, the parabola vertex of J over the probes (log tau) and the offsets
-    refitted by least squares on its unshifted block (:func:`calm_viz.baselines.refit`)."""
-    B, S, P, E = len(lam), len(pair.experts), len(TAU_PROBES), episodes
+    refitted by least squares on its unshifted block (:func:`calm_viz.baselines.refit`). ``experts``:
+    only these (the targets' expert axis in that order)."""
+    chosen = list(range(len(pair.experts))) if experts is None else list(experts)
+    B, S, P, E = len(lam), len(chosen), len(TAU_PROBES), episodes
     per_setting = S * P
     draws = draw_settings(scenario, weights, E, EVAL_HORIZON, generator, repeat=per_setting)
     block_lam = lam.repeat_interleave(per_setting)
     block_w = weights.repeat_interleave(per_setting, dim=0)
-    block_expert = torch.arange(S).repeat_interleave(P).repeat(B)
+    block_expert = torch.tensor(chosen).repeat_interleave(P).repeat(B)
     block_shift = torch.tensor(TAU_PROBES, dtype=torch.float32).repeat(B * S)
     ep = lambda v: v.repeat_interleave(E, dim=0)  # noqa: E731
     with torch.inference_mode():
@@ -313,7 +315,7 @@ def probe(pair: ConditionedPair, scenario: Scenario, lam: torch.Tensor, weights:
         costs = Costs.of(record, B * per_setting)
         J = torch.as_tensor(costs.error + block_lam.numpy()[:, None] * costs.sent).mean(1).reshape(B, S, P)
         ctx, _ = pair.context(lam, weights)
-        log_tau = pair.log_tau(ctx)                                                 # (B, S)
+        log_tau = pair.log_tau(ctx)[:, chosen]                                      # (B, S)
         full = batch.estimator.table.reshape(B * per_setting, E, AOI_CAP + 1, -1)[:, 0] \
             + batch.estimator.offset.reshape(B * per_setting, E, -1)[:, 0, None, :]
         refitted = refit(scenario.system, record, full, B * per_setting).reshape(B, S, P, AOI_CAP + 1, -1)
@@ -340,24 +342,37 @@ evaluation seed: ``calm-viz evaluate`` and the held-out check use 0)."""
 
 
 def refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = REFINE_EPISODES,
-               select_episodes: int = SELECT_EPISODES, seed: int = REFINE_SEED) -> Pair:
+               select_episodes: int = SELECT_EPISODES, seed: int = REFINE_SEED,
+               stale: Callable[[], bool] | None = None) -> Pair | None:
     """The pair at one setting, refined there: one round of the closed form at that setting alone
     (:func:`probe`: every expert at 7 thresholds on ``episodes`` common episodes, the best expert, its
     parabola-vertex threshold and its offsets refitted by least squares), kept only if it beats the plain
     binding (:meth:`ConditionedPair.at`) on ``select_episodes`` other episodes. Deterministic in ``seed``;
-    about 30 short rollouts. ``meta['refined']`` says which was kept and both comparison J."""
+    about 30 short rollouts. ``meta['refined']`` says which was kept and both comparison J. One expert's
+    probe at a time (each on the same episodes), with ``stale()`` asked between them: None once it
+    says so (the dashboard's job thread stays responsive)."""
+    stale = stale or (lambda: False)
     w = [float(v) for v in weights]
     plain = pair.at(lam, w)
     s = plain.scenario
-    t = probe(pair, s, torch.tensor([float(lam)], dtype=torch.float64), torch.tensor([w], dtype=torch.float64),
-              episodes, make_generator(seed))
-    k = int(t.log_J[0].argmin())
+    lam_t, w_t = torch.tensor([float(lam)], dtype=torch.float64), torch.tensor([w], dtype=torch.float64)
+    probes = []
+    for k in range(len(pair.experts)):
+        if stale():
+            return None
+        probes.append(probe(pair, s, lam_t, w_t, episodes, make_generator(seed), experts=[k]))
+    k = int(torch.stack([t.log_J[0, 0] for t in probes]).argmin())
+    t = probes[k]
     with torch.no_grad():
         ctx, _ = pair.context(torch.tensor(float(lam)), torch.tensor(w, dtype=torch.float64), torch.tensor(k))
-        shift = float(t.log_tau[0, k] - pair.log_tau(ctx)[k])
-    tuned = pair.at(lam, w, expert=k, tau_shift=shift, table=t.tables[0, k])
+        shift = float(t.log_tau[0, 0] - pair.log_tau(ctx)[k])
+    tuned = pair.at(lam, w, expert=k, tau_shift=shift, table=t.tables[0, 0])
     sel = draw(s, select_episodes, EVAL_HORIZON, seed + 1)
-    J = [measure(s, p.scheduler, p.estimator, draws=sel)[0].summary(s.lam)["cost_mean"] for p in (plain, tuned)]
+    J = []
+    for p in (plain, tuned):
+        if stale():
+            return None
+        J.append(measure(s, p.scheduler, p.estimator, draws=sel)[0].summary(s.lam)["cost_mean"])
     best = tuned if J[1] < J[0] else plain
     best.meta["refined"] = {"kept": "refined" if best is tuned else "plain", "J_plain": J[0], "J_refined": J[1],
                             "expert": pair.experts[k], "tau_shift": shift, "episodes": episodes,

@@ -370,7 +370,7 @@ def test_inside_its_box_the_conditioned_pair_answers_at_once_unless_the_dedicate
     index = FakeIndex(conditioned_entries(tmp_path))
     cond = load_conditioned(index.entries[1]["checkpoint"])
     view, fake = RecordingView(), FakeTrain()
-    session = Session(view, pretrained=index, train_fn=fake, get_budget=budget, **FAST)
+    session = Session(view, pretrained=index, train_fn=fake, get_budget=budget, refine=False, **FAST)
     run(session, Evaluate(Settings.preset("pendulum-3mode", auto_train=True)))
     st = view.evaluations[-1].status
     assert (st.source, st.name, st.box, st.trained_for_settings) == ("pretrained", "pendulum-3mode", None, True)
@@ -1052,6 +1052,17 @@ def test_serve_cli_help_and_errors(capsys):
     assert exc.value.code == 2 and "--port must be an integer" in capsys.readouterr().err
 
 
+def test_serve_refines_conditioned_pairs_only_when_asked(monkeypatch):
+    """``--refine`` reaches the session (Session(refine=True)); without it the default setup binds only."""
+    import calm_viz.app.server as server_mod
+    from calm_viz.cli import main
+    seen = []
+    monkeypatch.setattr(server_mod, "serve", lambda *a, **kw: seen.append(kw.get("session_kw")))
+    assert main(["serve", "--port", "0"]) == 0 and main(["serve", "--port", "0", "--refine"]) == 0
+    assert seen == [None, {"refine": True}]
+    assert Session(RecordingView()).refine is False
+
+
 def test_serve_binds_localhost_and_serves_plotly_js_once_over_cacheable_http(capsys):
     """``serve``: 127.0.0.1 and the URL printed; the page gets plotly.js over HTTP (gzipped, cacheable,
     revalidated by ETag) instead of a 4.8 MB websocket message per tab, behind the Host policy."""
@@ -1124,3 +1135,39 @@ def test_the_landscape_title_reads_with_its_separators_when_its_lines_are_joined
     assert text == ("Landscape: CALM (tracking) · transmits on 50% of mode 1 (w 0.40), 100% of mode 2 (w 0.30), "
                     "0% of mode 3 (w 0.20), 100% of mode 4 (w 0.10) slice through mode 1's mean visited error")
     assert title.count("<br>") == 3  # the head, two modes a line, the note
+
+
+def test_a_conditioned_pair_is_refined_at_the_settings_once_their_full_stage_is_shown():
+    """Before the full stage, the session refines the shipped conditioned pair at the settings
+    (refined_at) and the full stage shows the refined pair where it beat the plain binding, labelled
+    "refined at these settings"; the quick stage showed the plain binding at once (lambda 0.517,
+    weights (0.707, 0.293): the plain binding is 1.6% above offset + threshold there; the refined one
+    is better on the same episodes). Coming back finds it refined at once. Opt-in (``calm-viz serve
+    --refine``). Fails without Session._refine (mutation: ``refine=False``)."""
+    from calm_viz.app.views import format_status
+    view = RecordingView()
+    session = Session(view, quick_episodes=16, full_episodes=64, full_delay=0.0, refine=True)
+    here = Settings("pendulum-2mode", "pendulum", 0.517, (0.707, 0.293))
+    run(session, Evaluate(here))
+    quick, full = view.evaluations[-2], view.evaluations[-1]
+    assert (quick.stage, quick.status.refined, full.stage, full.status.refined) == ("quick", False, "full", True)
+    assert "refined at these settings (box: lambda 0.5..450" in format_status(full.status)
+    s = get_scenario("pendulum-2mode", lam=0.517, weights=[0.707, 0.293])
+    J = [metrics.evaluate(s, p.scheduler, p.estimator, episodes=64, seed=0)["cost_mean"]
+         for p in (session._bound_pairs.peek(s, (session._covering(s)[0],)), session.current.pair)]
+    assert J[1] < 0.995 * J[0], J
+    pair = session.current.pair
+    assert pair.meta["refined"]["kept"] == "refined" and pair.scenario.matches(get_scenario("pendulum-2mode", lam=0.517, weights=[0.707, 0.293]))
+    run(session, Evaluate(replace(here, lam=2.0)))
+    run(session, Evaluate(here))  # back: the refined pair at once, nothing refined again
+    assert session.current.pair is pair and view.evaluations[-1].status.refined
+
+
+def test_refining_gives_up_when_a_newer_request_comes():
+    from calm_viz.train_conditioned import refined_at
+    from calm_viz import pretrained
+    entry = next(e for e in pretrained.load_index() if e["name"] == "pendulum-2mode-conditioned")
+    cond = pretrained.load_conditioned_entry(entry)
+    asked = []
+    assert refined_at(cond, 0.517, (0.707, 0.293), stale=lambda: asked.append(1) or len(asked) > 2) is None
+    assert len(asked) == 3  # between the experts' probes: given up at the third

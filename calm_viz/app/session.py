@@ -96,7 +96,7 @@ class Session:
     def __init__(self, view: View, *, pretrained=None, train_fn=None, get_budget=None, conditioned_fn=None,
                  quick_episodes: int = QUICK_EPISODES, full_episodes: int = FULL_EPISODES,
                  full_delay: float = FULL_DELAY_S, runs_dir=None, auto_budget: str = AUTO_BUDGET,
-                 prefetch_step: float = 0.0, sweep_dir=None):
+                 prefetch_step: float = 0.0, sweep_dir=None, refine: bool = False):
         self.view = view
         self.backend = pretrained if pretrained is not None else pretrained_module
         self._train_fn, self._get_budget = train_fn, get_budget
@@ -107,6 +107,8 @@ class Session:
         self.auto_budget, self.prefetch_step = auto_budget, prefetch_step
         self.sweep_dir = sweep_dir
         """A ``calm-viz sweep`` directory whose runs on the current mixture form an extra CALM front."""
+        self.refine = refine
+        """Refine a conditioned pair at the settings once their full stage is shown (:meth:`_refine`)."""
         self.settings: Settings | None = None
         """The last valid settings."""
         self.scenario: Scenario | None = None
@@ -117,6 +119,9 @@ class Session:
         """Loaded pretrained and sweep pairs (conditioned ones unbound), by entry."""
         self._bound_pairs = ScenarioCache(BOUND_PAIR_BYTES, max_items=BOUND_PAIRS, lam=True)
         self._standins = ScenarioCache(STANDIN_BYTES, max_items=STANDINS, lam=True)
+        self._refined = ScenarioCache(BOUND_PAIR_BYTES, max_items=BOUND_PAIRS, lam=True)
+        """Conditioned pairs refined at a setting (:func:`calm_viz.train_conditioned.refined_at`): the
+        refined binding, or the plain one where refining did not beat it (``meta['refined']`` says)."""
         self._extents: dict[tuple, tuple[float, float]] = {}
         self._index: tuple[float, list] | None = None
         self._land_key, self._land = None, None
@@ -213,8 +218,34 @@ class Session:
         return f"entry {entry.get('name')}|{entry.get('checkpoint')}", cond, str(entry.get("name")), SOURCE_CONDITIONED
 
     def _bound(self, key: str, cond, scenario: Scenario):
-        """The conditioned networks ``cond`` bound at the scenario's setting, cached (BOUND_PAIRS)."""
-        return self._bound_pairs.get(scenario, (key,), lambda: cond.at_scenario(scenario))
+        """The conditioned networks ``cond`` bound at the scenario's setting, cached (BOUND_PAIRS);
+        refined there if that has been done (:meth:`_refine`)."""
+        refined = self._refined.peek(scenario, (key,))
+        return refined if refined is not None else self._bound_pairs.get(scenario, (key,),
+                                                                          lambda: cond.at_scenario(scenario))
+
+    def _refine(self, task: Task, scenario: Scenario) -> bool:
+        """Refine the conditioned pair shown at these settings (about 1 s, one expert's probe at a time,
+        given up when a newer request comes: a slider being dragged never waits for it) and show it
+        if refining beat the plain binding. True if the pair shown changed."""
+        cur = self.current
+        if not self.refine or cur.box is None or cur.pair is None or "refined" in cur.pair.meta:
+            return False
+        covering = self._covering(scenario)
+        if covering is None:
+            return False
+        from ..train_conditioned import refined_at
+        key, cond, name, source = covering
+        pair = refined_at(cond, scenario.lam, scenario.noise.weights.tolist(), stale=task.stale)
+        if pair is None or task.stale():
+            return False
+        pair = replace(pair, scenario=replace(pair.scenario, name=scenario.name))
+        self._refined.put(scenario, (key,), pair)
+        if pair.meta["refined"]["kept"] != "refined":
+            self.current = replace(cur, pair=pair)
+            return False
+        self.current = Current(pair, source, name, box=cur.box)
+        return True
 
     def _use_conditioned(self, scenario: Scenario, exact: dict | None) -> bool:
         """Show the conditioned pair whose box holds the setting, bound there, unless the dedicated
@@ -402,7 +433,9 @@ class Session:
         return Status(cur.source, cur.name, state, scenario.summary(), scenario.lam,
                       trained_for_settings=pair is not None and pair.scenario.matches(scenario),
                       trained_for=pair.scenario.summary() if pair is not None else None,
-                      nearest=cur.nearest, box=cur.box, episodes=episodes, **numbers)
+                      nearest=cur.nearest, box=cur.box, episodes=episodes,
+                      refined=pair is not None and (pair.meta.get("refined") or {}).get("kept") == "refined",
+                      **numbers)
 
     def _stage_input(self, scenario: Scenario, full: bool) -> StageInput:
         entries = self._entries()
@@ -495,11 +528,14 @@ class Session:
 
     def _evaluate(self, task: Task, scenario: Scenario, *, allow_cancel: bool = True) -> bool:
         """Quick stage, sent at once; then, after ``full_delay`` without a newer request, the full
-        stage. True if both were sent."""
+        stage (of a conditioned pair refined at the settings first: :meth:`_refine`). True if both
+        were sent."""
         if self._stage(task, scenario, "quick", lambda: False) is None:
             return False
         if allow_cancel and not task.settle(self.full_delay):
             return False
+        if allow_cancel and (self._refine(task, scenario) or True) and task.stale():
+            return False  # a conditioned pair was being refined (the full stage shows the refined one)
         return self._stage(task, scenario, "full", task.stale if allow_cancel else (lambda: False)) is not None
 
     def _prefetch(self, scenario: Scenario, stale) -> None:

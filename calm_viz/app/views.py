@@ -82,7 +82,8 @@ def format_status(status: Status) -> str:
     elif status.box is not None:
         who = f"conditioned `{status.name}`" if status.source == SOURCE_CONDITIONED else \
             f"conditioned, trained now ({status.name})"
-        lines.append(f"**pair**: {who}, bound at these settings (box: {status.box})")
+        how = "refined at these settings" if status.refined else "bound at these settings"
+        lines.append(f"**pair**: {who}, {how} (box: {status.box})")
     else:
         who = f"pretrained `{status.name}`" if status.source == SOURCE_PRETRAINED else f"trained now ({status.name})"
         if status.trained_for_settings:

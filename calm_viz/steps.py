@@ -55,8 +55,14 @@ def trusted_steps() -> frozenset[str]:
 
 def spec_is_trusted(spec) -> bool:
     """Whether a system definition loads without a scenario file to vouch for it: linear, or a step
-    function in :func:`trusted_steps`."""
-    return not isinstance(spec, dict) or spec.get("kind") != "nonlinear" or spec.get("function") in trusted_steps()
+    function that passes :func:`check_trusted`."""
+    if not isinstance(spec, dict) or spec.get("kind") != "nonlinear":
+        return True
+    try:
+        check_trusted(spec.get("function"))
+    except SystemError_:
+        return False
+    return True
 
 
 def trust_step(path: str) -> None:

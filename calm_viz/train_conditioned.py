@@ -342,18 +342,19 @@ evaluation seed: ``calm-viz evaluate`` and the held-out check use 0)."""
 
 
 def refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = REFINE_EPISODES,
-               select_episodes: int = SELECT_EPISODES, seed: int = REFINE_SEED,
+               select_episodes: int = SELECT_EPISODES, seed: int = REFINE_SEED, name: str | None = None,
                stale: Callable[[], bool] | None = None) -> Pair | None:
     """The pair at one setting, refined there: one round of the closed form at that setting alone
     (:func:`probe`: every expert at 7 thresholds on ``episodes`` common episodes, the best expert, its
     parabola-vertex threshold and its offsets refitted by least squares), kept only if it beats the plain
-    binding (:meth:`ConditionedPair.at`) on ``select_episodes`` other episodes. Deterministic in ``seed``;
+    binding (:meth:`ConditionedPair.at`, its scenario named ``name``) on ``select_episodes`` other
+    episodes. Deterministic in ``seed``;
     about 30 short rollouts. ``meta['refined']`` says which was kept and both comparison J. One expert's
     probe at a time (each on the same episodes), with ``stale()`` asked between them: None once it
     says so (the dashboard's job thread stays responsive)."""
     stale = stale or (lambda: False)
     w = [float(v) for v in weights]
-    plain = pair.at(lam, w)
+    plain = pair.at(lam, w, name=name)
     s = plain.scenario
     lam_t, w_t = torch.tensor([float(lam)], dtype=torch.float64), torch.tensor([w], dtype=torch.float64)
     probes = []
@@ -366,7 +367,7 @@ def refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = RE
     with torch.no_grad():
         ctx, _ = pair.context(torch.tensor(float(lam)), torch.tensor(w, dtype=torch.float64), torch.tensor(k))
         shift = float(t.log_tau[0, 0] - pair.log_tau(ctx)[k])
-    tuned = pair.at(lam, w, expert=k, tau_shift=shift, table=t.tables[0, 0])
+    tuned = pair.at(lam, w, name=name, expert=k, tau_shift=shift, table=t.tables[0, 0])
     sel = draw(s, select_episodes, EVAL_HORIZON, seed + 1)
     J = []
     for p in (plain, tuned):

@@ -1171,3 +1171,16 @@ def test_refining_gives_up_when_a_newer_request_comes():
     asked = []
     assert refined_at(cond, 0.517, (0.707, 0.293), stale=lambda: asked.append(1) or len(asked) > 2) is None
     assert len(asked) == 3  # between the experts' probes: given up at the third
+
+
+def test_the_save_command_asks_for_the_scenario_file_only_of_an_untrusted_step(tmp_path):
+    """A saved run of a scenario file whose step is not a trusted one (steps.check_trusted) loads only
+    with that file: the printed command says so; a linear system or a shipped step needs nothing more.
+    Fails if the trust check is skipped (mutation: spec_is_trusted always True)."""
+    from calm_viz.app.views import save_command
+    from calm_viz.steps import STEP_FUNCTIONS
+    path = tmp_path / "run1.safetensors"
+    shipped = sorted(STEP_FUNCTIONS)[0]
+    assert save_command(path, {"kind": "nonlinear", "function": "mine:step"}).endswith("--scenario-file YOUR_SCENARIO_FILE")
+    for spec in ({"kind": "nonlinear", "function": shipped}, {"kind": "linear", "A": [[0.5]]}, None):
+        assert "--scenario-file" not in save_command(path, spec)

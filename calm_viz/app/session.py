@@ -236,10 +236,9 @@ class Session:
             return False
         from ..train_conditioned import refined_at
         key, cond, name, source = covering
-        pair = refined_at(cond, scenario.lam, scenario.noise.weights.tolist(), stale=task.stale)
+        pair = refined_at(cond, scenario.lam, scenario.noise.weights.tolist(), name=scenario.name, stale=task.stale)
         if pair is None or task.stale():
             return False
-        pair = replace(pair, scenario=replace(pair.scenario, name=scenario.name))
         self._refined.put(scenario, (key,), pair)
         if pair.meta["refined"]["kept"] != "refined":
             self.current = replace(cur, pair=pair)
@@ -534,8 +533,10 @@ class Session:
             return False
         if allow_cancel and not task.settle(self.full_delay):
             return False
-        if allow_cancel and (self._refine(task, scenario) or True) and task.stale():
-            return False  # a conditioned pair was being refined (the full stage shows the refined one)
+        if allow_cancel:
+            self._refine(task, scenario)  # a conditioned pair refined first: the full stage shows it
+            if task.stale():
+                return False
         return self._stage(task, scenario, "full", task.stale if allow_cancel else (lambda: False)) is not None
 
     def _prefetch(self, scenario: Scenario, stale) -> None:

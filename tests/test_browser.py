@@ -668,6 +668,8 @@ def test_save_downloads_at_once_and_prints_a_command_that_runs_as_printed(browse
     as printed from another folder, evaluates the run at its own settings; the HTML export downloads too."""
     from types import SimpleNamespace
 
+    from playwright.sync_api import expect
+
     from calm_viz.checkpoint import new_pair
     from calm_viz.policies import Pair
 
@@ -685,10 +687,17 @@ def test_save_downloads_at_once_and_prints_a_command_that_runs_as_printed(browse
         page.page.get_by_role("button", name="Train", exact=True).click()
         wait_for(lambda: len(dash.session.runs.all()) == 1, what="the run")
         page.settled()
-        page.page.get_by_text("Runs of this session").click()
-        with page.page.expect_download(timeout=30000) as download:
-            page.page.get_by_role("button", name="Save run", exact=True).click()
-        assert download.value.suggested_filename.endswith(".safetensors")
+        save = page.page.get_by_role("button", name="Save run", exact=True)
+        if not save.is_visible():
+            page.page.get_by_text("Runs of this session").click()
+        expect(save).to_be_enabled(timeout=30000)  # the browser has the run: the click saves it
+        wait_for(lambda: str(dash.gui_run.value).startswith("#"), what="the run in the Runs dropdown")
+        try:
+            with page.page.expect_download(timeout=30000) as download:
+                save.click()
+            assert download.value.suggested_filename.endswith(".safetensors")
+        except Exception as exc:  # say what the dashboard answered instead
+            raise AssertionError(f"no download: {exc}; the dashboard said {list(dash.messages)[-5:]}") from exc
         wait_for(lambda: dash.last_save_command is not None, what="the save")
         command = dash.last_save_command
         page.wait_text(f"evaluate it with: {command}", timeout=30000)  # the message shows it as it runs

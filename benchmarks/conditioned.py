@@ -36,7 +36,7 @@ def main() -> None:
     ap.add_argument("--settings", type=int, default=HELDOUT_SETTINGS, help="held-out settings per system")
     ap.add_argument("--rows", action="store_true", help="print every setting")
     ap.add_argument("--refine", action="store_true",
-                    help="also the pair refined at each setting (train_conditioned.refined_at), same episodes")
+                    help="also the pair refined at each setting (refine.refined_at), same episodes")
     args = ap.parse_args()
     torch.set_num_threads(1)
     print(f"| system | box | settings (held-out + dedicated) | worst ratio | median ratio | best ratio | "

@@ -268,7 +268,7 @@ class ConditionedPair(nn.Module):
            tau_shift: float = 0.0, table: torch.Tensor | None = None) -> Pair:
         """The ordinary pair this conditioned pair is at one setting (exactly: see the module docstring).
         ``expert`` overrides the gate's choice, ``tau_shift`` moves the log threshold and ``table``
-        (AOI_CAP + 1, n) replaces the per-age offsets (whole offsets; :func:`calm_viz.train_conditioned.refined_at`)."""
+        (AOI_CAP + 1, n) replaces the per-age offsets (whole offsets; :func:`calm_viz.refine.refined_at`)."""
         scenario = self.scenario_at(lam, weights)
         if name is not None:
             from dataclasses import replace
@@ -328,13 +328,16 @@ class Batch:
     """A conditioned pair over N episodes, each with its own setting: ``.scheduler`` and
     ``.estimator`` follow the rollout's protocols (differentiable, for PPO and the estimator's
     gradient steps); ``ctx`` (N, n_ctx) and ``lam`` (N,) per episode. ``expert`` (N,) overrides the
-    gate and ``tau_shift`` (N,) moves each episode's log threshold (the box refinement's probes)."""
+    gate and ``tau_shift`` (N,) moves each episode's log threshold (the box refinement's probes);
+    ``tables`` (N, AOI_CAP + 1, n) replaces each episode's per-age offsets beyond ``G E_c[w]``
+    (:func:`calm_viz.refine.refined_at`'s candidates)."""
 
     def __init__(self, pair: ConditionedPair, lam: torch.Tensor, weights: torch.Tensor,
-                 expert: torch.Tensor | None = None, tau_shift: torch.Tensor | None = None):
+                 expert: torch.Tensor | None = None, tau_shift: torch.Tensor | None = None,
+                 tables: torch.Tensor | None = None):
         self.pair, self.lam, self.weights = pair, lam.double(), weights.double()
         self.ctx, self.expert = pair.context(self.lam, self.weights, expert)
-        self.tau_shift = tau_shift
+        self.tau_shift, self.tables = tau_shift, tables
         self.scheduler = _BatchScheduler(self)
         self.estimator = _BatchEstimator(self)
 
@@ -370,7 +373,7 @@ class _BatchEstimator:
     def refresh(self) -> None:
         """Recompute the per-episode tables (after a parameter update)."""
         p = self.b.pair
-        self.table = p.table(self.b.ctx, self.b.expert, self.b.weights)  # (N, A, n)
+        self.table = p.table(self.b.ctx, self.b.expert, self.b.weights) if self.b.tables is None else self.b.tables
 
     def __call__(self, xhat, aoi):
         p = self.b.pair

@@ -66,9 +66,9 @@ def heldout_settings(box, count: int = HELDOUT_SETTINGS) -> list[tuple[float, tu
 def check(pair, settings: list[tuple[float, tuple[float, ...], str, object]], *, episodes: int = 1000,
           seed: int = 0, refine: bool = False) -> list[Row]:
     """``settings``: (lambda, weights, source, dedicated pair or None). One row each. ``refine``: also
-    the pair refined at each setting (:func:`calm_viz.train_conditioned.refined_at`, on its own
+    the pair refined at each setting (:func:`calm_viz.refine.refined_at`, on its own
     episodes), evaluated on the same episodes as the plain binding."""
-    from .train_conditioned import refined_at
+    from .refine import refined_at
     rows = []
     for lam, weights, source, dedicated in settings:
         bound = pair.at(lam, weights)

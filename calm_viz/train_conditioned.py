@@ -332,57 +332,6 @@ def probe(pair: ConditionedPair, scenario: Scenario, lam: torch.Tensor, weights:
                    refitted[:, :, centre].float(), share)
 
 
-REFINE_EPISODES = 32
-"""Episodes per expert and threshold probe when a pair is refined at one setting (:func:`refined_at`)."""
-SELECT_EPISODES = 64
-"""Episodes on which the refined and the plain binding are compared (other episodes than the probe's)."""
-REFINE_SEED = 5_000_011
-"""Seed of the refinement's probe episodes; the comparison's is REFINE_SEED + 1 (neither is an
-evaluation seed: ``calm-viz evaluate`` and the held-out check use 0)."""
-
-
-def refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = REFINE_EPISODES,
-               select_episodes: int = SELECT_EPISODES, seed: int = REFINE_SEED, name: str | None = None,
-               stale: Callable[[], bool] | None = None) -> Pair | None:
-    """The pair at one setting, refined there: one round of the closed form at that setting alone
-    (:func:`probe`: every expert at 7 thresholds on ``episodes`` common episodes, the best expert, its
-    parabola-vertex threshold and its offsets refitted by least squares), kept only if it beats the plain
-    binding (:meth:`ConditionedPair.at`, its scenario named ``name``) on ``select_episodes`` other
-    episodes. Deterministic in ``seed``;
-    about 30 short rollouts. ``meta['refined']`` says which was kept and both comparison J. One expert's
-    probe at a time (each on the same episodes), with ``stale()`` asked between them: None once it
-    says so (the dashboard's job thread stays responsive)."""
-    stale = stale or (lambda: False)
-    w = [float(v) for v in weights]
-    plain = pair.at(lam, w, name=name)
-    s = plain.scenario
-    lam_t, w_t = torch.tensor([float(lam)], dtype=torch.float64), torch.tensor([w], dtype=torch.float64)
-    probes = []
-    for k in range(len(pair.experts)):
-        if stale():
-            return None
-        probes.append(probe(pair, s, lam_t, w_t, episodes, make_generator(seed), experts=[k]))
-    k = int(torch.stack([t.log_J[0, 0] for t in probes]).argmin())
-    t = probes[k]
-    with torch.no_grad():
-        ctx, _ = pair.context(torch.tensor(float(lam)), torch.tensor(w, dtype=torch.float64), torch.tensor(k))
-        shift = float(t.log_tau[0, 0] - pair.log_tau(ctx)[k])
-    tuned = pair.at(lam, w, name=name, expert=k, tau_shift=shift, table=t.tables[0, 0])
-    sel = draw(s, select_episodes, EVAL_HORIZON, seed + 1)
-    J = []
-    for p in (plain, tuned):
-        if stale():
-            return None
-        J.append(measure(s, p.scheduler, p.estimator, draws=sel)[0].summary(s.lam)["cost_mean"])
-    best = tuned if J[1] < J[0] else plain
-    best.meta["refined"] = {"kept": "refined" if best is tuned else "plain", "J_plain": J[0], "J_refined": J[1],
-                            "expert": pair.experts[k], "tau_shift": shift, "episodes": episodes,
-                            "select_episodes": select_episodes, "seed": seed}
-    if best is tuned:
-        best.meta["expert"] = pair.experts[k]
-    return best
-
-
 def _vertex(J: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
     """Per row of J (..., P) on the uniform grid x (P,): the vertex of the parabola through the best
     point and its neighbours (the best point itself at the ends or where the curve is not convex)."""

@@ -1164,13 +1164,13 @@ def test_a_conditioned_pair_is_refined_at_the_settings_once_their_full_stage_is_
 
 
 def test_refining_gives_up_when_a_newer_request_comes():
-    from calm_viz.train_conditioned import refined_at
+    from calm_viz.refine import refined_at
     from calm_viz import pretrained
     entry = next(e for e in pretrained.load_index() if e["name"] == "pendulum-2mode-conditioned")
     cond = pretrained.load_conditioned_entry(entry)
     asked = []
-    assert refined_at(cond, 0.517, (0.707, 0.293), stale=lambda: asked.append(1) or len(asked) > 2) is None
-    assert len(asked) == 3  # between the experts' probes: given up at the third
+    assert refined_at(cond, 0.517, (0.707, 0.293), stale=lambda: asked.append(1) or len(asked) > 100) is None
+    assert len(asked) == 101  # asked at every step of the first rollout (500 steps): given up at once
 
 
 def test_the_save_command_asks_for_the_scenario_file_only_of_an_untrusted_step(tmp_path):

@@ -345,10 +345,11 @@ def test_the_held_out_check_of_every_shipped_conditioned_pair(preset):
 def test_refining_at_a_setting_fixes_a_threshold_the_networks_miss():
     """At a held-out setting where the shipped pendulum-2mode pair's threshold is off (lambda 0.517,
     weights (0.707, 0.293): 1.6% above offset + threshold fitted there, benchmarks/conditioned.py),
-    refining it there (``refined_at``: one probe round at that setting, kept only if better on other
-    episodes) is better on fresh episodes by a margin; deterministic in its seed. Fails if the refined
-    threshold or offsets are not used (mutation: ``tau_shift=0``, ``table=None`` in refined_at)."""
-    from calm_viz.train_conditioned import refined_at
+    refining it there (``refined_at``: rounds of threshold probes and least-squares steps at that
+    setting, kept only if better on other episodes) is better on fresh episodes by a margin;
+    deterministic in its seed. Fails if the refined threshold or offsets are not used (mutation:
+    ``tau_shift=0``, ``table=None`` in refined_at)."""
+    from calm_viz.refine import refined_at
     _, cond = _shipped("pendulum-2mode")
     lam, w = 0.517, (0.707, 0.293)
     plain, tuned = cond.at(lam, w), refined_at(cond, lam, w)
@@ -360,3 +361,24 @@ def test_refining_at_a_setting_fixes_a_threshold_the_networks_miss():
     again = refined_at(cond, lam, w)
     assert torch.equal(again.scheduler.quad, tuned.scheduler.quad)
     assert torch.equal(again.estimator.age_offset, tuned.estimator.age_offset)
+
+
+def test_refining_reaches_the_closed_form_where_the_heads_start_in_the_wrong_basin():
+    """pendulum-3mode at lambda 113, weights (0.555, 0.167, 0.277) (a held-out setting): the plain
+    binding is 6% above offset + threshold fitted there, and refining from the heads' offsets alone
+    stalls 2-3% above it ("silence means mode 2" at half the threshold). The cold candidates (each
+    expert's starting offset at every age, as the closed form starts) and four rounds reach it: within
+    1% on 200 fresh episodes. Fails with warm candidates only (mutation: no cold ones in _candidates)
+    or one round (``rounds=1``: 4% above)."""
+    from calm_viz.baselines import offset_threshold
+    from calm_viz.refine import refined_at
+    _, cond = _shipped("pendulum-3mode")
+    lam, w = 113.0, (0.5553, 0.1673, 0.2774)
+    w = tuple(v / sum(w) for v in w)
+    tuned = refined_at(cond, lam, w)
+    s = tuned.scenario
+    fresh = draw(s, 200, 500, 0)
+    J = lambda p: measure(s, p.scheduler, p.estimator, draws=fresh)[0].summary(lam)["cost_mean"]  # noqa: E731
+    ref, plain = J(offset_threshold(s)), J(cond.at(lam, w))
+    assert plain > 1.03 * ref, (plain, ref)  # the setting is still one the heads miss
+    assert J(tuned) < 1.01 * ref, (J(tuned), ref, tuned.meta["refined"])

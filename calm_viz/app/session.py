@@ -108,7 +108,8 @@ class Session:
         self.sweep_dir = sweep_dir
         """A ``calm-viz sweep`` directory whose runs on the current mixture form an extra CALM front."""
         self.refine = refine
-        """Refine a conditioned pair at the settings once their full stage is shown (:meth:`_refine`)."""
+        """Refine a conditioned pair at the settings before their full stage (:meth:`_refine`). Off for
+        a Session made in Python; the dashboard (``calm-viz serve``) turns it on unless ``--no-refine``."""
         self.settings: Settings | None = None
         """The last valid settings."""
         self.scenario: Scenario | None = None
@@ -120,7 +121,7 @@ class Session:
         self._bound_pairs = ScenarioCache(BOUND_PAIR_BYTES, max_items=BOUND_PAIRS, lam=True)
         self._standins = ScenarioCache(STANDIN_BYTES, max_items=STANDINS, lam=True)
         self._refined = ScenarioCache(BOUND_PAIR_BYTES, max_items=BOUND_PAIRS, lam=True)
-        """Conditioned pairs refined at a setting (:func:`calm_viz.train_conditioned.refined_at`): the
+        """Conditioned pairs refined at a setting (:func:`calm_viz.refine.refined_at`): the
         refined binding, or the plain one where refining did not beat it (``meta['refined']`` says)."""
         self._extents: dict[tuple, tuple[float, float]] = {}
         self._index: tuple[float, list] | None = None
@@ -225,16 +226,16 @@ class Session:
                                                                           lambda: cond.at_scenario(scenario))
 
     def _refine(self, task: Task, scenario: Scenario) -> bool:
-        """Refine the conditioned pair shown at these settings (about 1 s, one expert's probe at a time,
-        given up when a newer request comes: a slider being dragged never waits for it) and show it
-        if refining beat the plain binding. True if the pair shown changed."""
+        """Refine the conditioned pair shown at these settings (about 3 s; given up within a rollout
+        step when a newer request comes: a slider being dragged never waits for it) and show it if
+        refining beat the plain binding. True if the pair shown changed."""
         cur = self.current
         if not self.refine or cur.box is None or cur.pair is None or "refined" in cur.pair.meta:
             return False
         covering = self._covering(scenario)
         if covering is None:
             return False
-        from ..train_conditioned import refined_at
+        from ..refine import refined_at
         key, cond, name, source = covering
         pair = refined_at(cond, scenario.lam, scenario.noise.weights.tolist(), name=scenario.name, stale=task.stale)
         if pair is None or task.stale():

@@ -382,3 +382,24 @@ def test_refining_reaches_the_closed_form_where_the_heads_start_in_the_wrong_bas
     ref, plain = J(offset_threshold(s)), J(cond.at(lam, w))
     assert plain > 1.03 * ref, (plain, ref)  # the setting is still one the heads miss
     assert J(tuned) < 1.01 * ref, (J(tuned), ref, tuned.meta["refined"])
+
+
+def test_refining_moves_only_the_threshold_where_the_networks_shaped_the_answer():
+    """pendulum-2mode at lambda 45, weights (0.9, 0.1), the setting of a shipped dedicated pair that
+    CALM trained there and that was distilled into the conditioned pair: the plain binding is 1% above
+    that pair, and a least-squares step on its offsets makes it worse (it undoes what the networks
+    learned through whole rollouts). The threshold candidate (the plain binding with only its
+    threshold moved) brings it within 0.6% of the dedicated pair on 200 fresh episodes. Fails without
+    that candidate (mutation: ``fit_table=True`` for it, or left out of ``alive``)."""
+    from calm_viz.refine import refined_at
+    _, cond = _shipped("pendulum-2mode")
+    lam, w = 45.0, (0.9, 0.1)
+    tuned = refined_at(cond, lam, w)
+    s = tuned.scenario
+    fresh = draw(s, 200, 500, 0)
+    J = lambda p: measure(s, p.scheduler, p.estimator, draws=fresh)[0].summary(lam)["cost_mean"]  # noqa: E731
+    dedicated = pretrained.load_entry(next(e for e in pretrained.load_index() if e["name"] == "pendulum-2mode-w0.9"))
+    ref, plain = J(dedicated), J(cond.at(lam, w))
+    assert plain > 1.007 * ref, (plain, ref)  # the binding the heads give is still 1% off here
+    assert tuned.meta["refined"].get("start") == "threshold", tuned.meta["refined"]
+    assert J(tuned) < 1.006 * ref, (J(tuned), ref, tuned.meta["refined"])

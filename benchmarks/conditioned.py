@@ -9,6 +9,7 @@ min(J(offset + threshold), J(dedicated)); the interval is that of the paired dif
     python benchmarks/conditioned.py                       # every system, 1000 episodes
     python benchmarks/conditioned.py --only vdp-2mode --episodes 200 --rows
     python benchmarks/conditioned.py --refine              # also refined at each setting (a second line per system)
+    python benchmarks/conditioned.py --refine --second   # the second held-out set (heldout.SECOND_HELDOUT_SEED)
 """
 
 from __future__ import annotations
@@ -19,12 +20,12 @@ import time
 import torch
 
 from calm_viz import pretrained
-from calm_viz.heldout import HELDOUT_SETTINGS, check, heldout_settings, summary
+from calm_viz.heldout import HELDOUT_SEED, HELDOUT_SETTINGS, SECOND_HELDOUT_SEED, check, heldout_settings, summary
 
 
-def settings_for(entry: dict, box, count: int) -> list:
-    out = [(lam, w, "held-out", None) for lam, w in heldout_settings(box, count)]
-    for ded, ref in pretrained.dedicated_in(box, pretrained.entry_scenario(entry)):
+def settings_for(entry: dict, box, count: int, seed: int = HELDOUT_SEED, dedicated: bool = True) -> list:
+    out = [(lam, w, "held-out", None) for lam, w in heldout_settings(box, count, seed)]
+    for ded, ref in pretrained.dedicated_in(box, pretrained.entry_scenario(entry)) if dedicated else ():
         out.append((ref.lam, tuple(ref.noise.weights.tolist()), ded["name"], pretrained.load_entry(ded)))
     return out
 
@@ -35,9 +36,16 @@ def main() -> None:
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--settings", type=int, default=HELDOUT_SETTINGS, help="held-out settings per system")
     ap.add_argument("--rows", action="store_true", help="print every setting")
+    ap.add_argument("--settings-seed", type=int, default=HELDOUT_SEED,
+                    help=f"seed of the held-out settings (default {HELDOUT_SEED}, heldout.HELDOUT_SEED)")
+    ap.add_argument("--no-dedicated", action="store_true", help="held-out settings only")
+    ap.add_argument("--second", action="store_true",
+                    help=f"the second held-out set: --settings-seed {SECOND_HELDOUT_SEED} --no-dedicated")
     ap.add_argument("--refine", action="store_true",
                     help="also the pair refined at each setting (refine.refined_at), same episodes")
     args = ap.parse_args()
+    if args.second:
+        args.settings_seed, args.no_dedicated = SECOND_HELDOUT_SEED, True
     torch.set_num_threads(1)
     print(f"| system | box | settings (held-out + dedicated) | worst ratio | median ratio | best ratio | "
           f"worst setting | train s | check s |")
@@ -50,7 +58,8 @@ def main() -> None:
             continue
         pair = pretrained.load_conditioned_entry(entry)
         t0 = time.perf_counter()
-        rows = check(pair, settings_for(entry, pair.box, args.settings), episodes=args.episodes, refine=args.refine)
+        rows = check(pair, settings_for(entry, pair.box, args.settings, args.settings_seed, not args.no_dedicated),
+                     episodes=args.episodes, refine=args.refine)
         sm = summary(rows)
         worst = max(rows, key=lambda r: r.ratio)
         held = sum(r.source == "held-out" for r in rows)

@@ -265,10 +265,12 @@ class ConditionedPair(nn.Module):
         return self.scenario.with_lam(float(lam)).with_weights([float(w) for w in weights])
 
     def at(self, lam: float, weights, name: str | None = None, *, expert: int | None = None,
-           tau_shift: float = 0.0, table: torch.Tensor | None = None) -> Pair:
+           tau_shift: float = 0.0, table: torch.Tensor | None = None, nets: bool = True) -> Pair:
         """The ordinary pair this conditioned pair is at one setting (exactly: see the module docstring).
         ``expert`` overrides the gate's choice, ``tau_shift`` moves the log threshold and ``table``
-        (AOI_CAP + 1, n) replaces the per-age offsets (whole offsets; :func:`calm_viz.refine.refined_at`)."""
+        (AOI_CAP + 1, n) replaces the per-age offsets (whole offsets; :func:`calm_viz.refine.refined_at`);
+        ``nets=False`` switches the scheduler's and the estimator's networks off (their last layers zeroed:
+        the expert's threshold and offsets alone, the closed form's structure)."""
         scenario = self.scenario_at(lam, weights)
         if name is not None:
             from dataclasses import replace
@@ -286,6 +288,10 @@ class ConditionedPair(nn.Module):
             _bind_first(est.net, self.est_net, n_in, ctx)
             est.age_offset.copy_(self.table(ctx, expert, w) if table is None else table - self.mean_offset(w))
             est.x_seen.copy_(self.x_seen)
+            if not nets:
+                for last in (sched.net.linears[-1], est.net.linears[-1]):
+                    last.weight.zero_()
+                    last.bias.zero_()
         sched.eval()
         est.eval()
         own = {k: v for k, v in getattr(self, "meta", {}).items() if k != "history"}
@@ -329,15 +335,16 @@ class Batch:
     ``.estimator`` follow the rollout's protocols (differentiable, for PPO and the estimator's
     gradient steps); ``ctx`` (N, n_ctx) and ``lam`` (N,) per episode. ``expert`` (N,) overrides the
     gate and ``tau_shift`` (N,) moves each episode's log threshold (the box refinement's probes);
-    ``tables`` (N, AOI_CAP + 1, n) replaces each episode's per-age offsets beyond ``G E_c[w]``
-    (:func:`calm_viz.refine.refined_at`'s candidates)."""
+    ``tables`` (N, AOI_CAP + 1, n) replaces each episode's per-age offsets beyond ``G E_c[w]`` and
+    ``nets`` (N,) scales both networks' outputs (0: off, as ``at(nets=False)``;
+    :func:`calm_viz.refine.refined_at`'s candidates)."""
 
     def __init__(self, pair: ConditionedPair, lam: torch.Tensor, weights: torch.Tensor,
                  expert: torch.Tensor | None = None, tau_shift: torch.Tensor | None = None,
-                 tables: torch.Tensor | None = None):
+                 tables: torch.Tensor | None = None, nets: torch.Tensor | None = None):
         self.pair, self.lam, self.weights = pair, lam.double(), weights.double()
         self.ctx, self.expert = pair.context(self.lam, self.weights, expert)
-        self.tau_shift, self.tables = tau_shift, tables
+        self.tau_shift, self.tables, self.nets = tau_shift, tables, nets
         self.scheduler = _BatchScheduler(self)
         self.estimator = _BatchEstimator(self)
 
@@ -348,6 +355,8 @@ class Batch:
         ctx = pick(self.ctx)
         quad = p.quad(ctx, pick(self.expert), pick(self.tau_shift))
         out = forward_linears(p.sched_net, torch.cat((e / p.e_scale, ctx), dim=-1)).squeeze(-1)
+        if self.nets is not None:
+            out = out * pick(self.nets)
         return out + quad[..., 0] * (e * e).sum(-1) + quad[..., 1]
 
 
@@ -381,7 +390,8 @@ class _BatchEstimator:
         rows = torch.arange(xhat.shape[0])
         parts = [] if p.inputs == "age" else [est_input(p, xhat)]
         inp = torch.cat(parts + [p.aoi_basis.index_select(0, idx), self.b.ctx], dim=-1)
-        plus = self.offset + self.table[rows, idx] + forward_linears(p.est_net, inp)
+        net = forward_linears(p.est_net, inp)
+        plus = self.offset + self.table[rows, idx] + (net if self.b.nets is None else net * self.b.nets[:, None])
         return self.system.predict(xhat, plus=plus)
 
 

@@ -22,6 +22,9 @@ from .scenarios import Scenario
 
 HELDOUT_SEED = 20_261_216
 """Seed of the held-out settings (never used in training or validation)."""
+SECOND_HELDOUT_SEED = 20_261_217
+"""Seed of a second held-out set, fixed after the refinement (:mod:`calm_viz.refine`) was designed
+looking at the first set's worst settings, so that its check is on settings nobody looked at."""
 HELDOUT_SETTINGS = 25
 """Held-out settings drawn per system (besides the dedicated pairs' settings)."""
 
@@ -58,8 +61,10 @@ class Row:
         return None if self.J_refined is None else self.J_refined / self.reference
 
 
-def heldout_settings(box, count: int = HELDOUT_SETTINGS) -> list[tuple[float, tuple[float, ...]]]:
-    lam, w = box.sample(count, make_generator(HELDOUT_SEED))
+def heldout_settings(box, count: int = HELDOUT_SETTINGS, seed: int = HELDOUT_SEED) -> list[tuple[float, tuple[float, ...]]]:
+    """``count`` settings drawn from ``box`` with ``seed`` (default :data:`HELDOUT_SEED`; another seed
+    gives a second held-out set, e.g. for a method designed after looking at the first)."""
+    lam, w = box.sample(count, make_generator(seed))
     return [(float(a), tuple(float(v) for v in b)) for a, b in zip(lam, w)]
 
 

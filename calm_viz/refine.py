@@ -1,31 +1,35 @@
-"""Refining a conditioned pair at one setting: the closed form's own fixed point, started from the
-pair's answer there.
+"""Refining a conditioned pair at one setting: offset + threshold's own fit, in a window around the
+pair's threshold there, started from the pair's answers.
 
 A conditioned pair bound at a setting (:meth:`calm_viz.conditioned.ConditionedPair.at`) is exact and
-instant, but its heads are a regression over the whole box, so at a few settings the threshold or the
-per-age offsets are off by some percent. :func:`refined_at` repairs that at one setting, the way
-offset + threshold is fitted (:mod:`calm_viz.baselines`), keeping the pair's networks:
+instant, but its heads are one regression over the whole box, so at a few settings the threshold or
+the per-age offsets are off by some percent. :func:`refined_at` repairs that at one setting, the way
+offset + threshold is fitted (:mod:`calm_viz.baselines`):
 
-1. **Candidates.** Every expert twice: *warm*, with the table head's offsets and threshold, and *cold*,
-   with the expert's starting offset at every age (as the closed form starts; the linear expert has
-   one, its offsets are fixed). Both keep the scheduler's and the estimator's networks. Besides
-   them, the *plain* binding with only its threshold moved: where CALM's networks shaped the answer
-   (a dedicated pair distilled into it), a least-squares step on the offsets undoes what the
-   networks learned through whole rollouts, and only the threshold is worth moving.
-2. **Rounds** (``REFINE_ROUNDS``). Each candidate runs at 7 thresholds (log tau moved by TAU_PROBES,
-   twice as wide in the first round) on common episodes. Its threshold moves to the vertex of the
-   parabola through its best probes, and its offsets take one least-squares step: per age, the mean
-   prediction error over the silent steps of its unmoved probe, *with* the estimator's network (the
-   offsets are fitted to what the network leaves). After the first round the threshold candidate and the
-   best ``REFINE_KEEP`` others go on.
-3. **Selection.** The plain binding and the candidates left are compared on other episodes
+1. **Candidates.** Every expert twice: *warm*, with the table head's offsets and the pair's networks,
+   and *cold*, with the expert's starting offset at every age and the networks off (the closed
+   form's structure and start; the linear expert's offsets stay fixed, as in the closed form).
+   CALM's estimator network, trained over the whole box, can be wrong at a setting in a way no per-age
+   offset undoes; the cold candidates do without it. Besides them, *threshold*: the plain binding
+   with only its threshold moved. Where CALM's networks shaped the answer (a dedicated pair distilled
+   into it), a least-squares step on the offsets undoes what they learned through whole rollouts.
+2. **Rounds** (``REFINE_ROUNDS``). Each candidate runs at 7 thresholds, log tau moved by -1.2 ... 1.2
+   from the threshold head's (``TAU_PROBES`` x ``SPREAD``), each threshold with its own offsets, on
+   common episodes. Every round, each threshold's offsets take one least-squares step: per age, the
+   mean prediction error over the silent steps, with the estimator's network in place where it is
+   on. This is the closed form's fixed point at each threshold. Which basin it lands in depends on
+   the threshold and the start, so the search keeps them all. After ``PRUNE_AFTER`` rounds the
+   threshold candidate and the best ``REFINE_KEEP`` others go on. Each candidate's best threshold in
+   the last round is its answer (the threshold candidate's: the vertex of the parabola through its
+   best probes, since its offsets do not depend on the threshold).
+3. **Selection.** The plain binding and the candidates' answers are compared on other episodes
    (``SELECT_EPISODES``, in one rollout: the plain binding is the gate's expert with the heads'
    threshold and offsets); the best is kept, so refining never makes a setting worse on them.
 
-About 3 s on these 2 cores (a rollout per round and one for the selection; ``stale()`` is asked at
-every step of each, so a newer request stops it at once).
-Deterministic in its seed; the probe seeds are REFINE_SEED + round, the selection's REFINE_SEED +
-SELECT_OFFSET, none an evaluation seed (``calm-viz evaluate`` and the held-out check use 0).
+About 4 s on these 2 cores (a rollout per round and one for the selection; ``stale()`` is asked at
+every step of each, so a newer request stops it at once). Deterministic in its seed; the probe seeds
+are REFINE_SEED + round, the selection's REFINE_SEED + SELECT_OFFSET, none an evaluation seed
+(``calm-viz evaluate`` and the held-out check use 0).
 """
 
 from __future__ import annotations
@@ -47,9 +51,13 @@ REFINE_EPISODES = 32
 REFINE_ROUNDS = 4
 """Rounds of probes and least-squares steps."""
 REFINE_KEEP = 3
-"""Warm and cold candidates that go on after the first round (besides the plain one)."""
-FIRST_SPREAD = 2.0
-"""The first round probes log tau this many times wider (the head may be off by more than 0.6)."""
+"""Warm and cold candidates that go on after PRUNE_AFTER rounds (besides the threshold one)."""
+SPREAD = 2.0
+"""The probes are TAU_PROBES this many times wider: log tau moved by -1.2 ... 1.2 in steps of 0.4
+(offset + threshold's own grid has steps of about 0.3)."""
+PRUNE_AFTER = 2
+"""Rounds before the warm and cold candidates are cut to the best REFINE_KEEP (a cold table needs a few
+least-squares steps before its J means much)."""
 SELECT_EPISODES = 128
 """Episodes on which the plain binding and the refined candidates are compared."""
 REFINE_SEED = 5_000_011
@@ -61,29 +69,33 @@ SELECT_OFFSET = 1_000
 class _Candidate:
     expert: int
     start: str
-    """``warm`` (the table head's offsets), ``cold`` (the expert's starting offset at every age),
-    ``threshold`` (the plain binding: the gate's expert with the head's offsets, kept as they are) or
-    ``plain`` (the plain binding itself, in the selection)."""
-    table: torch.Tensor
-    """(AOI_CAP + 1, n) offsets beyond ``G E_c[w]``."""
+    """``warm`` (the table head's offsets, the networks on), ``cold`` (the expert's starting offset at
+    every age, the networks off), ``threshold`` (the plain binding: the gate's expert with the head's
+    offsets, kept as they are) or ``plain`` (the plain binding itself, in the selection)."""
+    tables: torch.Tensor
+    """(P, AOI_CAP + 1, n) offsets beyond ``G E_c[w]``, one table per threshold probe."""
     fit_table: bool = True
-    """Its offsets take the least-squares steps (not the plain candidate's: only its threshold moves)."""
-    shift: float = 0.0
-    """log tau moved from the threshold head's."""
-    J: float = float("inf")
-    """Its best probe's J in the last round it ran."""
+    """Its offsets take the least-squares steps (not the threshold candidate's: only its threshold moves)."""
+    nets: bool = True
+    """The networks are on (a cold candidate has them off: the closed form's structure)."""
+    J: torch.Tensor | None = None
+    """(P,) each probe's J in the last round it ran."""
+
+    def best(self) -> int:
+        return int(self.J.argmin())
 
 
-def _candidates(pair: ConditionedPair, lam: torch.Tensor, w: torch.Tensor) -> tuple[_Candidate, list[_Candidate]]:
-    """(the threshold candidate, the warm and cold ones)."""
+def _candidates(pair: ConditionedPair, lam: torch.Tensor, w: torch.Tensor, probes: int
+                ) -> tuple[_Candidate, list[_Candidate]]:
+    """(the threshold candidate, the warm and cold ones), each with ``probes`` copies of its table."""
     with torch.no_grad():
         ctx, gate = pair.context(lam, w)
         warm = pair.tables(ctx, w)[0]                                              # (S, A, n)
         cold = (pair.start_offsets(w) - pair.mean_offset(w)[..., None, :])[0]       # (S, n)
-    out = [_Candidate(k, "warm", warm[k].clone()) for k in range(len(pair.experts))]
-    out += [_Candidate(k, "cold", cold[k].expand_as(warm[k]).clone())
-            for k in range(len(pair.experts)) if pair.refitted[k] > 0.5]
-    return _Candidate(int(gate), "threshold", warm[int(gate)].clone(), fit_table=False), out
+    copies = lambda t: t.expand(probes, *warm.shape[1:]).clone()  # noqa: E731
+    out = [_Candidate(k, "warm", copies(warm[k])) for k in range(len(pair.experts))]
+    out += [_Candidate(k, "cold", copies(cold[k][None, :]), nets=False) for k in range(len(pair.experts))]
+    return _Candidate(int(gate), "threshold", copies(warm[int(gate)]), fit_table=False), out
 
 
 class _Stale(Exception):
@@ -105,36 +117,34 @@ class _Watched:
 
 def _run(pair: ConditionedPair, scenario, lam: torch.Tensor, w: torch.Tensor, cands: list[_Candidate],
          shifts: torch.Tensor, episodes: int, seed: int, stale: Callable[[], bool]):
-    """Every candidate at every log-tau shift of ``shifts`` (beyond its own), on common episodes, in one
-    rollout: (the record, J (C, P))."""
-    C, P, E = len(cands), len(shifts), episodes
+    """Candidate i at the log-tau shifts ``shifts[i]`` (C, P) from the threshold head's, each with its
+    table for that shift, on common episodes, in one rollout: (the record, J (C, P))."""
+    (C, P), E = shifts.shape, episodes
     N = C * P * E
     draws = draw(scenario, E, EVAL_HORIZON, seed).repeat(C * P)
     per = lambda v: v.repeat_interleave(P * E, dim=0)  # noqa: E731
     expert = per(torch.tensor([c.expert for c in cands]))
-    shift = (torch.tensor([c.shift for c in cands])[:, None] + shifts[None, :]).reshape(-1).repeat_interleave(E)
+    shift = shifts.reshape(-1).repeat_interleave(E)
+    tables = torch.cat([c.tables for c in cands]).repeat_interleave(E, dim=0)
     with torch.inference_mode():
-        batch = Batch(pair, lam.expand(N).clone(), w.expand(N, -1).clone(), expert, shift,
-                      per(torch.stack([c.table for c in cands])))
+        batch = Batch(pair, lam.expand(N).clone(), w.expand(N, -1).clone(), expert, shift, tables,
+                      per(torch.tensor([float(c.nets) for c in cands])))
         record = simulate(scenario, _Watched(batch.scheduler, stale), batch.estimator, draws)
         costs = Costs.of(record, C * P)
     return record, torch.as_tensor(costs.error + float(lam) * costs.sent).mean(1).reshape(C, P)
 
 
 def _probe(pair: ConditionedPair, scenario, lam: torch.Tensor, w: torch.Tensor, cands: list[_Candidate],
-           episodes: int, seed: int, spread: float, stale: Callable[[], bool]) -> None:
-    """One round for candidates: each threshold to its probes' vertex, each table one least-squares
-    step (with the estimator's network), ``c.J`` its best probe's J."""
-    probes = torch.tensor(TAU_PROBES, dtype=torch.float32) * spread
-    P, E, centre = len(TAU_PROBES), episodes, TAU_PROBES.index(0.0)
-    record, J = _run(pair, scenario, lam, w, cands, probes, episodes, seed, stale)
-    vertex = _vertex(J.double(), probes.double())
+           shifts: torch.Tensor, episodes: int, seed: int, stale: Callable[[], bool]) -> None:
+    """One round: every candidate at every threshold probe; each probe's table one least-squares step
+    (with the estimator's network where it is on); ``c.J`` the probes' J."""
+    P, E = len(shifts), episodes
+    record, J = _run(pair, scenario, lam, w, cands, shifts.expand(len(cands), P), episodes, seed, stale)
     for i, c in enumerate(cands):
         if c.fit_table and pair.refitted[c.expert] > 0.5:
-            start = (i * P + centre) * E
-            c.table = _least_squares_step(record, slice(start, start + E), c.table)
-        c.shift += float(vertex[i])
-        c.J = float(J[i].min())
+            c.tables = torch.stack([_least_squares_step(record, slice((i * P + j) * E, (i * P + j + 1) * E),
+                                                        c.tables[j]) for j in range(P)])
+        c.J = J[i]
 
 
 def _least_squares_step(record, episodes: slice, table: torch.Tensor) -> torch.Tensor:
@@ -171,29 +181,35 @@ def refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = RE
     plain = pair.at(lam, w, name=name)
     s = plain.scenario
     lam_t, w_t = torch.tensor([float(lam)], dtype=torch.float64), torch.tensor([w], dtype=torch.float64)
-    moved, others = _candidates(pair, lam_t, w_t)
-    as_plain = _Candidate(moved.expert, "plain", moved.table.clone(), fit_table=False)
+    shifts = torch.tensor(TAU_PROBES, dtype=torch.float32) * SPREAD
+    moved, others = _candidates(pair, lam_t, w_t, len(shifts))
+    as_plain = _Candidate(moved.expert, "plain", moved.tables[:1].clone(), fit_table=False)
     alive = [moved] + others
     try:
         for r in range(rounds):
-            _probe(pair, s, lam_t, w_t, alive, episodes, seed + r, FIRST_SPREAD if r == 0 else 1.0, stale)
-            if r == 0:
-                alive = [moved] + sorted(others, key=lambda c: c.J)[:keep]
-        _, J = _run(pair, s, lam_t, w_t, [as_plain] + alive, torch.zeros(1), select_episodes, seed + SELECT_OFFSET,
-                    stale)
+            _probe(pair, s, lam_t, w_t, alive, shifts, episodes, seed + r, stale)
+            if r == PRUNE_AFTER - 1:
+                alive = [moved] + sorted(others, key=lambda c: float(c.J.min()))[:keep]
+        picks = [c.best() for c in alive]
+        at = [float(_vertex(c.J.double(), shifts.double())) if not c.fit_table else float(shifts[k])
+              for c, k in zip(alive, picks)]
+        chosen = [_Candidate(c.expert, c.start, c.tables[k][None], nets=c.nets) for c, k in zip(alive, picks)]
+        at_pick = torch.tensor([[0.0]] + [[v] for v in at])
+        _, J = _run(pair, s, lam_t, w_t, [as_plain] + chosen, at_pick, select_episodes, seed + SELECT_OFFSET, stale)
     except _Stale:
         return None
     J = J[:, 0].tolist()
     mean = pair.mean_offset(w_t)[0]
-    tuned = [pair.at(lam, w, name=name, expert=c.expert, tau_shift=c.shift, table=c.table + mean) for c in alive]
+    tuned = [pair.at(lam, w, name=name, expert=c.expert, tau_shift=v, table=c.tables[k] + mean, nets=c.nets)
+             for c, k, v in zip(alive, picks, at)]
     i = min(range(len(J)), key=J.__getitem__)
     best = ([plain] + tuned)[i]
+    describe = [{"expert": pair.experts[c.expert], "start": c.start, "tau_shift": v, "nets": c.nets, "J_select": j}
+                for c, v, j in zip(alive, at, J[1:])]
     best.meta["refined"] = {"kept": "plain" if i == 0 else "refined", "J_plain": J[0], "J_refined": min(J[1:]),
-                            "candidates": [{"expert": pair.experts[c.expert], "start": c.start, "tau_shift": c.shift,
-                                            "J_select": j} for c, j in zip(alive, J[1:])],
-                            "episodes": episodes, "rounds": rounds, "select_episodes": select_episodes, "seed": seed}
+                            "candidates": describe, "episodes": episodes, "rounds": rounds,
+                            "select_episodes": select_episodes, "seed": seed}
     if i > 0:
-        c = alive[i - 1]
-        best.meta["expert"] = pair.experts[c.expert]
-        best.meta["refined"].update(expert=pair.experts[c.expert], start=c.start, tau_shift=c.shift)
+        best.meta["expert"] = describe[i - 1]["expert"]
+        best.meta["refined"].update({k: describe[i - 1][k] for k in ("expert", "start", "tau_shift", "nets")})
     return best

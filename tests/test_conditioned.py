@@ -301,7 +301,7 @@ def test_reproduce_a_scenario_file_with_a_conditioned_pair(tmp_path, capsys):
 
 # ----------------------------------------------------------------------------------- the shipped pairs
 from calm_viz import pretrained  # noqa: E402
-from calm_viz.heldout import HELDOUT_SETTINGS, check, heldout_settings, summary  # noqa: E402
+from calm_viz.heldout import HELDOUT_SEED, HELDOUT_SETTINGS, SECOND_HELDOUT_SEED, check, heldout_settings, summary  # noqa: E402
 
 
 def _shipped(preset: str):
@@ -339,6 +339,25 @@ def test_the_held_out_check_of_every_shipped_conditioned_pair(preset):
     settings += [(ref.lam, tuple(ref.noise.weights.tolist()), e["name"], pretrained.load_entry(e))
                  for e, ref in pretrained.dedicated_in(cond.box, pretrained.entry_scenario(entry))]
     sm = summary(check(cond, settings, episodes=1000))
+    assert sm["ratio_worst"] <= 1.01 and sm["ratio_median"] <= 1.003, sm
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+@pytest.mark.parametrize("seed", [HELDOUT_SEED, SECOND_HELDOUT_SEED])
+@pytest.mark.parametrize("preset", list(pretrained.CONDITIONED))
+def test_the_held_out_check_of_every_shipped_conditioned_pair_refined_at_each_setting(preset, seed):
+    """Issue 16's bar for the pair as the dashboard shows it after the full stage: refined at each
+    setting (:func:`calm_viz.refine.refined_at`). At 25 held-out settings (HELDOUT_SEED; and 25 more
+    drawn with SECOND_HELDOUT_SEED, chosen after the refinement was designed on the first set) and
+    every dedicated pair's setting in the box: J at most 1.01 x min(offset + threshold fitted there,
+    the dedicated pair), median ratio at most 1.003 (1000 episodes)."""
+    entry, cond = _shipped(preset)
+    settings = [(lam, w, "held-out", None) for lam, w in heldout_settings(cond.box, HELDOUT_SETTINGS, seed)]
+    if seed == HELDOUT_SEED:
+        settings += [(ref.lam, tuple(ref.noise.weights.tolist()), e["name"], pretrained.load_entry(e))
+                     for e, ref in pretrained.dedicated_in(cond.box, pretrained.entry_scenario(entry))]
+    sm = summary(check(cond, settings, episodes=1000, refine=True), refined=True)
     assert sm["ratio_worst"] <= 1.01 and sm["ratio_median"] <= 1.003, sm
 
 

@@ -9,7 +9,7 @@ min(J(offset + threshold), J(dedicated)); the interval is that of the paired dif
     python benchmarks/conditioned.py                       # every system, 1000 episodes
     python benchmarks/conditioned.py --only vdp-2mode --episodes 200 --rows
     python benchmarks/conditioned.py --refine              # also refined at each setting (a second line per system)
-    python benchmarks/conditioned.py --refine --second   # the second held-out set (heldout.SECOND_HELDOUT_SEED)
+    python benchmarks/conditioned.py --refine --set third   # another held-out set (heldout.HELDOUT_SEEDS)
 """
 
 from __future__ import annotations
@@ -20,7 +20,7 @@ import time
 import torch
 
 from calm_viz import pretrained
-from calm_viz.heldout import HELDOUT_SEED, HELDOUT_SETTINGS, SECOND_HELDOUT_SEED, check, heldout_settings, summary
+from calm_viz.heldout import HELDOUT_SEED, HELDOUT_SEEDS, HELDOUT_SETTINGS, check, heldout_settings, summary
 
 
 def settings_for(entry: dict, box, count: int, seed: int = HELDOUT_SEED, dedicated: bool = True) -> list:
@@ -39,13 +39,13 @@ def main() -> None:
     ap.add_argument("--settings-seed", type=int, default=HELDOUT_SEED,
                     help=f"seed of the held-out settings (default {HELDOUT_SEED}, heldout.HELDOUT_SEED)")
     ap.add_argument("--no-dedicated", action="store_true", help="held-out settings only")
-    ap.add_argument("--second", action="store_true",
-                    help=f"the second held-out set: --settings-seed {SECOND_HELDOUT_SEED} --no-dedicated")
+    ap.add_argument("--set", choices=list(HELDOUT_SEEDS), default=None,
+                    help="a held-out set by name (heldout.HELDOUT_SEEDS; second and third: --no-dedicated)")
     ap.add_argument("--refine", action="store_true",
                     help="also the pair refined at each setting (refine.refined_at), same episodes")
     args = ap.parse_args()
-    if args.second:
-        args.settings_seed, args.no_dedicated = SECOND_HELDOUT_SEED, True
+    if args.set is not None:
+        args.settings_seed, args.no_dedicated = HELDOUT_SEEDS[args.set], args.set != "first"
     torch.set_num_threads(1)
     print(f"| system | box | settings (held-out + dedicated) | worst ratio | median ratio | best ratio | "
           f"worst setting | train s | check s |")

@@ -23,8 +23,13 @@ from .scenarios import Scenario
 HELDOUT_SEED = 20_261_216
 """Seed of the held-out settings (never used in training or validation)."""
 SECOND_HELDOUT_SEED = 20_261_217
-"""Seed of a second held-out set, fixed after the refinement (:mod:`calm_viz.refine`) was designed
-looking at the first set's worst settings, so that its check is on settings nobody looked at."""
+"""Seed of a second held-out set, fixed after the refinement (:mod:`calm_viz.refine`) was first designed
+looking at the first set's worst settings. Its pendulum-3mode check then showed a setting (lambda
+110) that led to the refinement's second version, so it is not untouched either."""
+THIRD_HELDOUT_SEED = 20_261_218
+"""Seed of a third held-out set, fixed with the refinement's second version and before any of its
+settings was looked at."""
+HELDOUT_SEEDS = {"first": HELDOUT_SEED, "second": SECOND_HELDOUT_SEED, "third": THIRD_HELDOUT_SEED}
 HELDOUT_SETTINGS = 25
 """Held-out settings drawn per system (besides the dedicated pairs' settings)."""
 

@@ -301,7 +301,7 @@ def test_reproduce_a_scenario_file_with_a_conditioned_pair(tmp_path, capsys):
 
 # ----------------------------------------------------------------------------------- the shipped pairs
 from calm_viz import pretrained  # noqa: E402
-from calm_viz.heldout import HELDOUT_SEED, HELDOUT_SETTINGS, SECOND_HELDOUT_SEED, check, heldout_settings, summary  # noqa: E402
+from calm_viz.heldout import HELDOUT_SEED, HELDOUT_SETTINGS, THIRD_HELDOUT_SEED, check, heldout_settings, summary  # noqa: E402
 
 
 def _shipped(preset: str):
@@ -344,12 +344,12 @@ def test_the_held_out_check_of_every_shipped_conditioned_pair(preset):
 
 @pytest.mark.slow
 @pytest.mark.timeout(1800)
-@pytest.mark.parametrize("seed", [HELDOUT_SEED, SECOND_HELDOUT_SEED])
+@pytest.mark.parametrize("seed", [HELDOUT_SEED, THIRD_HELDOUT_SEED])
 @pytest.mark.parametrize("preset", list(pretrained.CONDITIONED))
 def test_the_held_out_check_of_every_shipped_conditioned_pair_refined_at_each_setting(preset, seed):
     """Issue 16's bar for the pair as the dashboard shows it after the full stage: refined at each
     setting (:func:`calm_viz.refine.refined_at`). At 25 held-out settings (HELDOUT_SEED; and 25 more
-    drawn with SECOND_HELDOUT_SEED, chosen after the refinement was designed on the first set) and
+    drawn with THIRD_HELDOUT_SEED, fixed before any of its settings was looked at) and
     every dedicated pair's setting in the box: J at most 1.01 x min(offset + threshold fitted there,
     the dedicated pair), median ratio at most 1.003 (1000 episodes)."""
     entry, cond = _shipped(preset)

@@ -3,11 +3,12 @@
     python benchmarks/dashboard.py                        # page load, then every control, 10 timed steps each
     python benchmarks/dashboard.py --controls lambda flip --steps 5
     python benchmarks/dashboard.py --no-replay            # the same with the 3-D replay off
+    python benchmarks/dashboard.py --no-refine            # conditioned pairs bound only (calm-viz serve --no-refine)
     python benchmarks/dashboard.py --markdown             # also print the table as markdown (the README's)
 
 Goals (issue 20): every control painted within 0.3 s at the median and 0.5 s at the 90th percentile,
 the page interactive within 2 s. One process runs the dashboard exactly as ``calm-viz serve`` does
-(pendulum-2mode, replay on, the 3-D scene at full size, auto-train on, the pretrained pairs of
+(pendulum-2mode, replay on, conditioned pairs refined, the 3-D scene at full size, auto-train on, the pretrained pairs of
 ``CALM_VIZ_PRETRAINED`` or the shipped ones) and drives Debian's Chromium through Playwright at
 1600 x 1000, so both share one clock.
 
@@ -19,6 +20,9 @@ the page interactive within 2 s. One process runs the dashboard exactly as ``cal
 Then, on the Pareto tab (the visible one), per control:
 
 * ``lambda``: one ArrowRight/ArrowLeft press on the lambda slider;
+* ``lambda-refining``: the same, pressed while the session refines the conditioned pair at the
+  previous lambda (an untimed step first, then the timed one once ``session.refining``; with
+  ``--no-refine``, 1 s after the untimed step's quick stage);
 * ``lambda-typed``: a lambda on the pretrained grid typed into the ``lambda =`` box (20 <-> 70);
 * ``weight``: one ArrowRight/ArrowLeft on the first weight slider (0.01);
 * ``weight-jump``: a weight 0.15 away typed into the first weight's number box;
@@ -46,7 +50,7 @@ ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-f
         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 VIEWPORT = {"width": 1600, "height": 1000}
 GOAL_MEDIAN_S, GOAL_P90_S, GOAL_LOAD_S = 0.3, 0.5, 2.0
-CONTROLS = ("lambda", "lambda-typed", "weight", "weight-jump", "flip", "scenario", "stop")
+CONTROLS = ("lambda", "lambda-refining", "lambda-typed", "weight", "weight-jump", "flip", "scenario", "stop")
 PAINTED_JS = """async ([title, text]) => {
     const ok = () => Array.from(document.querySelectorAll('.js-plotly-plot .gtitle'))
         .some(e => e.textContent.includes(title)) && document.body.innerText.includes(text);
@@ -157,6 +161,14 @@ class Bench:
             w = weights_text(d.settings().weights)
             return self.timed(lambda: slider.press(key), lambda: (f"lambda = {lam:g}, weights {w}",
                                                                   f"lambda {lam:g}, weights {w}"))
+        if control == "lambda-refining":
+            self.step("lambda", 0)  # untimed: to a lambda whose conditioned pair is then refined
+            t0 = time.perf_counter()
+            while not d.session.refining and time.perf_counter() - t0 < (10.0 if d.session.refine else 1.0):
+                time.sleep(0.005)
+            if d.session.refine and not d.session.refining:
+                raise RuntimeError("no refinement started within 10 s of the lambda step")
+            return self.step("lambda", 1)
         if control == "lambda-typed":
             lam = 20.0 if d.gui_lambda.value != 20.0 else 70.0
             w = weights_text(d.settings().weights)
@@ -215,11 +227,13 @@ def run(args) -> tuple[list[dict], list[tuple[str, list[dict]]], str]:
 
     set_torch_threads(1)
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
-    dash = Dashboard(server, "pendulum-2mode", autoplay=not args.no_replay)
+    dash = Dashboard(server, "pendulum-2mode", autoplay=not args.no_replay,
+                     session_kw={"refine": False} if args.no_refine else None)
     assert dash.worker.wait_idle(120)
     cur = dash.session.current
     setup = (f"pendulum-2mode ({cur.source} {cur.name!r}); replay {'off' if args.no_replay else 'on'}; plotly.js "
-             f"{'over HTTP' if dash.plotly_over_http else 'over the websocket'}; torch threads "
+             f"{'over HTTP' if dash.plotly_over_http else 'over the websocket'}; refine "
+             f"{'on' if dash.session.refine else 'off'}; torch threads "
              f"{torch.get_num_threads()}; cpus {os.cpu_count()}")
     print(setup, flush=True)
     url = f"http://127.0.0.1:{server.get_port()}/"
@@ -272,6 +286,8 @@ def main() -> int:
     ap.add_argument("--controls", nargs="+", choices=CONTROLS, default=list(CONTROLS))
     ap.add_argument("--skip", nargs="*", choices=("load",), default=[], help="skip the page-load measurement")
     ap.add_argument("--no-replay", action="store_true", help="turn the 3-D replay off (not the default)")
+    ap.add_argument("--no-refine", action="store_true",
+                    help="show conditioned pairs as bound only (calm-viz serve --no-refine; not the default)")
     ap.add_argument("--markdown", action="store_true", help="also print the table as markdown")
     args = ap.parse_args()
     loads, results, setup = run(args)

@@ -1052,15 +1052,27 @@ def test_serve_cli_help_and_errors(capsys):
     assert exc.value.code == 2 and "--port must be an integer" in capsys.readouterr().err
 
 
-def test_serve_refines_conditioned_pairs_only_when_asked(monkeypatch):
-    """``--refine`` reaches the session (Session(refine=True)); without it the default setup binds only."""
+def test_serve_refines_conditioned_pairs_unless_told_not_to(monkeypatch):
+    """The dashboard refines by default (Dashboard's session: refine=True); ``--no-refine`` reaches the
+    session as refine=False; a Session made in Python binds only unless asked."""
     import calm_viz.app.server as server_mod
     from calm_viz.cli import main
     seen = []
     monkeypatch.setattr(server_mod, "serve", lambda *a, **kw: seen.append(kw.get("session_kw")))
-    assert main(["serve", "--port", "0"]) == 0 and main(["serve", "--port", "0", "--refine"]) == 0
-    assert seen == [None, {"refine": True}]
+    assert main(["serve", "--port", "0"]) == 0 and main(["serve", "--port", "0", "--no-refine"]) == 0
+    assert seen == [None, {"refine": False}]
     assert Session(RecordingView()).refine is False
+    import viser
+    server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    try:
+        for kw, expected in ((None, True), ({"refine": False}, False)):
+            dash = server_mod.Dashboard(server, "pendulum-2mode", session_kw=kw)
+            try:
+                assert dash.session.refine is expected
+            finally:
+                dash.close()
+    finally:
+        server.stop()
 
 
 def test_serve_binds_localhost_and_serves_plotly_js_once_over_cacheable_http(capsys):

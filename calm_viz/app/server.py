@@ -93,7 +93,7 @@ class Dashboard:
         self._sent: dict[int, str] = {}
         self._drawn: dict[int, object] = {}
         self._scene_key = None
-        self.session = Session(self, **{"prefetch_step": WEIGHT_STEP, **(session_kw or {})})
+        self.session = Session(self, **{"prefetch_step": WEIGHT_STEP, "refine": True, **(session_kw or {})})
         self.worker = Worker(self.session.handle, on_error=self.session.on_error, on_idle=trim_heap)
         self.plotly_over_http = serve_plotly(server)  # before the first plot: plotly.js once, cacheable
         self._build_gui(scenario_name, autoplay, auto_train)

@@ -108,6 +108,9 @@ class Session:
         self.sweep_dir = sweep_dir
         """A ``calm-viz sweep`` directory whose runs on the current mixture form an extra CALM front."""
         self.refine = refine
+        self.refining = False
+        """A refinement (:meth:`_refine`) is running on the job thread (benchmarks/dashboard.py times
+        inputs that arrive during one)."""
         """Refine a conditioned pair at the settings before their full stage (:meth:`_refine`). Off for
         a Session made in Python; the dashboard (``calm-viz serve``) turns it on unless ``--no-refine``."""
         self.settings: Settings | None = None
@@ -226,7 +229,7 @@ class Session:
                                                                           lambda: cond.at_scenario(scenario))
 
     def _refine(self, task: Task, scenario: Scenario) -> bool:
-        """Refine the conditioned pair shown at these settings (about 3 s; given up within a rollout
+        """Refine the conditioned pair shown at these settings (about 4 s; given up within a rollout
         step when a newer request comes: a slider being dragged never waits for it) and show it if
         refining beat the plain binding. True if the pair shown changed."""
         cur = self.current
@@ -237,7 +240,11 @@ class Session:
             return False
         from ..refine import refined_at
         key, cond, name, source = covering
-        pair = refined_at(cond, scenario.lam, scenario.noise.weights.tolist(), name=scenario.name, stale=task.stale)
+        self.refining = True
+        try:
+            pair = refined_at(cond, scenario.lam, scenario.noise.weights.tolist(), name=scenario.name, stale=task.stale)
+        finally:
+            self.refining = False
         if pair is None or task.stale():
             return False
         self._refined.put(scenario, (key,), pair)

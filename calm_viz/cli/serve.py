@@ -29,9 +29,10 @@ def add(sub) -> None:
                    help="a calm-viz sweep directory: its runs on the current mixture show as an extra CALM front")
     p.add_argument("--scenario-file", action="append", metavar="PATH",
                    help="your own scenario (docs/scenario-files.md), listed next to the presets; repeatable")
-    p.add_argument("--refine", action="store_true",
-                   help="refine a conditioned pair at the settings you stop at before their full stage "
-                        "(about 1 s on 2 cores, given up when you move on; docs/conditioned.md)")
+    p.add_argument("--no-refine", dest="refine", action="store_false",
+                   help="show a conditioned pair as bound at the settings only; by default it is refined at the "
+                        "settings you stop at before their full stage (about 4 s on 2 cores, given up when you "
+                        "move on; docs/conditioned.md)")
     p.set_defaults(func=run)
 
 
@@ -60,7 +61,7 @@ def run(args) -> int:
                   "authentication; anyone who can reach this address can use it", flush=True)
         if args.sweep is not None and not (Path(args.sweep) / "results.jsonl").is_file():
             raise ValueError(f"--sweep {args.sweep!r} is not a sweep directory (no results.jsonl)")
-        session_kw = {**({"sweep_dir": args.sweep} if args.sweep else {}), **({"refine": True} if args.refine else {})}
+        session_kw = {**({"sweep_dir": args.sweep} if args.sweep else {}), **({} if args.refine else {"refine": False})}
         serve(args.host, args.port, scenario, allow_remote=args.allow_remote, allow_origins=origins,
               session_kw=session_kw or None)
     except (ValueError, OSError) as exc:

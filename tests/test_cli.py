@@ -195,3 +195,29 @@ def test_a_checkpoint_alone_is_evaluated_at_its_own_setting_and_a_differing_scen
     assert main(["reproduce", "--pair", str(path), "--episodes", "8"]) == 0
     out = capsys.readouterr().out
     assert "the checkpoint's own, pendulum-2mode (pendulum, lambda 33, weights (0.37, 0.63))" in out
+
+
+def test_evaluate_refine_runs_the_conditioned_pair_as_the_dashboard_shows_it(capsys):
+    """``evaluate --refine`` with a conditioned pair: the pair refined at the scenario's setting
+    (calm_viz.refine), recorded in the output; at pendulum-3mode lambda 113, weights (0.555, 0.167,
+    0.277), where the plain binding is 6% above offset + threshold, it is better than the plain binding
+    on the same episodes. Refused with one line: specs that differ, a pair for one setting, a setting
+    outside the box. Fails if --refine evaluates the plain binding (mutation: refined_pair returns
+    cond.at_scenario)."""
+    spec = "pretrained:pendulum-3mode-conditioned"
+    base = ["evaluate", "--scheduler", spec, "--estimator", spec, "--lam", "113", "--weights", "0.5553", "0.1673",
+            "0.2774", "--episodes", "100", "--json"]
+    assert main(base) == 0
+    plain = json.loads(capsys.readouterr().out)
+    assert main(base + ["--refine"]) == 0
+    refined = json.loads(capsys.readouterr().out)
+    assert "refined" not in plain and refined["refined"]["kept"] == "refined", refined.get("refined")
+    assert refined["cost_mean"] < 0.97 * plain["cost_mean"], (refined["cost_mean"], plain["cost_mean"])
+    for argv, message in (
+            (["--scheduler", spec, "--estimator", "linear"], "--refine needs --scheduler and --estimator to name the same"),
+            (["--scheduler", "pretrained:pendulum-2mode", "--estimator", "pretrained:pendulum-2mode"],
+             "is a pair for one setting, not a conditioned pair"),
+            (["--scheduler", spec, "--estimator", spec, "--lam", "5000"], "outside the pair's box (lambda 0.5..450")):
+        assert main(["evaluate", *argv, "--refine", "--episodes", "5"]) == 2
+        err = capsys.readouterr().err
+        assert message in err and len(err.strip().splitlines()) == 1, err

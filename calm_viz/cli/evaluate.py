@@ -28,6 +28,9 @@ def add(sub) -> None:
     p.add_argument("--horizon", type=positive_int("--horizon"), default=500)
     p.add_argument("--sample", action="store_true", help="sample learned decisions instead of greedy p > 0.5")
     p.add_argument("--json", action="store_true", help="print exactly one JSON object")
+    p.add_argument("--refine", action="store_true",
+                   help="a conditioned pair (the same pretrained:NAME or checkpoint:PATH as both specs) refined at "
+                        "the scenario's setting, as the dashboard shows it (calm_viz.refine; about 4 s)")
     p.set_defaults(func=run_evaluate)
 
 
@@ -84,10 +87,15 @@ def run_evaluate(args) -> int:
     from ..specs import SpecError, parse_estimator, parse_scheduler
 
     scenario, origin = scenario_of(args, args.scheduler, args.estimator)
+    refined = None
     try:
-        estimator = parse_estimator(args.estimator, scenario)  # first: a bad spec fails before a fit
-        scheduler = parse_scheduler(args.scheduler, scenario)
-    except SpecError as exc:
+        if args.refine:
+            pair = refined_pair(args.scheduler, args.estimator, scenario)
+            scheduler, estimator, refined = pair.scheduler, pair.estimator, pair.meta["refined"]
+        else:
+            estimator = parse_estimator(args.estimator, scenario)  # first: a bad spec fails before a fit
+            scheduler = parse_scheduler(args.scheduler, scenario)
+    except (SpecError, ValueError, OSError) as exc:
         raise CliError(str(exc)) from None
     if args.episodes * args.horizon > EPISODE_STEPS_MAX:
         raise CliError(f"--episodes x --horizon is {args.episodes * args.horizon:,} steps; at most "
@@ -100,6 +108,8 @@ def run_evaluate(args) -> int:
     out["beyond_training_range"] = beyond_training_range(record, estimator)
     problem = _nonfinite_reason(out, record)
     out["scenario_from"] = origin
+    if refined is not None:
+        out["refined"] = refined
     if args.json:
         doc = _json_safe(out)
         if problem:
@@ -109,6 +119,11 @@ def run_evaluate(args) -> int:
         ci = lambda key: "n/a (one episode)" if out[key] is None or not math.isfinite(out[key]) else f"{out[key]:.2f}"  # noqa: E731
         print(f"scenario   {scenario.name} ({scenario.summary()}){'; ' + origin if origin else ''}")
         print(f"scheduler  {args.scheduler}    estimator  {args.estimator}")
+        if refined is not None:
+            how = (f"the {refined['start']} {refined['expert']!r} candidate, log tau {refined['tau_shift']:+.2f}"
+                   if refined["kept"] == "refined" else "the plain binding was kept: no candidate beat it")
+            print(f"refined    at this setting: {how} (on {refined['select_episodes']} selection episodes, seed "
+                  f"{refined['seed']})")
         print(f"episodes   {out['episodes']} x {out['horizon']} steps, seed {out['seed']}, discount {out['discount']}")
         print(f"J_{out['horizon']:<8} {out['cost_mean']:.2f} +- {ci('cost_ci95')} (95% CI)")
         print(f"transmissions {out['transmissions_mean']:.2f} +- {ci('transmissions_ci95')}")
@@ -122,6 +137,29 @@ def run_evaluate(args) -> int:
         print(f"calm-viz evaluate: error: {problem}", file=sys.stderr)
         return 1
     return 0
+
+
+def refined_pair(scheduler: str, estimator: str, scenario):
+    """The conditioned pair both specs name, refined at the scenario's setting
+    (:func:`calm_viz.refine.refined_at`); ValueError unless both are the same conditioned
+    ``pretrained:NAME`` or ``checkpoint:PATH`` and the setting is inside its box."""
+    from ..checkpoint import load_conditioned
+    from ..pretrained import entry_named, load_conditioned_entry
+    from ..refine import refined_at
+
+    kind, _, arg = scheduler.partition(":")
+    if scheduler != estimator or kind not in ("pretrained", "checkpoint") or not arg:
+        raise ValueError(f"--refine needs --scheduler and --estimator to name the same conditioned pair "
+                         f"(pretrained:NAME or checkpoint:PATH), got {scheduler!r} and {estimator!r}")
+    if kind == "pretrained":
+        entry = entry_named(arg)
+        if entry.get("kind") != "conditioned":
+            raise ValueError(f"--refine: pretrained pair {arg!r} is a pair for one setting, not a conditioned pair")
+        cond = load_conditioned_entry(entry)
+    else:
+        cond = load_conditioned(arg)
+    cond.at_scenario(scenario, where=scheduler)  # outside the box or other modes: refused, naming the box
+    return refined_at(cond, scenario.lam, scenario.noise.weights.tolist(), name=scenario.name)
 
 
 def scenario_of(args, scheduler: str, estimator: str):

@@ -27,9 +27,13 @@ SECOND_HELDOUT_SEED = 20_261_217
 looking at the first set's worst settings. Its pendulum-3mode check then showed a setting (lambda
 110) that led to the refinement's second version, so it is not untouched either."""
 THIRD_HELDOUT_SEED = 20_261_218
-"""Seed of a third held-out set, fixed with the refinement's second version and before any of its
+"""Seed of a third held-out set, fixed with the refinement's second version. Its check (pendulum-3mode:
+1.0101 at lambda 264) led to the third version (13 thresholds instead of 7)."""
+FOURTH_HELDOUT_SEED = 20_261_219
+"""Seed of a fourth held-out set, fixed with the refinement's third version and before any of its
 settings was looked at."""
-HELDOUT_SEEDS = {"first": HELDOUT_SEED, "second": SECOND_HELDOUT_SEED, "third": THIRD_HELDOUT_SEED}
+HELDOUT_SEEDS = {"first": HELDOUT_SEED, "second": SECOND_HELDOUT_SEED, "third": THIRD_HELDOUT_SEED,
+                 "fourth": FOURTH_HELDOUT_SEED}
 HELDOUT_SETTINGS = 25
 """Held-out settings drawn per system (besides the dedicated pairs' settings)."""
 

@@ -13,8 +13,8 @@ offset + threshold is fitted (:mod:`calm_viz.baselines`):
    offset undoes; the cold candidates do without it. Besides them, *threshold*: the plain binding
    with only its threshold moved. Where CALM's networks shaped the answer (a dedicated pair distilled
    into it), a least-squares step on the offsets undoes what they learned through whole rollouts.
-2. **Rounds** (``REFINE_ROUNDS``). Each candidate runs at 7 thresholds, log tau moved by -1.2 ... 1.2
-   from the threshold head's (``TAU_PROBES`` x ``SPREAD``), each threshold with its own offsets, on
+2. **Rounds** (``REFINE_ROUNDS``). Each candidate runs at 13 thresholds, log tau moved by -1.2 ... 1.2
+   from the threshold head's in steps of 0.2 (``PROBES``), each threshold with its own offsets, on
    common episodes. Every round, each threshold's offsets take one least-squares step: per age, the
    mean prediction error over the silent steps, with the estimator's network in place where it is
    on. This is the closed form's fixed point at each threshold. Which basin it lands in depends on
@@ -26,7 +26,7 @@ offset + threshold is fitted (:mod:`calm_viz.baselines`):
    (``SELECT_EPISODES``, in one rollout: the plain binding is the gate's expert with the heads'
    threshold and offsets); the best is kept, so refining never makes a setting worse on them.
 
-About 4 s on these 2 cores (a rollout per round and one for the selection; ``stale()`` is asked at
+About 8 s on these 2 cores (a rollout per round and one for the selection; ``stale()`` is asked at
 every step of each, so a newer request stops it at once). Deterministic in its seed; the probe seeds
 are REFINE_SEED + round, the selection's REFINE_SEED + SELECT_OFFSET, none an evaluation seed
 (``calm-viz evaluate`` and the held-out check use 0).
@@ -44,7 +44,7 @@ from .conditioned import Batch, ConditionedPair
 from .metrics import EVAL_HORIZON, Costs
 from .policies import AOI_CAP, Pair
 from .rollout import draw, simulate
-from .train_conditioned import TAU_PROBES, _vertex
+from .train_conditioned import _vertex
 
 REFINE_EPISODES = 32
 """Episodes per candidate and threshold probe."""
@@ -52,9 +52,10 @@ REFINE_ROUNDS = 4
 """Rounds of probes and least-squares steps."""
 REFINE_KEEP = 3
 """Warm and cold candidates that go on after PRUNE_AFTER rounds (besides the threshold one)."""
-SPREAD = 2.0
-"""The probes are TAU_PROBES this many times wider: log tau moved by -1.2 ... 1.2 in steps of 0.4
-(offset + threshold's own grid has steps of about 0.3)."""
+PROBES = tuple(round(-1.2 + 0.2 * k, 1) for k in range(13))
+"""The thresholds of every candidate: log tau moved by -1.2 ... 1.2 from the threshold head's, in steps
+of 0.2 (offset + threshold's own grid has steps of about 0.3: the fixed point's basin depends on the
+threshold, so the search is at least as dense as the closed form's)."""
 PRUNE_AFTER = 2
 """Rounds before the warm and cold candidates are cut to the best REFINE_KEEP (a cold table needs a few
 least-squares steps before its J means much)."""
@@ -181,7 +182,7 @@ def refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = RE
     plain = pair.at(lam, w, name=name)
     s = plain.scenario
     lam_t, w_t = torch.tensor([float(lam)], dtype=torch.float64), torch.tensor([w], dtype=torch.float64)
-    shifts = torch.tensor(TAU_PROBES, dtype=torch.float32) * SPREAD
+    shifts = torch.tensor(PROBES, dtype=torch.float32)
     moved, others = _candidates(pair, lam_t, w_t, len(shifts))
     as_plain = _Candidate(moved.expert, "plain", moved.tables[:1].clone(), fit_table=False)
     alive = [moved] + others

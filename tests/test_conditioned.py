@@ -301,7 +301,7 @@ def test_reproduce_a_scenario_file_with_a_conditioned_pair(tmp_path, capsys):
 
 # ----------------------------------------------------------------------------------- the shipped pairs
 from calm_viz import pretrained  # noqa: E402
-from calm_viz.heldout import HELDOUT_SEED, HELDOUT_SETTINGS, THIRD_HELDOUT_SEED, check, heldout_settings, summary  # noqa: E402
+from calm_viz.heldout import FOURTH_HELDOUT_SEED, HELDOUT_SEED, HELDOUT_SETTINGS, check, heldout_settings, summary  # noqa: E402
 
 
 def _shipped(preset: str):
@@ -344,12 +344,12 @@ def test_the_held_out_check_of_every_shipped_conditioned_pair(preset):
 
 @pytest.mark.slow
 @pytest.mark.timeout(1800)
-@pytest.mark.parametrize("seed", [HELDOUT_SEED, THIRD_HELDOUT_SEED])
+@pytest.mark.parametrize("seed", [HELDOUT_SEED, FOURTH_HELDOUT_SEED])
 @pytest.mark.parametrize("preset", list(pretrained.CONDITIONED))
 def test_the_held_out_check_of_every_shipped_conditioned_pair_refined_at_each_setting(preset, seed):
     """Issue 16's bar for the pair as the dashboard shows it after the full stage: refined at each
     setting (:func:`calm_viz.refine.refined_at`). At 25 held-out settings (HELDOUT_SEED; and 25 more
-    drawn with THIRD_HELDOUT_SEED, fixed before any of its settings was looked at) and
+    drawn with FOURTH_HELDOUT_SEED, fixed before any of its settings was looked at) and
     every dedicated pair's setting in the box: J at most 1.01 x min(offset + threshold fitted there,
     the dedicated pair), median ratio at most 1.003 (1000 episodes)."""
     entry, cond = _shipped(preset)
@@ -384,11 +384,9 @@ def test_refining_at_a_setting_fixes_a_threshold_the_networks_miss():
 
 def test_refining_reaches_the_closed_form_where_the_heads_start_in_the_wrong_basin():
     """pendulum-3mode at lambda 113, weights (0.555, 0.167, 0.277) (a held-out setting): the plain
-    binding is 6% above offset + threshold fitted there, and refining from the heads' offsets alone
-    stalls 2-3% above it ("silence means mode 2" at half the threshold). The cold candidates (each
-    expert's starting offset at every age, as the closed form starts) and four rounds reach it: within
-    1% on 200 fresh episodes. Fails with warm candidates only (mutation: no cold ones in _candidates)
-    or one round (``rounds=1``: 4% above)."""
+    binding is 6% above offset + threshold fitted there. Refining reaches it: within 0.4% on 200 fresh
+    episodes (0.998). Fails with one round (``rounds=1``: 3% above) or without the cold candidates (each
+    expert's starting offset at every age, the networks off, as the closed form starts: 0.6% above)."""
     from calm_viz.baselines import offset_threshold
     from calm_viz.refine import refined_at
     _, cond = _shipped("pendulum-3mode")
@@ -400,7 +398,7 @@ def test_refining_reaches_the_closed_form_where_the_heads_start_in_the_wrong_bas
     J = lambda p: measure(s, p.scheduler, p.estimator, draws=fresh)[0].summary(lam)["cost_mean"]  # noqa: E731
     ref, plain = J(offset_threshold(s)), J(cond.at(lam, w))
     assert plain > 1.03 * ref, (plain, ref)  # the setting is still one the heads miss
-    assert J(tuned) < 1.01 * ref, (J(tuned), ref, tuned.meta["refined"])
+    assert J(tuned) < 1.004 * ref, (J(tuned), ref, tuned.meta["refined"])
 
 
 def test_refining_moves_only_the_threshold_where_the_networks_shaped_the_answer():

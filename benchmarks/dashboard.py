@@ -21,8 +21,8 @@ Then, on the Pareto tab (the visible one), per control:
 
 * ``lambda``: one ArrowRight/ArrowLeft press on the lambda slider;
 * ``lambda-refining``: the same, pressed while the session refines the conditioned pair at the
-  previous lambda (an untimed step first, then the timed one once ``session.refining``; with
-  ``--no-refine``, 1 s after the untimed step's quick stage);
+  previous lambda (first, untimed, a lambda not seen before typed into the ``lambda =`` box; the
+  timed step once ``session.refining``; with ``--no-refine``, 1 s after the typed lambda);
 * ``lambda-typed``: a lambda on the pretrained grid typed into the ``lambda =`` box (20 <-> 70);
 * ``weight``: one ArrowRight/ArrowLeft on the first weight slider (0.01);
 * ``weight-jump``: a weight 0.15 away typed into the first weight's number box;
@@ -162,13 +162,15 @@ class Bench:
             return self.timed(lambda: slider.press(key), lambda: (f"lambda = {lam:g}, weights {w}",
                                                                   f"lambda {lam:g}, weights {w}"))
         if control == "lambda-refining":
-            self.step("lambda", 0)  # untimed: to a lambda whose conditioned pair is then refined
+            step = d.gui_lambda.step  # untimed: a lambda on the slider's grid not seen before, so its pair is refined now
+            lam = round(d.gui_lambda.value + 3 * step, 9) if d.gui_lambda.value + 4 * step <= d.gui_lambda.max else step
+            self.typed(self.text_box(d.gui_lambda_text), f"{lam:g}")
             t0 = time.perf_counter()
             while not d.session.refining and time.perf_counter() - t0 < (10.0 if d.session.refine else 1.0):
                 time.sleep(0.005)
             if d.session.refine and not d.session.refining:
                 raise RuntimeError("no refinement started within 10 s of the lambda step")
-            return self.step("lambda", 1)
+            return self.step("lambda", 0)
         if control == "lambda-typed":
             lam = 20.0 if d.gui_lambda.value != 20.0 else 70.0
             w = weights_text(d.settings().weights)

@@ -26,8 +26,8 @@ offset + threshold is fitted (:mod:`calm_viz.baselines`):
    (``SELECT_EPISODES``, in one rollout: the plain binding is the gate's expert with the heads'
    threshold and offsets); the best is kept, so refining never makes a setting worse on them.
 
-About 8 s on these 2 cores (a rollout per round and one for the selection; ``stale()`` is asked at
-every step of each, so a newer request stops it at once). Deterministic in its seed; the probe seeds
+About 8 s on these 2 cores (rollouts of up to CHUNK candidates, and one for the selection;
+``stale()`` is asked at every step of each, so a newer request stops it at once). Deterministic in its seed; the probe seeds
 are REFINE_SEED + round, the selection's REFINE_SEED + SELECT_OFFSET, none an evaluation seed
 (``calm-viz evaluate`` and the held-out check use 0).
 """
@@ -59,6 +59,10 @@ threshold, so the search is at least as dense as the closed form's)."""
 PRUNE_AFTER = 2
 """Rounds before the warm and cold candidates are cut to the best REFINE_KEEP (a cold table needs a few
 least-squares steps before its J means much)."""
+CHUNK = 4
+"""Candidates per rollout. One rollout of a whole first round (11 candidates x 13 thresholds x 32
+episodes on tracking) raised the process's peak memory by about 740 MB; four at a time, by 130 MB,
+at the same speed and with the same numbers (each candidate's episodes are computed alike)."""
 SELECT_EPISODES = 128
 """Episodes on which the plain binding and the refined candidates are compared."""
 REFINE_SEED = 5_000_011
@@ -140,12 +144,15 @@ def _probe(pair: ConditionedPair, scenario, lam: torch.Tensor, w: torch.Tensor, 
     """One round: every candidate at every threshold probe; each probe's table one least-squares step
     (with the estimator's network where it is on); ``c.J`` the probes' J."""
     P, E = len(shifts), episodes
-    record, J = _run(pair, scenario, lam, w, cands, shifts.expand(len(cands), P), episodes, seed, stale)
-    for i, c in enumerate(cands):
-        if c.fit_table and pair.refitted[c.expert] > 0.5:
-            c.tables = torch.stack([_least_squares_step(record, slice((i * P + j) * E, (i * P + j + 1) * E),
-                                                        c.tables[j]) for j in range(P)])
-        c.J = J[i]
+    for start in range(0, len(cands), CHUNK):
+        part = cands[start:start + CHUNK]
+        record, J = _run(pair, scenario, lam, w, part, shifts.expand(len(part), P), episodes, seed, stale)
+        for i, c in enumerate(part):
+            if c.fit_table and pair.refitted[c.expert] > 0.5:
+                c.tables = torch.stack([_least_squares_step(record, slice((i * P + j) * E, (i * P + j + 1) * E),
+                                                            c.tables[j]) for j in range(P)])
+            c.J = J[i]
+        del record  # before the next chunk's rollout: one chunk's record at a time
 
 
 def _least_squares_step(record, episodes: slice, table: torch.Tensor) -> torch.Tensor:

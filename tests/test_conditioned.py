@@ -420,3 +420,17 @@ def test_refining_moves_only_the_threshold_where_the_networks_shaped_the_answer(
     assert plain > 1.007 * ref, (plain, ref)  # the binding the heads give is still 1% off here
     assert tuned.meta["refined"].get("start") == "threshold", tuned.meta["refined"]
     assert J(tuned) < 1.006 * ref, (J(tuned), ref, tuned.meta["refined"])
+
+
+def test_refining_in_chunks_gives_the_numbers_of_one_rollout(monkeypatch):
+    """Candidates run four to a rollout (refine.CHUNK, for memory); each candidate's episodes are
+    computed alike, so the refined pair is the same as with every candidate in one rollout."""
+    import calm_viz.refine as refine
+    _, cond = _shipped("pendulum-3mode")
+    kw = dict(episodes=8, rounds=2, select_episodes=16)
+    chunked = refine.refined_at(cond, 20.0, (0.2, 0.5, 0.3), **kw)
+    monkeypatch.setattr(refine, "CHUNK", 1000)
+    whole = refine.refined_at(cond, 20.0, (0.2, 0.5, 0.3), **kw)
+    assert chunked.meta["refined"] == whole.meta["refined"]
+    assert torch.equal(chunked.estimator.age_offset, whole.estimator.age_offset)
+    assert torch.equal(chunked.scheduler.quad, whole.scheduler.quad)

@@ -69,29 +69,36 @@ def start_offsets(scenario: Scenario) -> tuple[tuple[str, ...], torch.Tensor]:
     return names, torch.stack(rows).float()
 
 
-def refit(system, record, offsets: torch.Tensor, blocks: int) -> torch.Tensor:
+def refit(system, record, offsets: torch.Tensor, blocks: int, *, from_prior: bool = False) -> torch.Tensor:
     """One least-squares step: per block and age, the mean one-step residual over silent next steps.
 
-    ``offsets`` (B, AOI_CAP + 1, n), the record of B blocks of consecutive episodes; returns new offsets."""
+    ``offsets`` (B, AOI_CAP + 1, n), the record of B blocks of consecutive episodes; returns new offsets.
+    ``from_prior``: the residual of the prediction the estimator actually made (``record.xhat_prior``,
+    with whatever it adds beyond the offsets, such as a network), in float64, and the offsets moved by
+    its mean: a least-squares step on offsets that a network sits on (:mod:`calm_viz.refine`)."""
     T, N, n = record.x.shape
     per = N // blocks
     x_next = record.x[1:]
     post = record.xhat[:-1]
     with torch.no_grad():
-        resid = x_next - system.predict(post.reshape(-1, n)).reshape(post.shape)
+        if from_prior:
+            resid = x_next.double() - record.xhat_prior[1:].double()
+        else:
+            resid = x_next - system.predict(post.reshape(-1, n)).reshape(post.shape)
     used = (record.delta[1:] < 0.5).float()                      # the prediction at t+1 is the estimate
     age = record.aoi[:-1].clamp(max=AOI_CAP)                     # the age the estimator was called with
     block = torch.arange(N).div(per, rounding_mode="floor").expand(T - 1, N)
     cell = (block * (AOI_CAP + 1) + age).reshape(-1)
     size = blocks * (AOI_CAP + 1)
     count = torch.zeros(size).index_add_(0, cell, used.reshape(-1))
-    total = torch.zeros(size, n).index_add_(0, cell, (resid * used.unsqueeze(-1)).reshape(-1, n))
+    total = torch.zeros(size, n, dtype=resid.dtype).index_add_(0, cell, (resid * used.unsqueeze(-1)).reshape(-1, n))
     count = count.reshape(blocks, AOI_CAP + 1)
     mean = total.reshape(blocks, AOI_CAP + 1, n) / count.clamp(min=1).unsqueeze(-1)
     out = offsets.clone()
     for k in range(AOI_CAP + 1):
         fallback = out[:, k - 1] if k > 0 else out[:, 0]
-        out[:, k] = torch.where((count[:, k] >= MIN_COUNT).unsqueeze(-1), mean[:, k], fallback)
+        new = offsets[:, k] + mean[:, k].float() if from_prior else mean[:, k]
+        out[:, k] = torch.where((count[:, k] >= MIN_COUNT).unsqueeze(-1), new, fallback)
     return out
 
 

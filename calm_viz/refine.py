@@ -39,10 +39,10 @@ from typing import Callable
 
 import torch
 
-from .baselines import MIN_COUNT
+from .baselines import refit
 from .conditioned import Batch, ConditionedPair
 from .metrics import EVAL_HORIZON, Costs
-from .policies import AOI_CAP, Pair
+from .policies import Pair
 from .rollout import draw, simulate
 from .train_conditioned import _vertex
 
@@ -142,37 +142,18 @@ def _run(pair: ConditionedPair, scenario, lam: torch.Tensor, w: torch.Tensor, ca
 def _probe(pair: ConditionedPair, scenario, lam: torch.Tensor, w: torch.Tensor, cands: list[_Candidate],
            shifts: torch.Tensor, episodes: int, seed: int, stale: Callable[[], bool]) -> None:
     """One round: every candidate at every threshold probe; each probe's table one least-squares step
-    (with the estimator's network where it is on); ``c.J`` the probes' J."""
-    P, E = len(shifts), episodes
+    (:func:`calm_viz.baselines.refit` on the predictions made, with the estimator's network where it is
+    on); ``c.J`` the probes' J."""
+    P = len(shifts)
     for start in range(0, len(cands), CHUNK):
         part = cands[start:start + CHUNK]
         record, J = _run(pair, scenario, lam, w, part, shifts.expand(len(part), P), episodes, seed, stale)
+        fitted = refit(scenario.system, record, torch.cat([c.tables for c in part]), len(part) * P, from_prior=True)
+        del record  # before the next chunk's rollout: one chunk's record at a time
         for i, c in enumerate(part):
             if c.fit_table and pair.refitted[c.expert] > 0.5:
-                c.tables = torch.stack([_least_squares_step(record, slice((i * P + j) * E, (i * P + j + 1) * E),
-                                                            c.tables[j]) for j in range(P)])
+                c.tables = fitted[i * P:(i + 1) * P]
             c.J = J[i]
-        del record  # before the next chunk's rollout: one chunk's record at a time
-
-
-def _least_squares_step(record, episodes: slice, table: torch.Tensor) -> torch.Tensor:
-    """Per age k: ``table[k]`` plus the mean of ``x_{t+1} - xhat_prior_{t+1}`` over the steps of
-    ``episodes`` where that prediction was used (silence at t + 1) and the age was k; an age with fewer
-    than MIN_COUNT such steps takes the previous age's new value (as :func:`calm_viz.baselines.refit`)."""
-    x, prior = record.x[:, episodes].double(), record.xhat_prior[:, episodes].double()
-    used = (record.delta[1:, episodes] < 0.5).double()
-    age = record.aoi[:-1, episodes].clamp(max=AOI_CAP).reshape(-1)
-    n = table.shape[-1]
-    count = torch.zeros(AOI_CAP + 1, dtype=torch.float64).index_add_(0, age, used.reshape(-1))
-    total = torch.zeros(AOI_CAP + 1, n, dtype=torch.float64).index_add_(
-        0, age, ((x[1:] - prior[1:]) * used[..., None]).reshape(-1, n))
-    out = table.clone()
-    for k in range(AOI_CAP + 1):
-        if count[k] >= MIN_COUNT:
-            out[k] = table[k] + (total[k] / count[k]).float()
-        else:
-            out[k] = out[k - 1] if k > 0 else table[k]
-    return out
 
 
 def refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = REFINE_EPISODES,
@@ -207,11 +188,13 @@ def refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = RE
     except _Stale:
         return None
     J = J[:, 0].tolist()
-    mean = pair.mean_offset(w_t)[0]
-    tuned = [pair.at(lam, w, name=name, expert=c.expert, tau_shift=v, table=c.tables[k] + mean, nets=c.nets)
-             for c, k, v in zip(alive, picks, at)]
     i = min(range(len(J)), key=J.__getitem__)
-    best = ([plain] + tuned)[i]
+    if i == 0:
+        best = plain
+    else:
+        c, k = alive[i - 1], picks[i - 1]
+        best = pair.at(lam, w, name=name, expert=c.expert, tau_shift=at[i - 1],
+                       table=c.tables[k] + pair.mean_offset(w_t)[0], nets=c.nets)
     describe = [{"expert": pair.experts[c.expert], "start": c.start, "tau_shift": v, "nets": c.nets, "J_select": j}
                 for c, v, j in zip(alive, at, J[1:])]
     best.meta["refined"] = {"kept": "plain" if i == 0 else "refined", "J_plain": J[0], "J_refined": min(J[1:]),

@@ -40,7 +40,7 @@ def main() -> None:
                     help=f"seed of the held-out settings (default {HELDOUT_SEED}, heldout.HELDOUT_SEED)")
     ap.add_argument("--no-dedicated", action="store_true", help="held-out settings only")
     ap.add_argument("--set", choices=list(HELDOUT_SEEDS), default=None,
-                    help="a held-out set by name (heldout.HELDOUT_SEEDS; second and third: --no-dedicated)")
+                    help="a held-out set by name (heldout.HELDOUT_SEEDS; all but the first: --no-dedicated)")
     ap.add_argument("--refine", action="store_true",
                     help="also the pair refined at each setting (refine.refined_at), same episodes")
     args = ap.parse_args()

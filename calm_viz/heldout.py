@@ -31,9 +31,13 @@ THIRD_HELDOUT_SEED = 20_261_218
 1.0101 at lambda 264) led to the third version (13 thresholds instead of 7)."""
 FOURTH_HELDOUT_SEED = 20_261_219
 """Seed of a fourth held-out set, fixed with the refinement's third version and before any of its
+settings was looked at. That version met the bar on it; its one miss on the first set (tracking,
+lambda 624) then led to the fourth version (the polish: :data:`calm_viz.refine.POLISH_EPISODES`)."""
+FIFTH_HELDOUT_SEED = 20_261_220
+"""Seed of a fifth held-out set, fixed with the refinement's fourth version and before any of its
 settings was looked at."""
 HELDOUT_SEEDS = {"first": HELDOUT_SEED, "second": SECOND_HELDOUT_SEED, "third": THIRD_HELDOUT_SEED,
-                 "fourth": FOURTH_HELDOUT_SEED}
+                 "fourth": FOURTH_HELDOUT_SEED, "fifth": FIFTH_HELDOUT_SEED}
 HELDOUT_SETTINGS = 25
 """Held-out settings drawn per system (besides the dedicated pairs' settings)."""
 

@@ -22,13 +22,17 @@ offset + threshold is fitted (:mod:`calm_viz.baselines`):
    threshold candidate and the best ``REFINE_KEEP`` others go on. Each candidate's best threshold in
    the last round is its answer (the threshold candidate's: the vertex of the parabola through its
    best probes, since its offsets do not depend on the threshold).
-3. **Selection.** The plain binding and the candidates' answers are compared on other episodes
+3. **Polish** (``POLISH_ROUNDS`` steps on ``POLISH_EPISODES`` episodes). Each answer's offsets take a
+   few more least-squares steps at its own threshold on many more episodes: at a high lambda the
+   search's 32 episodes per threshold leave them noisy.
+4. **Selection.** The plain binding and the candidates' answers are compared on other episodes
    (``SELECT_EPISODES``, in one rollout: the plain binding is the gate's expert with the heads'
    threshold and offsets); the best is kept, so refining never makes a setting worse on them.
 
-About 8 s on these 2 cores (rollouts of up to CHUNK candidates, and one for the selection;
-``stale()`` is asked at every step of each, so a newer request stops it at once). Deterministic in its seed; the probe seeds
-are REFINE_SEED + round, the selection's REFINE_SEED + SELECT_OFFSET, none an evaluation seed
+About 10 s on these 2 cores (rollouts of up to CHUNK candidates, and one for the selection;
+``stale()`` is asked at every step of each, so a newer request stops it at once). Deterministic in its
+seed; the probe seeds are REFINE_SEED + round, the polish's REFINE_SEED + POLISH_OFFSET + step, the
+selection's REFINE_SEED + SELECT_OFFSET, none an evaluation seed
 (``calm-viz evaluate`` and the held-out check use 0).
 """
 
@@ -63,11 +67,20 @@ CHUNK = 4
 """Candidates per rollout. One rollout of a whole first round (11 candidates x 13 thresholds x 32
 episodes on tracking) raised the process's peak memory by about 740 MB; four at a time, by 130 MB,
 at the same speed and with the same numbers (each candidate's episodes are computed alike)."""
+POLISH_EPISODES = 512
+"""Episodes of each least-squares step of the polish (every candidate's answer at its own threshold)."""
+POLISH_ROUNDS = 3
+"""Least-squares steps of the polish. The search's steps use REFINE_EPISODES episodes per threshold, which
+at a high lambda (few transmissions, so few silent samples at the long ages) leave the offsets as noisy
+as offset + threshold's own 32-episode fit: at tracking lambda 624 that fit's J moved by 1% between fit
+seeds. A few steps on many episodes at one threshold per candidate cost about a tenth of a search round."""
 SELECT_EPISODES = 128
 """Episodes on which the plain binding and the refined candidates are compared."""
 REFINE_SEED = 5_000_011
 SELECT_OFFSET = 1_000
 """The selection's seed is REFINE_SEED + SELECT_OFFSET (the probes use REFINE_SEED + round)."""
+POLISH_OFFSET = 2_000
+"""The polish's seed is REFINE_SEED + POLISH_OFFSET + step."""
 
 
 @dataclass
@@ -156,8 +169,24 @@ def _probe(pair: ConditionedPair, scenario, lam: torch.Tensor, w: torch.Tensor, 
             c.J = J[i]
 
 
+def _polish(pair: ConditionedPair, scenario, lam: torch.Tensor, w: torch.Tensor, chosen: list[_Candidate],
+            at: torch.Tensor, episodes: int, rounds: int, seed: int, stale: Callable[[], bool]) -> None:
+    """``rounds`` least-squares steps of each chosen candidate's one table (those whose offsets are fitted)
+    at its own threshold ``at`` (C, 1), on ``episodes`` common episodes a step."""
+    idx = [i for i, c in enumerate(chosen) if c.fit_table and pair.refitted[c.expert] > 0.5]
+    for r in range(rounds if idx else 0):
+        for start in range(0, len(idx), CHUNK):
+            part = [chosen[i] for i in idx[start:start + CHUNK]]
+            record, _ = _run(pair, scenario, lam, w, part, at[idx[start:start + CHUNK]], episodes, seed + r, stale)
+            fitted = refit(scenario.system, record, torch.cat([c.tables for c in part]), len(part), from_prior=True)
+            del record
+            for i, c in enumerate(part):
+                c.tables = fitted[i:i + 1]
+
+
 def refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = REFINE_EPISODES,
                rounds: int = REFINE_ROUNDS, keep: int = REFINE_KEEP, select_episodes: int = SELECT_EPISODES,
+               polish_episodes: int = POLISH_EPISODES, polish_rounds: int = POLISH_ROUNDS,
                seed: int = REFINE_SEED, name: str | None = None,
                stale: Callable[[], bool] | None = None) -> Pair | None:
     """The pair at one setting, refined there (see the module docstring): the best, on
@@ -182,7 +211,9 @@ def refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = RE
         picks = [c.best() for c in alive]
         at = [float(_vertex(c.J.double(), shifts.double())) if not c.fit_table else float(shifts[k])
               for c, k in zip(alive, picks)]
-        chosen = [_Candidate(c.expert, c.start, c.tables[k][None], nets=c.nets) for c, k in zip(alive, picks)]
+        chosen = [_Candidate(c.expert, c.start, c.tables[k][None], c.fit_table, nets=c.nets) for c, k in zip(alive, picks)]
+        _polish(pair, s, lam_t, w_t, chosen, torch.tensor([[v] for v in at]), polish_episodes, polish_rounds,
+                seed + POLISH_OFFSET, stale)
         at_pick = torch.tensor([[0.0]] + [[v] for v in at])
         _, J = _run(pair, s, lam_t, w_t, [as_plain] + chosen, at_pick, select_episodes, seed + SELECT_OFFSET, stale)
     except _Stale:
@@ -192,14 +223,15 @@ def refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = RE
     if i == 0:
         best = plain
     else:
-        c, k = alive[i - 1], picks[i - 1]
+        c = chosen[i - 1]
         best = pair.at(lam, w, name=name, expert=c.expert, tau_shift=at[i - 1],
-                       table=c.tables[k] + pair.mean_offset(w_t)[0], nets=c.nets)
+                       table=c.tables[0] + pair.mean_offset(w_t)[0], nets=c.nets)
     describe = [{"expert": pair.experts[c.expert], "start": c.start, "tau_shift": v, "nets": c.nets, "J_select": j}
                 for c, v, j in zip(alive, at, J[1:])]
     best.meta["refined"] = {"kept": "plain" if i == 0 else "refined", "J_plain": J[0], "J_refined": min(J[1:]),
                             "candidates": describe, "episodes": episodes, "rounds": rounds,
-                            "select_episodes": select_episodes, "seed": seed}
+                            "select_episodes": select_episodes, "polish_episodes": polish_episodes,
+                            "polish_rounds": polish_rounds, "seed": seed}
     if i > 0:
         best.meta["expert"] = describe[i - 1]["expert"]
         best.meta["refined"].update({k: describe[i - 1][k] for k in ("expert", "start", "tau_shift", "nets")})

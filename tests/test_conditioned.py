@@ -301,7 +301,7 @@ def test_reproduce_a_scenario_file_with_a_conditioned_pair(tmp_path, capsys):
 
 # ----------------------------------------------------------------------------------- the shipped pairs
 from calm_viz import pretrained  # noqa: E402
-from calm_viz.heldout import FOURTH_HELDOUT_SEED, HELDOUT_SEED, HELDOUT_SETTINGS, check, heldout_settings, summary  # noqa: E402
+from calm_viz.heldout import FIFTH_HELDOUT_SEED, FOURTH_HELDOUT_SEED, HELDOUT_SEED, HELDOUT_SETTINGS, check, heldout_settings, summary  # noqa: E402
 
 
 def _shipped(preset: str):
@@ -344,11 +344,8 @@ def test_the_held_out_check_of_every_shipped_conditioned_pair(preset):
 
 def _refined_cases():
     for preset in pretrained.CONDITIONED:
-        for seed in (HELDOUT_SEED, FOURTH_HELDOUT_SEED):
-            miss = preset.startswith("tracking") and seed == HELDOUT_SEED
-            yield pytest.param(preset, seed, marks=[pytest.mark.xfail(
-                strict=True, reason="issue 16: refined, tracking misses at lambda 624, w (0.12, 0.16, 0.01, 0.71): "
-                "1.0124 (README 'Conditioned pairs'); strict, so a refinement that meets it says so")] if miss else [])
+        for seed in (HELDOUT_SEED, FOURTH_HELDOUT_SEED, FIFTH_HELDOUT_SEED):
+            yield pytest.param(preset, seed)
 
 
 @pytest.mark.slow
@@ -357,7 +354,8 @@ def _refined_cases():
 def test_the_held_out_check_of_every_shipped_conditioned_pair_refined_at_each_setting(preset, seed):
     """Issue 16's bar for the pair as the dashboard shows it after the full stage: refined at each
     setting (:func:`calm_viz.refine.refined_at`). At 25 held-out settings (HELDOUT_SEED; and 25 more
-    drawn with FOURTH_HELDOUT_SEED, fixed before any of its settings was looked at) and
+    drawn with FOURTH_HELDOUT_SEED and with FIFTH_HELDOUT_SEED, each fixed before any of its settings
+    was looked at, with the third and the fourth version of refining) and
     every dedicated pair's setting in the box: J at most 1.01 x min(offset + threshold fitted there,
     the dedicated pair), median ratio at most 1.003 (1000 episodes)."""
     entry, cond = _shipped(preset)
@@ -428,6 +426,24 @@ def test_refining_moves_only_the_threshold_where_the_networks_shaped_the_answer(
     assert plain > 1.007 * ref, (plain, ref)  # the binding the heads give is still 1% off here
     assert tuned.meta["refined"].get("start") == "threshold", tuned.meta["refined"]
     assert J(tuned) < 1.006 * ref, (J(tuned), ref, tuned.meta["refined"])
+
+
+def test_refining_polishes_the_offsets_where_few_transmissions_leave_them_noisy():
+    """tracking-4mode at lambda 624, weights (0.122, 0.160, 0.011, 0.706) (a setting of the first held-out
+    set): few transmissions, so the search's 32 episodes per threshold leave the per-age offsets noisy,
+    and every candidate there stayed above offset + threshold fitted at the setting (1.0124 with the
+    best, 1000 episodes). The polish (three least-squares steps on 512 episodes at each answer's own
+    threshold) brings the refined pair below it on 200 fresh episodes. Fails without the polish
+    (mutation: ``polish_rounds=0``, or the polished table not the one bound)."""
+    from calm_viz.refine import refined_at
+    _, cond = _shipped("tracking-4mode")
+    lam, w = 624.1164508986443, (0.1223619848704103, 0.16038672572439264, 0.011298597843533913, 0.7059526915616632)
+    tuned = refined_at(cond, lam, w)
+    assert tuned.meta["refined"]["polish_rounds"] == 3 and tuned.meta["refined"]["kept"] == "refined"
+    s = tuned.scenario
+    fresh = draw(s, 200, 500, 0)
+    J = lambda p: measure(s, p.scheduler, p.estimator, draws=fresh)[0].summary(lam)["cost_mean"]  # noqa: E731
+    assert J(tuned) < J(offset_threshold(s)), tuned.meta["refined"]
 
 
 def test_refining_in_chunks_gives_the_numbers_of_one_rollout(monkeypatch):

@@ -78,6 +78,7 @@ def calm_ppo(s, iters: int, every: int, target: float, seed: int) -> dict:
 
 def sb3_ppo(s, iters: int, every: int, target: float, seed: int) -> dict:
     from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import Logger
 
     from calm_viz.envs import as_scheduler, sb3_vec_env
 
@@ -89,6 +90,7 @@ def sb3_ppo(s, iters: int, every: int, target: float, seed: int) -> dict:
                 gamma=cfg.gamma, gae_lambda=cfg.gae_lambda, clip_range=cfg.clip, learning_rate=cfg.lr,
                 ent_coef=cfg.ent_coef, vf_coef=cfg.vf_coef, max_grad_norm=cfg.max_grad_norm, seed=seed, device="cpu",
                 policy_kwargs={"net_arch": [cfg.hidden] * cfg.layers, "activation_fn": torch.nn.ReLU})
+    model.set_logger(Logger(None, []))  # not SB3's default, which makes a /tmp/SB3-<time> folder at every learn()
     clock, curve = Clock(), []
     for it in range(1, iters + 1):
         clock.start()

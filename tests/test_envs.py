@@ -1,7 +1,9 @@
 """The scheduler's MDP as Gymnasium environments (extra ``[rl]``): checker, cost equality with the
 rollout core, seeding, registration, and a short Stable-Baselines3 PPO run."""
 
+import glob
 import os
+import tempfile
 
 import numpy as np
 import pytest
@@ -162,13 +164,18 @@ def _need_sb3() -> None:
 def test_sb3_ppo_learns():
     _need_sb3()
     from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import Logger
 
     s = get_scenario("pendulum-2mode")
     lin = LinearEstimator(s.system, s.noise)
     venv = envs.sb3_vec_env(s, "linear", 64, seed=0, horizon=80)
     model = PPO("MlpPolicy", venv, n_steps=80, batch_size=1280, n_epochs=4, gamma=0.97, gae_lambda=0.9,
                 learning_rate=1e-3, ent_coef=0.003, seed=0, device="cpu", policy_kwargs={"net_arch": [64, 64]})
+    model.set_logger(Logger(None, []))  # SB3's default logger makes an empty /tmp/SB3-<time> folder at every learn()
+    litter = lambda: set(glob.glob(os.path.join(tempfile.gettempdir(), "SB3-*")))  # noqa: E731
+    before = litter()
     model.learn(2 * 64 * 80)
+    assert litter() == before  # the test leaves nothing in the temp folder
     J = evaluate(s, envs.as_scheduler(model), lin, episodes=64, seed=0)["cost_mean"]
     always = evaluate(s, AlwaysScheduler(), lin, episodes=64, seed=0)["cost_mean"]
     never = evaluate(s, NeverScheduler(), lin, episodes=64, seed=0)["cost_mean"]

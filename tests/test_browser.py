@@ -270,6 +270,37 @@ def test_lambda_slider_changes_the_pareto_plot_and_the_status_in_every_tab(brows
 
 
 @pytest.mark.slow
+def test_arrow_keys_on_a_slider_step_it_and_leave_the_3d_camera_alone(browser, pendulum):
+    """viser's client turns the 3-D camera on the arrow keys wherever they are pressed, except in form
+    fields; a slider is not one, so ArrowRight on lambda's slider also turned the view (and redrew the
+    scene: calm_viz.app.keys). Held on the slider, the key steps lambda and the camera the server sees
+    stays; pressed on the page itself it still turns the camera. Fails without keep_keys_in_controls
+    (mutation: its call left out of Dashboard)."""
+    page = Page(browser, pendulum, scene=True)
+    try:
+        clients = pendulum.server.get_clients()
+        client = clients[max(clients)]  # this page's (the newest)
+        camera = lambda: np.asarray(client.camera.wxyz, dtype=float).copy()  # noqa: E731
+        time.sleep(0.5)
+        before = camera()
+        slider = page.slider(pendulum.gui_lambda)
+        slider.focus()
+        page.page.keyboard.down("ArrowRight")
+        time.sleep(0.4)
+        page.page.keyboard.up("ArrowRight")
+        wait_for(lambda: pendulum.gui_lambda.value > 45.0, what="lambda to step")
+        page.settled()
+        time.sleep(0.5)  # a turning camera would have been sent by now (viser sends it as it moves)
+        assert np.allclose(camera(), before), (camera(), before)
+        page.page.evaluate("() => document.activeElement.blur()")
+        page.page.keyboard.down("ArrowRight")
+        time.sleep(0.4)
+        page.page.keyboard.up("ArrowRight")
+        wait_for(lambda: not np.allclose(camera(), before), what="the camera to turn on a key pressed on the page")
+    finally:
+        page.close()
+
+
 def test_interleaved_presses_leave_every_tab_equal_to_the_server(browser, pendulum):
     """Weight and lambda pressed 5 ms apart, 20 times: every tab ends showing the server's values."""
     a, b = Page(browser, pendulum), Page(browser, pendulum)

@@ -32,6 +32,7 @@ from ..caches import trim_heap
 from ..presets import DEFAULT_SCENARIO
 from ..scenarios import scenario_names
 from .assets import serve_plotly
+from .keys import keep_keys_in_controls
 from .evaluation import Evaluation, Progress, Status
 from .runs import safe_file_name
 from .scene import SystemScene
@@ -96,6 +97,7 @@ class Dashboard:
         self.session = Session(self, **{"prefetch_step": WEIGHT_STEP, "refine": True, **(session_kw or {})})
         self.worker = Worker(self.session.handle, on_error=self.session.on_error, on_idle=trim_heap)
         self.plotly_over_http = serve_plotly(server)  # before the first plot: plotly.js once, cacheable
+        keep_keys_in_controls(server)  # arrow keys on a slider step it, and do not turn the 3-D camera
         self._build_gui(scenario_name, autoplay, auto_train)
         self.scene = SystemScene(server, autoplay=autoplay, on_frame=self._on_scene_frame)
         self.scene.set_system(base_scenario(scenario_name, None).system_name)

@@ -23,6 +23,9 @@ Then, on the Pareto tab (the visible one), per control:
 * ``lambda-refining``: the same, pressed while the session refines the conditioned pair at the
   previous lambda (first, untimed, a lambda not seen before typed into the ``lambda =`` box; the
   timed step once ``session.refining``; with ``--no-refine``, 1 s after the typed lambda);
+* ``lambda-replaying``: the same, pressed once the 3-D replay has played for 1 s again (untimed: the
+  replay's hold after the previous input ends; ``--no-replay``: after as long): the step of a user who
+  comes back to the controls after watching, while the browser draws the scene;
 * ``lambda-typed``: a lambda on the pretrained grid typed into the ``lambda =`` box (20 <-> 70);
 * ``weight``: one ArrowRight/ArrowLeft on the first weight slider (0.01);
 * ``weight-jump``: a weight 0.15 away typed into the first weight's number box;
@@ -50,7 +53,7 @@ ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-f
         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 VIEWPORT = {"width": 1600, "height": 1000}
 GOAL_MEDIAN_S, GOAL_P90_S, GOAL_LOAD_S = 0.3, 0.5, 2.0
-CONTROLS = ("lambda", "lambda-refining", "lambda-typed", "weight", "weight-jump", "flip", "scenario", "stop")
+CONTROLS = ("lambda", "lambda-refining", "lambda-replaying", "lambda-typed", "weight", "weight-jump", "flip", "scenario", "stop")
 PAINTED_JS = """async ([title, text]) => {
     const ok = () => Array.from(document.querySelectorAll('.js-plotly-plot .gtitle'))
         .some(e => e.textContent.includes(title)) && document.body.innerText.includes(text);
@@ -171,6 +174,18 @@ class Bench:
             if d.session.refine and not d.session.refining:
                 raise RuntimeError("no refinement started within 10 s of the lambda step")
             return self.step("lambda", 0)
+        if control == "lambda-replaying":
+            from calm_viz.app.scene import FPS
+            from calm_viz.app.server import INTERACTION_PAUSE_S
+            t0 = time.perf_counter()
+            while d.scene.held and time.perf_counter() - t0 < INTERACTION_PAUSE_S + 5:
+                time.sleep(0.02)
+            played = d.scene.frames_played
+            while d.gui_play.value and d.scene.frames_played < played + FPS and time.perf_counter() - t0 < 30:
+                time.sleep(0.02)
+            if not d.gui_play.value:
+                time.sleep(1.0)
+            return self.step("lambda", i)
         if control == "lambda-typed":
             lam = 20.0 if d.gui_lambda.value != 20.0 else 70.0
             w = weights_text(d.settings().weights)

@@ -53,6 +53,23 @@ FRAME_SLIDER_HZ = 2.0
 """The GUI's frame slider follows the replay at most this often (each update re-renders the panel)."""
 
 
+GROUND_SIZE, GROUND_CELL = 8.0, 0.5
+GROUND_RGB = (190, 190, 190)
+
+
+def ground_lines(size: float = GROUND_SIZE, cell: float = GROUND_CELL) -> np.ndarray:
+    """(L, 2, 3) segments of a square grid on the ground (z slightly below 0), ``size`` wide, a line
+    every ``cell``. Drawn as line segments, not viser's ``add_grid``: its grid is a shader on a plane
+    with a shadow plane under it, and in software WebGL each frame of the scene blocked the page's main
+    thread longer with it: 35.4 against 32.2 ms at the median on an idle machine, 70.2 against 53.1 ms
+    with one core busy, as while the dashboard refines (``python benchmarks/scene_frame.py --runs 2``)."""
+    half = size / 2
+    ticks = np.arange(-half, half + cell / 2, cell)
+    along_x = [[[-half, v, -0.01], [half, v, -0.01]] for v in ticks]
+    along_y = [[[v, -half, -0.01], [v, half, -0.01]] for v in ticks]
+    return np.asarray(along_x + along_y, dtype=np.float32)
+
+
 def quat_axis_angle(axis, angle: float) -> np.ndarray:
     """Unit quaternion (w, x, y, z) of a rotation by ``angle`` about ``axis``."""
     a = np.asarray(axis, dtype=np.float64)
@@ -123,7 +140,8 @@ class SystemScene:
         server.scene.configure_environment_map(hdri=None)
         server.scene.add_light_hemisphere("/fill", sky_color=(255, 255, 255), ground_color=(110, 110, 120),
                                           intensity=FILL_LIGHT)
-        server.scene.add_grid("/ground", width=8, height=8, cell_size=0.5, position=(0, 0, -0.01))
+        server.scene.add_line_segments("/ground", ground_lines(), colors=GROUND_RGB, thickness=1.0,
+                                       thickness_units="screen")
         self._thread = threading.Thread(target=self._play_loop, name="calm-viz-replay", daemon=True)
         self._thread.start()
 

@@ -269,7 +269,6 @@ def test_lambda_slider_changes_the_pareto_plot_and_the_status_in_every_tab(brows
         b.close()
 
 
-@pytest.mark.slow
 def test_arrow_keys_on_a_slider_step_it_and_leave_the_3d_camera_alone(browser, pendulum):
     """viser's client turns the 3-D camera on the arrow keys wherever they are pressed, except in form
     fields; a slider is not one, so ArrowRight on lambda's slider also turned the view (and redrew the
@@ -301,6 +300,7 @@ def test_arrow_keys_on_a_slider_step_it_and_leave_the_3d_camera_alone(browser, p
         page.close()
 
 
+@pytest.mark.slow
 def test_interleaved_presses_leave_every_tab_equal_to_the_server(browser, pendulum):
     """Weight and lambda pressed 5 ms apart, 20 times: every tab ends showing the server's values."""
     a, b = Page(browser, pendulum), Page(browser, pendulum)

@@ -152,36 +152,41 @@ def _run(pair: ConditionedPair, scenario, lam: torch.Tensor, w: torch.Tensor, ca
     return record, torch.as_tensor(costs.error + float(lam) * costs.sent).mean(1).reshape(C, P)
 
 
-def _probe(pair: ConditionedPair, scenario, lam: torch.Tensor, w: torch.Tensor, cands: list[_Candidate],
-           shifts: torch.Tensor, episodes: int, seed: int, stale: Callable[[], bool]) -> None:
-    """One round: every candidate at every threshold probe; each probe's table one least-squares step
-    (:func:`calm_viz.baselines.refit` on the predictions made, with the estimator's network where it is
-    on); ``c.J`` the probes' J."""
-    P = len(shifts)
+def _step(pair: ConditionedPair, scenario, lam: torch.Tensor, w: torch.Tensor, cands: list[_Candidate],
+          shifts: torch.Tensor, episodes: int, seed: int, stale: Callable[[], bool]) -> torch.Tensor:
+    """Candidate i at the log-tau shifts ``shifts[i]`` (C, P), CHUNK candidates to a rollout; each table
+    of a candidate whose offsets are fitted takes one least-squares step (:func:`calm_viz.baselines.refit`
+    on the predictions made, with the estimator's network where it is on). Returns J (C, P)."""
+    P = shifts.shape[1]
+    out = []
     for start in range(0, len(cands), CHUNK):
         part = cands[start:start + CHUNK]
-        record, J = _run(pair, scenario, lam, w, part, shifts.expand(len(part), P), episodes, seed, stale)
+        record, J = _run(pair, scenario, lam, w, part, shifts[start:start + CHUNK], episodes, seed, stale)
         fitted = refit(scenario.system, record, torch.cat([c.tables for c in part]), len(part) * P, from_prior=True)
         del record  # before the next chunk's rollout: one chunk's record at a time
         for i, c in enumerate(part):
             if c.fit_table and pair.refitted[c.expert] > 0.5:
                 c.tables = fitted[i * P:(i + 1) * P]
-            c.J = J[i]
+        out.append(J)
+    return torch.cat(out)
+
+
+def _probe(pair: ConditionedPair, scenario, lam: torch.Tensor, w: torch.Tensor, cands: list[_Candidate],
+           shifts: torch.Tensor, episodes: int, seed: int, stale: Callable[[], bool]) -> None:
+    """One round: every candidate at every threshold probe, each probe's table one least-squares step
+    (:func:`_step`); ``c.J`` the probes' J."""
+    J = _step(pair, scenario, lam, w, cands, shifts.expand(len(cands), len(shifts)), episodes, seed, stale)
+    for c, j in zip(cands, J):
+        c.J = j
 
 
 def _polish(pair: ConditionedPair, scenario, lam: torch.Tensor, w: torch.Tensor, chosen: list[_Candidate],
             at: torch.Tensor, episodes: int, rounds: int, seed: int, stale: Callable[[], bool]) -> None:
-    """``rounds`` least-squares steps of each chosen candidate's one table (those whose offsets are fitted)
-    at its own threshold ``at`` (C, 1), on ``episodes`` common episodes a step."""
+    """``rounds`` least-squares steps (:func:`_step`) of each chosen candidate's one table (those whose
+    offsets are fitted) at its own threshold ``at`` (C, 1), on ``episodes`` common episodes a step."""
     idx = [i for i, c in enumerate(chosen) if c.fit_table and pair.refitted[c.expert] > 0.5]
     for r in range(rounds if idx else 0):
-        for start in range(0, len(idx), CHUNK):
-            part = [chosen[i] for i in idx[start:start + CHUNK]]
-            record, _ = _run(pair, scenario, lam, w, part, at[idx[start:start + CHUNK]], episodes, seed + r, stale)
-            fitted = refit(scenario.system, record, torch.cat([c.tables for c in part]), len(part), from_prior=True)
-            del record
-            for i, c in enumerate(part):
-                c.tables = fitted[i:i + 1]
+        _step(pair, scenario, lam, w, [chosen[i] for i in idx], at[idx], episodes, seed + r, stale)
 
 
 def refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = REFINE_EPISODES,
@@ -212,10 +217,10 @@ def refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = RE
         at = [float(_vertex(c.J.double(), shifts.double())) if not c.fit_table else float(shifts[k])
               for c, k in zip(alive, picks)]
         chosen = [_Candidate(c.expert, c.start, c.tables[k][None], c.fit_table, nets=c.nets) for c, k in zip(alive, picks)]
-        _polish(pair, s, lam_t, w_t, chosen, torch.tensor([[v] for v in at]), polish_episodes, polish_rounds,
-                seed + POLISH_OFFSET, stale)
-        at_pick = torch.tensor([[0.0]] + [[v] for v in at])
-        _, J = _run(pair, s, lam_t, w_t, [as_plain] + chosen, at_pick, select_episodes, seed + SELECT_OFFSET, stale)
+        at_t = torch.tensor([[v] for v in at])
+        _polish(pair, s, lam_t, w_t, chosen, at_t, polish_episodes, polish_rounds, seed + POLISH_OFFSET, stale)
+        _, J = _run(pair, s, lam_t, w_t, [as_plain] + chosen, torch.cat([torch.zeros(1, 1), at_t]), select_episodes,
+                    seed + SELECT_OFFSET, stale)
     except _Stale:
         return None
     J = J[:, 0].tolist()

@@ -58,6 +58,10 @@ def start(scenario: str, **kw):
     from calm_viz.app.session import set_torch_threads
     set_torch_threads(1)
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
+    # refining off: these tests are about the page and its inputs, and a refinement (about 10 s, 20 s and
+    # more under the suite's load) made cases that wait for the job thread to be idle time out (the lambda
+    # box fuzz: 20 s a case); refining in the dashboard is tested in tests/test_app.py
+    kw["session_kw"] = {"refine": False, **(kw.get("session_kw") or {})}
     dash = Dashboard(server, scenario, autoplay=False, **{"auto_train": False, **kw})
     assert dash.worker.wait_idle(60)
     return server, dash

@@ -867,7 +867,7 @@ def test_exports_are_named_safely(dashboard):
         d.last_evaluation = ev
 
 
-def test_dashboard_robustness_messages_and_messages_clear(dashboard, monkeypatch):
+def test_dashboard_robustness_messages_and_messages_fade(dashboard, monkeypatch):
     import calm_viz.app.server as srv
     d = dashboard
     d.gui_weights[0].value = 1.0  # -> (1, 0)
@@ -883,8 +883,11 @@ def test_dashboard_robustness_messages_and_messages_clear(dashboard, monkeypatch
     assert d.gui_lambda.value == 0.7  # reverted to the last good value
     monkeypatch.setattr(srv, "MESSAGE_TTL_S", 0.05)
     d.show_message("short-lived")
-    assert "short-lived" in d.gui_message.content
-    wait_for(lambda: d.gui_message.content == "", what="the message to clear")
+    shown = d.gui_message.content
+    assert "short-lived" in shown
+    wait_for(lambda: d.gui_message.content != shown, what="the message to fade")
+    assert d.gui_message.content == srv.FADED.format(shown)  # the same text (and height), dimmed
+
 
 
 def test_dashboard_runs_are_listed_selectable_and_savable(dashboard, tmp_path):

@@ -748,6 +748,31 @@ def test_save_downloads_at_once_and_prints_a_command_that_runs_as_printed(browse
         server.stop()
 
 
+def test_an_old_message_fades_in_place_and_the_runs_buttons_below_it_stay_put(browser, pendulum, monkeypatch):
+    """A message line that emptied itself 10 s after a message moved the Runs folder's buttons 75 px up,
+    under a pointer about to click (a Save click in CI landed on nothing). It fades instead."""
+    import calm_viz.app.server as srv
+    page = Page(browser, pendulum)
+    try:
+        page.settled()
+        page.page.get_by_text("Runs of this session").click()
+        save = page.page.get_by_role("button", name="Save run", exact=True)
+        save.wait_for(state="visible")
+        monkeypatch.setattr(srv, "MESSAGE_TTL_S", 1.0)
+        pendulum.show_message("training finished: pair ready, run #1 (pair trained for pendulum, lambda 33, "
+                              "weights (0.30, 0.70)); evaluate it with: `calm-viz evaluate --scenario x`")
+        shown = pendulum.gui_message.content
+        page.wait_text("training finished: pair ready, run #1")
+        time.sleep(0.3)  # the folder's opening and the message's layout are done
+        before = save.bounding_box()
+        wait_for(lambda: pendulum.gui_message.content != shown, what="the message's timer")
+        time.sleep(1.0)  # the page has the new line
+        assert save.bounding_box() == before
+        assert "training finished: pair ready, run #1" in page.text()  # still there to read, dimmed
+    finally:
+        page.close()
+
+
 @pytest.fixture(scope="module")
 def conditioned_backend(tmp_path_factory):
     """The pretrained index with a pendulum-3mode conditioned pair: the shipped one if it has one; else

@@ -59,7 +59,11 @@ CONTROL_WIDTH = 330
 MESSAGES_KEPT = 1000
 """Messages kept in :attr:`Dashboard.messages` (the newest)."""
 MESSAGE_TTL_S = 10.0
-"""A message clears this long after it was shown (unless a newer one replaced it)."""
+"""A message fades this long after it was shown (unless a newer one replaced it). It fades rather than
+clears: an emptied line would move every control below it, the Runs folder's buttons among them, under
+a pointer about to click (75 px in a real browser)."""
+FADED = '<div style="opacity: 0.45">\n\n{}\n\n</div>'
+"""How a message looks once it is old: the same text, so the same height, dimmed."""
 INTERACTION_PAUSE_S = 6.0
 """The replay pauses this long after any control input, and a new episode reaches the 3-D scene only
 then: while a user explores, the browser's (software) WebGL does not compete with the redraws."""
@@ -519,17 +523,18 @@ class Dashboard:
         return list(self.messages)[-new:] if new > 0 else []
 
     def show_message(self, text: str, level: str = "info") -> None:
-        """Show ``text`` in the message line; it clears after MESSAGE_TTL_S unless replaced."""
+        """Show ``text`` in the message line; it fades after MESSAGE_TTL_S unless replaced."""
         self.messages.append((level, text))
         mark = {"warning": "⚠️ ", "error": "⛔ "}.get(level, "")
         self._message_serial += 1
         serial = self._message_serial
-        self.gui_message.content = f"{mark}{text}  \n<small>{time.strftime('%H:%M:%S')}</small>"
+        content = f"{mark}{text}  \n<small>{time.strftime('%H:%M:%S')}</small>"
+        self.gui_message.content = content
 
-        def clear():
+        def fade():
             if self._message_serial == serial and not self._closed:
-                self.gui_message.content = ""
-        timer = threading.Timer(MESSAGE_TTL_S, clear)
+                self.gui_message.content = FADED.format(content)
+        timer = threading.Timer(MESSAGE_TTL_S, fade)
         timer.daemon = True
         timer.start()
 

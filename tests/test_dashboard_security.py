@@ -77,6 +77,38 @@ def settle(d):
     assert d.worker.wait_idle(60)
 
 
+def cached_mb(d) -> float:
+    """What the dashboard's bounded caches hold (each within its own byte budget), in MB."""
+    from calm_viz import baselines, pretrained
+    s = d.session
+    stores = (s._pairs, s._bound_pairs.store, s._standins.store, s._refined.store, s.evaluator.cache.store,
+              baselines._FITS.store, pretrained._PARSED)
+    return sum(c.bytes for c in stores) / 2 ** 20
+
+
+def values_kept(lo: int, hi: int) -> int:
+    """Strings and byte strings of ``lo`` to ``hi`` characters held by any object the garbage collector
+    tracks (every list, deque, class instance ...), frames aside (a test's own locals), or by a dict or
+    tuple such an object holds (CPython does not track a dict or tuple of strings and numbers)."""
+    import gc
+    import types
+    gc.collect()
+    seen, count = set(), 0
+    for holder in gc.get_objects():
+        if isinstance(holder, types.FrameType):
+            continue
+        todo = list(gc.get_referents(holder))
+        while todo:
+            v = todo.pop()
+            if isinstance(v, (str, bytes, bytearray)):
+                if lo <= len(v) <= hi and id(v) not in seen:
+                    seen.add(id(v))
+                    count += 1
+            elif isinstance(v, (dict, tuple)) and not gc.is_tracked(v):
+                todo.extend(v.values() if isinstance(v, dict) else v)
+    return count
+
+
 def trimmed(d):
     """Settled, and the job thread has handed freed memory back to the OS (its idle trim has run)."""
     settle(d)
@@ -481,7 +513,7 @@ def test_five_tabs_two_hundred_changes_then_everything_works(dash):
         wait_for(lambda: dash.gui_lambda.value == 1.0)
         settle(dash)
     trimmed(dash)
-    rss0 = resident_mb()
+    rss0, cached0 = resident_mb(), cached_mb(dash)
     big = "z" * 200_000  # an oversized invalid value, sent again and again
     last = {}
     t0 = time.monotonic()
@@ -523,8 +555,13 @@ def test_five_tabs_two_hundred_changes_then_everything_works(dash):
         for c in clients:
             c.close()
     trimmed(dash)
-    grown = resident_mb() - rss0
-    assert grown < 50, f"RSS grew by {grown:.1f} MB"
+    del big
+    assert values_kept(150_000, 250_000) == 0  # no oversized value (nor its raw frame) is kept anywhere
+    # what the caches took is bounded by their budgets (168 MB in all); the rest must stay small. A run
+    # once grew 52 MB in all, against a bound of 50 MB on the whole growth
+    grown, cached = resident_mb() - rss0, cached_mb(dash) - cached0
+    print(f"RSS grew by {grown:.1f} MB, the caches by {cached:.1f} MB")
+    assert grown - max(cached, 0.0) < 40, f"RSS grew by {grown:.1f} MB, {cached:.1f} MB of it into the caches"
 
     # a new tab: every control it may use reaches the dashboard (its callbacks run)
     fresh = Client(port)

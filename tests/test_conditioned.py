@@ -371,8 +371,8 @@ def test_refining_at_a_setting_fixes_a_threshold_the_networks_miss():
     """At a held-out setting where the shipped pendulum-2mode pair's threshold is off (lambda 0.517,
     weights (0.707, 0.293): 1.6% above offset + threshold fitted there, benchmarks/conditioned.py),
     refining it there (``refined_at``: rounds of threshold probes and least-squares steps at that
-    setting, kept only if better on other episodes) is better on fresh episodes by a margin;
-    deterministic in its seed. Fails if the refined threshold or offsets are not used (mutation:
+    setting, kept only if better on other episodes) is better on fresh episodes by a margin (its
+    determinism: ``test_refining_in_chunks_gives_the_numbers_of_one_rollout``). Fails if the refined threshold or offsets are not used (mutation:
     ``tau_shift=0``, ``table=None`` in refined_at)."""
     from calm_viz.refine import refined_at
     _, cond = _shipped("pendulum-2mode")
@@ -383,9 +383,6 @@ def test_refining_at_a_setting_fixes_a_threshold_the_networks_miss():
     fresh = draw(s, 200, 500, 0)
     J = [measure(s, p.scheduler, p.estimator, draws=fresh)[0].summary(lam)["cost_mean"] for p in (plain, tuned)]
     assert J[1] < 0.995 * J[0], J
-    again = refined_at(cond, lam, w)
-    assert torch.equal(again.scheduler.quad, tuned.scheduler.quad)
-    assert torch.equal(again.estimator.age_offset, tuned.estimator.age_offset)
 
 
 def test_refining_reaches_the_closed_form_where_the_heads_start_in_the_wrong_basin():
@@ -448,13 +445,16 @@ def test_refining_polishes_the_offsets_where_few_transmissions_leave_them_noisy(
 
 def test_refining_in_chunks_gives_the_numbers_of_one_rollout(monkeypatch):
     """Candidates run four to a rollout (refine.CHUNK, for memory); each candidate's episodes are
-    computed alike, so the refined pair is the same as with every candidate in one rollout."""
+    computed alike, so the refined pair is the same as with every candidate in one rollout; and the
+    same again in a second run (deterministic in its seed)."""
     import calm_viz.refine as refine
     _, cond = _shipped("pendulum-3mode")
-    kw = dict(episodes=8, rounds=2, select_episodes=16)
+    kw = dict(episodes=8, rounds=2, select_episodes=16, polish_episodes=16, polish_rounds=1)
     chunked = refine.refined_at(cond, 20.0, (0.2, 0.5, 0.3), **kw)
+    again = refine.refined_at(cond, 20.0, (0.2, 0.5, 0.3), **kw)
     monkeypatch.setattr(refine, "CHUNK", 1000)
     whole = refine.refined_at(cond, 20.0, (0.2, 0.5, 0.3), **kw)
-    assert chunked.meta["refined"] == whole.meta["refined"]
-    assert torch.equal(chunked.estimator.age_offset, whole.estimator.age_offset)
-    assert torch.equal(chunked.scheduler.quad, whole.scheduler.quad)
+    for other in (whole, again):
+        assert chunked.meta["refined"] == other.meta["refined"]
+        assert torch.equal(chunked.estimator.age_offset, other.estimator.age_offset)
+        assert torch.equal(chunked.scheduler.quad, other.scheduler.quad)

@@ -23,9 +23,12 @@ Then, on the Pareto tab (the visible one), per control:
 * ``lambda-refining``: the same, pressed while the session refines the conditioned pair at the
   previous lambda (first, untimed, a lambda not seen before typed into the ``lambda =`` box; the
   timed step once ``session.refining``; with ``--no-refine``, 1 s after the typed lambda);
-* ``lambda-replaying``: the same, pressed once the 3-D replay has played for 1 s again (untimed: the
-  replay's hold after the previous input ends; ``--no-replay``: after as long): the step of a user who
-  comes back to the controls after watching, while the browser draws the scene;
+* ``lambda-replaying``: the same, pressed once the 3-D replay has played for 1 s again with the pointer
+  on the scene (untimed: the replay's hold after the previous input ends; ``--no-replay``: after as
+  long): a keyboard user's step after watching, while the browser draws the scene;
+* ``lambda-returning``: the same, but the pointer moves from the scene onto the lambda slider
+  RETURN_S before the key: a user coming back to the controls after watching (the pointer on the
+  panels holds the replay: :mod:`calm_viz.app.pointer`);
 * ``lambda-typed``: a lambda on the pretrained grid typed into the ``lambda =`` box (20 <-> 70);
 * ``weight``: one ArrowRight/ArrowLeft on the first weight slider (0.01);
 * ``weight-jump``: a weight 0.15 away typed into the first weight's number box;
@@ -53,7 +56,14 @@ ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-f
         "--disable-background-networking", "--disable-component-update", "--disable-sync"]
 VIEWPORT = {"width": 1600, "height": 1000}
 GOAL_MEDIAN_S, GOAL_P90_S, GOAL_LOAD_S = 0.3, 0.5, 2.0
-CONTROLS = ("lambda", "lambda-refining", "lambda-replaying", "lambda-typed", "weight", "weight-jump", "flip", "scenario", "stop")
+RETURN_S = 0.5
+"""lambda-returning: the pointer reaches the slider this long before the key (a hand moving to a control)."""
+SCENE_CENTRE_JS = """() => {
+    const c = Array.from(document.querySelectorAll('canvas')).find(e => !e.closest('.js-plotly-plot'));
+    const r = c.getBoundingClientRect();
+    return [r.x + r.width / 2, r.y + r.height / 2];
+}"""
+CONTROLS = ("lambda", "lambda-refining", "lambda-replaying", "lambda-returning", "lambda-typed", "weight", "weight-jump", "flip", "scenario", "stop")
 PAINTED_JS = """async ([title, text]) => {
     const ok = () => Array.from(document.querySelectorAll('.js-plotly-plot .gtitle'))
         .some(e => e.textContent.includes(title)) && document.body.innerText.includes(text);
@@ -174,9 +184,10 @@ class Bench:
             if d.session.refine and not d.session.refining:
                 raise RuntimeError("no refinement started within 10 s of the lambda step")
             return self.step("lambda", 0)
-        if control == "lambda-replaying":
+        if control in ("lambda-replaying", "lambda-returning"):
             from calm_viz.app.scene import FPS
             from calm_viz.app.server import INTERACTION_PAUSE_S
+            self.pointer_to(self.page.evaluate(SCENE_CENTRE_JS))  # watching: the pointer on the scene
             t0 = time.perf_counter()
             while d.scene.held and time.perf_counter() - t0 < INTERACTION_PAUSE_S + 5:
                 time.sleep(0.02)
@@ -185,6 +196,10 @@ class Bench:
                 time.sleep(0.02)
             if not d.gui_play.value:
                 time.sleep(1.0)
+            if control == "lambda-returning":
+                box = self.locator(d.gui_lambda).get_by_role("slider").bounding_box()
+                self.pointer_to((box["x"] + box["width"] / 2, box["y"] + box["height"] / 2))
+                time.sleep(RETURN_S)
             return self.step("lambda", i)
         if control == "lambda-typed":
             lam = 20.0 if d.gui_lambda.value != 20.0 else 70.0
@@ -215,6 +230,9 @@ class Bench:
             option = self.page.get_by_role("option", name=target, exact=True)
             return self.timed(option.click, self.expected)
         raise ValueError(control)
+
+    def pointer_to(self, xy) -> None:
+        self.page.mouse.move(*xy, steps=5)
 
     def stop_step(self) -> dict:
         d = self.dash

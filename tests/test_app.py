@@ -1107,6 +1107,14 @@ def test_serve_binds_localhost_and_serves_plotly_js_once_over_cacheable_http(cap
         res, body = get(ROUTE, {**host, "If-None-Match": res.getheader("ETag")})
         assert res.status == 304 and body == b""
         assert get(ROUTE, {"Host": "evil.example"})[0].status == 403  # the dashboard's Host policy runs first
+        # the pointer's word (calm_viz.app.pointer) on the same port: it holds the replay, or ends the hold
+        from calm_viz.app.pointer import ROUTE as POINTER
+        res, _ = get(POINTER + "?on=1", host)
+        assert res.status == 204 and res.getheader("Connection") == "close" and dash.scene.held
+        assert get(POINTER + "?on=0", host)[0].status == 204 and not dash.scene.held
+        assert get(POINTER + "?on=yes", host)[0].status == 400 and not dash.scene.held
+        assert get(POINTER + "?on=1", {**host, "Origin": "http://evil.example"})[0].status == 403
+        assert not dash.scene.held
         assert get("/", host)[0].status == 200  # viser's own page is still served
         assert dash.worker.wait_idle(60)
     finally:

@@ -62,7 +62,7 @@ def start(scenario: str, **kw):
     # more under the suite's load) made cases that wait for the job thread to be idle time out (the lambda
     # box fuzz: 20 s a case); refining in the dashboard is tested in tests/test_app.py
     kw["session_kw"] = {"refine": False, **(kw.get("session_kw") or {})}
-    dash = Dashboard(server, scenario, autoplay=False, **{"auto_train": False, **kw})
+    dash = Dashboard(server, scenario, **{"autoplay": False, "auto_train": False, **kw})
     assert dash.worker.wait_idle(60)
     return server, dash
 
@@ -305,6 +305,37 @@ def test_arrow_keys_on_a_slider_step_it_and_leave_the_3d_camera_alone(browser, p
 
 
 @pytest.mark.slow
+def test_the_replay_holds_while_the_pointer_is_on_the_panels_and_plays_over_the_scene(browser):
+    """The pointer on the controls holds the replay (the tab's word renewed past POINTER_HOLD_S), the
+    pointer on the 3-D scene lets it play; fails without hold_replay_on_panels in Dashboard."""
+    from calm_viz.app.scene import POINTER_HOLD_S
+    server, dash = start("pendulum-2mode", autoplay=True)
+    page = Page(browser, dash, scene=True)
+    wait = page.page.wait_for_timeout  # not time.sleep: the page's requests pass Page's route handler
+
+    def frames_in(ms: int) -> int:
+        f0 = dash.scene.frames_played
+        wait(ms)
+        return dash.scene.frames_played - f0
+    try:
+        page.settled()
+        scene = page.page.locator("canvas").first.bounding_box()
+        page.page.mouse.move(scene["x"] + scene["width"] / 2, scene["y"] + scene["height"] / 2)
+        assert frames_in(1500) >= 5  # 6 frames a second
+        thumb = page.slider(dash.gui_lambda).bounding_box()
+        page.page.mouse.move(thumb["x"] + thumb["width"] / 2, thumb["y"] + thumb["height"] / 2)
+        wait(500)
+        assert dash.scene.held
+        assert frames_in(int(1000 * (POINTER_HOLD_S + 1.5))) == 0  # held past one word's hold: renewed
+        page.page.mouse.move(scene["x"] + scene["width"] / 2, scene["y"] + scene["height"] / 2)
+        wait(500)
+        assert not dash.scene.held and frames_in(1500) >= 5
+    finally:
+        page.close()
+        dash.close()
+        server.stop()
+
+
 def test_interleaved_presses_leave_every_tab_equal_to_the_server(browser, pendulum):
     """Weight and lambda pressed 5 ms apart, 20 times: every tab ends showing the server's values."""
     a, b = Page(browser, pendulum), Page(browser, pendulum)

@@ -129,24 +129,38 @@ def _websockets_server(server, timeout: float = 5.0):
         return None
 
 
+def add_route(server, path: str, respond) -> bool:
+    """Answer HTTP ``GET path`` on ``server``'s own port with ``respond(request, query)`` (a
+    ``websockets`` Response; ``query`` the text after ``?``). True if done, False where the
+    ``websockets`` server cannot be found (another viser). Every request passes the dashboard's
+    Host/Origin policy first (see the module docstring)."""
+    ws = _websockets_server(server)
+    if ws is None:
+        return False
+    routes = getattr(ws, "_calm_viz_routes", None)
+    if routes is None:
+        routes = ws._calm_viz_routes = {}
+        inner = ws.process_request
+
+        def process_request(connection, request):
+            where, _, query = request.path.partition("?")
+            handler = routes.get(where)
+            if handler is not None and request.headers.get("Upgrade") != "websocket":
+                return handler(request, query)
+            return inner(connection, request) if inner is not None else None
+        ws.process_request = process_request
+    routes[path] = respond
+    return True
+
+
 def serve_plotly(server) -> bool:
     """Serve plotly.js over HTTP for ``server`` (call before its first ``add_plotly``); True if done,
     False if viser keeps sending it over the websocket (see the module docstring)."""
     from viser import _messages
 
-    ws = _websockets_server(server)
     gui = server.gui
-    if ws is None or getattr(gui, "_setup_plotly_js", True) or getattr(ws, "_calm_viz_assets", False):
+    if getattr(gui, "_setup_plotly_js", True) or not add_route(server, ROUTE, lambda request, _: response(request.headers)):
         return False
-    inner = ws.process_request
-
-    def process_request(connection, request):
-        if request.path.partition("?")[0] == ROUTE and request.headers.get("Upgrade") != "websocket":
-            return response(request.headers)
-        return inner(connection, request) if inner is not None else None
-
-    ws.process_request = process_request
-    ws._calm_viz_assets = True
     gui._setup_plotly_js = True  # viser: plotly.js "was sent"; the loader fetches it instead
     gui._websock_interface.queue_message(_messages.RunJavascriptMessage(
         source=LOADER.replace("ROUTE_JSON", json.dumps(ROUTE))))

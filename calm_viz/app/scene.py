@@ -4,8 +4,9 @@ The true state is drawn solid, the estimate as a translucent ghost of the same b
 (a yellow sphere and a line from the ghost to the truth) marks each transmission.
 
 The replay throttles itself: ``FPS`` frames a second, none while no browser is connected, none while a
-user interacts (:meth:`SystemScene.hold`: the dashboard holds it for a few seconds after any input), and
-none after ``REPLAY_PASSES`` passes through an episode (a new episode or the Replay box starts it again).
+user interacts (:meth:`SystemScene.hold`: the dashboard holds it for a few seconds after any input), none
+while a tab's pointer is on the controls or plots (:meth:`SystemScene.pointer_hold`, told by the tab:
+:mod:`calm_viz.app.pointer`), and none after ``REPLAY_PASSES`` passes through an episode (a new episode or the Replay box starts it again).
 A new episode offered during a hold (:meth:`SystemScene.offer`) waits for the hold to end, so the plots
 paint first. The cost being capped: without a GPU, any scene update keeps the browser's software WebGL
 rendering for about a third of a second, so a replay at 3 frames a second or more costs a whole core in
@@ -51,6 +52,9 @@ REPLAY_PASSES = 2
 """The replay stops after this many passes through an episode (about three minutes at FPS)."""
 FRAME_SLIDER_HZ = 2.0
 """The GUI's frame slider follows the replay at most this often (each update re-renders the panel)."""
+POINTER_HOLD_S = 3.0
+"""A tab's word that its pointer is on the controls or plots (:mod:`calm_viz.app.pointer`) holds the
+replay this long; the tab renews it while the pointer stays there and ends it when it leaves."""
 
 
 GROUND_SIZE, GROUND_CELL = 8.0, 0.5
@@ -122,6 +126,8 @@ class SystemScene:
         self._frame = 0
         self._playing = autoplay
         self._held_until = 0.0
+        self._pointer_until = 0.0
+        """The hold of a pointer on the controls (:meth:`pointer_hold`), apart from the inputs' hold."""
         self._offered = None
         """(episode, callback) waiting for the hold to end."""
         self._left = 0
@@ -240,7 +246,12 @@ class SystemScene:
 
     @property
     def held(self) -> bool:
-        return time.monotonic() < self._held_until
+        return time.monotonic() < max(self._held_until, self._pointer_until)
+
+    def pointer_hold(self, on: bool) -> None:
+        """A tab's pointer is on the controls or plots (``on``: hold for POINTER_HOLD_S from now) or has
+        left them (the pointer's hold ends; an input's hold stays)."""
+        self._pointer_until = time.monotonic() + POINTER_HOLD_S if on else 0.0
 
     @property
     def frames(self) -> int:

@@ -33,6 +33,7 @@ from ..presets import DEFAULT_SCENARIO
 from ..scenarios import scenario_names
 from .assets import serve_plotly
 from .keys import keep_keys_in_controls
+from .pointer import hold_replay_on_panels
 from .evaluation import Evaluation, Progress, Status
 from .runs import safe_file_name
 from .scene import SystemScene
@@ -105,6 +106,9 @@ class Dashboard:
         self._build_gui(scenario_name, autoplay, auto_train)
         self.scene = SystemScene(server, autoplay=autoplay, on_frame=self._on_scene_frame)
         self.scene.set_system(base_scenario(scenario_name, None).system_name)
+        # the replay holds while a tab's pointer is on the controls or plots (software WebGL's frames
+        # would slow every control used then)
+        hold_replay_on_panels(server, lambda on: self.scene.pointer_hold(on))
         self.post(Evaluate)
         _harden(server, self)  # calm_viz.app.guard: Origin/Host check, every client value validated
 

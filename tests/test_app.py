@@ -1182,8 +1182,12 @@ def test_a_conditioned_pair_is_refined_at_the_settings_once_their_full_stage_is_
     pair = session.current.pair
     assert pair.meta["refined"]["kept"] == "refined" and pair.scenario.matches(get_scenario("pendulum-2mode", lam=0.517, weights=[0.707, 0.293]))
     run(session, Evaluate(replace(here, lam=2.0)))
+    misses = session.evaluator.cache.misses
     run(session, Evaluate(here))  # back: the refined pair at once, nothing refined again
     assert session.current.pair is pair and view.evaluations[-1].status.refined
+    # and nothing simulated: the refined pair's quick stage was prefetched once it replaced the plain one
+    # (mutation: no current setting in Session._prefetch)
+    assert view.evaluations[-2].stage == "quick" and session.evaluator.cache.misses == misses
 
 
 def test_refining_gives_up_when_a_newer_request_comes():

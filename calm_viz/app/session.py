@@ -551,11 +551,14 @@ class Session:
         """Simulate (into the cache) the quick stage one weight-slider step either side of each weight
         (:func:`~calm_viz.app.settings.weight_steps`) and, for a conditioned pair (a new pair at every
         lambda), one lambda-slider step either side, so that the next arrow-key step of a slider only
-        looks its rollouts up. Nothing is prefetched for the offset + threshold stand-in (a fit each)."""
+        looks its rollouts up; first, for a conditioned pair, the quick stage of the pair shown here,
+        which refining may have replaced after its quick stage ran (a step away and back then found
+        nothing cached: 0.2-0.3 s on the server instead of 0.03-0.05 s). Nothing is prefetched for the
+        offset + threshold stand-in (a fit each)."""
         shown = self.current
         if shown.pair is None:
             return
-        near = []
+        near = [scenario] if shown.box is not None else []
         if self.prefetch_step > 0 and scenario.noise.n_modes >= 2:
             near += [scenario.with_weights(w) for w in weight_steps(scenario.noise.weights.tolist(), self.prefetch_step)]
         step = self.settings.lam_step

@@ -91,10 +91,18 @@ def values_kept(lo: int, hi: int) -> int:
     tracks (every list, deque, class instance ...), frames aside (a test's own locals), or by a dict or
     tuple such an object holds (CPython does not track a dict or tuple of strings and numbers)."""
     import gc
-    import types
+    import warnings
     gc.collect()
+    with warnings.catch_warnings():  # some objects warn when looked at (torch.distributed.reduce_op)
+        warnings.simplefilter("ignore")
+        return _count_kept(gc.get_objects(), lo, hi)
+
+
+def _count_kept(objects, lo: int, hi: int) -> int:
+    import gc
+    import types
     seen, count = set(), 0
-    for holder in gc.get_objects():
+    for holder in objects:
         if isinstance(holder, types.FrameType):
             continue
         todo = list(gc.get_referents(holder))

@@ -319,6 +319,19 @@ class ConditionedPair(nn.Module):
         return Batch(self, lam, weights)
 
 
+def vertex(J: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """Per row of J (..., P) on the uniform grid x (P,): the vertex of the parabola through the best
+    point and its neighbours (the best point itself at the ends or where the curve is not convex)."""
+    k = J.argmin(-1)
+    kk = k.clamp(1, len(x) - 2)
+    y0, y1, y2 = (J.gather(-1, (kk + d)[..., None]).squeeze(-1) for d in (-1, 0, 1))
+    h = float(x[1] - x[0])
+    curv = y0 - 2 * y1 + y2
+    shift = torch.where(curv > 0, 0.5 * h * (y0 - y2) / torch.where(curv > 0, curv, torch.ones_like(curv)),
+                        torch.zeros_like(curv))
+    return torch.where(k == kk, x[kk] + shift.clamp(-h, h), x[k])
+
+
 def _bind_first(target: nn.Sequential, source: nn.Sequential, n_in: int, ctx: torch.Tensor) -> None:
     """Copy ``source`` into ``target`` with the first layer's context columns folded into its bias."""
     for t, s in zip(target.linears, source.linears):

@@ -264,6 +264,9 @@ class ConditionedConfig:
     block: int = knob(8, EPISODES, "Episodes per setting in CALM's rollouts (a setting per block).")
     val_settings: int = knob(12, Bound(int, 1, 4096), "Validation settings (their own seed).")
     val_setting_episodes: int = knob(64, EPISODES, "Validation episodes per setting (val_horizon steps).")
+    calibrate_episodes: int = knob(128, Bound(int, 0, 65_536),
+                                   "Episodes per threshold probe of the threshold calibration at the validation "
+                                   "settings after training (calm_viz.refine.calibrate_threshold); 0: none.")
     head_hidden: int = knob(64, HIDDEN, "Width of the gate, quad and table heads.")
 
     def __post_init__(self):

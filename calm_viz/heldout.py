@@ -36,8 +36,13 @@ lambda 624) then led to the fourth version (the polish: :data:`calm_viz.refine.P
 FIFTH_HELDOUT_SEED = 20_261_220
 """Seed of a fifth held-out set, fixed with the refinement's fourth version and before any of its
 settings was looked at."""
+SIXTH_HELDOUT_SEED = 20_261_221
+"""Seed of a sixth held-out set, fixed with the threshold calibration of the shipped conditioned pairs
+(:func:`calm_viz.refine.calibrate_threshold`, at their own validation settings) and before any of its
+settings was looked at. The calibration itself was chosen after looking at the first set: there the
+plain binding's misses wanted lower thresholds."""
 HELDOUT_SEEDS = {"first": HELDOUT_SEED, "second": SECOND_HELDOUT_SEED, "third": THIRD_HELDOUT_SEED,
-                 "fourth": FOURTH_HELDOUT_SEED, "fifth": FIFTH_HELDOUT_SEED}
+                 "fourth": FOURTH_HELDOUT_SEED, "fifth": FIFTH_HELDOUT_SEED, "sixth": SIXTH_HELDOUT_SEED}
 HELDOUT_SETTINGS = 25
 """Held-out settings drawn per system (besides the dedicated pairs' settings)."""
 

@@ -44,11 +44,10 @@ from typing import Callable
 import torch
 
 from .baselines import refit
-from .conditioned import Batch, ConditionedPair
+from .conditioned import Batch, ConditionedPair, vertex
 from .metrics import EVAL_HORIZON, Costs
 from .policies import Pair
 from .rollout import draw, simulate
-from .train_conditioned import _vertex
 
 REFINE_EPISODES = 32
 """Episodes per candidate and threshold probe."""
@@ -81,6 +80,10 @@ SELECT_OFFSET = 1_000
 """The selection's seed is REFINE_SEED + SELECT_OFFSET (the probes use REFINE_SEED + round)."""
 POLISH_OFFSET = 2_000
 """The polish's seed is REFINE_SEED + POLISH_OFFSET + step."""
+CALIBRATE_EPISODES = 128
+"""Episodes per threshold probe of :func:`threshold_shift` (the calibration's)."""
+CALIBRATE_SEED = 6_000_007
+"""The calibration's episodes (none an evaluation seed)."""
 
 
 @dataclass
@@ -214,7 +217,7 @@ def refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = RE
             if r == PRUNE_AFTER - 1:
                 alive = [moved] + sorted(others, key=lambda c: float(c.J.min()))[:keep]
         picks = [c.best() for c in alive]
-        at = [float(_vertex(c.J.double(), shifts.double())) if not c.fit_table else float(shifts[k])
+        at = [float(vertex(c.J.double(), shifts.double())) if not c.fit_table else float(shifts[k])
               for c, k in zip(alive, picks)]
         chosen = [_Candidate(c.expert, c.start, c.tables[k][None], c.fit_table, nets=c.nets) for c, k in zip(alive, picks)]
         at_t = torch.tensor([[v] for v in at])
@@ -241,3 +244,45 @@ def refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = RE
         best.meta["expert"] = describe[i - 1]["expert"]
         best.meta["refined"].update({k: describe[i - 1][k] for k in ("expert", "start", "tau_shift", "nets")})
     return best
+
+
+# ------------------------------------------------------------------------------------ calibration
+def threshold_shift(pair: ConditionedPair, lam: float, weights, *, episodes: int = CALIBRATE_EPISODES,
+                    seed: int = CALIBRATE_SEED) -> float:
+    """The log-tau shift that makes the plain binding at one setting best: the plain binding at every
+    threshold probe (PROBES, nothing else moved) on common episodes, the vertex of the parabola
+    through the best probe and its neighbours (refining's *threshold* candidate, in one rollout)."""
+    w = [float(v) for v in weights]
+    s = pair.scenario_at(lam, w)
+    lam_t, w_t = torch.tensor([float(lam)], dtype=torch.float64), torch.tensor([w], dtype=torch.float64)
+    shifts = torch.tensor(PROBES, dtype=torch.float32)
+    moved, _ = _candidates(pair, lam_t, w_t, len(shifts))
+    _, J = _run(pair, s, lam_t, w_t, [moved], shifts[None], episodes, seed, lambda: False)
+    return float(vertex(J[0].double(), shifts.double()))
+
+
+def calibrate_threshold(pair: ConditionedPair, lams, weights, *, episodes: int = CALIBRATE_EPISODES,
+                        seed: int = CALIBRATE_SEED, progress: Callable[[int, int], None] | None = None) -> dict:
+    """Move the threshold head of ``pair`` by the median of :func:`threshold_shift` over the settings
+    (``lams[i]``, ``weights[i]``: a conditioned run's validation settings) and return the record (also
+    ``pair.meta['threshold_calibration']``).
+
+    Why: the head's threshold can be off by one amount over the whole box. On the shipped
+    pendulum-2mode pair every one of its 31 validation settings wanted a lower threshold (log tau
+    -0.08 to -0.32), and the same shift helped at the held-out settings. The shift is added to the
+    bias of the head's log-tau outputs (every expert's), so a bound pair, refining and further training
+    all see it, and the checkpoint's format does not change."""
+    lams, weights = [float(v) for v in lams], [[float(v) for v in w] for w in weights]
+    found = []
+    for i, (lam, w) in enumerate(zip(lams, weights)):
+        found.append(threshold_shift(pair, lam, w, episodes=episodes, seed=seed))
+        if progress is not None:
+            progress(i + 1, len(lams))
+    shift = float(torch.tensor(found).median()) if found else 0.0
+    with torch.no_grad():
+        pair.quad_head.linears[-1].bias[0::2] += shift  # (S, 2) outputs: log tau, b per expert
+    before = (getattr(pair, "meta", {}).get("threshold_calibration") or {}).get("shift", 0.0)
+    record = {"shift": before + shift, "step": shift, "shifts": found, "settings": {"lam": lams, "weights": weights},
+              "episodes": episodes, "seed": seed}
+    pair.meta = {**getattr(pair, "meta", {}), "threshold_calibration": record}
+    return record

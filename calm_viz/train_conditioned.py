@@ -29,7 +29,7 @@ from torch import nn
 from torch.distributions import Bernoulli
 
 from .baselines import FIT_EPISODES, FIT_SEED, fit, offset_threshold, refit, start_offsets
-from .conditioned import Batch, Box, ConditionedPair, est_input
+from .conditioned import Batch, Box, ConditionedPair, est_input, vertex
 from .metrics import EVAL_HORIZON, Costs, discounted_cost, measure
 from .policies import AOI_CAP, AOI_ONEHOT, AlwaysScheduler, OffsetEstimator, Pair, ThresholdScheduler, ZeroMeanEstimator, \
     aoi_features, forward_linears, mlp
@@ -122,11 +122,11 @@ def fit_anchor(scenario: Scenario, taus: np.ndarray, lams: np.ndarray, seed: int
     J = torch.as_tensor(np.stack([costs.costs(lam).mean(1).reshape(S, K) for lam in lams]))  # (L, S, K)
     k = J.argmin(-1)                                                                           # (L, S)
     Jbest = J.min(-1).values
-    vertex = _vertex(J, torch.log(torch.as_tensor(taus, dtype=torch.float64)))
+    top = vertex(J, torch.log(torch.as_tensor(taus, dtype=torch.float64)))
     ss = torch.arange(S)[None, :]
     share = visits[ss, k]
     share = share / share.sum(-1, keepdim=True).clamp(min=1.0)
-    return Jbest, vertex, f.offsets[ss, k], share.float()
+    return Jbest, top, f.offsets[ss, k], share.float()
 
 
 def make_anchors(scenario: Scenario, box: Box, steps: int, lams: int = ANCHOR_LAMS, seed: int = 0,
@@ -325,24 +325,11 @@ def probe(pair: ConditionedPair, scenario: Scenario, lam: torch.Tensor, weights:
             0, cell.reshape(-1), used.reshape(-1)).reshape(B, S, P, AOI_CAP + 1)
     centre = TAU_PROBES.index(0.0)
     log_J = torch.log(J.min(-1).values).float()
-    vertex = _vertex(J, torch.tensor(TAU_PROBES, dtype=torch.float64))
+    top = vertex(J, torch.tensor(TAU_PROBES, dtype=torch.float64))
     share = visits[:, :, centre]
     share = (share / share.sum(-1, keepdim=True).clamp(min=1.0)).float()
-    return Targets(lam.double(), weights.double(), log_J, (log_tau.double() + vertex).float(),
+    return Targets(lam.double(), weights.double(), log_J, (log_tau.double() + top).float(),
                    refitted[:, :, centre].float(), share)
-
-
-def _vertex(J: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
-    """Per row of J (..., P) on the uniform grid x (P,): the vertex of the parabola through the best
-    point and its neighbours (the best point itself at the ends or where the curve is not convex)."""
-    k = J.argmin(-1)
-    kk = k.clamp(1, len(x) - 2)
-    y0, y1, y2 = (J.gather(-1, (kk + d)[..., None]).squeeze(-1) for d in (-1, 0, 1))
-    h = float(x[1] - x[0])
-    curv = y0 - 2 * y1 + y2
-    shift = torch.where(curv > 0, 0.5 * h * (y0 - y2) / torch.where(curv > 0, curv, torch.ones_like(curv)),
-                        torch.zeros_like(curv))
-    return torch.where(k == kk, x[kk] + shift.clamp(-h, h), x[k])
 
 
 # ---------------------------------------------------------------------------------- CALM on the box
@@ -571,6 +558,16 @@ class ConditionedTrainer:
             raise TrainingDiverged("estimator parameters became NaN or inf")
         return {"loss": loss.item(), "train_transmission_rate": rec.delta.mean().item()}
 
+    def calibrate(self, report) -> dict | None:
+        """The threshold calibration at the validation settings (:func:`calm_viz.refine.calibrate_threshold`;
+        None where ``calibrate_episodes`` is 0)."""
+        episodes = self.cconfig.calibrate_episodes
+        if episodes <= 0:
+            return None
+        from .refine import calibrate_threshold
+        return calibrate_threshold(self.pair, self.val_lam.tolist(), self.val_w.tolist(), episodes=episodes,
+                                   progress=lambda i, n: report("calibration", i, n, {}))
+
     # --------------------------------------------------------------------------------------- run
     def run(self, callback: Callable[[dict], None] | None = None, stop: threading.Event | None = None
             ) -> ConditionedResult:
@@ -608,6 +605,7 @@ class ConditionedTrainer:
         if self.best_state is not None:
             self.pair.load_state_dict(self.best_state[0])
         self.pair.eval()
+        calibration = self.calibrate(report) if status == "finished" else None
         self.pair.meta = {"config": asdict(cfg), "conditioned_config": asdict(self.cconfig), "seed": self.seed,
                           "warm_start": self.warm,
                           "status": status, "validation_score": self.best_score if math.isfinite(self.best_score) else None,
@@ -616,5 +614,7 @@ class ConditionedTrainer:
                           "anchors": self.anchors, "box": self.box.to_dict(),
                           "teachers": [t.name for t in self.teachers],
                           "train_seconds": time.perf_counter() - t0, "history": history}
+        if calibration is not None:
+            self.pair.meta["threshold_calibration"] = calibration
         report("done", 0, 0, {"status": status, "message": message})
         return ConditionedResult(self.pair, history, status, message)

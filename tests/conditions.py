@@ -34,3 +34,14 @@ def drain_callbacks(server, timeout: float = 60.0) -> None:
 
     asyncio.run_coroutine_threadsafe(block_every_thread(), gui._event_loop).result(timeout)
     barrier.wait()
+
+
+def uncalibrated(cond):
+    """A shipped conditioned pair as trained, before its threshold calibration
+    (:func:`calm_viz.refine.calibrate_threshold` added its shift to the head's log-tau biases)."""
+    import torch
+    record = cond.meta.pop("threshold_calibration", None)
+    if record is not None:
+        with torch.no_grad():
+            cond.quad_head.linears[-1].bias[0::2] -= record["shift"]
+    return cond

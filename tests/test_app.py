@@ -407,7 +407,8 @@ def test_inside_its_box_the_conditioned_pair_answers_at_once_unless_the_dedicate
 
 
 TINY_CONDITIONED = dict(anchor_lams=3, anchor_taus=8, distill_steps=20, refine_rounds=1, refine_settings=2,
-                        refine_episodes=4, refine_steps=5, val_settings=2, val_setting_episodes=8, head_hidden=8)
+                        refine_episodes=4, refine_steps=5, val_settings=2, val_setting_episodes=8, head_hidden=8,
+                        calibrate_episodes=8)
 """The dashboard's conditioned run shrunk to seconds (the plumbing is tested, not the quality)."""
 
 
@@ -1164,12 +1165,20 @@ def test_a_conditioned_pair_is_refined_at_the_settings_once_their_full_stage_is_
     """Before the full stage, the session refines the shipped conditioned pair at the settings
     (refined_at) and the full stage shows the refined pair where it beat the plain binding, labelled
     "refined at these settings"; the quick stage showed the plain binding at once (lambda 0.517,
-    weights (0.707, 0.293): the plain binding is 1.6% above offset + threshold there; the refined one
+    weights (0.707, 0.293): the plain binding of the pair as trained, before its threshold calibration, is
+    1.6% above offset + threshold there; the refined one
     is better on the same episodes). Coming back finds it refined at once. Opt-in (``calm-viz serve
     --refine``). Fails without Session._refine (mutation: ``refine=False``)."""
+    from types import SimpleNamespace
+
+    from conditions import uncalibrated
+
+    from calm_viz import pretrained
     from calm_viz.app.views import format_status
     view = RecordingView()
-    session = Session(view, quick_episodes=16, full_episodes=64, full_delay=0.0, refine=True)
+    as_trained = SimpleNamespace(load_index=pretrained.load_index, load_entry=pretrained.load_entry,
+                                 load_conditioned_entry=lambda e: uncalibrated(pretrained.load_conditioned_entry(e)))
+    session = Session(view, quick_episodes=16, full_episodes=64, full_delay=0.0, refine=True, pretrained=as_trained)
     here = Settings("pendulum-2mode", "pendulum", 0.517, (0.707, 0.293))
     run(session, Evaluate(here))
     quick, full = view.evaluations[-2], view.evaluations[-1]

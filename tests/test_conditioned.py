@@ -7,6 +7,8 @@ import threading
 import pytest
 import torch
 
+from conditions import uncalibrated
+
 from calm_viz.checkpoint import CheckpointError, load_conditioned, load_pair
 from calm_viz.conditioned import Box, ConditionedPair, save_conditioned
 from calm_viz.baselines import offset_threshold, start_offsets
@@ -144,7 +146,7 @@ def test_distilling_the_anchors_learns_the_closed_form_at_them():
 
 PLUMBING = ConditionedConfig(anchor_steps=1, anchor_lams=3, anchor_taus=8, distill_steps=20, refine_rounds=1,
                              refine_settings=2, refine_episodes=4, refine_steps=5, val_settings=1, val_setting_episodes=8,
-                             head_hidden=8)
+                             head_hidden=8, calibrate_episodes=8)
 PLUMBING_CFG = dict(outer_iters=1, ppo_iters=1, est_iters=1, horizon=20, val_horizon=80, n_envs=16, est_batch=16,
                     hidden=8)
 
@@ -160,8 +162,10 @@ def test_a_conditioned_run_goes_through_every_stage_and_records_them():
     result = _plumbing_run(callback=lambda p: seen.append(p["phase"]))
     assert result.status == "finished" and math.isfinite(result.pair.meta["validation_ratio"])
     assert seen[0] == "anchors" and seen[-1] == "done"
-    assert {"anchors", "distill", "refine", "scheduler", "estimator"} <= set(seen)
+    assert {"anchors", "distill", "refine", "scheduler", "estimator", "calibration"} <= set(seen)
     meta = result.pair.meta
+    cal = meta["threshold_calibration"]  # the last stage: at the validation settings
+    assert cal["settings"] == meta["validation_settings"] and len(cal["shifts"]) == 1 and cal["episodes"] == 8
     assert meta["conditioned_config"]["anchor_steps"] == 1 and meta["seed"] == 0 and meta["warm_start"] is False
     assert len(meta["validation_settings"]["lam"]) == 1 and len(meta["anchors"]["weights"]) == 2
     assert meta["box"] == {"lam": [2.0, 30.0], "weight_lo": [0.0, 0.0], "weight_hi": [1.0, 1.0]}
@@ -176,7 +180,8 @@ def test_a_stopped_run_keeps_its_best_pair():
             stop.set()
     result = _plumbing_run(callback=callback, stop=stop)
     assert result.status == "stopped" and result.pair.meta["validation_ratio"] is not None
-    assert not any(h["phase"] in ("scheduler", "estimator") for h in result.history)
+    assert not any(h["phase"] in ("scheduler", "estimator", "calibration") for h in result.history)
+    assert "threshold_calibration" not in result.pair.meta  # a stopped run is not calibrated
 
 
 TINY = ConditionedConfig(anchor_steps=4, anchor_lams=5, anchor_taus=28, distill_steps=300, refine_rounds=3,
@@ -210,7 +215,8 @@ def test_a_tiny_run_learns_the_closed_form_across_the_box():
 
 TINY_FLAGS = ["--anchor-steps", "1", "--anchor-lams", "3", "--anchor-taus", "8", "--distill-steps", "20",
               "--refine-rounds", "1", "--refine-settings", "2", "--refine-episodes", "4", "--refine-steps", "5",
-              "--val-settings", "1", "--val-setting-episodes", "8", "--head-hidden", "8", "--outer-iters", "1",
+              "--val-settings", "1", "--val-setting-episodes", "8", "--head-hidden", "8", "--calibrate-episodes", "8",
+              "--outer-iters", "1",
               "--ppo-iters", "1", "--est-iters", "1", "--horizon", "20", "--val-horizon", "80", "--n-envs", "16",
               "--est-batch", "16", "--hidden", "8", "--quiet"]
 
@@ -368,14 +374,15 @@ def test_the_held_out_check_of_every_shipped_conditioned_pair_refined_at_each_se
 
 
 def test_refining_at_a_setting_fixes_a_threshold_the_networks_miss():
-    """At a held-out setting where the shipped pendulum-2mode pair's threshold is off (lambda 0.517,
+    """At a held-out setting where the shipped pendulum-2mode pair's threshold is off as trained, before
+    its threshold calibration (lambda 0.517,
     weights (0.707, 0.293): 1.6% above offset + threshold fitted there, benchmarks/conditioned.py),
     refining it there (``refined_at``: rounds of threshold probes and least-squares steps at that
     setting, kept only if better on other episodes) is better on fresh episodes by a margin (its
     determinism: ``test_refining_in_chunks_gives_the_numbers_of_one_rollout``). Fails if the refined threshold or offsets are not used (mutation:
     ``tau_shift=0``, ``table=None`` in refined_at)."""
     from calm_viz.refine import refined_at
-    _, cond = _shipped("pendulum-2mode")
+    cond = uncalibrated(_shipped("pendulum-2mode")[1])  # as trained: its threshold calibration fixes this one
     lam, w = 0.517, (0.707, 0.293)
     plain, tuned = cond.at(lam, w), refined_at(cond, lam, w)
     assert tuned.meta["refined"]["kept"] == "refined", tuned.meta["refined"]
@@ -406,13 +413,14 @@ def test_refining_reaches_the_closed_form_where_the_heads_start_in_the_wrong_bas
 
 def test_refining_moves_only_the_threshold_where_the_networks_shaped_the_answer():
     """pendulum-2mode at lambda 45, weights (0.9, 0.1), the setting of a shipped dedicated pair that
-    CALM trained there and that was distilled into the conditioned pair: the plain binding is 1% above
+    CALM trained there and that was distilled into the conditioned pair: the plain binding (as trained,
+    before its threshold calibration) is 1% above
     that pair, and a least-squares step on its offsets makes it worse (it undoes what the networks
     learned through whole rollouts). The threshold candidate (the plain binding with only its
     threshold moved) brings it within 0.6% of the dedicated pair on 200 fresh episodes. Fails without
     that candidate (mutation: ``fit_table=True`` for it, or left out of ``alive``)."""
     from calm_viz.refine import refined_at
-    _, cond = _shipped("pendulum-2mode")
+    cond = uncalibrated(_shipped("pendulum-2mode")[1])  # as trained, before its threshold calibration
     lam, w = 45.0, (0.9, 0.1)
     tuned = refined_at(cond, lam, w)
     s = tuned.scenario
@@ -441,6 +449,29 @@ def test_refining_polishes_the_offsets_where_few_transmissions_leave_them_noisy(
     fresh = draw(s, 200, 500, 0)
     J = lambda p: measure(s, p.scheduler, p.estimator, draws=fresh)[0].summary(lam)["cost_mean"]  # noqa: E731
     assert J(tuned) < J(offset_threshold(s)), tuned.meta["refined"]
+
+
+def test_calibrating_the_threshold_undoes_a_shift_of_the_whole_head():
+    """The shipped pendulum-2mode pair with its threshold head moved up by 0.8 in log tau everywhere:
+    calibrating at four of its validation settings finds that shift (the median of the settings' best
+    shifts, within 0.2), moves every expert's threshold back by it, and the bound pair is better again
+    on fresh episodes at a setting it was not calibrated at. Fails if the shift is not applied
+    (mutation: the head's bias left alone)."""
+    from calm_viz.refine import calibrate_threshold
+    _, cond = _shipped("pendulum-2mode")
+    with torch.no_grad():
+        cond.quad_head.linears[-1].bias[0::2] += 0.8
+    off = cond.at(300.0, (0.6, 0.4))
+    vs, before = cond.meta["validation_settings"], cond.meta["threshold_calibration"]["shift"]
+    record = calibrate_threshold(cond, vs["lam"][:4], vs["weights"][:4], episodes=48)
+    assert abs(record["step"] + 0.8) < 0.2 and len(record["shifts"]) == 4, record
+    assert cond.meta["threshold_calibration"] == record and record["shift"] == pytest.approx(before + record["step"])
+    back = cond.at(300.0, (0.6, 0.4))  # a = SHARPNESS / tau: tau moved by exp(step)
+    assert float(back.scheduler.quad[0] / off.scheduler.quad[0]) == pytest.approx(math.exp(-record["step"]), rel=1e-5)
+    s = back.scenario
+    fresh = draw(s, 200, 500, 7)
+    J = [measure(s, p.scheduler, p.estimator, draws=fresh)[0].summary(300.0)["cost_mean"] for p in (off, back)]
+    assert J[1] < 0.99 * J[0], J
 
 
 def test_refining_in_chunks_gives_the_numbers_of_one_rollout(monkeypatch):

@@ -148,7 +148,7 @@ def _train_conditioned(scenario: Scenario, box, *, seed: int, callback, stop):
     cconfig = ConditionedConfig(anchor_steps=steps, **CONDITIONED_CONFIG)
     config = get_budget("tiny", **CONDITIONED_TRAIN)
     total = len(simplex_lattice(box, steps)) + 1 + cconfig.refine_rounds + config.outer_iters * (
-        config.ppo_iters + config.est_iters)
+        config.ppo_iters + config.est_iters) + (cconfig.val_settings if cconfig.calibrate_episodes > 0 else 0)
     trainer = ConditionedTrainer(scenario, box, cconfig, config, seed=seed)
     return trainer.run(callback=lambda report: callback(report, total), stop=stop)
 

@@ -307,7 +307,8 @@ def test_reproduce_a_scenario_file_with_a_conditioned_pair(tmp_path, capsys):
 
 # ----------------------------------------------------------------------------------- the shipped pairs
 from calm_viz import pretrained  # noqa: E402
-from calm_viz.heldout import FIFTH_HELDOUT_SEED, FOURTH_HELDOUT_SEED, HELDOUT_SEED, HELDOUT_SETTINGS, check, heldout_settings, summary  # noqa: E402
+from calm_viz.heldout import (FIFTH_HELDOUT_SEED, FOURTH_HELDOUT_SEED, HELDOUT_SEED, HELDOUT_SETTINGS,  # noqa: E402
+                             SIXTH_HELDOUT_SEED, check, heldout_settings, summary)
 
 
 def _shipped(preset: str):
@@ -350,7 +351,7 @@ def test_the_held_out_check_of_every_shipped_conditioned_pair(preset):
 
 def _refined_cases():
     for preset in pretrained.CONDITIONED:
-        for seed in (HELDOUT_SEED, FOURTH_HELDOUT_SEED, FIFTH_HELDOUT_SEED):
+        for seed in (HELDOUT_SEED, FOURTH_HELDOUT_SEED, FIFTH_HELDOUT_SEED, SIXTH_HELDOUT_SEED):
             yield pytest.param(preset, seed)
 
 
@@ -360,8 +361,9 @@ def _refined_cases():
 def test_the_held_out_check_of_every_shipped_conditioned_pair_refined_at_each_setting(preset, seed):
     """Issue 16's bar for the pair as the dashboard shows it after the full stage: refined at each
     setting (:func:`calm_viz.refine.refined_at`). At 25 held-out settings (HELDOUT_SEED; and 25 more
-    drawn with FOURTH_HELDOUT_SEED and with FIFTH_HELDOUT_SEED, each fixed before any of its settings
-    was looked at, with the third and the fourth version of refining) and
+    drawn with FOURTH_HELDOUT_SEED, FIFTH_HELDOUT_SEED and SIXTH_HELDOUT_SEED, each fixed before any of
+    its settings was looked at, with the third and the fourth version of refining and with the
+    threshold calibration) and
     every dedicated pair's setting in the box: J at most 1.01 x min(offset + threshold fitted there,
     the dedicated pair), median ratio at most 1.003 (1000 episodes)."""
     entry, cond = _shipped(preset)

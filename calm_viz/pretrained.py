@@ -227,16 +227,23 @@ def find_conditioned(scenario: Scenario, entries: list[dict] | None = None) -> d
     return None
 
 
+DEDICATED_MARGIN = 0.005
+"""A dedicated pair (trained for exactly its setting) is shown there unless the conditioned pair's J is
+lower by more than this share: on the same 200 episodes the two differ by a few tenths of a percent at
+most settings (after the threshold calibration the conditioned pair came out 0.06% below the
+pendulum-2mode pair at its own setting, and 0.35% below at lambda 3), which says nothing either way."""
+
+
 def dedicated_is_better(dedicated: dict, conditioned: dict) -> bool:
-    """At a dedicated entry's own setting, whether it is better than the conditioned entry there: its
-    recorded J_500 (``metrics.cost_mean``) below the conditioned pair's J_500 at that setting
-    (``metrics.at_dedicated[name]``, the same 200 episodes). Where either is not recorded, the
-    dedicated pair (trained for exactly that setting) is taken as the better."""
+    """At a dedicated entry's own setting, whether it is shown rather than the conditioned entry there:
+    unless the conditioned pair's J_500 at that setting (``metrics.at_dedicated[name]``, the same 200
+    episodes) is below the dedicated pair's recorded J_500 (``metrics.cost_mean``) by more than
+    :data:`DEDICATED_MARGIN`. Where either is not recorded, the dedicated pair is taken."""
     own = (dedicated.get("metrics") or {}).get("cost_mean")
     cond = ((conditioned.get("metrics") or {}).get("at_dedicated") or {}).get(dedicated.get("name"))
     if not all(isinstance(v, (int, float)) and math.isfinite(v) for v in (own, cond)):
         return True
-    return own < cond
+    return cond >= own * (1 - DEDICATED_MARGIN)
 
 
 def dedicated_in(box, scenario: Scenario, entries: list[dict] | None = None) -> list[tuple[dict, Scenario]]:

@@ -112,3 +112,24 @@ def test_flipping_the_vdp_weights_inverts_the_landscape(name, unlikely):
     sent = v["delta"] > 0.5
     assert (v["e"][sent] @ toward).mean() > 0
     assert (v["e"][~sent] @ toward).mean() < (v["e"][sent] @ toward).mean()
+
+
+def test_a_dedicated_pair_is_shown_at_its_setting_unless_the_conditioned_pair_is_clearly_better():
+    """dedicated_is_better: ties and differences within DEDICATED_MARGIN go to the pair trained for the
+    setting; a clear win of the conditioned pair, or nothing recorded, decides as it says."""
+    from calm_viz.conditioned import Box
+    from calm_viz.pretrained import DEDICATED_MARGIN, dedicated_is_better
+    ded = {"name": "d", "metrics": {"cost_mean": 100.0}}
+
+    def cond(J):
+        return {"metrics": {"at_dedicated": {"d": J}}}
+    assert dedicated_is_better(ded, cond(100.0)) and dedicated_is_better(ded, cond(101.0))
+    assert dedicated_is_better(ded, cond(100.0 * (1 - DEDICATED_MARGIN / 2)))  # within the margin: noise
+    assert not dedicated_is_better(ded, cond(100.0 * (1 - 2 * DEDICATED_MARGIN)))
+    assert dedicated_is_better(ded, {"metrics": {}}) and dedicated_is_better(ded, cond(float("nan")))
+    # the shipped index: every dedicated pair inside a conditioned pair's box, and which is shown
+    shown = {}
+    for entry in (e for e in pretrained.load_index() if e.get("kind") == "conditioned"):
+        for e, _ in pretrained.dedicated_in(Box.from_dict(entry["box"]), pretrained.entry_scenario(entry)):
+            shown[e["name"]] = dedicated_is_better(e, entry)
+    assert shown["pendulum-2mode"] and shown["boeing747-2mode"]  # the presets open on their own pairs

@@ -469,7 +469,7 @@ def test_calibrating_the_threshold_undoes_a_shift_of_the_whole_head():
     assert abs(record["step"] + 0.8) < 0.2 and len(record["shifts"]) == 4, record
     assert cond.meta["threshold_calibration"] == record and record["shift"] == pytest.approx(before + record["step"])
     back = cond.at(300.0, (0.6, 0.4))  # a = SHARPNESS / tau: tau moved by exp(step)
-    assert float(back.scheduler.quad[0] / off.scheduler.quad[0]) == pytest.approx(math.exp(-record["step"]), rel=1e-5)
+    assert float((back.scheduler.quad[0] / off.scheduler.quad[0]).detach()) == pytest.approx(math.exp(-record["step"]), rel=1e-5)
     s = back.scenario
     fresh = draw(s, 200, 500, 7)
     J = [measure(s, p.scheduler, p.estimator, draws=fresh)[0].summary(300.0)["cost_mean"] for p in (off, back)]

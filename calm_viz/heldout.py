@@ -41,8 +41,13 @@ SIXTH_HELDOUT_SEED = 20_261_221
 (:func:`calm_viz.refine.calibrate_threshold`, at their own validation settings) and before any of its
 settings was looked at. The calibration itself was chosen after looking at the first set: there the
 plain binding's misses wanted lower thresholds."""
+SEVENTH_HELDOUT_SEED = 20_261_222
+"""Seed of a seventh held-out set, fixed before the heads of the shipped conditioned pairs were fitted
+again to their trained networks (the head refit, :mod:`calm_viz.train_conditioned`) and before any of
+its settings was looked at. The refit was designed on settings of their own development seed."""
 HELDOUT_SEEDS = {"first": HELDOUT_SEED, "second": SECOND_HELDOUT_SEED, "third": THIRD_HELDOUT_SEED,
-                 "fourth": FOURTH_HELDOUT_SEED, "fifth": FIFTH_HELDOUT_SEED, "sixth": SIXTH_HELDOUT_SEED}
+                 "fourth": FOURTH_HELDOUT_SEED, "fifth": FIFTH_HELDOUT_SEED, "sixth": SIXTH_HELDOUT_SEED,
+                 "seventh": SEVENTH_HELDOUT_SEED}
 HELDOUT_SETTINGS = 25
 """Held-out settings drawn per system (besides the dedicated pairs' settings)."""
 

@@ -264,6 +264,11 @@ class ConditionedConfig:
     block: int = knob(8, EPISODES, "Episodes per setting in CALM's rollouts (a setting per block).")
     val_settings: int = knob(12, Bound(int, 1, 4096), "Validation settings (their own seed).")
     val_setting_episodes: int = knob(64, EPISODES, "Validation episodes per setting (val_horizon steps).")
+    refit_rounds: int = knob(30, Bound(int, 0, 100_000),
+                             "Rounds of the head refit after CALM (probe with the trained networks + distil of the "
+                             "gate, quad and table heads on every round's targets); 0: none.")
+    refit_settings: int = knob(64, Bound(int, 1, 4096), "Settings drawn per head-refit round.")
+    refit_episodes: int = knob(8, EPISODES, "Episodes per setting, expert and threshold probe in a head-refit round.")
     calibrate_episodes: int = knob(128, Bound(int, 0, 65_536),
                                    "Episodes per threshold probe of the threshold calibration at the validation "
                                    "settings after training (calm_viz.refine.calibrate_threshold); 0: none.")

@@ -344,26 +344,38 @@ def build_conditioned(recipe: Recipe, directory: Path | None = None) -> dict:
     """Train, check and save one conditioned pair; its entry records the box, the validation ratio
     and its J at every dedicated pair's setting inside the box (the dashboard uses the better one)."""
     from .conditioned import save_conditioned
-    from .metrics import evaluate
     from .train import get_budget
     from .config import ConditionedConfig
     from .train_conditioned import ConditionedTrainer
 
     scenario, box = recipe.scenario(), conditioned_box(recipe.preset)
     t0 = time.perf_counter()
-    teachers = [(entry["name"], load_entry(entry)) for entry, _ in dedicated_in(box, scenario)]
+    teachers = teachers_of(box, scenario)
     result = ConditionedTrainer(scenario, box, ConditionedConfig(**recipe.overrides),
                                 get_budget(recipe.budget, **CONDITIONED_TRAIN), seed=SEED, teachers=teachers).run()
-    at_dedicated = {}
-    for name, dedicated in teachers:
-        ref = dedicated.scenario
-        bound = result.pair.at(ref.lam, ref.noise.weights.tolist())
-        at_dedicated[name] = evaluate(ref, bound.scheduler, bound.estimator, episodes=EVAL_EPISODES,
-                                      seed=0)["cost_mean"]
     result.pair.meta.update({"scenario_name": recipe.preset, "kind": "conditioned", "source": "pretrained",
-                             "at_dedicated": at_dedicated, "build_seconds": round(time.perf_counter() - t0, 2)})
+                             "at_dedicated": at_dedicated(result.pair, teachers),
+                             "build_seconds": round(time.perf_counter() - t0, 2)})
     save_conditioned(result.pair, Path(directory or pretrained_dir()) / f"{recipe.name}.safetensors")
     return conditioned_entry(recipe, result.pair.meta)
+
+
+def at_dedicated(pair, dedicated: list[tuple[str, object]]) -> dict[str, float]:
+    """A conditioned pair's J at each (name, dedicated pair)'s setting, on the dedicated pair's own
+    evaluation episodes (EVAL_EPISODES, seed 0): the dashboard shows the better one there."""
+    from .metrics import evaluate
+
+    out = {}
+    for name, ded in dedicated:
+        ref = ded.scenario
+        bound = pair.at(ref.lam, ref.noise.weights.tolist())
+        out[name] = evaluate(ref, bound.scheduler, bound.estimator, episodes=EVAL_EPISODES, seed=0)["cost_mean"]
+    return out
+
+
+def teachers_of(box, scenario) -> list[tuple[str, object]]:
+    """(name, pair) of every shipped dedicated pair inside ``box`` (a conditioned run's teachers)."""
+    return [(entry["name"], load_entry(entry)) for entry, _ in dedicated_in(box, scenario)]
 
 
 def conditioned_entry(recipe: Recipe, meta: dict) -> dict:

@@ -558,6 +558,36 @@ class ConditionedTrainer:
             raise TrainingDiverged("estimator parameters became NaN or inf")
         return {"loss": loss.item(), "train_transmission_rate": rec.delta.mean().item()}
 
+    # ----------------------------------------------------------------------------- head refit
+    def refit_heads(self, report, stop=None) -> dict | None:
+        """The heads fitted again to the trained networks (None where ``refit_rounds`` is 0).
+
+        The closed form's heads were distilled with the networks off; CALM then trained the networks
+        (and moved the quad and table heads along with them). Each round probes ``refit_settings``
+        settings (half uniform on the box, half where the gate is least sure) with the networks on
+        (:func:`probe`: every expert at TAU_PROBES, ``refit_episodes`` episodes each) and distils the
+        gate, the quad head and the table head on every round's targets so far; the networks stay
+        as they are. Validated every 5 rounds: the best pair seen, before the refit included, is kept
+        (the caller loads it)."""
+        cc = self.cconfig
+        if cc.refit_rounds <= 0:
+            return None
+        if self.best_state is None:
+            self.validate()
+        before = self.best_score
+        memory: list[Targets] = []
+        for r in range(1, cc.refit_rounds + 1):
+            if stop is not None and stop.is_set():
+                raise _Stopped()
+            lam, w = self.refine_settings(cc.refit_settings)
+            memory.append(probe(self.pair, self.scenario, lam, w, cc.refit_episodes, self.gen))
+            info = distill(self.pair, Targets.cat(memory), steps=cc.refine_steps, lr=1e-3, generator=self.gen,
+                           anneal=False)
+            extra = self.validate() if r % 5 == 0 or r == cc.refit_rounds else {}
+            report("refit", r, cc.refit_rounds, {**info, **extra})
+        return {"rounds": cc.refit_rounds, "settings": cc.refit_settings, "episodes": cc.refit_episodes,
+                "score_before": before, "score_after": self.last["score"], "kept": self.best_score < before}
+
     def calibrate(self, report) -> dict | None:
         """The threshold calibration at the validation settings (:func:`calm_viz.refine.calibrate_threshold`;
         None where ``calibrate_episodes`` is 0)."""
@@ -569,6 +599,48 @@ class ConditionedTrainer:
                                    progress=lambda i, n: report("calibration", i, n, {}))
 
     # --------------------------------------------------------------------------------------- run
+    def _train(self, report, stop) -> None:
+        """The closed-form stages (or the warm start's validation), then CALM's alternation."""
+        cfg = self.config
+        if self.warm:
+            report("start", 0, 0, self.validate())
+        else:
+            self.closed_form(report, stop)
+        for outer in range(1, cfg.outer_iters + 1):
+            for phase, iters, step in (("scheduler", cfg.ppo_iters, self.ppo_iteration),
+                                       ("estimator", cfg.est_iters, self.estimator_iteration)):
+                for it in range(1, iters + 1):
+                    if stop is not None and stop.is_set():
+                        raise _Stopped()
+                    extra = step()
+                    if it == iters or it % cfg.val_every == 0:
+                        extra = {**extra, **self.validate()}
+                    report(phase, it, iters, {"outer": outer, **extra})
+
+    def finish(self, report, stop=None) -> tuple[str, str, dict | None, dict | None]:
+        """The stages after CALM's alternation, from the best pair so far: the head refit (kept where it
+        lowers the validation score), then the threshold calibration (of a refit that ran to its end).
+        ``(status, message, refit record, calibration record)``; the best pair is loaded."""
+        self._load_best()
+        status, message, refit = self._guarded(lambda: self.refit_heads(report, stop))
+        self._load_best()
+        self.pair.eval()
+        return status, message, refit, (self.calibrate(report) if status == "finished" else None)
+
+    def _load_best(self) -> None:
+        if self.best_state is not None:
+            self.pair.load_state_dict(self.best_state[0])
+
+    @staticmethod
+    def _guarded(stage):
+        """``(status, message, stage())``: a stop or a divergence ends the run and keeps the best pair."""
+        try:
+            return "finished", "", stage()
+        except _Stopped:
+            return "stopped", "stopped; kept the best pair so far", None
+        except TrainingDiverged as exc:
+            return "failed", f"training stopped: {exc}; kept the last good pair", None
+
     def run(self, callback: Callable[[dict], None] | None = None, stop: threading.Event | None = None
             ) -> ConditionedResult:
         cfg = self.config
@@ -582,30 +654,12 @@ class ConditionedTrainer:
             if callback is not None:
                 callback(prog)
 
-        status, message = "finished", ""
-        try:
-            if self.warm:
-                report("start", 0, 0, self.validate())
-            else:
-                self.closed_form(report, stop)
-            for outer in range(1, cfg.outer_iters + 1):
-                for phase, iters, step in (("scheduler", cfg.ppo_iters, self.ppo_iteration),
-                                           ("estimator", cfg.est_iters, self.estimator_iteration)):
-                    for it in range(1, iters + 1):
-                        if stop is not None and stop.is_set():
-                            raise _Stopped()
-                        extra = step()
-                        if it == iters or it % cfg.val_every == 0:
-                            extra = {**extra, **self.validate()}
-                        report(phase, it, iters, {"outer": outer, **extra})
-        except _Stopped:
-            status, message = "stopped", "stopped; kept the best pair so far"
-        except TrainingDiverged as exc:
-            status, message = "failed", f"training stopped: {exc}; kept the last good pair"
-        if self.best_state is not None:
-            self.pair.load_state_dict(self.best_state[0])
+        status, message, _ = self._guarded(lambda: self._train(report, stop))
+        refit = calibration = None
+        if status == "finished":
+            status, message, refit, calibration = self.finish(report, stop)
+        self._load_best()
         self.pair.eval()
-        calibration = self.calibrate(report) if status == "finished" else None
         self.pair.meta = {"config": asdict(cfg), "conditioned_config": asdict(self.cconfig), "seed": self.seed,
                           "warm_start": self.warm,
                           "status": status, "validation_score": self.best_score if math.isfinite(self.best_score) else None,
@@ -614,6 +668,8 @@ class ConditionedTrainer:
                           "anchors": self.anchors, "box": self.box.to_dict(),
                           "teachers": [t.name for t in self.teachers],
                           "train_seconds": time.perf_counter() - t0, "history": history}
+        if refit is not None:
+            self.pair.meta["head_refit"] = refit
         if calibration is not None:
             self.pair.meta["threshold_calibration"] = calibration
         report("done", 0, 0, {"status": status, "message": message})

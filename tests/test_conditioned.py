@@ -146,7 +146,7 @@ def test_distilling_the_anchors_learns_the_closed_form_at_them():
 
 PLUMBING = ConditionedConfig(anchor_steps=1, anchor_lams=3, anchor_taus=8, distill_steps=20, refine_rounds=1,
                              refine_settings=2, refine_episodes=4, refine_steps=5, val_settings=1, val_setting_episodes=8,
-                             head_hidden=8, calibrate_episodes=8)
+                             head_hidden=8, calibrate_episodes=8, refit_rounds=1, refit_settings=2, refit_episodes=2)
 PLUMBING_CFG = dict(outer_iters=1, ppo_iters=1, est_iters=1, horizon=20, val_horizon=80, n_envs=16, est_batch=16,
                     hidden=8)
 
@@ -162,8 +162,12 @@ def test_a_conditioned_run_goes_through_every_stage_and_records_them():
     result = _plumbing_run(callback=lambda p: seen.append(p["phase"]))
     assert result.status == "finished" and math.isfinite(result.pair.meta["validation_ratio"])
     assert seen[0] == "anchors" and seen[-1] == "done"
-    assert {"anchors", "distill", "refine", "scheduler", "estimator", "calibration"} <= set(seen)
+    assert {"anchors", "distill", "refine", "scheduler", "estimator", "refit", "calibration"} <= set(seen)
     meta = result.pair.meta
+    refit = meta["head_refit"]  # after CALM: one round of 2 settings, kept only if it validated better
+    assert (refit["rounds"], refit["settings"], refit["episodes"]) == (1, 2, 2)
+    assert refit["kept"] == (refit["score_after"] < refit["score_before"])
+    assert meta["validation_score"] == min(refit["score_before"], refit["score_after"])
     cal = meta["threshold_calibration"]  # the last stage: at the validation settings
     assert cal["settings"] == meta["validation_settings"] and len(cal["shifts"]) == 1 and cal["episodes"] == 8
     assert meta["conditioned_config"]["anchor_steps"] == 1 and meta["seed"] == 0 and meta["warm_start"] is False
@@ -180,13 +184,13 @@ def test_a_stopped_run_keeps_its_best_pair():
             stop.set()
     result = _plumbing_run(callback=callback, stop=stop)
     assert result.status == "stopped" and result.pair.meta["validation_ratio"] is not None
-    assert not any(h["phase"] in ("scheduler", "estimator", "calibration") for h in result.history)
+    assert not any(h["phase"] in ("scheduler", "estimator", "refit", "calibration") for h in result.history)
     assert "threshold_calibration" not in result.pair.meta  # a stopped run is not calibrated
 
 
 TINY = ConditionedConfig(anchor_steps=4, anchor_lams=5, anchor_taus=28, distill_steps=300, refine_rounds=3,
                          refine_settings=6, refine_episodes=12, refine_steps=60, val_settings=2, val_setting_episodes=24,
-                         head_hidden=32)
+                         head_hidden=32, refit_rounds=2, refit_settings=8)
 
 
 @pytest.mark.slow
@@ -491,3 +495,29 @@ def test_refining_in_chunks_gives_the_numbers_of_one_rollout(monkeypatch):
         assert chunked.meta["refined"] == other.meta["refined"]
         assert torch.equal(chunked.estimator.age_offset, other.estimator.age_offset)
         assert torch.equal(chunked.scheduler.quad, other.scheduler.quad)
+
+
+def test_the_head_refit_puts_a_gate_that_picks_the_wrong_expert_right_again():
+    """The shipped pendulum-2mode pair with its gate made to pick the linear estimator everywhere
+    (threshold + linear: at lambda 10 its J is about twice an offset expert's): three rounds of the head
+    refit, with the networks on, move the gate back to an offset expert at a setting it never probed,
+    the bound pair is far better there on fresh episodes, and the refit is kept on the validation
+    score. Fails if the refit's distillation leaves the gate alone (mutation: ``distill`` without the
+    gate's loss)."""
+    _, cond = _shipped("pendulum-2mode")
+    with torch.no_grad():
+        cond.gate.linears[-1].bias[0] -= 1.0  # the linear expert's predicted log cost: lowest everywhere
+    wrong = cond.at(10.0, (0.6, 0.4))
+    assert wrong.meta["expert"] == cond.experts[0]
+    cc = ConditionedConfig(val_settings=4, val_setting_episodes=32, refit_rounds=3, refit_settings=24,
+                           refit_episodes=4, refine_steps=150, calibrate_episodes=0)
+    trainer = ConditionedTrainer(cond.scenario, cond.box, cc, get_budget("tiny", val_horizon=500), seed=0, init=cond)
+    phases = []
+    record = trainer.refit_heads(lambda phase, *_: phases.append(phase))
+    assert phases == ["refit"] * 3 and record["kept"] and record["score_after"] < record["score_before"], record
+    right = trainer.pair.at(10.0, (0.6, 0.4))
+    assert right.meta["expert"] != cond.experts[0]
+    s = right.scenario
+    fresh = draw(s, 200, 500, 7)
+    J = [measure(s, p.scheduler, p.estimator, draws=fresh)[0].summary(10.0)["cost_mean"] for p in (wrong, right)]
+    assert J[1] < 0.7 * J[0], J

@@ -286,6 +286,11 @@ GATE_SCALE = 0.01
 GATE_FLOOR = 0.02
 """... weighted by relevance + GATE_FLOOR: the order of the experts near the best matters most."""
 
+REFIT_WARMUP = 5
+"""Head-refit rounds probed before the first distillation: one round's 64 settings left holes in the
+gate between them (tracking's validation score went from 1.009 to 1.042 after 5 rounds of 64, and was
+back only to 1.010 after 30)."""
+
 AMBIGUOUS_POOL = 16
 """Candidates per ambiguous setting a refinement round draws (it keeps the least sure)."""
 
@@ -564,10 +569,13 @@ class ConditionedTrainer:
 
         The closed form's heads were distilled with the networks off; CALM then trained the networks
         (and moved the quad and table heads along with them). Each round probes ``refit_settings``
-        settings (half uniform on the box, half where the gate is least sure) with the networks on
+        settings (half uniform on the box, half where the gate is least sure) and every teacher's
+        setting (there the networks learned the teacher's answer for one expert) with the networks on
         (:func:`probe`: every expert at TAU_PROBES, ``refit_episodes`` episodes each) and distils the
-        gate, the quad head and the table head on every round's targets so far; the networks stay
-        as they are. Validated every 5 rounds: the best pair seen, before the refit included, is kept
+        gate, the quad head and the table head on every round's targets so far (``refine_steps``
+        steps; in the last round ``distill_steps``, annealed; none before REFIT_WARMUP rounds have
+        been probed); the networks stay as they are.
+        Validated every 5 rounds and after the last: the best pair seen, before the refit included, is kept
         (the caller loads it)."""
         cc = self.cconfig
         if cc.refit_rounds <= 0:
@@ -580,9 +588,16 @@ class ConditionedTrainer:
             if stop is not None and stop.is_set():
                 raise _Stopped()
             lam, w = self.refine_settings(cc.refit_settings)
+            if self.teachers:  # and every teacher's setting, every round: there CALM's networks shaped the answer
+                lam = torch.cat((lam, torch.tensor([t.lam for t in self.teachers], dtype=lam.dtype)))
+                w = torch.cat((w, torch.tensor([list(t.weights) for t in self.teachers], dtype=w.dtype)))
             memory.append(probe(self.pair, self.scenario, lam, w, cc.refit_episodes, self.gen))
-            info = distill(self.pair, Targets.cat(memory), steps=cc.refine_steps, lr=1e-3, generator=self.gen,
-                           anneal=False)
+            if r < min(REFIT_WARMUP, cc.refit_rounds):  # too few settings yet: the heads would learn holes
+                report("refit", r, cc.refit_rounds, {})
+                continue
+            last = r == cc.refit_rounds  # the last round: a longer, annealed distillation
+            info = distill(self.pair, Targets.cat(memory), steps=cc.distill_steps if last else cc.refine_steps,
+                           lr=1e-3, generator=self.gen, anneal=last)
             extra = self.validate() if r % 5 == 0 or r == cc.refit_rounds else {}
             report("refit", r, cc.refit_rounds, {**info, **extra})
         return {"rounds": cc.refit_rounds, "settings": cc.refit_settings, "episodes": cc.refit_episodes,

@@ -510,7 +510,7 @@ def test_the_head_refit_puts_a_gate_that_picks_the_wrong_expert_right_again():
     wrong = cond.at(10.0, (0.6, 0.4))
     assert wrong.meta["expert"] == cond.experts[0]
     cc = ConditionedConfig(val_settings=4, val_setting_episodes=32, refit_rounds=3, refit_settings=24,
-                           refit_episodes=4, refine_steps=150, calibrate_episodes=0)
+                           refit_episodes=4, refine_steps=150, distill_steps=150, calibrate_episodes=0)
     trainer = ConditionedTrainer(cond.scenario, cond.box, cc, get_budget("tiny", val_horizon=500), seed=0, init=cond)
     phases = []
     record = trainer.refit_heads(lambda phase, *_: phases.append(phase))

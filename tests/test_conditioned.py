@@ -419,14 +419,16 @@ def test_refining_reaches_the_closed_form_where_the_heads_start_in_the_wrong_bas
 
 def test_refining_moves_only_the_threshold_where_the_networks_shaped_the_answer():
     """pendulum-2mode at lambda 45, weights (0.9, 0.1), the setting of a shipped dedicated pair that
-    CALM trained there and that was distilled into the conditioned pair: the plain binding (as trained,
-    before its threshold calibration) is 1% above
-    that pair, and a least-squares step on its offsets makes it worse (it undoes what the networks
-    learned through whole rollouts). The threshold candidate (the plain binding with only its
-    threshold moved) brings it within 0.6% of the dedicated pair on 200 fresh episodes. Fails without
-    that candidate (mutation: ``fit_table=True`` for it, or left out of ``alive``)."""
+    CALM trained there and that was distilled into the conditioned pair, with the threshold head moved
+    up by 0.4 in log tau: the plain binding is 1% above that pair, and a least-squares step on its
+    offsets makes it worse (it undoes what the networks learned through whole rollouts). The threshold
+    candidate (the plain binding with only its threshold moved) brings it within 0.6% of the dedicated
+    pair on 200 fresh episodes. Fails without that candidate (mutation: ``fit_table=True`` for it, or
+    left out of ``alive``)."""
     from calm_viz.refine import refined_at
-    cond = uncalibrated(_shipped("pendulum-2mode")[1])  # as trained, before its threshold calibration
+    cond = _shipped("pendulum-2mode")[1]
+    with torch.no_grad():  # the shipped heads are within 0.6% here since the head refit: move them off
+        cond.quad_head.linears[-1].bias[0::2] += 0.4
     lam, w = 45.0, (0.9, 0.1)
     tuned = refined_at(cond, lam, w)
     s = tuned.scenario

@@ -45,9 +45,14 @@ SEVENTH_HELDOUT_SEED = 20_261_222
 """Seed of a seventh held-out set, fixed before the heads of the shipped conditioned pairs were fitted
 again to their trained networks (the head refit, :mod:`calm_viz.train_conditioned`) and before any of
 its settings was looked at. The refit was designed on settings of their own development seed."""
+EIGHTH_HELDOUT_SEED = 20_261_223
+"""Seed of an eighth held-out set, fixed before the shipped conditioned pairs' gates were widened and fitted
+again (:func:`calm_viz.train_conditioned.widen_gate`, then the head refit) and before any of its settings
+was looked at. The wider gate was chosen on probes at settings of a development seed; the seventh set's
+tracking misses (the gate's picks) were looked at first."""
 HELDOUT_SEEDS = {"first": HELDOUT_SEED, "second": SECOND_HELDOUT_SEED, "third": THIRD_HELDOUT_SEED,
                  "fourth": FOURTH_HELDOUT_SEED, "fifth": FIFTH_HELDOUT_SEED, "sixth": SIXTH_HELDOUT_SEED,
-                 "seventh": SEVENTH_HELDOUT_SEED}
+                 "seventh": SEVENTH_HELDOUT_SEED, "eighth": EIGHTH_HELDOUT_SEED}
 HELDOUT_SETTINGS = 25
 """Held-out settings drawn per system (besides the dedicated pairs' settings)."""
 

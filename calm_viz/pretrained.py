@@ -156,6 +156,20 @@ def load_index() -> list[dict]:
     return entries
 
 
+def write_index(entries: list[dict]) -> None:
+    """Write ``entries`` as the index (:func:`index_path`)."""
+    with open(index_path(), "w") as f:
+        json.dump(entries, f, indent=1)
+        f.write("\n")
+
+
+def update_index(changed: list[dict]) -> None:
+    """Replace the index's entries of the same names by ``changed`` (the index read again first, so
+    only these entries change)."""
+    done = {e["name"]: e for e in changed}
+    write_index([done.get(e["name"], e) for e in load_index()])
+
+
 def checkpoint_path(entry: dict) -> Path:
     """An entry's checkpoint: an absolute path as it is, a relative one in :func:`pretrained_dir` (an
     index written before the pairs were package data names them ``pretrained/NAME.safetensors``)."""
@@ -445,10 +459,7 @@ def rebuild_all(jobs: int = 2, only: list[str] | None = None) -> int:
         if stale.exists():
             stale.unlink()
         del keep[name]
-    entries = sorted(keep.values(), key=lambda e: order.index(e["name"]))
-    with open(index_path(), "w") as f:
-        json.dump(entries, f, indent=1)
-        f.write("\n")
+    write_index(sorted(keep.values(), key=lambda e: order.index(e["name"])))
     for row in summary.failed:
         print(f"failed: {row['name']}: {row.get('error')}")
     print(f"rebuilt {len(summary.finished)} of {len(todo)} pairs in {time.perf_counter() - t0:.1f} s with {jobs} "

@@ -14,7 +14,6 @@ A pair calibrated already gets one more step (its record says both).
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 
@@ -24,7 +23,6 @@ def main(names: list[str]) -> int:
 
     from calm_viz import pretrained
     from calm_viz.conditioned import save_conditioned
-    from calm_viz.metrics import evaluate
     from calm_viz.refine import calibrate_threshold
 
     torch.set_num_threads(1)
@@ -39,22 +37,13 @@ def main(names: list[str]) -> int:
         pair = pretrained.load_conditioned_entry(entry)
         settings = pair.meta["validation_settings"]
         record = calibrate_threshold(pair, settings["lam"], settings["weights"])
-        at_dedicated = {}
-        for name in (entry["metrics"].get("at_dedicated") or {}):
-            ref = pretrained.entry_scenario(next(e for e in entries if e["name"] == name))
-            bound = pair.at(ref.lam, ref.noise.weights.tolist())
-            at_dedicated[name] = evaluate(ref, bound.scheduler, bound.estimator, episodes=pretrained.EVAL_EPISODES,
-                                          seed=0)["cost_mean"]
+        at_dedicated = pretrained.at_dedicated(pair, pretrained.teachers_of(pair.box, pair.scenario))
         pair.meta["at_dedicated"] = at_dedicated
         save_conditioned(pair, pretrained.checkpoint_path(entry))
         entry["metrics"]["at_dedicated"] = at_dedicated
         print(f"{entry['name']}: log tau {record['step']:+.3f} (median of {len(record['shifts'])} validation "
               f"settings, {sum(v < 0 for v in record['shifts'])} of them lower), {time.perf_counter() - t0:.1f} s")
-    done = {e["name"]: e for e in todo}
-    fresh = [done.get(e["name"], e) for e in pretrained.load_index()]  # read again: only these entries change
-    with open(pretrained.index_path(), "w") as f:
-        json.dump(fresh, f, indent=1)
-        f.write("\n")
+    pretrained.update_index(todo)
     return 0
 
 

@@ -16,7 +16,6 @@ after and its time.
 
 from __future__ import annotations
 
-import json
 import sys
 import time
 
@@ -73,11 +72,7 @@ def main(names: list[str]) -> int:
     if missing:
         print(f"no conditioned pair named {', '.join(sorted(missing))} in {pretrained.index_path()}", file=sys.stderr)
         return 2
-    done = {e["name"]: refit_one(e) for e in todo}
-    fresh = [done.get(e["name"], e) for e in pretrained.load_index()]  # read again: only these entries change
-    with open(pretrained.index_path(), "w") as f:
-        json.dump(fresh, f, indent=1)
-        f.write("\n")
+    pretrained.update_index([refit_one(e) for e in todo])
     return 0
 
 

@@ -36,9 +36,11 @@ def drain_callbacks(server, timeout: float = 60.0) -> None:
     barrier.wait()
 
 
-def uncalibrated(cond):
-    """A shipped conditioned pair as trained, before its threshold calibration
-    (:func:`calm_viz.refine.calibrate_threshold` added its shift to the head's log-tau biases)."""
+def calibration_shift_off(cond):
+    """A shipped conditioned pair with its recorded threshold calibration shift taken off the threshold
+    head's log-tau biases (a pair that misses at the tests' settings). Not the pair as trained: the head
+    refit re-distilled that head before the calibration, so this is the refitted pair, its thresholds
+    moved by minus the shift."""
     import torch
     record = cond.meta.pop("threshold_calibration", None)
     if record is not None:

@@ -1165,19 +1165,19 @@ def test_a_conditioned_pair_is_refined_at_the_settings_once_their_full_stage_is_
     """Before the full stage, the session refines the shipped conditioned pair at the settings
     (refined_at) and the full stage shows the refined pair where it beat the plain binding, labelled
     "refined at these settings"; the quick stage showed the plain binding at once (lambda 0.517,
-    weights (0.707, 0.293): the plain binding of the pair as trained, before its threshold calibration, is
-    1.6% above offset + threshold there; the refined one
+    weights (0.707, 0.293): the plain binding of the pair with its threshold calibration shift taken off
+    is 1.6% above offset + threshold there; the refined one
     is better on the same episodes). Coming back finds it refined at once. Opt-in (``calm-viz serve
     --refine``). Fails without Session._refine (mutation: ``refine=False``)."""
     from types import SimpleNamespace
 
-    from conditions import uncalibrated
+    from conditions import calibration_shift_off
 
     from calm_viz import pretrained
     from calm_viz.app.views import format_status
     view = RecordingView()
     as_trained = SimpleNamespace(load_index=pretrained.load_index, load_entry=pretrained.load_entry,
-                                 load_conditioned_entry=lambda e: uncalibrated(pretrained.load_conditioned_entry(e)))
+                                 load_conditioned_entry=lambda e: calibration_shift_off(pretrained.load_conditioned_entry(e)))
     session = Session(view, quick_episodes=16, full_episodes=64, full_delay=0.0, refine=True, pretrained=as_trained)
     here = Settings("pendulum-2mode", "pendulum", 0.517, (0.707, 0.293))
     run(session, Evaluate(here))

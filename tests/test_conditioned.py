@@ -7,7 +7,7 @@ import threading
 import pytest
 import torch
 
-from conditions import uncalibrated
+from conditions import calibration_shift_off
 
 from calm_viz.checkpoint import CheckpointError, load_conditioned, load_pair
 from calm_viz.conditioned import Box, ConditionedPair, save_conditioned
@@ -386,15 +386,15 @@ def test_the_held_out_check_of_every_shipped_conditioned_pair_refined_at_each_se
 
 
 def test_refining_at_a_setting_fixes_a_threshold_the_networks_miss():
-    """At a held-out setting where the shipped pendulum-2mode pair's threshold is off as trained, before
-    its threshold calibration (lambda 0.517,
+    """At a held-out setting where the shipped pendulum-2mode pair's threshold is off with its
+    threshold calibration shift taken off (``calibration_shift_off``; lambda 0.517,
     weights (0.707, 0.293): 1.6% above offset + threshold fitted there, benchmarks/conditioned.py),
     refining it there (``refined_at``: rounds of threshold probes and least-squares steps at that
     setting, kept only if better on other episodes) is better on fresh episodes by a margin (its
     determinism: ``test_refining_in_chunks_gives_the_numbers_of_one_rollout``). Fails if the refined threshold or offsets are not used (mutation:
     ``tau_shift=0``, ``table=None`` in refined_at)."""
     from calm_viz.refine import refined_at
-    cond = uncalibrated(_shipped("pendulum-2mode")[1])  # as trained: its threshold calibration fixes this one
+    cond = calibration_shift_off(_shipped("pendulum-2mode")[1])  # its threshold calibration fixes this one
     lam, w = 0.517, (0.707, 0.293)
     plain, tuned = cond.at(lam, w), refined_at(cond, lam, w)
     assert tuned.meta["refined"]["kept"] == "refined", tuned.meta["refined"]

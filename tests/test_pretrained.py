@@ -56,6 +56,15 @@ def test_the_folder_is_read_at_use_time_and_entries_resolve_inside_it(tmp_path, 
     assert pretrained_dir() == pretrained.SOURCE_DIR
 
 
+def test_updating_the_index_replaces_only_the_named_entries_and_keeps_the_order(tmp_path, monkeypatch):
+    """``update_index`` reads the index again and replaces the entries of the same names (the scripts that
+    refit or calibrate the shipped pairs), keeping the others and their order."""
+    monkeypatch.setenv(pretrained.ENV_VAR, str(tmp_path))
+    pretrained.write_index([{"name": "a", "x": 1}, {"name": "b", "x": 2}, {"name": "c", "x": 3}])
+    pretrained.update_index([{"name": "c", "x": 30}, {"name": "a", "x": 10}])
+    assert load_index() == [{"name": "a", "x": 10}, {"name": "b", "x": 2}, {"name": "c", "x": 30}]
+
+
 def test_a_conditioned_entry_names_its_checkpoint_inside_the_folder():
     """build_conditioned's entry (conditioned_entry), like build_one's: the file name, resolved in
     :func:`pretrained_dir` wherever the folder is (no ``pretrained/`` prefix)."""

@@ -36,7 +36,7 @@ FORMAT_VERSION = 3
 inputs and a checksum of the tensors alone. 1 (read only): named systems, no checksum."""
 READ_FORMATS = (1, 2, FORMAT_VERSION)
 """The formats :func:`read_meta` accepts (an integer: ``true`` is not 1)."""
-LIMITS = {"hidden": HIDDEN, "layers": LAYERS, "dim": DIM}
+LIMITS = {"hidden": HIDDEN, "layers": LAYERS, "dim": DIM, "gate_hidden": HIDDEN, "gate_layers": LAYERS}
 """Allowed ranges of the network sizes in checkpoint metadata (checked before allocating)."""
 MAX_EXPERTS = 70
 """A conditioned pair's gate chooses among at most this many experts (2 + modes)."""
@@ -221,6 +221,9 @@ def validate_meta(doc, where: str = "checkpoint") -> None:
         if not isinstance(heads, dict):
             raise CheckpointError(f"checkpoint {where!r}: metadata field 'networks.heads' must be an object")
         _int_in(heads.get("hidden"), "heads.hidden", where)
+        for key in ("gate_hidden", "gate_layers"):  # absent in checkpoints from before the wider gate
+            if key in heads:
+                _int_in(heads[key], f"heads.{key}", where)
         if not (isinstance(experts, list) and 1 <= len(experts) <= MAX_EXPERTS and all(isinstance(e, str) for e in experts)):
             raise CheckpointError(f"checkpoint {where!r}: networks.experts must be a list of 1..{MAX_EXPERTS} names")
         if not isinstance(doc.get("box"), dict):

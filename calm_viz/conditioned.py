@@ -13,7 +13,9 @@ Architecture (concatenation; see ``docs/conditioned.md``). ``phi(c)`` is the set
   their offsets refitted: :func:`calm_viz.baselines.start_offsets`);
   the pair uses the expert of lowest predicted cost (a hard argmin of smooth curves, so a setting never
   gets a blend of two incompatible "silence means mode m" answers, and the switch lies where the
-  curves cross);
+  curves cross); its own size (``ConditionedConfig.gate_hidden`` x ``gate_layers``: 128 x 3, wider than
+  the other heads, because its picks must be right to about 1% between settings it was fitted at;
+  checkpoints from before have 64 x 2);
 * **scheduler** ``sigmoid(net([e / e_scale, phi]) + a_s(c) ||e||^2 + b_s(c))``: ``(a_s, b_s)`` from a
   head on ``phi`` per expert (``a = SHARPNESS / tau``), so any threshold is held exactly;
 * **estimator** ``f(xhat, 0) + G E_c[w] + T_s(c)[aoi] + net([input(xhat), aoi features, phi])``: the
@@ -115,9 +117,12 @@ class Box:
             return False
         return all(a - tol <= v <= b + tol for v, a, b in zip(w, self.weight_lo, self.weight_hi))
 
-    def sample(self, count: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
+    def sample(self, count: int, generator: torch.Generator, faces: bool = False) -> tuple[torch.Tensor, torch.Tensor]:
         """``count`` settings: lambda (count,) log-uniform and weights (count, M) uniform on the simplex
-        within the bounds (Dirichlet(1) draws, rejected outside them)."""
+        within the bounds (Dirichlet(1) draws, rejected outside them). With ``faces``, near the simplex's
+        faces instead: one mode's weight of each uniform draw (a random mode) shrunk by u^3 (u uniform),
+        the draw normalised again (with 4 modes, some w_m < 0.01 in 12% of uniform draws and in 44% of
+        these)."""
         lo, hi = math.log(self.lam[0]), math.log(self.lam[1])
         lam = torch.exp(lo + (hi - lo) * torch.rand(count, generator=generator, dtype=torch.float64))
         wlo = torch.tensor(self.weight_lo, dtype=torch.float64)
@@ -125,6 +130,10 @@ class Box:
         out, have = [], 0
         for _ in range(10_000):
             e = -torch.log(torch.rand(4 * count + 16, self.modes, generator=generator, dtype=torch.float64))
+            if faces:
+                m = torch.randint(self.modes, (len(e),), generator=generator)
+                shrink = torch.rand(len(e), generator=generator, dtype=torch.float64) ** 3
+                e[torch.arange(len(e)), m] *= shrink
             w = e / e.sum(1, keepdim=True)
             w = w[((w >= wlo) & (w <= whi)).all(1)]
             out.append(w)
@@ -179,18 +188,20 @@ class ConditionedPair(nn.Module):
     """
 
     def __init__(self, scenario: Scenario, box: Box, experts: tuple[str, ...], hidden: int = 64, layers: int = 2,
-                 head_hidden: int = 64, e_scale=None, x_scale=None, inputs: str = "auto"):
+                 head_hidden: int = 64, e_scale=None, x_scale=None, inputs: str = "auto",
+                 gate_hidden: int | None = None, gate_layers: int = 2):
         super().__init__()
         if box.modes != scenario.noise.n_modes:
             raise ValueError(f"box has {box.modes} modes, scenario {scenario.name!r} has {scenario.noise.n_modes}")
         n = scenario.system.dim
         self.scenario, self.box, self.experts = scenario, box, tuple(experts)
         self.dim, self.hidden, self.layers, self.head_hidden = n, hidden, layers, head_hidden
+        self.gate_hidden, self.gate_layers = gate_hidden or head_hidden, gate_layers
         self.inputs = resolve_inputs(inputs, scenario.system)
         S = len(self.experts)
         self.n_phi = 1 + box.modes
         self.n_ctx = self.n_phi + S
-        self.gate = mlp(self.n_phi, S, head_hidden, 2)
+        self.gate = mlp(self.n_phi, S, self.gate_hidden, gate_layers)
         self.quad_head = mlp(self.n_phi, 2 * S, head_hidden, 2)
         self.table_head = mlp(self.n_phi + AOI_ONEHOT + 1, S * n, head_hidden, 3)
         self.sched_net = mlp(n + self.n_ctx, 1, hidden, layers)
@@ -423,7 +434,8 @@ def save_conditioned(pair: ConditionedPair, path, *, overwrite: bool = True):
            "box": pair.box.to_dict(),
            "networks": {"dim": pair.dim, "scheduler": {"hidden": pair.hidden, "layers": pair.layers},
                         "estimator": {"hidden": pair.hidden, "layers": pair.layers, "inputs": pair.inputs},
-                        "heads": {"hidden": pair.head_hidden}, "experts": list(pair.experts)},
+                        "heads": {"hidden": pair.head_hidden, "gate_hidden": pair.gate_hidden,
+                                  "gate_layers": pair.gate_layers}, "experts": list(pair.experts)},
            "versions": versions(),
            **{k: v for k, v in getattr(pair, "meta", {}).items() if k not in RESERVED}}
     return write_checkpoint(tensors, doc, path, overwrite=overwrite)
@@ -434,10 +446,12 @@ def from_checkpoint(path, doc: dict, scenario: Scenario, tensors: dict) -> Condi
     net = doc["networks"]
     try:
         box = Box.from_dict(doc["box"])
-        sizes = (tuple(net["experts"]), net["scheduler"]["hidden"], net["scheduler"]["layers"], net["heads"]["hidden"])
+        heads = net["heads"]
+        sizes = (tuple(net["experts"]), net["scheduler"]["hidden"], net["scheduler"]["layers"], heads["hidden"])
+        gate = {"gate_hidden": heads.get("gate_hidden", heads["hidden"]), "gate_layers": heads.get("gate_layers", 2)}
 
         def build() -> ConditionedPair:
-            return ConditionedPair(scenario, box, *sizes, inputs=net["estimator"]["inputs"])
+            return ConditionedPair(scenario, box, *sizes, inputs=net["estimator"]["inputs"], **gate)
         with torch.device("meta"):  # the record's errors, before anything is allocated
             build()
     except (ValueError, TypeError, KeyError) as exc:

@@ -272,7 +272,15 @@ class ConditionedConfig:
     calibrate_episodes: int = knob(128, Bound(int, 0, 65_536),
                                    "Episodes per threshold probe of the threshold calibration at the validation "
                                    "settings after training (calm_viz.refine.calibrate_threshold); 0: none.")
-    head_hidden: int = knob(64, HIDDEN, "Width of the gate, quad and table heads.")
+    gate_rounds: int = knob(30, Bound(int, 0, 100_000),
+                            "Rounds of the gate's fit to the plain bindings after the calibration (each expert's "
+                            "bound pair measured at the round's settings; then a fresh gate); 0: none.")
+    gate_settings: int = knob(256, Bound(int, 1, 65_536), "Settings drawn per round of the gate's fit.")
+    gate_episodes: int = knob(8, EPISODES, "Episodes per setting and expert in a round of the gate's fit.")
+    gate_steps: int = knob(6000, ITERATIONS, "Gradient steps of the fresh gate's fit.")
+    head_hidden: int = knob(64, HIDDEN, "Width of the quad and table heads.")
+    gate_hidden: int = knob(128, HIDDEN, "Width of the gate (each expert's predicted log J at the setting).")
+    gate_layers: int = knob(3, LAYERS, "Hidden layers of the gate.")
 
     def __post_init__(self):
         for f in fields(self):

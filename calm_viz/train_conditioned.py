@@ -253,7 +253,7 @@ def distill(pair: ConditionedPair, targets: Targets, steps: int = 1500, batch: i
         ctx = torch.cat((phi[idx], torch.zeros(len(idx), S)), dim=-1)
         pred = forward_linears(pair.gate, phi[idx])
         w = relevance[idx]
-        gate_loss = ((w + GATE_FLOOR) * (pred - pred.mean(1, keepdim=True) - rel_J[idx]) ** 2).mean() / GATE_SCALE ** 2
+        gate_loss = _gate_loss(pred, rel_J[idx], w)
         tau_loss = (w * (pair.log_tau(ctx) - targets.log_tau[idx]) ** 2).sum() / w.sum()
         sq = (((pair.tables(ctx, targets.weights[idx]) - offsets[idx]) / scale) ** 2).mean(-1)   # (B, S, A)
         table_loss = (w * ((targets.share[idx] + 1e-3) * sq).sum(-1)).sum() / w.sum()
@@ -277,6 +277,55 @@ def distill(pair: ConditionedPair, targets: Targets, steps: int = 1500, batch: i
         _, expert = pair.context(targets.lam, targets.weights)
         chosen = targets.regret.gather(1, expert[:, None]).squeeze(1)
     return {**losses, "gate_regret_mean": float(chosen.mean()), "gate_regret_max": float(chosen.max())}
+
+
+def _gate_loss(pred: torch.Tensor, rel_J: torch.Tensor, relevance: torch.Tensor) -> torch.Tensor:
+    """The gate's loss: its centred predictions against the centred log J targets (R, S), each expert
+    weighted by its relevance + GATE_FLOOR, in units of GATE_SCALE."""
+    return ((relevance + GATE_FLOOR) * (pred - pred.mean(1, keepdim=True) - rel_J) ** 2).mean() / GATE_SCALE ** 2
+
+
+def plain_costs(pair: ConditionedPair, scenario: Scenario, lam: torch.Tensor, weights: torch.Tensor, episodes: int,
+                generator: torch.Generator) -> torch.Tensor:
+    """(B, S) log J of each expert's plain binding (the pair bound at the setting with that expert: its
+    heads' threshold and offsets, the networks on; what :meth:`ConditionedPair.at` gives where the gate
+    picks it) at B settings, on common episodes within a setting (500 steps)."""
+    B, S, E = len(lam), len(pair.experts), episodes
+    draws = draw_settings(scenario, weights, E, EVAL_HORIZON, generator, repeat=S)
+    block_lam = lam.repeat_interleave(S)
+    ep = lambda v: v.repeat_interleave(E, dim=0)  # noqa: E731
+    with torch.inference_mode():
+        batch = Batch(pair, ep(block_lam), ep(weights.repeat_interleave(S, dim=0)), ep(torch.arange(S).repeat(B)))
+        costs = Costs.of(simulate(scenario, batch.scheduler, batch.estimator, draws), B * S)
+    J = torch.as_tensor(costs.error + block_lam.numpy()[:, None] * costs.sent).mean(1).reshape(B, S)
+    return torch.log(J).float()
+
+
+def fit_gate(box: Box, lam: torch.Tensor, weights: torch.Tensor, log_J: torch.Tensor, hidden: int, layers: int,
+             steps: int, generator: torch.Generator, batch: int = 256, lr: float = 3e-3) -> nn.Sequential:
+    """A fresh gate (``hidden`` x ``layers``) fitted to each expert's log J (R, S) at R settings (the
+    gate's loss of :func:`distill`, annealed)."""
+    phi = box.features(lam, weights)
+    rel_J = log_J - log_J.mean(1, keepdim=True)
+    relevance = torch.exp(-(torch.exp(log_J - log_J.min(1, keepdim=True).values) - 1) / RELEVANCE)
+    gate = mlp(phi.shape[-1], log_J.shape[1], hidden, layers)
+    opt = torch.optim.Adam(gate.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    for _ in range(steps):
+        idx = torch.randint(len(lam), (min(batch, len(lam)),), generator=generator)
+        loss = _gate_loss(forward_linears(gate, phi[idx]), rel_J[idx], relevance[idx])
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+    return gate
+
+
+def pick_regret(gate: nn.Sequential, box: Box, lam: torch.Tensor, weights: torch.Tensor, log_J: torch.Tensor) -> float:
+    """The mean relative excess J of the gate's pick over the best expert at the settings (log J (R, S))."""
+    with torch.no_grad():
+        pick = forward_linears(gate, box.features(lam, weights)).argmin(-1, keepdim=True)
+    return float((torch.exp(log_J.gather(1, pick).squeeze(1) - log_J.min(1).values) - 1).mean())
 
 
 RELEVANCE = 0.1
@@ -395,7 +444,8 @@ class ConditionedTrainer:
             x = simulate(scenario, AlwaysScheduler(), ZeroMeanEstimator(sys), probe_draws).x
             x_scale = x.reshape(-1, sys.dim).std(0).clamp(min=1e-3)
             self.pair = ConditionedPair(scenario, box, start_offsets(scenario)[0], config.hidden, config.layers,
-                                        cconfig.head_hidden, e_scale, x_scale, config.est_inputs)
+                                        cconfig.head_hidden, e_scale, x_scale, config.est_inputs,
+                                        cconfig.gate_hidden, cconfig.gate_layers)
             if init is not None:  # a warm start skips the closed-form stages
                 if init.box != box or init.scenario.system.dim != sys.dim or init.experts != self.pair.experts:
                     raise ValueError("init: a conditioned pair for another box, system or mixture")
@@ -481,11 +531,12 @@ class ConditionedTrainer:
             extra = self.validate() if r % 5 == 0 or r == cc.refine_rounds else {}
             report("refine", r, cc.refine_rounds, {**info, **extra})
 
-    def refine_settings(self, count: int) -> tuple[torch.Tensor, torch.Tensor]:
+    def refine_settings(self, count: int, teacher: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
         """Half of a round's settings uniform on the box, half where the gate is least sure (the two
-        lowest predicted costs closest: the switch between experts must be placed well)."""
+        lowest predicted costs closest: the switch between experts must be placed well); with
+        ``teacher``, the first is one teacher's setting instead."""
         lam, w = self.box.sample(count - count // 2, self.gen)
-        if self.teachers:  # one teacher's setting per round: the gate and thresholds see its imprint
+        if self.teachers and teacher:  # one teacher's setting per round: the gate and thresholds see its imprint
             t = self.teachers[int(torch.randint(len(self.teachers), (1,), generator=self.gen))]
             lam[0], w[0] = t.lam, torch.tensor(t.weights, dtype=w.dtype)
         pool_lam, pool_w = self.box.sample(AMBIGUOUS_POOL * count, self.gen)
@@ -587,7 +638,7 @@ class ConditionedTrainer:
         for r in range(1, cc.refit_rounds + 1):
             if stop is not None and stop.is_set():
                 raise _Stopped()
-            lam, w = self.refine_settings(cc.refit_settings)
+            lam, w = self.refine_settings(cc.refit_settings, teacher=False)
             if self.teachers:  # and every teacher's setting, every round: there CALM's networks shaped the answer
                 lam = torch.cat((lam, torch.tensor([t.lam for t in self.teachers], dtype=lam.dtype)))
                 w = torch.cat((w, torch.tensor([list(t.weights) for t in self.teachers], dtype=w.dtype)))
@@ -602,6 +653,57 @@ class ConditionedTrainer:
             report("refit", r, cc.refit_rounds, {**info, **extra})
         return {"rounds": cc.refit_rounds, "settings": cc.refit_settings, "episodes": cc.refit_episodes,
                 "score_before": before, "score_after": self.last["score"], "kept": self.best_score < before}
+
+    def refit_gate(self, report, stop=None) -> dict | None:
+        """A fresh gate (``gate_hidden`` x ``gate_layers``) fitted to the plain bindings of the finished heads
+        (None where ``gate_rounds`` is 0).
+
+        The refit's gate learns each expert's J at its best threshold probe, while the pair bound at a
+        setting uses the threshold head's: where that head is off for an expert, the gate rates the
+        expert better than its binding is. Here the heads stay as they are and every round measures each
+        expert's plain binding (:func:`plain_costs`, ``gate_episodes`` common episodes) at
+        ``gate_settings`` settings (a quarter near the simplex's faces, the others half uniform on the
+        box, half where the gate is least sure) and every teacher's setting; one measurement per expert, not seven threshold probes, so many more
+        settings than the refit's. After the last round a fresh gate is fitted to them all
+        (:func:`fit_gate`, ``gate_steps`` steps) and kept only where it lowers the validation score."""
+        cc = self.cconfig
+        if cc.gate_rounds <= 0:
+            return None
+        first = self.validate()
+        before = first["score"]
+        lams, ws, costs = [], [], []
+        for r in range(1, cc.gate_rounds + 1):
+            if stop is not None and stop.is_set():
+                raise _Stopped()
+            near = cc.gate_settings // 4  # a quarter near the simplex's faces, where uniform draws are few
+            lam, w = self.refine_settings(cc.gate_settings - near, teacher=False)
+            face_lam, face_w = self.box.sample(near, self.gen, faces=True)
+            lam, w = torch.cat((lam, face_lam)), torch.cat((w, face_w))
+            if self.teachers:
+                lam = torch.cat((lam, torch.tensor([t.lam for t in self.teachers], dtype=lam.dtype)))
+                w = torch.cat((w, torch.tensor([list(t.weights) for t in self.teachers], dtype=w.dtype)))
+            lams.append(lam)
+            ws.append(w)
+            costs.append(plain_costs(self.pair, self.scenario, lam, w, cc.gate_episodes, self.gen))
+            if r < cc.gate_rounds:  # the last round's report comes with the fitted gate's validation
+                report("gate", r, cc.gate_rounds, {})
+        lam, w, log_J = torch.cat(lams), torch.cat(ws), torch.cat(costs)
+        old = (self.pair.gate, self.pair.gate_hidden, self.pair.gate_layers)
+        new = fit_gate(self.box, lam, w, log_J, cc.gate_hidden, cc.gate_layers, cc.gate_steps, self.gen)
+        self.pair.gate, self.pair.gate_hidden, self.pair.gate_layers = new, cc.gate_hidden, cc.gate_layers
+        second = self.validate()
+        after = second["score"]
+        kept = after < before
+        if not kept:
+            self.pair.gate, self.pair.gate_hidden, self.pair.gate_layers = old
+        record = {"rounds": cc.gate_rounds, "settings": len(lam), "episodes": cc.gate_episodes, "steps": cc.gate_steps,
+                  "size": [cc.gate_hidden, cc.gate_layers], "previous_size": [old[1], old[2]],
+                  "score_before": before, "score_after": after, "kept": kept,
+                  "ratio_before": first["ratio_mean"], "ratio_after": second["ratio_mean"],
+                  "pick_regret_before": pick_regret(old[0], self.box, lam, w, log_J),
+                  "pick_regret_after": pick_regret(new, self.box, lam, w, log_J)}
+        report("gate", cc.gate_rounds, cc.gate_rounds, {"score": after, "kept": kept})
+        return record
 
     def calibrate(self, report) -> dict | None:
         """The threshold calibration at the validation settings (:func:`calm_viz.refine.calibrate_threshold`;
@@ -632,15 +734,21 @@ class ConditionedTrainer:
                         extra = {**extra, **self.validate()}
                     report(phase, it, iters, {"outer": outer, **extra})
 
-    def finish(self, report, stop=None) -> tuple[str, str, dict | None, dict | None]:
+    def finish(self, report, stop=None) -> tuple[str, str, dict | None, dict | None, dict | None]:
         """The stages after CALM's alternation, from the best pair so far: the head refit (kept where it
-        lowers the validation score), then the threshold calibration (of a refit that ran to its end).
-        ``(status, message, refit record, calibration record)``; the best pair is loaded."""
+        lowers the validation score), then the threshold calibration (of a refit that ran to its end),
+        then the gate's fit to the plain bindings (kept where it lowers the validation score).
+        ``(status, message, refit record, calibration record, gate record)``; ``self.pair`` is the result."""
         self._load_best()
         status, message, refit = self._guarded(lambda: self.refit_heads(report, stop))
         self._load_best()
         self.pair.eval()
-        return status, message, refit, (self.calibrate(report) if status == "finished" else None)
+        if status != "finished":
+            return status, message, refit, None, None
+        calibration = self.calibrate(report)
+        status, message, gate = self._guarded(lambda: self.refit_gate(report, stop))
+        self.pair.eval()
+        return status, message, refit, calibration, gate
 
     def _load_best(self) -> None:
         if self.best_state is not None:
@@ -670,15 +778,19 @@ class ConditionedTrainer:
                 callback(prog)
 
         status, message, _ = self._guarded(lambda: self._train(report, stop))
-        refit = calibration = None
-        if status == "finished":
-            status, message, refit, calibration = self.finish(report, stop)
-        self._load_best()
+        refit = calibration = gate = None
+        if status == "finished":  # the finishing stages leave their result in self.pair
+            status, message, refit, calibration, gate = self.finish(report, stop)
+        else:
+            self._load_best()
         self.pair.eval()
+        score, ratio = self.best_score if math.isfinite(self.best_score) else None, self._best_ratio
+        if gate is not None:  # the pair's own score: the gate's fit validated the finished pair
+            score, ratio = (gate["score_after"], gate["ratio_after"]) if gate["kept"] else (gate["score_before"],
+                                                                                           gate["ratio_before"])
         self.pair.meta = {"config": asdict(cfg), "conditioned_config": asdict(self.cconfig), "seed": self.seed,
                           "warm_start": self.warm,
-                          "status": status, "validation_score": self.best_score if math.isfinite(self.best_score) else None,
-                          "validation_ratio": self._best_ratio,
+                          "status": status, "validation_score": score, "validation_ratio": ratio,
                           "validation_settings": {"lam": self.val_lam.tolist(), "weights": self.val_w.tolist()},
                           "anchors": self.anchors, "box": self.box.to_dict(),
                           "teachers": [t.name for t in self.teachers],
@@ -687,5 +799,7 @@ class ConditionedTrainer:
             self.pair.meta["head_refit"] = refit
         if calibration is not None:
             self.pair.meta["threshold_calibration"] = calibration
+        if gate is not None:
+            self.pair.meta["gate_refit"] = gate
         report("done", 0, 0, {"status": status, "message": message})
         return ConditionedResult(self.pair, history, status, message)

@@ -42,6 +42,11 @@ def test_box_samples_inside_its_bounds_and_refuses_bad_bounds():
     assert not box.contains(0.4, [0.3, 0.3, 0.4]) and not box.contains(5.0, [0.05, 0.5, 0.45])
     phi = box.features(lam, w)
     assert phi.abs().max() <= 1.0 + 1e-6 and phi[:, 0].min() < -0.9 and phi[:, 0].max() > 0.9
+    _, near = box.sample(2000, make_generator(1), faces=True)  # near the faces (the gate's fit), still inside
+    _, flat = Box.full((0.5, 50.0), 4).sample(2000, make_generator(1))
+    _, face = Box.full((0.5, 50.0), 4).sample(2000, make_generator(1), faces=True)
+    assert all(box.contains(1.0, b) for b in near.tolist())
+    assert (face.min(1).values < 0.01).float().mean() > 3 * (flat.min(1).values < 0.01).float().mean()
     with pytest.raises(ValueError, match="lam"):
         Box((0.0, 1.0), (0.0, 0.0), (1.0, 1.0))
     with pytest.raises(ValueError, match="mode 2"):
@@ -119,6 +124,30 @@ def test_checkpoint_round_trip_binds_at_the_scenario_and_refuses_outside_the_box
         load_pair(tmp_path / "bad.safetensors", target)
 
 
+def test_a_gate_of_its_own_size_round_trips_and_an_older_checkpoint_loads_with_the_heads_width(tmp_path):
+    """The gate's size (``gate_hidden`` x ``gate_layers``) is saved and loaded with the pair; a checkpoint
+    from before the gate had its own size (no ``gate_hidden``/``gate_layers``) loads with the heads'
+    width and two layers. Fails if the size is not saved (the load then refuses the gate's tensors)."""
+    from safetensors.torch import load_file
+
+    from calm_viz.checkpoint_file import read_meta, write_checkpoint
+    from calm_viz.policies import forward_linears
+    s = get_scenario("pendulum-3mode")
+    box = Box.full((0.5, 50.0), 3)
+    wide = ConditionedPair(s, box, start_offsets(s)[0], 16, 2, head_hidden=24, gate_hidden=40, gate_layers=3)
+    phi = box.features(*box.sample(50, make_generator(9)))
+    back = load_conditioned(save_conditioned(wide, tmp_path / "wide.safetensors"))
+    assert (back.gate_hidden, back.gate_layers) == (40, 3)
+    with torch.no_grad():
+        assert torch.equal(forward_linears(back.gate, phi), forward_linears(wide.gate, phi))
+    narrow = ConditionedPair(s, box, start_offsets(s)[0], 16, 2, head_hidden=24)
+    doc = read_meta(save_conditioned(narrow, tmp_path / "n.safetensors"))
+    del doc["networks"]["heads"]["gate_hidden"], doc["networks"]["heads"]["gate_layers"]
+    write_checkpoint(load_file(str(tmp_path / "n.safetensors")), doc, tmp_path / "before.safetensors")
+    before = load_conditioned(tmp_path / "before.safetensors")
+    assert (before.gate_hidden, before.gate_layers) == (24, 2)
+
+
 SCALAR = ROOT / "examples" / "cases" / "scalar-bimodal.toml"
 
 
@@ -146,7 +175,8 @@ def test_distilling_the_anchors_learns_the_closed_form_at_them():
 
 PLUMBING = ConditionedConfig(anchor_steps=1, anchor_lams=3, anchor_taus=8, distill_steps=20, refine_rounds=1,
                              refine_settings=2, refine_episodes=4, refine_steps=5, val_settings=1, val_setting_episodes=8,
-                             head_hidden=8, calibrate_episodes=8, refit_rounds=1, refit_settings=2, refit_episodes=2)
+                             head_hidden=8, calibrate_episodes=8, refit_rounds=1, refit_settings=2, refit_episodes=2,
+                             gate_rounds=1, gate_settings=2, gate_episodes=2, gate_steps=5, gate_hidden=8, gate_layers=1)
 PLUMBING_CFG = dict(outer_iters=1, ppo_iters=1, est_iters=1, horizon=20, val_horizon=80, n_envs=16, est_batch=16,
                     hidden=8)
 
@@ -157,18 +187,41 @@ def _plumbing_run(**kw):
     return ConditionedTrainer(s, box, PLUMBING, get_budget("tiny", **PLUMBING_CFG), seed=0).run(**kw)
 
 
-def test_a_conditioned_run_goes_through_every_stage_and_records_them():
-    seen = []
-    result = _plumbing_run(callback=lambda p: seen.append(p["phase"]))
+@pytest.mark.parametrize("gate_rounds", [1, 0])
+def test_a_conditioned_run_goes_through_every_stage_and_records_them(gate_rounds):
+    """Every stage reports and records itself; the pair a run returns is the calibrated one, with the gate's
+    fit after the calibration or without it (mutation: the best pair loaded again after the finishing
+    stages, which undid the calibration where no stage validated the calibrated pair)."""
+    from dataclasses import replace
+    s = load_scenario_file(SCALAR)
+    trainer = ConditionedTrainer(s, Box.full((2.0, 30.0), 2), replace(PLUMBING, gate_rounds=gate_rounds),
+                                 get_budget("tiny", **PLUMBING_CFG), seed=0)
+    seen, tau = [], {}
+
+    def callback(p):
+        seen.append(p["phase"])
+        if p["phase"] in ("calibration", "gate"):  # the log-tau biases while calibrating and after it
+            tau.setdefault(p["phase"], trainer.pair.quad_head.linears[-1].bias[0::2].detach().clone())
+    result = trainer.run(callback=callback)
     assert result.status == "finished" and math.isfinite(result.pair.meta["validation_ratio"])
     assert seen[0] == "anchors" and seen[-1] == "done"
     assert {"anchors", "distill", "refine", "scheduler", "estimator", "refit", "calibration"} <= set(seen)
+    step = result.pair.meta["threshold_calibration"]["step"]
+    final = result.pair.quad_head.linears[-1].bias[0::2].detach()
+    assert step != 0 and torch.allclose(final, tau["calibration"] + step)
     meta = result.pair.meta
+    if gate_rounds:
+        assert torch.equal(final, tau["gate"])
+        gate = meta["gate_refit"]  # the last stage: one round of 2 settings, kept only if it validated better
+        assert (gate["rounds"], gate["settings"], gate["episodes"], gate["size"]) == (1, 2, 2, [8, 1])
+        assert gate["kept"] == (gate["score_after"] < gate["score_before"])
+        assert meta["validation_score"] == (gate["score_after"] if gate["kept"] else gate["score_before"])  # its own
+    else:
+        assert "gate" not in seen and "gate_refit" not in meta
     refit = meta["head_refit"]  # after CALM: one round of 2 settings, kept only if it validated better
     assert (refit["rounds"], refit["settings"], refit["episodes"]) == (1, 2, 2)
     assert refit["kept"] == (refit["score_after"] < refit["score_before"])
-    assert meta["validation_score"] == min(refit["score_before"], refit["score_after"])
-    cal = meta["threshold_calibration"]  # the last stage: at the validation settings
+    cal = meta["threshold_calibration"]  # at the validation settings
     assert cal["settings"] == meta["validation_settings"] and len(cal["shifts"]) == 1 and cal["episodes"] == 8
     assert meta["conditioned_config"]["anchor_steps"] == 1 and meta["seed"] == 0 and meta["warm_start"] is False
     assert len(meta["validation_settings"]["lam"]) == 1 and len(meta["anchors"]["weights"]) == 2
@@ -190,7 +243,8 @@ def test_a_stopped_run_keeps_its_best_pair():
 
 TINY = ConditionedConfig(anchor_steps=4, anchor_lams=5, anchor_taus=28, distill_steps=300, refine_rounds=3,
                          refine_settings=6, refine_episodes=12, refine_steps=60, val_settings=2, val_setting_episodes=24,
-                         head_hidden=32, refit_rounds=2, refit_settings=8)
+                         head_hidden=32, refit_rounds=2, refit_settings=8, gate_rounds=2, gate_settings=16,
+                         gate_episodes=4, gate_steps=300, gate_hidden=32, gate_layers=2)
 
 
 @pytest.mark.slow
@@ -503,6 +557,37 @@ def test_refining_in_chunks_gives_the_numbers_of_one_rollout(monkeypatch):
         assert chunked.meta["refined"] == other.meta["refined"]
         assert torch.equal(chunked.estimator.age_offset, other.estimator.age_offset)
         assert torch.equal(chunked.scheduler.quad, other.scheduler.quad)
+
+
+def test_the_gate_fit_to_the_plain_bindings_moves_off_an_expert_whose_threshold_head_is_off():
+    """The shipped pendulum-2mode pair with the threshold head of the expert its gate picks at lambda 10,
+    w (0.6, 0.4) moved far too high everywhere (log tau + 3): its plain binding is much worse there,
+    while that expert at its best threshold probe (what the head refit's targets rate) is as good as
+    before. Two rounds of the gate's fit measure each expert's plain binding, and the fresh gate picks
+    another expert there, better by more than 10% on fresh episodes; it is kept on the validation score.
+    Fails if the fresh gate is not fitted (mutation: ``fit_gate`` with ``steps=0``) or the costs are not
+    each expert's (mutation: ``plain_costs`` without the expert override)."""
+    _, cond = _shipped("pendulum-2mode")
+    lam, w = 10.0, (0.6, 0.4)
+    chosen = cond.at(lam, w).meta["expert"]
+    with torch.no_grad():
+        cond.quad_head.linears[-1].bias[2 * cond.experts.index(chosen)] += 3.0  # (S, 2) outputs: log tau, b
+    broken = cond.at(lam, w)
+    assert broken.meta["expert"] == chosen
+    cc = ConditionedConfig(val_settings=4, val_setting_episodes=32, refit_rounds=0, calibrate_episodes=0,
+                           gate_rounds=2, gate_settings=48, gate_episodes=4, gate_steps=1500, gate_hidden=64)
+    trainer = ConditionedTrainer(cond.scenario, cond.box, cc, get_budget("tiny", val_horizon=500), seed=0, init=cond)
+    phases = []
+    record = trainer.refit_gate(lambda phase, *_: phases.append(phase))
+    assert phases == ["gate"] * 2 and record["kept"] and record["score_after"] < record["score_before"], record
+    assert record["settings"] == 96 and record["size"] == [64, 3]
+    assert record["pick_regret_after"] < record["pick_regret_before"], record
+    fixed = trainer.pair.at(lam, w)
+    assert fixed.meta["expert"] != chosen and trainer.pair.gate_hidden == 64
+    s = fixed.scenario
+    fresh = draw(s, 200, 500, 7)
+    J = [measure(s, p.scheduler, p.estimator, draws=fresh)[0].summary(lam)["cost_mean"] for p in (broken, fixed)]
+    assert J[1] < 0.9 * J[0], J
 
 
 def test_the_head_refit_puts_a_gate_that_picks_the_wrong_expert_right_again():

@@ -34,7 +34,8 @@ CONDITIONED_BUDGET = "conditioned"
 """The Train budget that trains a conditioned pair for the box around the settings."""
 CONDITIONED_LAM_RANGE = 10.0
 """A conditioned run's box: lambda from 1/CONDITIONED_LAM_RANGE to CONDITIONED_LAM_RANGE x the settings'."""
-CONDITIONED_CONFIG = dict(refine_rounds=20, val_settings=8, head_hidden=32, refit_rounds=5, refit_settings=32)
+CONDITIONED_CONFIG = dict(refine_rounds=20, val_settings=8, head_hidden=32, refit_rounds=5, refit_settings=32,
+                          gate_rounds=4, gate_settings=64)
 """The closed-form stages of a dashboard conditioned run (:class:`~calm_viz.train_conditioned.ConditionedConfig`
 fields; ``anchor_steps`` follows the number of modes: :data:`CONDITIONED_ANCHOR_STEPS`)."""
 CONDITIONED_ANCHOR_STEPS = {1: 1, 2: 6, 3: 4, 4: 3}
@@ -148,7 +149,7 @@ def _train_conditioned(scenario: Scenario, box, *, seed: int, callback, stop):
     cconfig = ConditionedConfig(anchor_steps=steps, **CONDITIONED_CONFIG)
     config = get_budget("tiny", **CONDITIONED_TRAIN)
     total = len(simplex_lattice(box, steps)) + 1 + cconfig.refine_rounds + config.outer_iters * (
-        config.ppo_iters + config.est_iters) + cconfig.refit_rounds + (cconfig.val_settings if cconfig.calibrate_episodes > 0 else 0)
+        config.ppo_iters + config.est_iters) + cconfig.refit_rounds + (cconfig.val_settings if cconfig.calibrate_episodes > 0 else 0) + cconfig.gate_rounds
     trainer = ConditionedTrainer(scenario, box, cconfig, config, seed=seed)
     return trainer.run(callback=lambda report: callback(report, total), stop=stop)
 

@@ -46,10 +46,11 @@ SEVENTH_HELDOUT_SEED = 20_261_222
 again to their trained networks (the head refit, :mod:`calm_viz.train_conditioned`) and before any of
 its settings was looked at. The refit was designed on settings of their own development seed."""
 EIGHTH_HELDOUT_SEED = 20_261_223
-"""Seed of an eighth held-out set, fixed before the shipped conditioned pairs' gates were widened and fitted
-again (:func:`calm_viz.train_conditioned.widen_gate`, then the head refit) and before any of its settings
-was looked at. The wider gate was chosen on probes at settings of a development seed; the seventh set's
-tracking misses (the gate's picks) were looked at first."""
+"""Seed of an eighth held-out set, fixed before the shipped conditioned pairs' gates were fitted again
+(first tried: a wider gate in the head refit; shipped: the gate's fit to the plain bindings,
+:meth:`calm_viz.train_conditioned.ConditionedTrainer.refit_gate`) and before any of its settings was
+looked at. The gate's fit was chosen on probes and settings of development seeds; the seventh set's
+tracking misses (the gate's picks) had been looked at before."""
 HELDOUT_SEEDS = {"first": HELDOUT_SEED, "second": SECOND_HELDOUT_SEED, "third": THIRD_HELDOUT_SEED,
                  "fourth": FOURTH_HELDOUT_SEED, "fifth": FIFTH_HELDOUT_SEED, "sixth": SIXTH_HELDOUT_SEED,
                  "seventh": SEVENTH_HELDOUT_SEED, "eighth": EIGHTH_HELDOUT_SEED}

@@ -374,13 +374,7 @@ def _shipped(preset: str):
     return entry, pretrained.load_conditioned_entry(entry)
 
 
-GATE_MISS = pytest.mark.xfail(strict=True, reason="issue 16: since the head refit the gate picks threshold + "
-                              "linear at this setting (lambda 35, w1 0.9), 6% above offset + threshold; strict, "
-                              "so a pair that no longer misses here says so")
-
-
-@pytest.mark.parametrize("preset", [pytest.param(p, marks=GATE_MISS) if p == "pendulum-3mode" else p
-                                    for p in pretrained.CONDITIONED])
+@pytest.mark.parametrize("preset", pretrained.CONDITIONED)
 def test_each_shipped_conditioned_pair_is_near_the_best_simple_answer_where_it_never_trained(preset):
     """The fast subset of benchmarks/conditioned.py: one held-out setting (within 5% of offset +
     threshold fitted there) and the preset's dedicated pair's setting (within 1% of that pair) per

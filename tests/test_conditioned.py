@@ -483,7 +483,11 @@ def test_refining_moves_only_the_threshold_where_the_networks_shaped_the_answer(
     cond = _shipped("pendulum-2mode")[1]
     with torch.no_grad():  # the shipped heads are within 0.6% here since the head refit: move them off
         cond.quad_head.linears[-1].bias[0::2] += 0.4
+        # and pick mode 1 mean, the expert the networks learned the dedicated pair's answer for (the
+        # gate fitted to the plain bindings picks the mixture mean: a tie here, 0.02% apart)
+        cond.gate.linears[-1].bias[cond.experts.index("mode 1 mean")] -= 1.0
     lam, w = 45.0, (0.9, 0.1)
+    assert cond.at(lam, w).meta["expert"] == "mode 1 mean"
     tuned = refined_at(cond, lam, w)
     s = tuned.scenario
     fresh = draw(s, 200, 500, 0)

@@ -276,7 +276,9 @@ TINY_FLAGS = ["--anchor-steps", "1", "--anchor-lams", "3", "--anchor-taus", "8",
               "--val-settings", "1", "--val-setting-episodes", "8", "--head-hidden", "8", "--calibrate-episodes", "8",
               "--outer-iters", "1",
               "--ppo-iters", "1", "--est-iters", "1", "--horizon", "20", "--val-horizon", "80", "--n-envs", "16",
-              "--est-batch", "16", "--hidden", "8", "--quiet"]
+              "--est-batch", "16", "--hidden", "8", "--refit-rounds", "1", "--refit-settings", "2",
+              "--refit-episodes", "2", "--gate-rounds", "1", "--gate-settings", "2", "--gate-episodes", "2",
+              "--gate-steps", "5", "--gate-hidden", "8", "--gate-layers", "1", "--quiet"]
 
 
 def test_train_conditioned_reads_the_box_from_the_scenario_file_and_checkpoint_specs_bind_it(tmp_path, capsys):
@@ -392,10 +394,14 @@ def test_each_shipped_conditioned_pair_is_near_the_best_simple_answer_where_it_n
     assert held.ratio < 1.05 and ded.ratio < 1.01, [(r.source, r.ratio) for r in rows]
 
 
+FIRST_SET_MISS = pytest.mark.xfail(strict=True, reason="issue 16: the plain binding misses the worst-ratio bar at "
+                                   "a few first-set settings (pendulum-3mode 1.0511 at lambda 113, tracking 1.0410; "
+                                   "README 'Conditioned pairs'); strict, so a pair that meets it says so")
+
+
 @pytest.mark.slow
-@pytest.mark.xfail(strict=True, reason="issue 16: the shipped pairs miss the worst-ratio bar at a few held-out "
-                   "settings (worst 1.02-1.06, README 'Conditioned pairs'); strict, so a pair that meets it says so")
-@pytest.mark.parametrize("preset", list(pretrained.CONDITIONED))
+@pytest.mark.parametrize("preset", [pytest.param(p, marks=FIRST_SET_MISS) if p in ("pendulum-3mode", "tracking-4mode-lam15")
+                                    else p for p in pretrained.CONDITIONED])
 def test_the_held_out_check_of_every_shipped_conditioned_pair(preset):
     """Issue 16's bar: at 25 held-out settings and every dedicated pair's setting in the box, J at
     most 1.01 x min(offset + threshold fitted there, the dedicated pair), median ratio at most 1.003."""

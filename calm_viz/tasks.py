@@ -125,6 +125,13 @@ class LocalBackend:
                     p.terminate()
             for p in procs:
                 p.join(timeout=5)
+            # and the pool's manager thread, which closes its wakeup pipe as it ends: at interpreter exit
+            # concurrent.futures writes to that pipe, and a close racing that write printed an ignored
+            # "OSError: Bad file descriptor" traceback after a Ctrl-C (seen once in CI, SIGTERM while a
+            # worker was starting)
+            manager = getattr(self.pool, "_executor_manager_thread", None)
+            if manager is not None:
+                manager.join(timeout=5)
         else:
             self.pool.shutdown(wait=True)
 

@@ -51,9 +51,15 @@ EIGHTH_HELDOUT_SEED = 20_261_223
 :meth:`calm_viz.train_conditioned.ConditionedTrainer.refit_gate`) and before any of its settings was
 looked at. The gate's fit was chosen on probes and settings of development seeds; the seventh set's
 tracking misses (the gate's picks) had been looked at before."""
+NINTH_HELDOUT_SEED = 20_261_224
+"""Seed of a ninth held-out set, fixed before the threshold and table heads of the shipped conditioned
+pairs were fitted to answers refined at many settings, and before any of its settings was looked at.
+That fit is chosen on settings of a development seed; the eighth set's tracking misses had been
+looked at before."""
 HELDOUT_SEEDS = {"first": HELDOUT_SEED, "second": SECOND_HELDOUT_SEED, "third": THIRD_HELDOUT_SEED,
                  "fourth": FOURTH_HELDOUT_SEED, "fifth": FIFTH_HELDOUT_SEED, "sixth": SIXTH_HELDOUT_SEED,
-                 "seventh": SEVENTH_HELDOUT_SEED, "eighth": EIGHTH_HELDOUT_SEED}
+                 "seventh": SEVENTH_HELDOUT_SEED, "eighth": EIGHTH_HELDOUT_SEED,
+                 "ninth": NINTH_HELDOUT_SEED}
 HELDOUT_SETTINGS = 25
 """Held-out settings drawn per system (besides the dedicated pairs' settings)."""
 

@@ -278,6 +278,12 @@ class ConditionedConfig:
     gate_settings: int = knob(256, Bound(int, 1, 65_536), "Settings drawn per round of the gate's fit.")
     gate_episodes: int = knob(8, EPISODES, "Episodes per setting and expert in a round of the gate's fit.")
     gate_steps: int = knob(6000, ITERATIONS, "Gradient steps of the fresh gate's fit.")
+    table_settings: int = knob(1200, Bound(int, 0, 65_536),
+                               "Settings of the table refit after the calibration (each plain binding's offsets "
+                               "polished there, then the table head fitted to them); 0: none.")
+    table_episodes: int = knob(256, EPISODES, "Episodes per setting of each least-squares step of the table refit.")
+    table_steps: int = knob(4, Bound(int, 1, 64), "Least-squares steps at each setting of the table refit.")
+    table_fit_steps: int = knob(2000, ITERATIONS, "Gradient steps of the table head's fit to the polished offsets.")
     head_hidden: int = knob(64, HIDDEN, "Width of the quad and table heads.")
     gate_hidden: int = knob(128, HIDDEN, "Width of the gate (each expert's predicted log J at the setting).")
     gate_layers: int = knob(3, LAYERS, "Hidden layers of the gate.")

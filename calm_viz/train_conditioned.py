@@ -328,6 +328,89 @@ def pick_regret(gate: nn.Sequential, box: Box, lam: torch.Tensor, weights: torch
     return float((torch.exp(log_J.gather(1, pick).squeeze(1) - log_J.min(1).values) - 1).mean())
 
 
+def polished_tables(pair: ConditionedPair, scenario: Scenario, lam: torch.Tensor, weights: torch.Tensor,
+                    episodes: int, steps: int, generator: torch.Generator, chunk: int = 16,
+                    progress: Callable[[int, int], None] | None = None,
+                    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Each setting's plain binding (the gate's expert, the heads' threshold, the networks on) with its
+    offsets taken ``steps`` least-squares steps further (:func:`calm_viz.baselines.refit` on the
+    predictions made, ``episodes`` fresh episodes a step): refining's polish at the head's own
+    threshold, ``chunk`` settings to a rollout. Returns (expert (B,), tables (B, AOI_CAP + 1, n) beyond
+    ``G E_c[w]``, share (B, AOI_CAP + 1) of the silent predictions at each age in the last step).
+    ``progress(done, total)`` after each chunk (it may raise to stop)."""
+    with torch.no_grad():
+        ctx, expert = pair.context(lam, weights)
+        tables = pair.table(ctx, expert, weights).clone()
+    fitted = pair.refitted[expert] > 0.5
+    share = torch.zeros(len(lam), AOI_CAP + 1)
+    E = episodes
+    for start in range(0, len(lam), chunk):
+        sl = slice(start, start + chunk)
+        B = len(lam[sl])
+        ep = lambda v: v.repeat_interleave(E, dim=0)  # noqa: E731
+        for _ in range(steps):
+            draws = draw_settings(scenario, weights[sl], E, EVAL_HORIZON, generator)
+            with torch.inference_mode():
+                batch = Batch(pair, ep(lam[sl]), ep(weights[sl]), ep(expert[sl]), tables=ep(tables[sl]))
+                record = simulate(scenario, batch.scheduler, batch.estimator, draws)
+                new = refit(scenario.system, record, tables[sl].clone(), B, from_prior=True)
+            tables[sl] = torch.where(fitted[sl, None, None], new, tables[sl])
+            used = (record.delta[1:] < 0.5).double()
+            cell = (torch.arange(record.episodes) // E) * (AOI_CAP + 1) + record.aoi[:-1].clamp(max=AOI_CAP)
+            visits = torch.zeros(B * (AOI_CAP + 1), dtype=torch.float64).index_add_(
+                0, cell.reshape(-1), used.reshape(-1)).reshape(B, AOI_CAP + 1)
+            share[sl] = (visits / visits.sum(-1, keepdim=True).clamp(min=1.0)).float()
+            del record
+        if progress is not None:
+            progress(min(start + chunk, len(lam)), len(lam))
+    return expert, tables, share
+
+
+def fit_tables(pair: ConditionedPair, lam: torch.Tensor, weights: torch.Tensor, expert: torch.Tensor,
+               tables: torch.Tensor, share: torch.Tensor, steps: int, generator: torch.Generator, batch: int = 128,
+               lr: float = 1e-3, hold: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict:
+    """The table head fitted to polished offsets at R settings (:func:`polished_tables`: ``expert`` (R,)
+    the gate's pick there, ``tables`` (R, AOI_CAP + 1, n) its offsets beyond ``G E_c[w]``, ``share``
+    (R, AOI_CAP + 1) the table's weights per age), and held to what it gave before for the other
+    experts there and for every expert at ``hold`` (lam, weights), the teachers' settings: there CALM's
+    networks learned a dedicated pair's answer, which a least-squares step on the offsets would undo
+    (the answers' mean share weights the ages of what is held). With settings drawn uniformly from the
+    box, every expert has a target at every setting. Holding every expert at 256 more settings drawn
+    each step changed nothing on tracking's development settings, and held a head that was off
+    everywhere half way to where it had been. The gate, the threshold head and the networks do not move."""
+    frozen = copy.deepcopy(pair.table_head)
+    S = len(pair.experts)
+    own = nn.functional.one_hot(expert, S).bool()                                              # (R, S)
+    age_w = share.mean(0) + 1e-3
+    scale = pair.e_scale
+    opt = torch.optim.Adam(pair.table_head.parameters(), lr=lr)
+    sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
+    losses = {}
+    for _ in range(steps):
+        idx = torch.randint(len(lam), (min(batch, len(lam)),), generator=generator)
+        b_lam, b_w, k = lam[idx], weights[idx], len(idx)
+        if hold is not None:
+            b_lam, b_w = torch.cat((b_lam, hold[0].to(b_lam.dtype))), torch.cat((b_w, hold[1].to(b_w.dtype)))
+        ctx = torch.cat((pair.box.features(b_lam, b_w), torch.zeros(len(b_lam), S)), dim=-1)
+        tab = pair.tables(ctx, b_w)                                                             # (B, S, A, n)
+        with torch.no_grad():
+            live, pair.table_head = pair.table_head, frozen
+            before = pair.tables(ctx, b_w)
+            pair.table_head = live
+        mine = own[idx]
+        sq = (((tab[:k][mine] - tables[idx]) / scale) ** 2).mean(-1)                             # (k, A)
+        table_fit = ((share[idx] + 1e-3) * sq).sum(-1).mean()
+        held = torch.cat((~mine, torch.ones(len(b_lam) - k, S, dtype=torch.bool)))
+        table_hold = ((((tab - before) / scale) ** 2).mean(-1)[held] * age_w).sum(-1).mean()
+        loss = table_fit + table_hold
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        sched.step()
+        losses = {"table_fit": table_fit.item(), "table_hold": table_hold.item()}
+    return losses
+
+
 RELEVANCE = 0.1
 """An expert's threshold and offsets are fitted with weight exp(-regret / RELEVANCE) at a setting."""
 GATE_SCALE = 0.01
@@ -705,6 +788,46 @@ class ConditionedTrainer:
         report("gate", cc.gate_rounds, cc.gate_rounds, {"score": after, "kept": kept})
         return record
 
+    def refit_tables(self, report, stop=None) -> dict | None:
+        """The table head fitted to polished offsets (None where ``table_settings`` is 0).
+
+        The table head is one regression over the box, fitted to targets of a few episodes each, so the
+        offsets it gives at a setting are off by some tenths of a percent of J, more at a low or middle
+        lambda; refining at one setting mends that with a few least-squares steps on many episodes.
+        Here those steps run at ``table_settings`` settings drawn from the box: each plain binding's
+        offsets at the heads' own threshold, ``table_steps`` steps on ``table_episodes`` episodes each
+        (:func:`polished_tables`); the table head is then fitted to them (:func:`fit_tables`,
+        ``table_fit_steps`` steps), held to its outputs elsewhere and at the teachers' settings, and kept
+        only where it lowers the validation score."""
+        cc = self.cconfig
+        if cc.table_settings <= 0:
+            return None
+        first = self.validate()
+        lam, w = self.box.sample(cc.table_settings, self.gen)
+        lam, w = lam.double(), w.double()
+
+        def progress(done, total):
+            if stop is not None and stop.is_set():
+                raise _Stopped()
+            report("tables", done, total, {})
+
+        expert, tables, share = polished_tables(self.pair, self.scenario, lam, w, cc.table_episodes, cc.table_steps,
+                                                self.gen, progress=progress)
+        saved = copy.deepcopy(self.pair.table_head.state_dict())
+        hold = None
+        if self.teachers:
+            hold = (torch.tensor([t.lam for t in self.teachers], dtype=torch.float64),
+                    torch.tensor([list(t.weights) for t in self.teachers], dtype=torch.float64))
+        losses = fit_tables(self.pair, lam, w, expert, tables, share, cc.table_fit_steps, self.gen, hold=hold)
+        second = self.validate()
+        kept = second["score"] < first["score"]
+        if not kept:
+            self.pair.table_head.load_state_dict(saved)
+        report("tables", cc.table_settings, cc.table_settings, {"score": second["score"], "kept": kept})
+        return {"settings": cc.table_settings, "episodes": cc.table_episodes, "steps": cc.table_steps,
+                "fit_steps": cc.table_fit_steps, "score_before": first["score"], "score_after": second["score"],
+                "ratio_before": first["ratio_mean"], "ratio_after": second["ratio_mean"], "kept": kept, **losses}
+
     def calibrate(self, report) -> dict | None:
         """The threshold calibration at the validation settings (:func:`calm_viz.refine.calibrate_threshold`;
         None where ``calibrate_episodes`` is 0)."""
@@ -734,21 +857,34 @@ class ConditionedTrainer:
                         extra = {**extra, **self.validate()}
                     report(phase, it, iters, {"outer": outer, **extra})
 
-    def finish(self, report, stop=None) -> tuple[str, str, dict | None, dict | None, dict | None]:
+    def finish(self, report, stop=None) -> tuple[str, str, dict]:
         """The stages after CALM's alternation, from the best pair so far: the head refit (kept where it
         lowers the validation score), then the threshold calibration (of a refit that ran to its end),
-        then the gate's fit to the plain bindings (kept where it lowers the validation score).
-        ``(status, message, refit record, calibration record, gate record)``; ``self.pair`` is the result."""
+        the table refit and the gate's fit to the plain bindings (each kept where it lowers the
+        validation score). ``(status, message, records)``: the records of the stages that ran, under
+        their checkpoint keys (``head_refit``, ``threshold_calibration``, ``table_refit``,
+        ``gate_refit``); ``self.pair`` is the result."""
         self._load_best()
         status, message, refit = self._guarded(lambda: self.refit_heads(report, stop))
+        records = {"head_refit": refit}
         self._load_best()
         self.pair.eval()
-        if status != "finished":
-            return status, message, refit, None, None
-        calibration = self.calibrate(report)
-        status, message, gate = self._guarded(lambda: self.refit_gate(report, stop))
+        if status == "finished":
+            records["threshold_calibration"] = self.calibrate(report)
+            status, message, records["table_refit"] = self._guarded(lambda: self.refit_tables(report, stop))
+        if status == "finished":
+            status, message, records["gate_refit"] = self._guarded(lambda: self.refit_gate(report, stop))
         self.pair.eval()
-        return status, message, refit, calibration, gate
+        return status, message, {k: v for k, v in records.items() if v is not None}
+
+    def final_score(self, records: dict) -> tuple[float | None, float | None]:
+        """(validation score, mean ratio) of the finished pair: the last finishing stage that validated
+        it (the gate's fit, else the table refit), else the best pair's."""
+        for key in ("gate_refit", "table_refit"):
+            if key in records:
+                r = records[key]
+                return (r["score_after"], r["ratio_after"]) if r["kept"] else (r["score_before"], r["ratio_before"])
+        return (self.best_score if math.isfinite(self.best_score) else None), self._best_ratio
 
     def _load_best(self) -> None:
         if self.best_state is not None:
@@ -778,16 +914,13 @@ class ConditionedTrainer:
                 callback(prog)
 
         status, message, _ = self._guarded(lambda: self._train(report, stop))
-        refit = calibration = gate = None
+        records: dict = {}
         if status == "finished":  # the finishing stages leave their result in self.pair
-            status, message, refit, calibration, gate = self.finish(report, stop)
+            status, message, records = self.finish(report, stop)
         else:
             self._load_best()
         self.pair.eval()
-        score, ratio = self.best_score if math.isfinite(self.best_score) else None, self._best_ratio
-        if gate is not None:  # the pair's own score: the gate's fit validated the finished pair
-            score, ratio = (gate["score_after"], gate["ratio_after"]) if gate["kept"] else (gate["score_before"],
-                                                                                           gate["ratio_before"])
+        score, ratio = self.final_score(records)
         self.pair.meta = {"config": asdict(cfg), "conditioned_config": asdict(self.cconfig), "seed": self.seed,
                           "warm_start": self.warm,
                           "status": status, "validation_score": score, "validation_ratio": ratio,
@@ -795,11 +928,6 @@ class ConditionedTrainer:
                           "anchors": self.anchors, "box": self.box.to_dict(),
                           "teachers": [t.name for t in self.teachers],
                           "train_seconds": time.perf_counter() - t0, "history": history}
-        if refit is not None:
-            self.pair.meta["head_refit"] = refit
-        if calibration is not None:
-            self.pair.meta["threshold_calibration"] = calibration
-        if gate is not None:
-            self.pair.meta["gate_refit"] = gate
+        self.pair.meta.update(records)
         report("done", 0, 0, {"status": status, "message": message})
         return ConditionedResult(self.pair, history, status, message)

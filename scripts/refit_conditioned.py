@@ -3,17 +3,19 @@
     python scripts/refit_conditioned.py                          # every conditioned pair of the index
     python scripts/refit_conditioned.py pendulum-3mode-conditioned
     python scripts/refit_conditioned.py --gate-only              # only the gate's fit to the plain bindings
+    python scripts/refit_conditioned.py --tables-only            # only the table refit (polished offsets)
 
 The shipped pairs were trained before the head refit and the gate's fit existed. For each pair this
 runs the stages that ``calm-viz train --all`` now runs after CALM's alternation
 (:meth:`ConditionedTrainer.finish`), from the pair as shipped: a warm trainer with the recipe's
 config, the training's seed and its teachers, so its validation settings are the ones the training
 recorded (checked); the head refit (``refit_rounds`` rounds, kept only where it lowers the validation
-score); the threshold calibration; the gate's fit to the plain bindings (``gate_rounds`` rounds, a
-fresh gate kept only where it lowers the validation score). ``--gate-only`` runs the last alone (the
-heads as shipped). Then its J at every dedicated pair's setting again (the index's
+score); the threshold calibration; the table refit (``table_settings`` settings' offsets polished, the
+table head fitted to them, kept only where it lowers the validation score); the gate's fit to the
+plain bindings (``gate_rounds`` rounds, a fresh gate kept only where it lowers the validation score).
+``--gate-only`` and ``--tables-only`` run one of the last two alone (the other heads as shipped). Then its J at every dedicated pair's setting again (the index's
 ``metrics.at_dedicated``), saved in place with the records in the checkpoint (``head_refit``,
-``threshold_calibration``, ``gate_refit``; a stage that did not run keeps its old record) and the index
+``threshold_calibration``, ``table_refit``, ``gate_refit``; a stage that did not run keeps its old record) and the index
 updated. Prints each pair's validation scores and its time.
 """
 
@@ -23,7 +25,7 @@ import sys
 import time
 
 
-def refit_one(entry: dict, gate_only: bool = False) -> dict:
+def refit_one(entry: dict, only: str | None = None) -> dict:
     import torch
 
     from calm_viz import pretrained
@@ -35,7 +37,11 @@ def refit_one(entry: dict, gate_only: bool = False) -> dict:
     recipe = next(r for r in pretrained.recipes() if r.name == entry["name"])
     pair = pretrained.load_conditioned_entry(entry)
     teachers = pretrained.teachers_of(pair.box, pair.scenario)
-    stages = {"refit_rounds": 0, "calibrate_episodes": 0} if gate_only else {}
+    stages = {"refit_rounds": 0, "calibrate_episodes": 0} if only else {}
+    if only == "gate":
+        stages["table_settings"] = 0
+    elif only == "tables":
+        stages["gate_rounds"] = 0
     trainer = ConditionedTrainer(pair.scenario, pair.box, ConditionedConfig(**{**recipe.overrides, **stages}),
                                  get_budget(recipe.budget, **CONDITIONED_TRAIN), seed=pair.meta["seed"],
                                  init=pair, teachers=teachers)
@@ -46,35 +52,32 @@ def refit_one(entry: dict, gate_only: bool = False) -> dict:
     trainer.validate()
 
     def report(phase, i, n, extra):
-        if phase in ("refit", "gate") and "score" in extra:
-            print(f"  {entry['name']}: {phase} round {i}/{n}, validation score {extra['score']:.4f}", flush=True)
+        if phase in ("refit", "gate", "tables") and "score" in extra:
+            print(f"  {entry['name']}: {phase} {i}/{n}, validation score {extra['score']:.4f}", flush=True)
 
-    status, message, refit, calibration, gate = trainer.finish(report)
+    status, message, records = trainer.finish(report)
     if status != "finished":
         raise SystemExit(f"{entry['name']}: {message}")
     out = trainer.pair
-    for key, record in (("head_refit", refit), ("threshold_calibration", calibration), ("gate_refit", gate)):
-        if record is not None:
-            out.meta[key] = record
-    score, ratio = trainer.best_score, trainer._best_ratio
-    if gate is not None:  # the pair's own score: the gate's fit validated the finished pair
-        score, ratio = (gate["score_after"], gate["ratio_after"]) if gate["kept"] else (gate["score_before"],
-                                                                                       gate["ratio_before"])
+    out.meta.update(records)
+    score, ratio = trainer.final_score(records)
     out.meta["validation_score"], out.meta["validation_ratio"] = score, ratio
     out.meta["at_dedicated"] = pretrained.at_dedicated(out, teachers)
     save_conditioned(out, pretrained.checkpoint_path(entry))
     entry["metrics"].update({"at_dedicated": out.meta["at_dedicated"], "validation_ratio": ratio,
                              "validation_score": score})
     parts = []
+    refit, calibration = records.get("head_refit"), records.get("threshold_calibration")
     if refit is not None:
         parts.append(f"head refit {refit['score_before']:.4f} -> {refit['score_after']:.4f} "
                      f"({'kept' if refit['kept'] else 'not kept'})")
     if calibration is not None:
         parts.append(f"calibration step {calibration['step']:+.3f}")
-    if gate is not None:
-        parts.append(f"gate {gate['score_before']:.4f} -> {gate['score_after']:.4f} "
-                     f"({'kept' if gate['kept'] else 'not kept'}; pick regret on its {gate['settings']} settings "
-                     f"{gate['pick_regret_before']:.4f} -> {gate['pick_regret_after']:.4f})")
+    for key, what in (("table_refit", "tables"), ("gate_refit", "gate")):
+        r = records.get(key)
+        if r is not None:
+            parts.append(f"{what} {r['score_before']:.4f} -> {r['score_after']:.4f} "
+                         f"({'kept' if r['kept'] else 'not kept'}; {r['settings']} settings)")
     print(f"{entry['name']}: {', '.join(parts)}, {time.perf_counter() - t0:.0f} s", flush=True)
     return entry
 
@@ -85,14 +88,19 @@ def main(args: list[str]) -> int:
     from calm_viz import pretrained
 
     torch.set_num_threads(1)
-    gate_only = "--gate-only" in args
-    names = [a for a in args if a != "--gate-only"]
+    flags = {"--gate-only": "gate", "--tables-only": "tables"}
+    chosen = [flags[a] for a in args if a in flags]
+    if len(chosen) > 1:
+        print("--gate-only and --tables-only: one at most", file=sys.stderr)
+        return 2
+    only = chosen[0] if chosen else None
+    names = [a for a in args if a not in flags]
     todo = [e for e in pretrained.load_index() if e.get("kind") == "conditioned" and (not names or e["name"] in names)]
     missing = set(names) - {e["name"] for e in todo}
     if missing:
         print(f"no conditioned pair named {', '.join(sorted(missing))} in {pretrained.index_path()}", file=sys.stderr)
         return 2
-    pretrained.update_index([refit_one(e, gate_only) for e in todo])
+    pretrained.update_index([refit_one(e, only) for e in todo])
     return 0
 
 

@@ -409,7 +409,7 @@ def test_inside_its_box_the_conditioned_pair_answers_at_once_unless_the_dedicate
 TINY_CONDITIONED = dict(anchor_lams=3, anchor_taus=8, distill_steps=20, refine_rounds=1, refine_settings=2,
                         refine_episodes=4, refine_steps=5, val_settings=2, val_setting_episodes=8, head_hidden=8,
                         calibrate_episodes=8, refit_rounds=1, refit_settings=2, refit_episodes=2, gate_rounds=1,
-                        gate_settings=2, gate_episodes=2, gate_steps=5, gate_hidden=8, gate_layers=1)
+                        gate_settings=2, gate_episodes=2, gate_steps=5, gate_hidden=8, gate_layers=1, table_settings=0)
 """The dashboard's conditioned run shrunk to seconds (the plumbing is tested, not the quality)."""
 
 

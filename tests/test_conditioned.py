@@ -176,7 +176,8 @@ def test_distilling_the_anchors_learns_the_closed_form_at_them():
 PLUMBING = ConditionedConfig(anchor_steps=1, anchor_lams=3, anchor_taus=8, distill_steps=20, refine_rounds=1,
                              refine_settings=2, refine_episodes=4, refine_steps=5, val_settings=1, val_setting_episodes=8,
                              head_hidden=8, calibrate_episodes=8, refit_rounds=1, refit_settings=2, refit_episodes=2,
-                             gate_rounds=1, gate_settings=2, gate_episodes=2, gate_steps=5, gate_hidden=8, gate_layers=1)
+                             gate_rounds=1, gate_settings=2, gate_episodes=2, gate_steps=5, gate_hidden=8, gate_layers=1,
+                             table_settings=3, table_episodes=2, table_steps=1, table_fit_steps=5)
 PLUMBING_CFG = dict(outer_iters=1, ppo_iters=1, est_iters=1, horizon=20, val_horizon=80, n_envs=16, est_batch=16,
                     hidden=8)
 
@@ -205,7 +206,7 @@ def test_a_conditioned_run_goes_through_every_stage_and_records_them(gate_rounds
     result = trainer.run(callback=callback)
     assert result.status == "finished" and math.isfinite(result.pair.meta["validation_ratio"])
     assert seen[0] == "anchors" and seen[-1] == "done"
-    assert {"anchors", "distill", "refine", "scheduler", "estimator", "refit", "calibration"} <= set(seen)
+    assert {"anchors", "distill", "refine", "scheduler", "estimator", "refit", "calibration", "tables"} <= set(seen)
     step = result.pair.meta["threshold_calibration"]["step"]
     final = result.pair.quad_head.linears[-1].bias[0::2].detach()
     assert step != 0 and torch.allclose(final, tau["calibration"] + step)
@@ -218,6 +219,12 @@ def test_a_conditioned_run_goes_through_every_stage_and_records_them(gate_rounds
         assert meta["validation_score"] == (gate["score_after"] if gate["kept"] else gate["score_before"])  # its own
     else:
         assert "gate" not in seen and "gate_refit" not in meta
+    tables = meta["table_refit"]  # after the calibration: 3 settings polished, kept only if it validated better
+    assert (tables["settings"], tables["episodes"], tables["steps"], tables["fit_steps"]) == (3, 2, 1, 5)
+    assert tables["kept"] == (tables["score_after"] < tables["score_before"])
+    assert seen.index("calibration") < seen.index("tables") < (seen.index("gate") if gate_rounds else len(seen))
+    if not gate_rounds:  # the table refit validated the finished pair last
+        assert meta["validation_score"] == (tables["score_after"] if tables["kept"] else tables["score_before"])
     refit = meta["head_refit"]  # after CALM: one round of 2 settings, kept only if it validated better
     assert (refit["rounds"], refit["settings"], refit["episodes"]) == (1, 2, 2)
     assert refit["kept"] == (refit["score_after"] < refit["score_before"])
@@ -244,7 +251,8 @@ def test_a_stopped_run_keeps_its_best_pair():
 TINY = ConditionedConfig(anchor_steps=4, anchor_lams=5, anchor_taus=28, distill_steps=300, refine_rounds=3,
                          refine_settings=6, refine_episodes=12, refine_steps=60, val_settings=2, val_setting_episodes=24,
                          head_hidden=32, refit_rounds=2, refit_settings=8, gate_rounds=2, gate_settings=16,
-                         gate_episodes=4, gate_steps=300, gate_hidden=32, gate_layers=2)
+                         gate_episodes=4, gate_steps=300, gate_hidden=32, gate_layers=2, table_settings=16,
+                         table_episodes=8, table_steps=2, table_fit_steps=100)
 
 
 @pytest.mark.slow
@@ -278,6 +286,7 @@ TINY_FLAGS = ["--anchor-steps", "1", "--anchor-lams", "3", "--anchor-taus", "8",
               "--ppo-iters", "1", "--est-iters", "1", "--horizon", "20", "--val-horizon", "80", "--n-envs", "16",
               "--est-batch", "16", "--hidden", "8", "--refit-rounds", "1", "--refit-settings", "2",
               "--refit-episodes", "2", "--gate-rounds", "1", "--gate-settings", "2", "--gate-episodes", "2",
+              "--table-settings", "2", "--table-episodes", "2", "--table-steps", "1", "--table-fit-steps", "5",
               "--gate-steps", "5", "--gate-hidden", "8", "--gate-layers", "1", "--quiet"]
 
 
@@ -618,3 +627,34 @@ def test_the_head_refit_puts_a_gate_that_picks_the_wrong_expert_right_again():
     fresh = draw(s, 200, 500, 7)
     J = [measure(s, p.scheduler, p.estimator, draws=fresh)[0].summary(10.0)["cost_mean"] for p in (wrong, right)]
     assert J[1] < 0.7 * J[0], J
+
+
+def test_the_table_refit_mends_offsets_the_table_head_gives_wrong():
+    """The shipped pendulum-2mode pair with its table head's output moved by half the error scale for
+    every expert (every refitted expert's offsets off at every age): its plain binding at lambda 10,
+    w (0.6, 0.4) is far worse. The table refit's two steps (48 settings polished, 3 least-squares steps
+    of 32 episodes each; the head fitted to them in 150 steps) bring it back near the pair as shipped,
+    on fresh episodes at that setting, which was not polished; the gate and the threshold head do not
+    move (the stage's guard is checked by the run's stage test). Fails if the head is not fitted to the
+    polished offsets (mutation: ``fit_tables`` with ``steps=0``) or the polish leaves the offsets
+    as they were (mutation: ``polished_tables`` without the least-squares step)."""
+    from calm_viz.train_conditioned import fit_tables, polished_tables
+    _, cond = _shipped("pendulum-2mode")
+    lam, w = 10.0, (0.6, 0.4)
+    shipped = cond.at(lam, w)
+    with torch.no_grad():
+        cond.table_head.linears[-1].bias += 0.5 * cond.e_scale.repeat(len(cond.experts))
+    broken = cond.at(lam, w)
+    gate, quad = copy.deepcopy(cond.gate.state_dict()), copy.deepcopy(cond.quad_head.state_dict())
+    gen = make_generator(0)
+    lams, ws = cond.box.sample(48, gen)
+    expert, tables, share = polished_tables(cond, cond.scenario, lams.double(), ws.double(), 32, 3, gen)
+    fit_tables(cond, lams.double(), ws.double(), expert, tables, share, 150, gen, batch=48)
+    mended = cond.at(lam, w)
+    assert mended.meta["expert"] == broken.meta["expert"] == shipped.meta["expert"]
+    for got, before in ((cond.gate.state_dict(), gate), (cond.quad_head.state_dict(), quad)):
+        assert all(torch.equal(got[k], before[k]) for k in before)
+    s = mended.scenario
+    fresh = draw(s, 200, 500, 7)
+    J = [measure(s, p.scheduler, p.estimator, draws=fresh)[0].summary(lam)["cost_mean"] for p in (shipped, broken, mended)]
+    assert J[1] > 1.1 * J[0] and J[2] < 1.02 * J[0], J

@@ -35,10 +35,13 @@ CONDITIONED_BUDGET = "conditioned"
 CONDITIONED_LAM_RANGE = 10.0
 """A conditioned run's box: lambda from 1/CONDITIONED_LAM_RANGE to CONDITIONED_LAM_RANGE x the settings'."""
 CONDITIONED_CONFIG = dict(refine_rounds=20, val_settings=8, head_hidden=32, refit_rounds=5, refit_settings=32,
-                          gate_rounds=4, gate_settings=64, gate_hidden=64, gate_layers=2, gate_steps=2000)
+                          gate_rounds=4, gate_settings=64, gate_hidden=64, gate_layers=2, gate_steps=2000,
+                          table_settings=0)
 """The closed-form stages of a dashboard conditioned run (:class:`~calm_viz.train_conditioned.ConditionedConfig`
 fields; ``anchor_steps`` follows the number of modes: :data:`CONDITIONED_ANCHOR_STEPS`). Its gate's fit sees
-about 300 settings, too few for the shipped pairs' 128 x 3 gate: 64 x 2, 2000 steps."""
+about 300 settings, too few for the shipped pairs' 128 x 3 gate: 64 x 2, 2000 steps. No table refit: its
+1200 settings' polish takes longer than the whole run (refining at the setting, about 10 s, does that
+work where the user looks)."""
 CONDITIONED_ANCHOR_STEPS = {1: 1, 2: 6, 3: 4, 4: 3}
 """Simplex lattice steps per number of modes (7, 15, 20 anchors); 2 beyond four modes."""
 CONDITIONED_TRAIN = dict(outer_iters=1, ppo_iters=4, est_iters=6, n_envs=64, est_batch=64, hidden=32,

@@ -56,10 +56,13 @@ NINTH_HELDOUT_SEED = 20_261_224
 pairs were fitted to answers refined at many settings, and before any of its settings was looked at.
 That fit is chosen on settings of a development seed; the eighth set's tracking misses had been
 looked at before."""
+TENTH_HELDOUT_SEED = 20_261_225
+"""Seed of a tenth held-out set, fixed before the table refit of the shipped pendulum-3mode pair (after
+its ninth-set misses had been looked at) and before any of its settings was looked at."""
 HELDOUT_SEEDS = {"first": HELDOUT_SEED, "second": SECOND_HELDOUT_SEED, "third": THIRD_HELDOUT_SEED,
                  "fourth": FOURTH_HELDOUT_SEED, "fifth": FIFTH_HELDOUT_SEED, "sixth": SIXTH_HELDOUT_SEED,
                  "seventh": SEVENTH_HELDOUT_SEED, "eighth": EIGHTH_HELDOUT_SEED,
-                 "ninth": NINTH_HELDOUT_SEED}
+                 "ninth": NINTH_HELDOUT_SEED, "tenth": TENTH_HELDOUT_SEED}
 HELDOUT_SETTINGS = 25
 """Held-out settings drawn per system (besides the dedicated pairs' settings)."""
 

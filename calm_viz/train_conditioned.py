@@ -102,6 +102,16 @@ ANCHOR_EVAL_EPISODES = 64
 ANCHOR_EVAL_SEED = 3_000_017
 
 
+def silent_visits(record, blocks: int) -> torch.Tensor:
+    """(blocks, AOI_CAP + 1): the silent predictions made at each age (the estimate used at the next step)
+    in each of ``blocks`` blocks of consecutive episodes of ``record`` (the table's regression weights)."""
+    used = (record.delta[1:] < 0.5).double()
+    cell = (torch.arange(record.episodes) // (record.episodes // blocks)) * (AOI_CAP + 1) \
+        + record.aoi[:-1].clamp(max=AOI_CAP)
+    return torch.zeros(blocks * (AOI_CAP + 1), dtype=torch.float64).index_add_(
+        0, cell.reshape(-1), used.reshape(-1)).reshape(blocks, AOI_CAP + 1)
+
+
 def fit_anchor(scenario: Scenario, taus: np.ndarray, lams: np.ndarray, seed: int = 0):
     """One anchor at the lambdas ``lams``: J (L, S) of each start at its best threshold, log tau (L, S)
     (the vertex of a parabola in log tau through the best grid point and its neighbours), the offsets
@@ -115,9 +125,7 @@ def fit_anchor(scenario: Scenario, taus: np.ndarray, lams: np.ndarray, seed: int
     with torch.inference_mode():
         record = simulate(scenario, sched, est, draws)
         costs = Costs.of(record, blocks)
-        used = (record.delta[1:] < 0.5).double()
-        cell = (torch.arange(blocks * N) // N) * (AOI_CAP + 1) + record.aoi[:-1].clamp(max=AOI_CAP)
-        visits = torch.zeros(blocks * (AOI_CAP + 1), dtype=torch.float64).index_add_(0, cell.reshape(-1), used.reshape(-1))
+        visits = silent_visits(record, blocks)
     visits = visits.reshape(S, K, AOI_CAP + 1)
     J = torch.as_tensor(np.stack([costs.costs(lam).mean(1).reshape(S, K) for lam in lams]))  # (L, S, K)
     k = J.argmin(-1)                                                                           # (L, S)
@@ -355,12 +363,9 @@ def polished_tables(pair: ConditionedPair, scenario: Scenario, lam: torch.Tensor
                 record = simulate(scenario, batch.scheduler, batch.estimator, draws)
                 new = refit(scenario.system, record, tables[sl].clone(), B, from_prior=True)
             tables[sl] = torch.where(fitted[sl, None, None], new, tables[sl])
-            used = (record.delta[1:] < 0.5).double()
-            cell = (torch.arange(record.episodes) // E) * (AOI_CAP + 1) + record.aoi[:-1].clamp(max=AOI_CAP)
-            visits = torch.zeros(B * (AOI_CAP + 1), dtype=torch.float64).index_add_(
-                0, cell.reshape(-1), used.reshape(-1)).reshape(B, AOI_CAP + 1)
-            share[sl] = (visits / visits.sum(-1, keepdim=True).clamp(min=1.0)).float()
-            del record
+        visits = silent_visits(record, B)  # the last step's
+        share[sl] = (visits / visits.sum(-1, keepdim=True).clamp(min=1.0)).float()
+        del record
         if progress is not None:
             progress(min(start + chunk, len(lam)), len(lam))
     return expert, tables, share
@@ -378,29 +383,28 @@ def fit_tables(pair: ConditionedPair, lam: torch.Tensor, weights: torch.Tensor, 
     box, every expert has a target at every setting. Holding every expert at 256 more settings drawn
     each step changed nothing on tracking's development settings, and held a head that was off
     everywhere half way to where it had been. The gate, the threshold head and the networks do not move."""
-    frozen = copy.deepcopy(pair.table_head)
     S = len(pair.experts)
     own = nn.functional.one_hot(expert, S).bool()                                              # (R, S)
     age_w = share.mean(0) + 1e-3
     scale = pair.e_scale
+    if hold is not None:  # every step's batch: R's rows idx, then every hold setting
+        lam, weights = torch.cat((lam, hold[0].to(lam.dtype))), torch.cat((weights, hold[1].to(weights.dtype)))
+    R, rows_hold = len(expert), torch.arange(len(expert), len(lam))
+    ctx_all = torch.cat((pair.box.features(lam, weights), torch.zeros(len(lam), S)), dim=-1)
+    with torch.no_grad():
+        before_all = pair.tables(ctx_all, weights)                                              # what it gave
     opt = torch.optim.Adam(pair.table_head.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
     losses = {}
     for _ in range(steps):
-        idx = torch.randint(len(lam), (min(batch, len(lam)),), generator=generator)
-        b_lam, b_w, k = lam[idx], weights[idx], len(idx)
-        if hold is not None:
-            b_lam, b_w = torch.cat((b_lam, hold[0].to(b_lam.dtype))), torch.cat((b_w, hold[1].to(b_w.dtype)))
-        ctx = torch.cat((pair.box.features(b_lam, b_w), torch.zeros(len(b_lam), S)), dim=-1)
-        tab = pair.tables(ctx, b_w)                                                             # (B, S, A, n)
-        with torch.no_grad():
-            live, pair.table_head = pair.table_head, frozen
-            before = pair.tables(ctx, b_w)
-            pair.table_head = live
+        idx = torch.randint(R, (min(batch, R),), generator=generator)
+        k = len(idx)
+        rows = torch.cat((idx, rows_hold))
+        tab, before = pair.tables(ctx_all[rows], weights[rows]), before_all[rows]               # (B, S, A, n)
         mine = own[idx]
         sq = (((tab[:k][mine] - tables[idx]) / scale) ** 2).mean(-1)                             # (k, A)
         table_fit = ((share[idx] + 1e-3) * sq).sum(-1).mean()
-        held = torch.cat((~mine, torch.ones(len(b_lam) - k, S, dtype=torch.bool)))
+        held = torch.cat((~mine, torch.ones(len(rows) - k, S, dtype=torch.bool)))
         table_hold = ((((tab - before) / scale) ** 2).mean(-1)[held] * age_w).sum(-1).mean()
         loss = table_fit + table_hold
         opt.zero_grad()
@@ -456,10 +460,7 @@ def probe(pair: ConditionedPair, scenario: Scenario, lam: torch.Tensor, weights:
         full = batch.estimator.table.reshape(B * per_setting, E, AOI_CAP + 1, -1)[:, 0] \
             + batch.estimator.offset.reshape(B * per_setting, E, -1)[:, 0, None, :]
         refitted = refit(scenario.system, record, full, B * per_setting).reshape(B, S, P, AOI_CAP + 1, -1)
-        used = (record.delta[1:] < 0.5).double()
-        cell = (torch.arange(record.episodes) // E) * (AOI_CAP + 1) + record.aoi[:-1].clamp(max=AOI_CAP)
-        visits = torch.zeros(B * per_setting * (AOI_CAP + 1), dtype=torch.float64).index_add_(
-            0, cell.reshape(-1), used.reshape(-1)).reshape(B, S, P, AOI_CAP + 1)
+        visits = silent_visits(record, B * per_setting).reshape(B, S, P, AOI_CAP + 1)
     centre = TAU_PROBES.index(0.0)
     log_J = torch.log(J.min(-1).values).float()
     top = vertex(J, torch.tensor(TAU_PROBES, dtype=torch.float64))

@@ -76,8 +76,10 @@ def refit_one(entry: dict, only: str | None = None) -> dict:
     for key, what in (("table_refit", "tables"), ("gate_refit", "gate")):
         r = records.get(key)
         if r is not None:
+            regret = (f"; pick regret on them {r['pick_regret_before']:.4f} -> {r['pick_regret_after']:.4f}"
+                      if key == "gate_refit" else "")
             parts.append(f"{what} {r['score_before']:.4f} -> {r['score_after']:.4f} "
-                         f"({'kept' if r['kept'] else 'not kept'}; {r['settings']} settings)")
+                         f"({'kept' if r['kept'] else 'not kept'}; {r['settings']} settings{regret})")
     print(f"{entry['name']}: {', '.join(parts)}, {time.perf_counter() - t0:.0f} s", flush=True)
     return entry
 

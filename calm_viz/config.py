@@ -284,6 +284,8 @@ class ConditionedConfig:
     table_episodes: int = knob(256, EPISODES, "Episodes per setting of each least-squares step of the table refit.")
     table_steps: int = knob(4, Bound(int, 1, 64), "Least-squares steps at each setting of the table refit.")
     table_fit_steps: int = knob(2000, ITERATIONS, "Gradient steps of the table head's fit to the polished offsets.")
+    table_seed: int = knob(0, SEED, "0: the table refit draws its settings from the run's generator; otherwise from "
+                                    "its own, seeded with this (a further refit of a finished pair, on fresh settings).")
     head_hidden: int = knob(64, HIDDEN, "Width of the quad and table heads.")
     gate_hidden: int = knob(128, HIDDEN, "Width of the gate (each expert's predicted log J at the setting).")
     gate_layers: int = knob(3, LAYERS, "Hidden layers of the gate.")

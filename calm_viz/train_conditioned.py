@@ -799,12 +799,14 @@ class ConditionedTrainer:
         offsets at the heads' own threshold, ``table_steps`` steps on ``table_episodes`` episodes each
         (:func:`polished_tables`); the table head is then fitted to them (:func:`fit_tables`,
         ``table_fit_steps`` steps), held to its outputs elsewhere and at the teachers' settings, and kept
-        only where it lowers the validation score."""
+        only where it lowers the validation score. With ``table_seed`` set, its settings, episodes and
+        batches come from a generator of their own (a further refit on fresh settings)."""
         cc = self.cconfig
         if cc.table_settings <= 0:
             return None
         first = self.validate()
-        lam, w = self.box.sample(cc.table_settings, self.gen)
+        draws = self.gen if cc.table_seed == 0 else torch.Generator().manual_seed(cc.table_seed)
+        lam, w = self.box.sample(cc.table_settings, draws)
         lam, w = lam.double(), w.double()
 
         def progress(done, total):
@@ -813,20 +815,20 @@ class ConditionedTrainer:
             report("tables", done, total, {})
 
         expert, tables, share = polished_tables(self.pair, self.scenario, lam, w, cc.table_episodes, cc.table_steps,
-                                                self.gen, progress=progress)
+                                                draws, progress=progress)
         saved = copy.deepcopy(self.pair.table_head.state_dict())
         hold = None
         if self.teachers:
             hold = (torch.tensor([t.lam for t in self.teachers], dtype=torch.float64),
                     torch.tensor([list(t.weights) for t in self.teachers], dtype=torch.float64))
-        losses = fit_tables(self.pair, lam, w, expert, tables, share, cc.table_fit_steps, self.gen, hold=hold)
+        losses = fit_tables(self.pair, lam, w, expert, tables, share, cc.table_fit_steps, draws, hold=hold)
         second = self.validate()
         kept = second["score"] < first["score"]
         if not kept:
             self.pair.table_head.load_state_dict(saved)
         report("tables", cc.table_settings, cc.table_settings, {"score": second["score"], "kept": kept})
         return {"settings": cc.table_settings, "episodes": cc.table_episodes, "steps": cc.table_steps,
-                "fit_steps": cc.table_fit_steps, "score_before": first["score"], "score_after": second["score"],
+                "fit_steps": cc.table_fit_steps, "seed": cc.table_seed, "score_before": first["score"], "score_after": second["score"],
                 "ratio_before": first["ratio_mean"], "ratio_after": second["ratio_mean"], "kept": kept, **losses}
 
     def calibrate(self, report) -> dict | None:

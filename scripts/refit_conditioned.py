@@ -4,6 +4,9 @@
     python scripts/refit_conditioned.py pendulum-3mode-conditioned
     python scripts/refit_conditioned.py --gate-only              # only the gate's fit to the plain bindings
     python scripts/refit_conditioned.py --tables-only            # only the table refit (polished offsets)
+    python scripts/refit_conditioned.py --tables-only --set table_seed=2 tracking-4mode-conditioned
+                                                   # a ConditionedConfig field set (here: a further table
+                                                   # refit, on fresh settings)
 
 The shipped pairs were trained before the head refit and the gate's fit existed. For each pair this
 runs the stages that ``calm-viz train --all`` now runs after CALM's alternation
@@ -16,7 +19,8 @@ plain bindings (``gate_rounds`` rounds, a fresh gate kept only where it lowers t
 ``--gate-only`` and ``--tables-only`` run one of the last two alone (the other heads as shipped). Then its J at every dedicated pair's setting again (the index's
 ``metrics.at_dedicated``), saved in place with the records in the checkpoint (``head_refit``,
 ``threshold_calibration``, ``table_refit``, ``gate_refit``; a stage that did not run keeps its old record) and the index
-updated. Prints each pair's validation scores and its time.
+updated. A stage run again keeps its earlier records in its record's ``earlier`` list. Prints each pair's
+validation scores and its time.
 """
 
 from __future__ import annotations
@@ -25,7 +29,7 @@ import sys
 import time
 
 
-def refit_one(entry: dict, only: str | None = None) -> dict:
+def refit_one(entry: dict, only: str | None = None, fields: dict | None = None) -> dict:
     import torch
 
     from calm_viz import pretrained
@@ -42,7 +46,8 @@ def refit_one(entry: dict, only: str | None = None) -> dict:
         stages["table_settings"] = 0
     elif only == "tables":
         stages["gate_rounds"] = 0
-    trainer = ConditionedTrainer(pair.scenario, pair.box, ConditionedConfig(**{**recipe.overrides, **stages}),
+    trainer = ConditionedTrainer(pair.scenario, pair.box,
+                                 ConditionedConfig(**{**recipe.overrides, **stages, **(fields or {})}),
                                  get_budget(recipe.budget, **CONDITIONED_TRAIN), seed=pair.meta["seed"],
                                  init=pair, teachers=teachers)
     recorded = pair.meta["validation_settings"]
@@ -59,7 +64,7 @@ def refit_one(entry: dict, only: str | None = None) -> dict:
     if status != "finished":
         raise SystemExit(f"{entry['name']}: {message}")
     out = trainer.pair
-    out.meta.update(records)
+    out.meta.update(with_earlier(pair.meta, records))
     score, ratio = trainer.final_score(records)
     out.meta["validation_score"], out.meta["validation_ratio"] = score, ratio
     out.meta["at_dedicated"] = pretrained.at_dedicated(out, teachers)
@@ -84,6 +89,42 @@ def refit_one(entry: dict, only: str | None = None) -> dict:
     return entry
 
 
+def with_earlier(meta: dict, records: dict) -> dict:
+    """``records`` (a stage's record by checkpoint key, None where it did not run) with, for each stage
+    that ``meta`` already records, its earlier runs in the record's ``earlier`` list (oldest first)."""
+    out = {}
+    for key, record in records.items():
+        old = meta.get(key)
+        if record is not None and isinstance(old, dict):
+            record = {**record, "earlier": old.get("earlier", []) + [{k: v for k, v in old.items() if k != "earlier"}]}
+        out[key] = record
+    return out
+
+
+def config_fields(args: list[str]) -> tuple[dict, list[str]]:
+    """The ``--set FIELD=VALUE`` pairs of ``args`` as ConditionedConfig fields (checked by its bounds),
+    and the other arguments; ValueError names a bad one."""
+    from calm_viz.config import ConditionedConfig
+
+    kinds = {name: bound.kind for name, bound, _ in ConditionedConfig.knobs()}
+    fields, rest, it = {}, [], iter(args)
+    for a in it:
+        if a != "--set":
+            rest.append(a)
+            continue
+        pair = next(it, None)
+        name, eq, value = (pair or "").partition("=")
+        if not eq or name not in kinds:
+            raise ValueError(f"--set wants FIELD=VALUE with FIELD a ConditionedConfig field "
+                             f"({', '.join(sorted(kinds))}); got {pair!r}")
+        try:
+            fields[name] = kinds[name](value)
+        except ValueError:
+            raise ValueError(f"--set {name}: {value!r} is not a {kinds[name].__name__}") from None
+    ConditionedConfig(**fields)  # each value in its field's range (ValueError names the field)
+    return fields, rest
+
+
 def main(args: list[str]) -> int:
     import torch
 
@@ -96,13 +137,18 @@ def main(args: list[str]) -> int:
         print("--gate-only and --tables-only: one at most", file=sys.stderr)
         return 2
     only = chosen[0] if chosen else None
-    names = [a for a in args if a not in flags]
+    try:
+        fields, rest = config_fields(args)
+    except ValueError as e:
+        print(e, file=sys.stderr)
+        return 2
+    names = [a for a in rest if a not in flags]
     todo = [e for e in pretrained.load_index() if e.get("kind") == "conditioned" and (not names or e["name"] in names)]
     missing = set(names) - {e["name"] for e in todo}
     if missing:
         print(f"no conditioned pair named {', '.join(sorted(missing))} in {pretrained.index_path()}", file=sys.stderr)
         return 2
-    pretrained.update_index([refit_one(e, only) for e in todo])
+    pretrained.update_index([refit_one(e, only, fields) for e in todo])
     return 0
 
 

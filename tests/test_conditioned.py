@@ -658,3 +658,31 @@ def test_the_table_refit_mends_offsets_the_table_head_gives_wrong():
     fresh = draw(s, 200, 500, 7)
     J = [measure(s, p.scheduler, p.estimator, draws=fresh)[0].summary(lam)["cost_mean"] for p in (shipped, broken, mended)]
     assert J[1] > 1.1 * J[0] and J[2] < 1.02 * J[0], J
+
+
+def test_a_table_refit_with_its_own_seed_draws_its_settings_whatever_the_run_drew_before(monkeypatch):
+    """``table_seed`` (a further table refit of a finished pair, on fresh settings): the settings polished
+    come from a generator of that seed, the same after the run's generator has moved on and different
+    for another seed; with ``table_seed`` 0 they follow the run's generator, as before. The record
+    names the seed. Fails if the stage draws from the run's generator regardless (mutation checked)."""
+    from dataclasses import replace
+
+    import calm_viz.train_conditioned as tc
+    polished = tc.polished_tables
+    seen = []
+
+    def spy(pair, scenario, lam, weights, *args, **kw):
+        seen.append(torch.cat((lam[:, None], weights), dim=-1))
+        return polished(pair, scenario, lam, weights, *args, **kw)
+    monkeypatch.setattr(tc, "polished_tables", spy)
+    s = load_scenario_file(SCALAR)
+    records = []
+    for seed, moved in ((5, False), (5, True), (6, False), (0, False), (0, True)):
+        trainer = ConditionedTrainer(s, Box.full((2.0, 30.0), 2), replace(PLUMBING, table_seed=seed),
+                                     get_budget("tiny", **PLUMBING_CFG), seed=0)
+        if moved:
+            torch.rand(7, generator=trainer.gen)
+        records.append(trainer.refit_tables(lambda *a: None))
+    assert torch.equal(seen[0], seen[1]) and not torch.equal(seen[0], seen[2])
+    assert not torch.equal(seen[3], seen[4]) and not torch.equal(seen[0], seen[3])
+    assert [r["seed"] for r in records] == [5, 5, 6, 0, 0] and all(r["settings"] == 3 for r in records)

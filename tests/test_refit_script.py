@@ -1,0 +1,44 @@
+"""``scripts/refit_conditioned.py``'s arguments and records (its stages are the trainer's, tested in
+test_conditioned.py)."""
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+SCRIPT = Path(__file__).resolve().parent.parent / "scripts" / "refit_conditioned.py"
+
+
+@pytest.fixture(scope="module")
+def script():
+    spec = importlib.util.spec_from_file_location("refit_conditioned", SCRIPT)
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_set_takes_conditioned_config_fields_by_their_kinds_and_names_a_bad_one(script):
+    fields, rest = script.config_fields(["--tables-only", "--set", "table_seed=2", "tracking-4mode-conditioned",
+                                         "--set", "table_settings=600"])
+    assert fields == {"table_seed": 2, "table_settings": 600} and rest == ["--tables-only", "tracking-4mode-conditioned"]
+    with pytest.raises(ValueError, match=r"FIELD a ConditionedConfig field \(.*table_seed.*\); got 'seed=2'"):
+        script.config_fields(["--set", "seed=2"])
+    with pytest.raises(ValueError, match="got None"):
+        script.config_fields(["--set"])
+    with pytest.raises(ValueError, match="--set table_seed: 'two' is not a int"):
+        script.config_fields(["--set", "table_seed=two"])
+
+
+def test_set_rejects_an_out_of_range_value_before_any_pair_is_loaded(script, capsys):
+    assert script.main(["--set", "table_seed=-1", "--tables-only"]) == 2
+    assert "ConditionedConfig.table_seed" in capsys.readouterr().err
+
+
+def test_a_stage_run_again_keeps_its_earlier_runs_on_record(script):
+    meta = {"table_refit": {"seed": 0, "kept": True}, "gate_refit": {"kept": False}}
+    first = script.with_earlier(meta, {"table_refit": {"seed": 2, "kept": False}})
+    assert first == {"table_refit": {"seed": 2, "kept": False, "earlier": [{"seed": 0, "kept": True}]}}
+    second = script.with_earlier({**meta, **first}, {"table_refit": {"seed": 3, "kept": True}})
+    assert second["table_refit"]["earlier"] == [{"seed": 0, "kept": True}, {"seed": 2, "kept": False}]
+    fresh = script.with_earlier({}, {"gate_refit": {"kept": True}})  # nothing earlier: the record as it came
+    assert fresh == {"gate_refit": {"kept": True}}

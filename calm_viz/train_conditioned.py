@@ -754,7 +754,6 @@ class ConditionedTrainer:
         if cc.gate_rounds <= 0:
             return None
         first = self.validate()
-        before = first["score"]
         lams, ws, costs = [], [], []
         for r in range(1, cc.gate_rounds + 1):
             if stop is not None and stop.is_set():
@@ -775,18 +774,15 @@ class ConditionedTrainer:
         old = (self.pair.gate, self.pair.gate_hidden, self.pair.gate_layers)
         new = fit_gate(self.box, lam, w, log_J, cc.gate_hidden, cc.gate_layers, cc.gate_steps, self.gen)
         self.pair.gate, self.pair.gate_hidden, self.pair.gate_layers = new, cc.gate_hidden, cc.gate_layers
-        second = self.validate()
-        after = second["score"]
-        kept = after < before
-        if not kept:
+
+        def restore():
             self.pair.gate, self.pair.gate_hidden, self.pair.gate_layers = old
+        scores = self._kept_if_better(first, restore)
         record = {"rounds": cc.gate_rounds, "settings": len(lam), "episodes": cc.gate_episodes, "steps": cc.gate_steps,
-                  "size": [cc.gate_hidden, cc.gate_layers], "previous_size": [old[1], old[2]],
-                  "score_before": before, "score_after": after, "kept": kept,
-                  "ratio_before": first["ratio_mean"], "ratio_after": second["ratio_mean"],
+                  "size": [cc.gate_hidden, cc.gate_layers], "previous_size": [old[1], old[2]], **scores,
                   "pick_regret_before": pick_regret(old[0], self.box, lam, w, log_J),
                   "pick_regret_after": pick_regret(new, self.box, lam, w, log_J)}
-        report("gate", cc.gate_rounds, cc.gate_rounds, {"score": after, "kept": kept})
+        report("gate", cc.gate_rounds, cc.gate_rounds, {"score": scores["score_after"], "kept": scores["kept"]})
         return record
 
     def refit_tables(self, report, stop=None) -> dict | None:
@@ -822,14 +818,21 @@ class ConditionedTrainer:
             hold = (torch.tensor([t.lam for t in self.teachers], dtype=torch.float64),
                     torch.tensor([list(t.weights) for t in self.teachers], dtype=torch.float64))
         losses = fit_tables(self.pair, lam, w, expert, tables, share, cc.table_fit_steps, draws, hold=hold)
+        scores = self._kept_if_better(first, lambda: self.pair.table_head.load_state_dict(saved))
+        report("tables", cc.table_settings, cc.table_settings, {"score": scores["score_after"], "kept": scores["kept"]})
+        return {"settings": cc.table_settings, "episodes": cc.table_episodes, "steps": cc.table_steps,
+                "fit_steps": cc.table_fit_steps, "seed": cc.table_seed, **scores, **losses}
+
+    def _kept_if_better(self, first: dict, restore: Callable[[], object]) -> dict:
+        """The finishing stages' guard: the changed pair validated again, ``restore()`` called to undo the
+        change where that does not lower ``first``'s score (the validation before it). The record's
+        scores: ``score_before``/``score_after``, ``ratio_before``/``ratio_after`` and ``kept``."""
         second = self.validate()
         kept = second["score"] < first["score"]
         if not kept:
-            self.pair.table_head.load_state_dict(saved)
-        report("tables", cc.table_settings, cc.table_settings, {"score": second["score"], "kept": kept})
-        return {"settings": cc.table_settings, "episodes": cc.table_episodes, "steps": cc.table_steps,
-                "fit_steps": cc.table_fit_steps, "seed": cc.table_seed, "score_before": first["score"], "score_after": second["score"],
-                "ratio_before": first["ratio_mean"], "ratio_after": second["ratio_mean"], "kept": kept, **losses}
+            restore()
+        return {"score_before": first["score"], "score_after": second["score"], "kept": kept,
+                "ratio_before": first["ratio_mean"], "ratio_after": second["ratio_mean"]}
 
     def calibrate(self, report) -> dict | None:
         """The threshold calibration at the validation settings (:func:`calm_viz.refine.calibrate_threshold`;

@@ -546,6 +546,9 @@ class ConditionedTrainer:
         self.best_score, self.best_state, self.last, self._best_ratio = math.inf, None, {}, None
         self.anchors: dict = {}
         self.steps = 0
+        self.on_candidate: Callable[[str, ConditionedPair], None] | None = None
+        """Called with a guarded finishing stage's name (``tables``, ``gate``) and the changed pair
+        before the guard keeps or undoes the change (``refit_conditioned.py --save-candidates``)."""
 
     # ---------------------------------------------------------------------------------- validation
     def _validation_set(self, teachers: list[tuple[str, Pair]]) -> None:
@@ -777,7 +780,7 @@ class ConditionedTrainer:
 
         def restore():
             self.pair.gate, self.pair.gate_hidden, self.pair.gate_layers = old
-        scores = self._kept_if_better(first, restore)
+        scores = self._kept_if_better("gate", first, restore)
         record = {"rounds": cc.gate_rounds, "settings": len(lam), "episodes": cc.gate_episodes, "steps": cc.gate_steps,
                   "size": [cc.gate_hidden, cc.gate_layers], "previous_size": [old[1], old[2]], **scores,
                   "pick_regret_before": pick_regret(old[0], self.box, lam, w, log_J),
@@ -818,15 +821,18 @@ class ConditionedTrainer:
             hold = (torch.tensor([t.lam for t in self.teachers], dtype=torch.float64),
                     torch.tensor([list(t.weights) for t in self.teachers], dtype=torch.float64))
         losses = fit_tables(self.pair, lam, w, expert, tables, share, cc.table_fit_steps, draws, hold=hold)
-        scores = self._kept_if_better(first, lambda: self.pair.table_head.load_state_dict(saved))
+        scores = self._kept_if_better("tables", first, lambda: self.pair.table_head.load_state_dict(saved))
         report("tables", cc.table_settings, cc.table_settings, {"score": scores["score_after"], "kept": scores["kept"]})
         return {"settings": cc.table_settings, "episodes": cc.table_episodes, "steps": cc.table_steps,
                 "fit_steps": cc.table_fit_steps, "seed": cc.table_seed, **scores, **losses}
 
-    def _kept_if_better(self, first: dict, restore: Callable[[], object]) -> dict:
-        """The finishing stages' guard: the changed pair validated again, ``restore()`` called to undo the
-        change where that does not lower ``first``'s score (the validation before it). The record's
-        scores: ``score_before``/``score_after``, ``ratio_before``/``ratio_after`` and ``kept``."""
+    def _kept_if_better(self, stage: str, first: dict, restore: Callable[[], object]) -> dict:
+        """The finishing stages' guard: the changed pair (shown to ``on_candidate`` first) validated
+        again, ``restore()`` called to undo the change where that does not lower ``first``'s score (the
+        validation before it). The record's scores: ``score_before``/``score_after``,
+        ``ratio_before``/``ratio_after`` and ``kept``."""
+        if self.on_candidate is not None:
+            self.on_candidate(stage, self.pair)
         second = self.validate()
         kept = second["score"] < first["score"]
         if not kept:

@@ -7,6 +7,9 @@
     python scripts/refit_conditioned.py --tables-only --set table_seed=2 tracking-4mode-conditioned
                                                    # a ConditionedConfig field set (here: a further table
                                                    # refit, on fresh settings)
+    python scripts/refit_conditioned.py --tables-only --save-candidates DIR ...
+                                                   # also each guarded stage's result before its guard
+                                                   # decides, kept or not (DIR/NAME-STAGE.safetensors)
 
 The shipped pairs were trained before the head refit and the gate's fit existed. For each pair this
 runs the stages that ``calm-viz train --all`` now runs after CALM's alternation
@@ -27,9 +30,10 @@ from __future__ import annotations
 
 import sys
 import time
+from pathlib import Path
 
 
-def refit_one(entry: dict, only: str | None = None, fields: dict | None = None) -> dict:
+def refit_one(entry: dict, only: str | None = None, fields: dict | None = None, candidates=None) -> dict:
     import torch
 
     from calm_viz import pretrained
@@ -55,6 +59,9 @@ def refit_one(entry: dict, only: str | None = None, fields: dict | None = None) 
             and torch.allclose(trainer.val_w, torch.tensor(recorded["weights"], dtype=trainer.val_w.dtype))):
         raise SystemExit(f"{entry['name']}: the validation settings differ from those its training recorded")
     trainer.validate()
+    if candidates is not None:
+        candidates.mkdir(parents=True, exist_ok=True)
+        trainer.on_candidate = lambda stage, p: save_conditioned(p, candidates / f"{entry['name']}-{stage}.safetensors")
 
     def report(phase, i, n, extra):
         if phase in ("refit", "gate", "tables") and "score" in extra:
@@ -142,13 +149,21 @@ def main(args: list[str]) -> int:
     except ValueError as e:
         print(e, file=sys.stderr)
         return 2
+    candidates = None
+    if "--save-candidates" in rest:
+        i = rest.index("--save-candidates")
+        if i + 1 >= len(rest):
+            print("--save-candidates wants a folder", file=sys.stderr)
+            return 2
+        candidates = Path(rest.pop(i + 1))
+        rest.pop(i)
     names = [a for a in rest if a not in flags]
     todo = [e for e in pretrained.load_index() if e.get("kind") == "conditioned" and (not names or e["name"] in names)]
     missing = set(names) - {e["name"] for e in todo}
     if missing:
         print(f"no conditioned pair named {', '.join(sorted(missing))} in {pretrained.index_path()}", file=sys.stderr)
         return 2
-    pretrained.update_index([refit_one(e, only, fields) for e in todo])
+    pretrained.update_index([refit_one(e, only, fields, candidates) for e in todo])
     return 0
 
 

@@ -686,3 +686,23 @@ def test_a_table_refit_with_its_own_seed_draws_its_settings_whatever_the_run_dre
     assert torch.equal(seen[0], seen[1]) and not torch.equal(seen[0], seen[2])
     assert not torch.equal(seen[3], seen[4]) and not torch.equal(seen[0], seen[3])
     assert [r["seed"] for r in records] == [5, 5, 6, 0, 0] and all(r["settings"] == 3 for r in records)
+
+
+def test_the_guarded_finishing_stages_show_their_change_before_the_guard_keeps_or_undoes_it():
+    """``on_candidate`` (the refit script's ``--save-candidates``) sees the table refit's fitted head and
+    the gate's fit's fresh gate before the guard decides; after it the pair holds that change where it
+    was kept and its old head or gate where not (mutation: the hook called after the guard fails it)."""
+    s = load_scenario_file(SCALAR)
+    trainer = ConditionedTrainer(s, Box.full((2.0, 30.0), 2), PLUMBING, get_budget("tiny", **PLUMBING_CFG), seed=0)
+    seen = []
+    trainer.on_candidate = lambda stage, p: seen.append(
+        (stage, copy.deepcopy(p.table_head.state_dict()), copy.deepcopy(p.gate.state_dict())))
+    for stage, head in (("tables", lambda p: p.table_head), ("gate", lambda p: p.gate)):
+        old = copy.deepcopy(head(trainer.pair).state_dict())
+        record = (trainer.refit_tables if stage == "tables" else trainer.refit_gate)(lambda *a: None)
+        name, tables, gate = seen[-1]
+        shown = tables if stage == "tables" else gate
+        assert name == stage and any(not torch.equal(shown[k], old[k]) for k in old)
+        now, expected = head(trainer.pair).state_dict(), shown if record["kept"] else old
+        assert all(torch.equal(now[k], expected[k]) for k in expected)
+    assert [n for n, *_ in seen] == ["tables", "gate"]

@@ -42,3 +42,8 @@ def test_a_stage_run_again_keeps_its_earlier_runs_on_record(script):
     assert second["table_refit"]["earlier"] == [{"seed": 0, "kept": True}, {"seed": 2, "kept": False}]
     fresh = script.with_earlier({}, {"gate_refit": {"kept": True}})  # nothing earlier: the record as it came
     assert fresh == {"gate_refit": {"kept": True}}
+
+
+def test_save_candidates_wants_a_folder(script, capsys):
+    assert script.main(["--tables-only", "--save-candidates"]) == 2
+    assert "--save-candidates wants a folder" in capsys.readouterr().err

@@ -33,6 +33,11 @@ import time
 from pathlib import Path
 
 
+ONLY = {"gate": {"refit_rounds": 0, "calibrate_episodes": 0, "table_settings": 0},
+        "tables": {"refit_rounds": 0, "calibrate_episodes": 0, "gate_rounds": 0}}
+"""The ConditionedConfig fields each stage-only flag sets: every other finishing stage off."""
+
+
 def refit_one(entry: dict, only: str | None = None, fields: dict | None = None, candidates=None) -> dict:
     import torch
 
@@ -45,11 +50,7 @@ def refit_one(entry: dict, only: str | None = None, fields: dict | None = None, 
     recipe = next(r for r in pretrained.recipes() if r.name == entry["name"])
     pair = pretrained.load_conditioned_entry(entry)
     teachers = pretrained.teachers_of(pair.box, pair.scenario)
-    stages = {"refit_rounds": 0, "calibrate_episodes": 0} if only else {}
-    if only == "gate":
-        stages["table_settings"] = 0
-    elif only == "tables":
-        stages["gate_rounds"] = 0
+    stages = ONLY[only] if only else {}
     trainer = ConditionedTrainer(pair.scenario, pair.box,
                                  ConditionedConfig(**{**recipe.overrides, **stages, **(fields or {})}),
                                  get_budget(recipe.budget, **CONDITIONED_TRAIN), seed=pair.meta["seed"],

@@ -47,3 +47,13 @@ def test_a_stage_run_again_keeps_its_earlier_runs_on_record(script):
 def test_save_candidates_wants_a_folder(script, capsys):
     assert script.main(["--tables-only", "--save-candidates"]) == 2
     assert "--save-candidates wants a folder" in capsys.readouterr().err
+
+
+def test_each_stage_only_flag_turns_every_other_finishing_stage_off(script):
+    from calm_viz.config import ConditionedConfig
+    stages = {"refit_rounds", "calibrate_episodes", "table_settings", "gate_rounds"}
+    kept = {"gate": "gate_rounds", "tables": "table_settings"}
+    for only, fields in script.ONLY.items():
+        cfg = ConditionedConfig(**fields)
+        assert set(fields) == stages - {kept[only]} and all(getattr(cfg, f) == 0 for f in fields)
+        assert getattr(cfg, kept[only]) > 0

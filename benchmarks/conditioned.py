@@ -8,6 +8,7 @@ min(J(offset + threshold), J(dedicated)); the interval is that of the paired dif
 
     python benchmarks/conditioned.py                       # every system, 1000 episodes
     python benchmarks/conditioned.py --only vdp-2mode --episodes 200 --rows
+    python benchmarks/conditioned.py --only pendulum-2mode --set eleventh --episodes 4000 --episode-seed 1
     python benchmarks/conditioned.py --refine              # also refined at each setting (a second line per system)
     python benchmarks/conditioned.py --refine --set third   # another held-out set (heldout.HELDOUT_SEEDS)
 """
@@ -34,6 +35,8 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", nargs="+", metavar="PRESET", help="presets of the pairs to check")
     ap.add_argument("--episodes", type=int, default=1000)
+    ap.add_argument("--episode-seed", type=int, default=0,
+                    help="seed of the episodes at each setting (default 0; another one checks a result on others)")
     ap.add_argument("--settings", type=int, default=HELDOUT_SETTINGS, help="held-out settings per system")
     ap.add_argument("--rows", action="store_true", help="print every setting")
     ap.add_argument("--settings-seed", type=int, default=HELDOUT_SEED,
@@ -59,7 +62,7 @@ def main() -> None:
         pair = pretrained.load_conditioned_entry(entry)
         t0 = time.perf_counter()
         rows = check(pair, settings_for(entry, pair.box, args.settings, args.settings_seed, not args.no_dedicated),
-                     episodes=args.episodes, refine=args.refine)
+                     episodes=args.episodes, seed=args.episode_seed, refine=args.refine)
         sm = summary(rows)
         worst = max(rows, key=lambda r: r.ratio)
         held = sum(r.source == "held-out" for r in rows)

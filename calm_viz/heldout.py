@@ -63,11 +63,15 @@ ELEVENTH_HELDOUT_SEED = 20_261_226
 """Seed of an eleventh held-out set, fixed before a second table refit of the shipped conditioned pairs
 (fresh settings polished from the refitted table head) and before any of its settings was looked at.
 The tracking pair's ninth- and eighth-set misses had been looked at before."""
+TWELFTH_HELDOUT_SEED = 20_261_227
+"""Seed of a twelfth held-out set, fixed before the shipped tracking pair's gate was fitted again to the
+plain bindings of its refitted table head (after the eleventh set's misses had been looked at) and before
+any of its settings was looked at."""
 HELDOUT_SEEDS = {"first": HELDOUT_SEED, "second": SECOND_HELDOUT_SEED, "third": THIRD_HELDOUT_SEED,
                  "fourth": FOURTH_HELDOUT_SEED, "fifth": FIFTH_HELDOUT_SEED, "sixth": SIXTH_HELDOUT_SEED,
                  "seventh": SEVENTH_HELDOUT_SEED, "eighth": EIGHTH_HELDOUT_SEED,
                  "ninth": NINTH_HELDOUT_SEED, "tenth": TENTH_HELDOUT_SEED,
-                 "eleventh": ELEVENTH_HELDOUT_SEED}
+                 "eleventh": ELEVENTH_HELDOUT_SEED, "twelfth": TWELFTH_HELDOUT_SEED}
 HELDOUT_SETTINGS = 25
 """Held-out settings drawn per system (besides the dedicated pairs' settings)."""
 

@@ -546,9 +546,6 @@ class ConditionedTrainer:
         self.best_score, self.best_state, self.last, self._best_ratio = math.inf, None, {}, None
         self.anchors: dict = {}
         self.steps = 0
-        self.on_candidate: Callable[[str, ConditionedPair], None] | None = None
-        """Called with a guarded finishing stage's name (``tables``, ``gate``) and the changed pair
-        before the guard keeps or undoes the change (``refit_conditioned.py --save-candidates``)."""
 
     # ---------------------------------------------------------------------------------- validation
     def _validation_set(self, teachers: list[tuple[str, Pair]]) -> None:
@@ -826,13 +823,17 @@ class ConditionedTrainer:
         return {"settings": cc.table_settings, "episodes": cc.table_episodes, "steps": cc.table_steps,
                 "fit_steps": cc.table_fit_steps, "seed": cc.table_seed, **scores, **losses}
 
+    def on_candidate(self, stage: str, pair: ConditionedPair) -> None:
+        """Called with a guarded finishing stage's name (``tables``, ``gate``) and the changed pair before
+        the guard keeps or undoes the change; nothing by default. Set it on a trainer to see those
+        changes (``refit_conditioned.py --save-candidates``)."""
+
     def _kept_if_better(self, stage: str, first: dict, restore: Callable[[], object]) -> dict:
         """The finishing stages' guard: the changed pair (shown to ``on_candidate`` first) validated
         again, ``restore()`` called to undo the change where that does not lower ``first``'s score (the
         validation before it). The record's scores: ``score_before``/``score_after``,
         ``ratio_before``/``ratio_after`` and ``kept``."""
-        if self.on_candidate is not None:
-            self.on_candidate(stage, self.pair)
+        self.on_candidate(stage, self.pair)
         second = self.validate()
         kept = second["score"] < first["score"]
         if not kept:

@@ -801,8 +801,8 @@ class ConditionedTrainer:
         if cc.table_settings <= 0:
             return None
         first = self.validate()
-        draws = self.gen if cc.table_seed == 0 else torch.Generator().manual_seed(cc.table_seed)
-        lam, w = self.box.sample(cc.table_settings, draws)
+        gen = self.gen if cc.table_seed == 0 else torch.Generator().manual_seed(cc.table_seed)
+        lam, w = self.box.sample(cc.table_settings, gen)
         lam, w = lam.double(), w.double()
 
         def progress(done, total):
@@ -811,13 +811,13 @@ class ConditionedTrainer:
             report("tables", done, total, {})
 
         expert, tables, share = polished_tables(self.pair, self.scenario, lam, w, cc.table_episodes, cc.table_steps,
-                                                draws, progress=progress)
+                                                gen, progress=progress)
         saved = copy.deepcopy(self.pair.table_head.state_dict())
         hold = None
         if self.teachers:
             hold = (torch.tensor([t.lam for t in self.teachers], dtype=torch.float64),
                     torch.tensor([list(t.weights) for t in self.teachers], dtype=torch.float64))
-        losses = fit_tables(self.pair, lam, w, expert, tables, share, cc.table_fit_steps, draws, hold=hold)
+        losses = fit_tables(self.pair, lam, w, expert, tables, share, cc.table_fit_steps, gen, hold=hold)
         scores = self._kept_if_better("tables", first, lambda: self.pair.table_head.load_state_dict(saved))
         report("tables", cc.table_settings, cc.table_settings, {"score": scores["score_after"], "kept": scores["kept"]})
         return {"settings": cc.table_settings, "episodes": cc.table_episodes, "steps": cc.table_steps,

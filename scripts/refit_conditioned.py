@@ -114,7 +114,7 @@ def config_fields(args: list[str]) -> tuple[dict, list[str]]:
     and the other arguments; ValueError names a bad one."""
     from calm_viz.config import ConditionedConfig
 
-    kinds = {name: bound.kind for name, bound, _ in ConditionedConfig.knobs()}
+    bounds = {name: bound for name, bound, _ in ConditionedConfig.knobs()}
     fields, rest, it = {}, [], iter(args)
     for a in it:
         if a != "--set":
@@ -122,14 +122,10 @@ def config_fields(args: list[str]) -> tuple[dict, list[str]]:
             continue
         pair = next(it, None)
         name, eq, value = (pair or "").partition("=")
-        if not eq or name not in kinds:
+        if not eq or name not in bounds:
             raise ValueError(f"--set wants FIELD=VALUE with FIELD a ConditionedConfig field "
-                             f"({', '.join(sorted(kinds))}); got {pair!r}")
-        try:
-            fields[name] = kinds[name](value)
-        except ValueError:
-            raise ValueError(f"--set {name}: {value!r} is not a {kinds[name].__name__}") from None
-    ConditionedConfig(**fields)  # each value in its field's range (ValueError names the field)
+                             f"({', '.join(sorted(bounds))}); got {pair!r}")
+        fields[name] = bounds[name].parse(f"ConditionedConfig.{name}", value)  # its kind and range
     return fields, rest
 
 

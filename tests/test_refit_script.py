@@ -25,7 +25,7 @@ def test_set_takes_conditioned_config_fields_by_their_kinds_and_names_a_bad_one(
         script.config_fields(["--set", "seed=2"])
     with pytest.raises(ValueError, match="got None"):
         script.config_fields(["--set"])
-    with pytest.raises(ValueError, match="--set table_seed: 'two' is not a int"):
+    with pytest.raises(ValueError, match=r"ConditionedConfig.table_seed must be an integer in 0\.\.\d+, got 'two'"):
         script.config_fields(["--set", "table_seed=two"])
 
 

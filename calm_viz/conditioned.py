@@ -43,7 +43,7 @@ from .baselines import LINEAR_START
 from .checkpoint_file import FORMAT_VERSION, RESERVED, CheckpointError, load_part, versions, write_checkpoint
 from .config import LAM_MAX, describe_box
 from .policies import (AOI_CAP, AOI_ONEHOT, BOUND, THRESHOLD_SHARPNESS, LearnedScheduler, Pair, ResidualEstimator,
-                       aoi_features, forward_linears, mlp, resolve_inputs)
+                       aoi_basis, forward_linears, mlp, resolve_inputs)
 from .scenarios import Scenario
 
 BOX_LAM_MIN = 1e-3
@@ -213,7 +213,7 @@ class ConditionedPair(nn.Module):
         self.register_buffer("e_scale", torch.ones(n) if e_scale is None else torch.as_tensor(e_scale, dtype=torch.float32))
         self.register_buffer("x_scale", torch.ones(n) if x_scale is None else torch.as_tensor(x_scale, dtype=torch.float32))
         self.register_buffer("x_seen", torch.zeros(n))
-        self.register_buffer("aoi_basis", aoi_features(torch.arange(AOI_CAP + 1)), persistent=False)
+        self.register_buffer("aoi_basis", aoi_basis(), persistent=False)
         self.register_buffer("gain", scenario.system.noise_gain.double() @ scenario.noise.means.T.double(),
                              persistent=False)  # (n, M): G mu_m per mode
         self.register_buffer("refitted", torch.tensor([e != LINEAR_START for e in self.experts], dtype=torch.float32),

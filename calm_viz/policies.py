@@ -264,6 +264,13 @@ def aoi_features(aoi: torch.Tensor) -> torch.Tensor:
     return torch.cat((onehot, ramp), dim=-1)
 
 
+def aoi_basis() -> torch.Tensor:
+    """(AOI_CAP + 1, AOI_ONEHOT + 1): the features of every age a table holds, on the CPU even inside a
+    ``torch.device("meta")`` block (a checkpoint's skeleton): there ``one_hot`` runs through torch's Python
+    decompositions, and their first use imports ``torch._dynamo`` (about 2.5 s)."""
+    return aoi_features(torch.arange(AOI_CAP + 1, device="cpu"))
+
+
 """What the residual network reads besides the age of information:
 
 * ``age``: the age only. For linear systems the error dynamics do not depend on xhat, so the optimal
@@ -316,7 +323,7 @@ class ResidualEstimator(nn.Module):
         self.register_buffer("x_scale", _scale(x_scale, system.dim, "ResidualEstimator.x_scale"))
         self.register_buffer("x_seen", torch.zeros(system.dim))
         """Largest |xhat| per coordinate met in training (to flag extrapolation at evaluation)."""
-        self.register_buffer("aoi_basis", aoi_features(torch.arange(AOI_CAP + 1)), persistent=False)
+        self.register_buffer("aoi_basis", aoi_basis(), persistent=False)
 
     def age_table(self) -> torch.Tensor:
         """(AOI_CAP + 1, n) residual per age, for ``inputs == 'age'``."""

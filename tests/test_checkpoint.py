@@ -1,4 +1,7 @@
 import json
+import subprocess
+import sys
+from pathlib import Path
 
 import pytest
 import torch
@@ -375,3 +378,20 @@ def test_declared_sizes_are_allocated_only_once_the_tensors_fit(saved, tmp_path,
     with pytest.raises(CheckpointError, match=r"lacks scheduler.net|scheduler.net.* has shape"):
         load_pair(out)
     assert built and all(device == "meta" or n < 1 << 20 for n, device in built)
+
+
+def test_loading_a_pair_does_not_import_torchs_compiler():
+    """A checkpoint's skeleton is built on the meta device, where ``one_hot`` (the age features) runs through
+    torch's Python decompositions, whose first use imports ``torch._dynamo``: 2.5 s of the first load in a
+    process (the dashboard's first paint, every ``calm-viz evaluate checkpoint:...``). Fails if the age
+    features are computed on the module's device again (mutant: ``aoi_features(torch.arange(AOI_CAP + 1))``
+    in ``ConditionedPair.__init__`` or ``ResidualEstimator.__init__``)."""
+    code = ("import sys\n"
+            "from calm_viz.checkpoint import load_conditioned, load_pair\n"
+            "load_conditioned('pretrained/pendulum-3mode-conditioned.safetensors')\n"
+            "load_pair('pretrained/pendulum-2mode.safetensors')\n"
+            "print(sorted(m for m in sys.modules if m.startswith('torch._dynamo')))\n")
+    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120,
+                          cwd=Path(__file__).resolve().parents[1])
+    assert proc.returncode == 0, proc.stderr
+    assert proc.stdout.strip() == "[]"

@@ -109,58 +109,57 @@ def with_earlier(meta: dict, records: dict) -> dict:
     return out
 
 
-def config_fields(args: list[str]) -> tuple[dict, list[str]]:
-    """The ``--set FIELD=VALUE`` pairs of ``args`` as ConditionedConfig fields (checked by its bounds),
-    and the other arguments; ValueError names a bad one."""
+def config_field(text: str) -> tuple[str, object]:
+    """``FIELD=VALUE`` as a ConditionedConfig field and its value, parsed by the field's bound (its kind
+    and range); argparse.ArgumentTypeError names a bad one."""
+    import argparse
+
     from calm_viz.config import ConditionedConfig
 
     bounds = {name: bound for name, bound, _ in ConditionedConfig.knobs()}
-    fields, rest, it = {}, [], iter(args)
-    for a in it:
-        if a != "--set":
-            rest.append(a)
-            continue
-        pair = next(it, None)
-        name, eq, value = (pair or "").partition("=")
-        if not eq or name not in bounds:
-            raise ValueError(f"--set wants FIELD=VALUE with FIELD a ConditionedConfig field "
-                             f"({', '.join(sorted(bounds))}); got {pair!r}")
-        fields[name] = bounds[name].parse(f"ConditionedConfig.{name}", value)  # its kind and range
-    return fields, rest
+    name, eq, value = text.partition("=")
+    if not eq or name not in bounds:
+        raise argparse.ArgumentTypeError(f"--set wants FIELD=VALUE with FIELD a ConditionedConfig field "
+                                         f"({', '.join(sorted(bounds))}); got {text!r}")
+    try:
+        return name, bounds[name].parse(f"ConditionedConfig.{name}", value)
+    except ValueError as e:
+        raise argparse.ArgumentTypeError(str(e)) from None
+
+
+def build_parser():
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="refit_conditioned.py", description=__doc__.split("\n\n")[0],
+                                 formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("names", nargs="*", metavar="PAIR", help="conditioned pairs of the index (default: every one)")
+    only = ap.add_mutually_exclusive_group()
+    only.add_argument("--gate-only", dest="only", action="store_const", const="gate",
+                      help="only the gate's fit to the plain bindings")
+    only.add_argument("--tables-only", dest="only", action="store_const", const="tables",
+                      help="only the table refit (polished offsets)")
+    ap.add_argument("--set", dest="fields", action="append", type=config_field, default=[], metavar="FIELD=VALUE",
+                    help="a ConditionedConfig field, e.g. --set table_seed=2 (repeatable)")
+    ap.add_argument("--save-candidates", type=Path, metavar="DIR",
+                    help="also save each guarded stage's result before its guard decides (DIR/NAME-STAGE.safetensors)")
+    return ap
 
 
 def main(args: list[str]) -> int:
+    """Parse ``args`` (a bad one exits with argparse's status 2 and usage), then refit the named pairs."""
     import torch
 
     from calm_viz import pretrained
 
+    ap = build_parser()
+    opts = ap.parse_args(args)
     torch.set_num_threads(1)
-    flags = {"--gate-only": "gate", "--tables-only": "tables"}
-    chosen = [flags[a] for a in args if a in flags]
-    if len(chosen) > 1:
-        print("--gate-only and --tables-only: one at most", file=sys.stderr)
-        return 2
-    only = chosen[0] if chosen else None
-    try:
-        fields, rest = config_fields(args)
-    except ValueError as e:
-        print(e, file=sys.stderr)
-        return 2
-    candidates = None
-    if "--save-candidates" in rest:
-        i = rest.index("--save-candidates")
-        if i + 1 >= len(rest):
-            print("--save-candidates wants a folder", file=sys.stderr)
-            return 2
-        candidates = Path(rest.pop(i + 1))
-        rest.pop(i)
-    names = [a for a in rest if a not in flags]
-    todo = [e for e in pretrained.load_index() if e.get("kind") == "conditioned" and (not names or e["name"] in names)]
-    missing = set(names) - {e["name"] for e in todo}
+    todo = [e for e in pretrained.load_index() if e.get("kind") == "conditioned" and (not opts.names or e["name"] in opts.names)]
+    missing = set(opts.names) - {e["name"] for e in todo}
     if missing:
-        print(f"no conditioned pair named {', '.join(sorted(missing))} in {pretrained.index_path()}", file=sys.stderr)
-        return 2
-    pretrained.update_index([refit_one(e, only, fields, candidates) for e in todo])
+        ap.error(f"no conditioned pair named {', '.join(sorted(missing))} in {pretrained.index_path()}")
+    fields = dict(opts.fields)
+    pretrained.update_index([refit_one(e, opts.only, fields, opts.save_candidates) for e in todo])
     return 0
 
 

@@ -2,6 +2,7 @@
 test_conditioned.py)."""
 
 import importlib.util
+import re
 from pathlib import Path
 
 import pytest
@@ -17,21 +18,33 @@ def script():
     return module
 
 
-def test_set_takes_conditioned_config_fields_by_their_kinds_and_names_a_bad_one(script):
-    fields, rest = script.config_fields(["--tables-only", "--set", "table_seed=2", "tracking-4mode-conditioned",
-                                         "--set", "table_settings=600"])
-    assert fields == {"table_seed": 2, "table_settings": 600} and rest == ["--tables-only", "tracking-4mode-conditioned"]
-    with pytest.raises(ValueError, match=r"FIELD a ConditionedConfig field \(.*table_seed.*\); got 'seed=2'"):
-        script.config_fields(["--set", "seed=2"])
-    with pytest.raises(ValueError, match="got None"):
-        script.config_fields(["--set"])
-    with pytest.raises(ValueError, match=r"ConditionedConfig.table_seed must be an integer in 0\.\.\d+, got 'two'"):
-        script.config_fields(["--set", "table_seed=two"])
+def test_set_takes_conditioned_config_fields_by_their_kinds_and_names_a_bad_one(script, capsys):
+    opts = script.build_parser().parse_args(["--tables-only", "--set", "table_seed=2", "tracking-4mode-conditioned",
+                                             "--set", "table_settings=600"])
+    assert dict(opts.fields) == {"table_seed": 2, "table_settings": 600}
+    assert (opts.only, opts.names, opts.save_candidates) == ("tables", ["tracking-4mode-conditioned"], None)
+    for argv, message in ((["--set", "seed=2"], r"FIELD a ConditionedConfig field \(.*table_seed.*\); got 'seed=2'"),
+                          (["--set"], "expected one argument"),
+                          (["--set", "table_seed=two"], r"ConditionedConfig.table_seed must be an integer in 0\.\.\d+, got 'two'"),
+                          (["--gate-only", "--tables-only"], "not allowed with argument --gate-only"),
+                          (["--save-candidates"], "--save-candidates: expected one argument")):
+        with pytest.raises(SystemExit) as exit_:
+            script.build_parser().parse_args(argv)
+        assert exit_.value.code == 2 and re.search(message, capsys.readouterr().err), argv
 
 
-def test_set_rejects_an_out_of_range_value_before_any_pair_is_loaded(script, capsys):
-    assert script.main(["--set", "table_seed=-1", "--tables-only"]) == 2
-    assert "ConditionedConfig.table_seed" in capsys.readouterr().err
+def test_set_rejects_an_out_of_range_value_before_any_pair_is_loaded(script, capsys, monkeypatch):
+    from calm_viz import pretrained
+    monkeypatch.setattr(pretrained, "load_index", lambda: pytest.fail("the index was read before the arguments were checked"))
+    with pytest.raises(SystemExit) as exit_:
+        script.main(["--set", "table_seed=-1", "--tables-only"])
+    assert exit_.value.code == 2 and "ConditionedConfig.table_seed" in capsys.readouterr().err
+
+
+def test_an_unknown_pair_is_named_with_the_index(script, capsys):
+    with pytest.raises(SystemExit) as exit_:
+        script.main(["--gate-only", "no-such-pair"])
+    assert exit_.value.code == 2 and "no conditioned pair named no-such-pair in" in capsys.readouterr().err
 
 
 def test_a_stage_run_again_keeps_its_earlier_runs_on_record(script):
@@ -42,11 +55,6 @@ def test_a_stage_run_again_keeps_its_earlier_runs_on_record(script):
     assert second["table_refit"]["earlier"] == [{"seed": 0, "kept": True}, {"seed": 2, "kept": False}]
     fresh = script.with_earlier({}, {"gate_refit": {"kept": True}})  # nothing earlier: the record as it came
     assert fresh == {"gate_refit": {"kept": True}}
-
-
-def test_save_candidates_wants_a_folder(script, capsys):
-    assert script.main(["--tables-only", "--save-candidates"]) == 2
-    assert "--save-candidates wants a folder" in capsys.readouterr().err
 
 
 def test_each_stage_only_flag_turns_every_other_finishing_stage_off(script):

@@ -615,6 +615,18 @@ class ConditionedTrainer:
             extra = self.validate() if r % 5 == 0 or r == cc.refine_rounds else {}
             report("refine", r, cc.refine_rounds, {**info, **extra})
 
+    def teacher_settings(self) -> tuple[torch.Tensor, torch.Tensor]:
+        """The teachers' settings: lambda (T,) and weights (T, M), float64 (T = 0 without teachers)."""
+        lam = torch.tensor([t.lam for t in self.teachers], dtype=torch.float64)
+        w = torch.tensor([list(t.weights) for t in self.teachers], dtype=torch.float64)
+        return lam, w.reshape(len(self.teachers), self.box.modes)
+
+    def with_teachers(self, lam: torch.Tensor, w: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """``lam`` and ``w`` with every teacher's setting after them (the settings where CALM's networks
+        learned a dedicated pair's answer, measured in every round of the finishing stages)."""
+        t_lam, t_w = self.teacher_settings()
+        return torch.cat((lam, t_lam.to(lam.dtype))), torch.cat((w, t_w.to(w.dtype)))
+
     def refine_settings(self, count: int, teacher: bool = True) -> tuple[torch.Tensor, torch.Tensor]:
         """Half of a round's settings uniform on the box, half where the gate is least sure (the two
         lowest predicted costs closest: the switch between experts must be placed well); with
@@ -722,10 +734,8 @@ class ConditionedTrainer:
         for r in range(1, cc.refit_rounds + 1):
             if stop is not None and stop.is_set():
                 raise _Stopped()
-            lam, w = self.refine_settings(cc.refit_settings, teacher=False)
-            if self.teachers:  # and every teacher's setting, every round: there CALM's networks shaped the answer
-                lam = torch.cat((lam, torch.tensor([t.lam for t in self.teachers], dtype=lam.dtype)))
-                w = torch.cat((w, torch.tensor([list(t.weights) for t in self.teachers], dtype=w.dtype)))
+            # and every teacher's setting, every round: there CALM's networks shaped the answer
+            lam, w = self.with_teachers(*self.refine_settings(cc.refit_settings, teacher=False))
             memory.append(probe(self.pair, self.scenario, lam, w, cc.refit_episodes, self.gen))
             if r < min(REFIT_WARMUP, cc.refit_rounds):  # too few settings yet: the heads would learn holes
                 report("refit", r, cc.refit_rounds, {})
@@ -761,10 +771,7 @@ class ConditionedTrainer:
             near = cc.gate_settings // 4  # a quarter near the simplex's faces, where uniform draws are few
             lam, w = self.refine_settings(cc.gate_settings - near, teacher=False)
             face_lam, face_w = self.box.sample(near, self.gen, faces=True)
-            lam, w = torch.cat((lam, face_lam)), torch.cat((w, face_w))
-            if self.teachers:
-                lam = torch.cat((lam, torch.tensor([t.lam for t in self.teachers], dtype=lam.dtype)))
-                w = torch.cat((w, torch.tensor([list(t.weights) for t in self.teachers], dtype=w.dtype)))
+            lam, w = self.with_teachers(torch.cat((lam, face_lam)), torch.cat((w, face_w)))
             lams.append(lam)
             ws.append(w)
             costs.append(plain_costs(self.pair, self.scenario, lam, w, cc.gate_episodes, self.gen))
@@ -777,12 +784,11 @@ class ConditionedTrainer:
 
         def restore():
             self.pair.gate, self.pair.gate_hidden, self.pair.gate_layers = old
-        scores = self._kept_if_better("gate", first, restore)
+        scores = self._kept_if_better("gate", first, restore, report, cc.gate_rounds)
         record = {"rounds": cc.gate_rounds, "settings": len(lam), "episodes": cc.gate_episodes, "steps": cc.gate_steps,
                   "size": [cc.gate_hidden, cc.gate_layers], "previous_size": [old[1], old[2]], **scores,
                   "pick_regret_before": pick_regret(old[0], self.box, lam, w, log_J),
                   "pick_regret_after": pick_regret(new, self.box, lam, w, log_J)}
-        report("gate", cc.gate_rounds, cc.gate_rounds, {"score": scores["score_after"], "kept": scores["kept"]})
         return record
 
     def refit_tables(self, report, stop=None) -> dict | None:
@@ -813,13 +819,10 @@ class ConditionedTrainer:
         expert, tables, share = polished_tables(self.pair, self.scenario, lam, w, cc.table_episodes, cc.table_steps,
                                                 gen, progress=progress)
         saved = copy.deepcopy(self.pair.table_head.state_dict())
-        hold = None
-        if self.teachers:
-            hold = (torch.tensor([t.lam for t in self.teachers], dtype=torch.float64),
-                    torch.tensor([list(t.weights) for t in self.teachers], dtype=torch.float64))
+        hold = self.teacher_settings() if self.teachers else None
         losses = fit_tables(self.pair, lam, w, expert, tables, share, cc.table_fit_steps, gen, hold=hold)
-        scores = self._kept_if_better("tables", first, lambda: self.pair.table_head.load_state_dict(saved))
-        report("tables", cc.table_settings, cc.table_settings, {"score": scores["score_after"], "kept": scores["kept"]})
+        scores = self._kept_if_better("tables", first, lambda: self.pair.table_head.load_state_dict(saved), report,
+                                      cc.table_settings)
         return {"settings": cc.table_settings, "episodes": cc.table_episodes, "steps": cc.table_steps,
                 "fit_steps": cc.table_fit_steps, "seed": cc.table_seed, **scores, **losses}
 
@@ -828,16 +831,18 @@ class ConditionedTrainer:
         the guard keeps or undoes the change; nothing by default. Set it on a trainer to see those
         changes (``refit_conditioned.py --save-candidates``)."""
 
-    def _kept_if_better(self, stage: str, first: dict, restore: Callable[[], object]) -> dict:
+    def _kept_if_better(self, stage: str, first: dict, restore: Callable[[], object], report, done: int) -> dict:
         """The finishing stages' guard: the changed pair (shown to ``on_candidate`` first) validated
         again, ``restore()`` called to undo the change where that does not lower ``first``'s score (the
-        validation before it). The record's scores: ``score_before``/``score_after``,
-        ``ratio_before``/``ratio_after`` and ``kept``."""
+        validation before it), and the stage's last report (``done`` of ``done``: the score, kept or
+        not). The record's scores: ``score_before``/``score_after``, ``ratio_before``/``ratio_after`` and
+        ``kept``."""
         self.on_candidate(stage, self.pair)
         second = self.validate()
         kept = second["score"] < first["score"]
         if not kept:
             restore()
+        report(stage, done, done, {"score": second["score"], "kept": kept})
         return {"score_before": first["score"], "score_after": second["score"], "kept": kept,
                 "ratio_before": first["ratio_mean"], "ratio_after": second["ratio_mean"]}
 

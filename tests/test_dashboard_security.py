@@ -53,6 +53,11 @@ def small_kw() -> dict:
 
 @pytest.fixture(scope="module")
 def dash():
+    """The vdp-2mode dashboard these tests share, with torch._dynamo imported first: torch's first
+    optimizer step (a training the dashboard starts) imports it, about 70 MB of modules, and the memory
+    checks below measure what requests keep, not that (loading a checkpoint imported it before a fix)."""
+    import torch._dynamo  # noqa: F401
+
     from calm_viz.app.server import Dashboard
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     d = Dashboard(server, "vdp-2mode", **small_kw())

@@ -53,11 +53,6 @@ def small_kw() -> dict:
 
 @pytest.fixture(scope="module")
 def dash():
-    """The vdp-2mode dashboard these tests share, with torch._dynamo imported first: torch's first
-    optimizer step (a training the dashboard starts) imports it, about 70 MB of modules, and the memory
-    checks below measure what requests keep, not that (loading a checkpoint imported it before a fix)."""
-    import torch._dynamo  # noqa: F401
-
     from calm_viz.app.server import Dashboard
     server = viser.ViserServer(host="127.0.0.1", port=0, verbose=False)
     d = Dashboard(server, "vdp-2mode", **small_kw())
@@ -512,11 +507,53 @@ def valid_change(handle):
     return None
 
 
+def _storm(dash, clients, rng, big) -> None:
+    """200 changes from the five tabs at a quick user's pace, valid and hostile mixed; then the
+    dashboard holds the last valid inputs, every tab shows them, no tab was dropped and the rejection
+    messages were rate-limited."""
+    g = d_guard(dash)
+    messages = dash.message_count
+    last = {}
+    t0 = time.monotonic()
+    for i in range(200):
+        c = clients[i % 5]
+        r = rng.random()
+        if r < 0.3:
+            v = round(rng.uniform(0.0, dash.gui_lambda.max), 3)
+            c.set(dash.gui_lambda, v)
+            last["lambda"] = v
+        elif r < 0.5:
+            v = rng.randrange(0, 1000)
+            c.set(dash.gui_seed, seed_value(dash, v))
+            last["seed"] = v
+        elif r < 0.6:
+            v = rng.choice(["vdp", "vdp-literal"])
+            c.set(dash.gui_system, v)
+            last["system"] = v
+        elif r < 0.7:
+            c.set(dash.gui_scenario, big)
+        elif r < 0.8:
+            c.set(dash.gui_seed, rng.choice([1e300, -3, 2 ** 64 - 1, [1]]))
+        else:
+            c.set(dash.gui_lambda, rng.choice([float("nan"), -1.0, big]))
+        time.sleep(0.02)  # a quick user's pace
+    assert time.monotonic() - t0 < 60  # no send blocked: the server kept reading
+    wait_for(lambda: dash.gui_lambda.value == last["lambda"] and dash.gui_seed.value == seed_value(dash, last["seed"])
+             and dash.gui_system.value == last["system"], timeout=20, what="the last valid inputs")
+    settle(dash)
+    s = dash.session.settings
+    assert (s.lam, s.seed, s.system, s.scenario_name) == (last["lambda"], last["seed"], last["system"], "vdp-2mode")
+    for c in clients:  # every tab shows the final state
+        wait_for(lambda: c.values_for(dash.gui_lambda)[-1:] == [last["lambda"]], what="a tab's final lambda")
+    assert all(not c.closed.is_set() for c in clients)
+    assert len(g.rejections) <= REJECTION_LOG
+    assert dash.message_count - messages < 100  # rejection messages are rate-limited
+
+
 def test_five_tabs_two_hundred_changes_then_everything_works(dash):
     import random
     rng = random.Random(1)
     port = dash.server.get_port()
-    g = d_guard(dash)
     clients = [Client(port) for _ in range(5)]
     wait_for(lambda: len(dash.server.get_clients()) >= 5, what="five tabs")
     for system in ("vdp-literal", "vdp"):  # warm up: the first evaluation of each system fills caches
@@ -528,52 +565,32 @@ def test_five_tabs_two_hundred_changes_then_everything_works(dash):
     trimmed(dash)
     rss0, cached0 = resident_mb(), cached_mb(dash)
     big = "z" * 200_000  # an oversized invalid value, sent again and again
-    last = {}
-    t0 = time.monotonic()
     try:
-        for i in range(200):
-            c = clients[i % 5]
-            r = rng.random()
-            if r < 0.3:
-                v = round(rng.uniform(0.0, dash.gui_lambda.max), 3)
-                c.set(dash.gui_lambda, v)
-                last["lambda"] = v
-            elif r < 0.5:
-                v = rng.randrange(0, 1000)
-                c.set(dash.gui_seed, seed_value(dash, v))
-                last["seed"] = v
-            elif r < 0.6:
-                v = rng.choice(["vdp", "vdp-literal"])
-                c.set(dash.gui_system, v)
-                last["system"] = v
-            elif r < 0.7:
-                c.set(dash.gui_scenario, big)
-            elif r < 0.8:
-                c.set(dash.gui_seed, rng.choice([1e300, -3, 2 ** 64 - 1, [1]]))
-            else:
-                c.set(dash.gui_lambda, rng.choice([float("nan"), -1.0, big]))
-            time.sleep(0.02)  # a quick user's pace
-        assert time.monotonic() - t0 < 60  # no send blocked: the server kept reading
-        wait_for(lambda: dash.gui_lambda.value == last["lambda"] and dash.gui_seed.value == seed_value(dash, last["seed"])
-                 and dash.gui_system.value == last["system"], timeout=20, what="the last valid inputs")
-        settle(dash)
-        s = dash.session.settings
-        assert (s.lam, s.seed, s.system, s.scenario_name) == (last["lambda"], last["seed"], last["system"], "vdp-2mode")
-        for c in clients:  # every tab shows the final state
-            wait_for(lambda: c.values_for(dash.gui_lambda)[-1:] == [last["lambda"]], what="a tab's final lambda")
-        assert all(not c.closed.is_set() for c in clients)
-        assert len(g.rejections) <= REJECTION_LOG
-        assert dash.message_count < 100  # rejection messages are rate-limited
+        _storm(dash, clients, rng, big)
     finally:
         for c in clients:
             c.close()
     trimmed(dash)
-    del big
-    assert values_kept(150_000, 250_000) == 0  # no oversized value (nor its raw frame) is kept anywhere
-    # what the caches took is bounded by their budgets (168 MB in all); the rest must stay small. A run
-    # once grew 52 MB in all, against a bound of 50 MB on the whole growth
+    # what the caches took is bounded by their budgets (168 MB in all); the rest must stay small
     grown, cached = resident_mb() - rss0, cached_mb(dash) - cached0
     print(f"RSS grew by {grown:.1f} MB, the caches by {cached:.1f} MB")
+    if grown - max(cached, 0.0) >= 40:
+        # a leak, or the allocator's high-water mark? Alone on this VM the same round grew 1.8-20.9 MB in
+        # six runs and 55.5 MB in another, and 44.8 MB once in CI: a leak grows again in a second round,
+        # a high-water mark is reused
+        rss0, cached0 = resident_mb(), cached_mb(dash)
+        clients = [Client(port) for _ in range(5)]
+        try:
+            wait_for(lambda: len(dash.server.get_clients()) >= 5, what="five tabs again")
+            _storm(dash, clients, rng, big)
+        finally:
+            for c in clients:
+                c.close()
+        trimmed(dash)
+        grown, cached = resident_mb() - rss0, cached_mb(dash) - cached0
+        print(f"a second round: RSS grew by {grown:.1f} MB, the caches by {cached:.1f} MB")
+    del big
+    assert values_kept(150_000, 250_000) == 0  # no oversized value (nor its raw frame) is kept anywhere
     assert grown - max(cached, 0.0) < 40, f"RSS grew by {grown:.1f} MB, {cached:.1f} MB of it into the caches"
 
     # a new tab: every control it may use reaches the dashboard (its callbacks run)

@@ -550,6 +550,19 @@ def _storm(dash, clients, rng, big) -> None:
     assert dash.message_count - messages < 100  # rejection messages are rate-limited
 
 
+def _storm_round(dash, clients, rng, big) -> tuple[float, float]:
+    """:func:`_storm` from ``clients``, which are closed after it: how much the resident memory and
+    the caches grew (MB), each measured after trimming the heap."""
+    rss0, cached0 = resident_mb(), cached_mb(dash)
+    try:
+        _storm(dash, clients, rng, big)
+    finally:
+        for c in clients:
+            c.close()
+    trimmed(dash)
+    return resident_mb() - rss0, cached_mb(dash) - cached0
+
+
 def test_five_tabs_two_hundred_changes_then_everything_works(dash):
     import random
     rng = random.Random(1)
@@ -563,31 +576,17 @@ def test_five_tabs_two_hundred_changes_then_everything_works(dash):
         wait_for(lambda: dash.gui_lambda.value == 1.0)
         settle(dash)
     trimmed(dash)
-    rss0, cached0 = resident_mb(), cached_mb(dash)
     big = "z" * 200_000  # an oversized invalid value, sent again and again
-    try:
-        _storm(dash, clients, rng, big)
-    finally:
-        for c in clients:
-            c.close()
-    trimmed(dash)
     # what the caches took is bounded by their budgets (168 MB in all); the rest must stay small
-    grown, cached = resident_mb() - rss0, cached_mb(dash) - cached0
+    grown, cached = _storm_round(dash, clients, rng, big)
     print(f"RSS grew by {grown:.1f} MB, the caches by {cached:.1f} MB")
     if grown - max(cached, 0.0) >= 40:
         # a leak, or the allocator's high-water mark? Alone on this VM the same round grew 1.8-20.9 MB in
         # six runs and 55.5 MB in another, and 44.8 MB once in CI: a leak grows again in a second round,
         # a high-water mark is reused
-        rss0, cached0 = resident_mb(), cached_mb(dash)
         clients = [Client(port) for _ in range(5)]
-        try:
-            wait_for(lambda: len(dash.server.get_clients()) >= 5, what="five tabs again")
-            _storm(dash, clients, rng, big)
-        finally:
-            for c in clients:
-                c.close()
-        trimmed(dash)
-        grown, cached = resident_mb() - rss0, cached_mb(dash) - cached0
+        wait_for(lambda: len(dash.server.get_clients()) >= 5, what="five tabs again")
+        grown, cached = _storm_round(dash, clients, rng, big)
         print(f"a second round: RSS grew by {grown:.1f} MB, the caches by {cached:.1f} MB")
     del big
     assert values_kept(150_000, 250_000) == 0  # no oversized value (nor its raw frame) is kept anywhere

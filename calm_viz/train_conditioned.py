@@ -555,9 +555,7 @@ class ConditionedTrainer:
         gen = make_generator(self.seed + VALIDATION_SEED)
         lam, w = self.box.sample(self.cconfig.val_settings, gen)
         pairs = [None] * len(lam) + [p for _, p in teachers]
-        if teachers:
-            lam = torch.cat((lam, torch.tensor([p.scenario.lam for _, p in teachers], dtype=lam.dtype)))
-            w = torch.cat((w, torch.stack([p.scenario.noise.weights.to(w.dtype) for _, p in teachers])))
+        lam, w = self.with_teachers(lam, w)  # self.teachers: the same pairs' settings
         self.val_lam, self.val_w = lam, w
         E, T = self.cconfig.val_setting_episodes, self.config.val_horizon
         self.val_draws = draw_settings(self.scenario, self.val_w, E, T, gen)

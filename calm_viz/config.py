@@ -176,6 +176,8 @@ ESTIMATOR_INPUTS = ("auto", "age", "paper", "bounded")
 """What the residual estimator reads besides the age (:class:`calm_viz.policies.ResidualEstimator`)."""
 STARTS = ("all", "paper")
 """Values of TrainConfig.starts."""
+TABLE_STARTS = ("own", "cold")
+"""Values of ConditionedConfig.table_starts."""
 VALIDATION_FACTOR = 4
 """The validation horizon is at least this many training horizons (a residual that drifts shows)."""
 VALIDATION_SEED = 1_000_003
@@ -284,6 +286,13 @@ class ConditionedConfig:
     table_episodes: int = knob(256, EPISODES, "Episodes per setting of each least-squares step of the table refit.")
     table_steps: int = knob(4, Bound(int, 1, 64), "Least-squares steps at each setting of the table refit.")
     table_fit_steps: int = knob(2000, ITERATIONS, "Gradient steps of the table head's fit to the polished offsets.")
+    table_starts: str = knob("own", Bound(str, choices=TABLE_STARTS),
+                             "own: the table refit polishes the gate's expert from the table head's offsets at each "
+                             "setting; cold: every refitted expert from its starting offset (the closed form's "
+                             "start), a target only where it beats the head's offsets by table_margin.")
+    table_margin: float = knob(0.01, Bound(float, 0.0, 0.5),
+                               "With table_starts = cold: the relative J a cold polish must gain over the head's "
+                               "offsets to become a target.")
     table_seed: int = knob(0, SEED, "0: the table refit draws its settings from the run's generator; otherwise from "
                                     "its own, seeded with this (a further refit of a finished pair, on fresh settings).")
     head_hidden: int = knob(64, HIDDEN, "Width of the quad and table heads.")

@@ -371,12 +371,86 @@ def polished_tables(pair: ConditionedPair, scenario: Scenario, lam: torch.Tensor
     return expert, tables, share
 
 
-def fit_tables(pair: ConditionedPair, lam: torch.Tensor, weights: torch.Tensor, expert: torch.Tensor,
+def cold_repair_tables(pair: ConditionedPair, scenario: Scenario, lam: torch.Tensor, weights: torch.Tensor,
+                       episodes: int, steps: int, generator: torch.Generator, margin: float, chunk: int = 2,
+                       progress: Callable[[int, int], None] | None = None,
+                       ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Targets only where the table head is clearly wrong: at each setting every refitted expert's
+    offsets are polished from its starting offset at every age (*cold*: the closed form's start), at
+    the heads' threshold with the networks on, ``steps`` least-squares steps on ``episodes`` episodes
+    a step (common to a setting's candidates); where their J in the last step is below ``1 - margin``
+    times the J of the head's own offsets (measured in the first step, on the same episodes), they are
+    that expert's target there; elsewhere the expert has none (the fit holds the head). Why: the steps
+    land in the basin of their start, and at some settings the head's offsets sit in a worse one than
+    the closed form's (pendulum-3mode at lambda 121: polished from the head 1.061 x offset + threshold,
+    from the cold start 1.006), while where the head is right its offsets, shaped by CALM's rollouts,
+    beat the least-squares fixed point. ``chunk`` settings to a rollout. Returns (mask (B, S): which
+    experts have a target, tables (B, S, AOI_CAP + 1, n) beyond ``G E_c[w]``, share (B, S, AOI_CAP + 1)
+    of the silent predictions at each age in the last step)."""
+    S, B = len(pair.experts), len(lam)
+    ks = [k for k in range(S) if pair.refitted[k] > 0.5]
+    K, E = len(ks), episodes
+    with torch.no_grad():
+        ctx, _ = pair.context(lam, weights)
+        warm = pair.tables(ctx, weights).clone()                                              # (B, S, A, n)
+        cold = pair.start_offsets(weights) - pair.mean_offset(weights)[..., None, :]         # (B, S, n)
+    A, n = warm.shape[2:]
+    tables, share = warm.clone(), torch.zeros(B, S, A)
+    mask = torch.zeros(B, S, dtype=torch.bool)
+    ep = lambda v: v.repeat_interleave(E, dim=0)  # noqa: E731
+    for start in range(0, B, chunk):
+        sl = slice(start, start + chunk)
+        b = len(lam[sl])
+        head = warm[sl][:, ks]                                                                # (b, K, A, n)
+        tabs = cold[sl][:, ks, None, :].expand(b, K, A, n).reshape(b * K, A, n)
+        for step in range(steps):
+            C = 2 * K if step == 0 else K  # the first step also measures the head's own offsets
+            run = torch.cat((head, tabs.reshape(b, K, A, n)), 1) if step == 0 else tabs.reshape(b, K, A, n)
+            block_lam = lam[sl].repeat_interleave(C)
+            block_e = torch.tensor(ks * (C // K)).repeat(b)
+            draws = draw_settings(scenario, weights[sl], E, EVAL_HORIZON, generator, repeat=C)
+            with torch.inference_mode():
+                batch = Batch(pair, ep(block_lam), ep(weights[sl].repeat_interleave(C, dim=0)), ep(block_e),
+                              tables=ep(run.reshape(b * C, A, n)))
+                record = simulate(scenario, batch.scheduler, batch.estimator, draws)
+                costs = Costs.of(record, b * C)
+                fitted = refit(scenario.system, record, run.reshape(b * C, A, n).clone(), b * C, from_prior=True)
+            J = torch.as_tensor(costs.error + block_lam.numpy()[:, None] * costs.sent).mean(1).reshape(b, C // K, K)
+            visits = silent_visits(record, b * C).reshape(b, C // K, K, A)[:, -1]
+            del record
+            if step == 0:
+                J_head = J[:, 0]
+            J_cold = J[:, -1]
+            tabs = fitted.reshape(b, C // K, K, A, n)[:, -1]
+        wins = J_cold < (1.0 - margin) * J_head                                               # (b, K)
+        rows = torch.arange(start, start + b)
+        for j, k in enumerate(ks):
+            m = wins[:, j]
+            mask[rows[m], k] = True
+            tables[rows[m], k] = tabs[m, j].float()
+            share[rows[m], k] = (visits[m, j] / visits[m, j].sum(-1, keepdim=True).clamp(min=1.0)).float()
+        if progress is not None:
+            progress(min(start + chunk, B), B)
+    return mask, tables, share
+
+
+def own_targets(expert: torch.Tensor, tables: torch.Tensor, share: torch.Tensor, experts: int
+                ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """:func:`polished_tables`' answer (one target per setting, the gate's expert) as
+    :func:`cold_repair_tables`' (mask (B, S), tables (B, S, A, n), share (B, S, A))."""
+    mask = nn.functional.one_hot(expert, experts).bool()
+    B = len(expert)
+    return (mask, tables[:, None].expand(B, experts, *tables.shape[1:]),
+            share[:, None].expand(B, experts, share.shape[-1]))
+
+
+def fit_tables(pair: ConditionedPair, lam: torch.Tensor, weights: torch.Tensor, mask: torch.Tensor,
                tables: torch.Tensor, share: torch.Tensor, steps: int, generator: torch.Generator, batch: int = 128,
                lr: float = 1e-3, hold: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict:
-    """The table head fitted to polished offsets at R settings (:func:`polished_tables`: ``expert`` (R,)
-    the gate's pick there, ``tables`` (R, AOI_CAP + 1, n) its offsets beyond ``G E_c[w]``, ``share``
-    (R, AOI_CAP + 1) the table's weights per age), and held to what it gave before for the other
+    """The table head fitted to polished offsets at R settings (:func:`cold_repair_tables`, or
+    :func:`polished_tables` through :func:`own_targets`: ``mask`` (R, S) the experts with a target there,
+    ``tables`` (R, S, AOI_CAP + 1, n) their offsets beyond ``G E_c[w]``, ``share`` (R, S, AOI_CAP + 1) the
+    tables' weights per age), and held to what it gave before for the other
     experts there and for every expert at ``hold`` (lam, weights), the teachers' settings: there CALM's
     networks learned a dedicated pair's answer, which a least-squares step on the offsets would undo
     (the answers' mean share weights the ages of what is held). With settings drawn uniformly from the
@@ -384,12 +458,12 @@ def fit_tables(pair: ConditionedPair, lam: torch.Tensor, weights: torch.Tensor, 
     each step changed nothing on tracking's development settings, and held a head that was off
     everywhere half way to where it had been. The gate, the threshold head and the networks do not move."""
     S = len(pair.experts)
-    own = nn.functional.one_hot(expert, S).bool()                                              # (R, S)
-    age_w = share.mean(0) + 1e-3
+    own = mask                                                                                 # (R, S)
+    age_w = (share[own].mean(0) if own.any() else share.new_full(share.shape[-1:], 1.0 / share.shape[-1])) + 1e-3
     scale = pair.e_scale
     if hold is not None:  # every step's batch: R's rows idx, then every hold setting
         lam, weights = torch.cat((lam, hold[0].to(lam.dtype))), torch.cat((weights, hold[1].to(weights.dtype)))
-    R, rows_hold = len(expert), torch.arange(len(expert), len(lam))
+    R, rows_hold = len(mask), torch.arange(len(mask), len(lam))
     ctx_all = torch.cat((pair.box.features(lam, weights), torch.zeros(len(lam), S)), dim=-1)
     with torch.no_grad():
         before_all = pair.tables(ctx_all, weights)                                              # what it gave
@@ -402,8 +476,8 @@ def fit_tables(pair: ConditionedPair, lam: torch.Tensor, weights: torch.Tensor, 
         rows = torch.cat((idx, rows_hold))
         tab, before = pair.tables(ctx_all[rows], weights[rows]), before_all[rows]               # (B, S, A, n)
         mine = own[idx]
-        sq = (((tab[:k][mine] - tables[idx]) / scale) ** 2).mean(-1)                             # (k, A)
-        table_fit = ((share[idx] + 1e-3) * sq).sum(-1).mean()
+        sq = (((tab[:k][mine] - tables[idx][mine]) / scale) ** 2).mean(-1)                       # (targets, A)
+        table_fit = ((share[idx][mine] + 1e-3) * sq).sum(-1).mean() if mine.any() else tab.sum() * 0.0
         held = torch.cat((~mine, torch.ones(len(rows) - k, S, dtype=torch.bool)))
         table_hold = ((((tab - before) / scale) ** 2).mean(-1)[held] * age_w).sum(-1).mean()
         loss = table_fit + table_hold
@@ -814,15 +888,21 @@ class ConditionedTrainer:
                 raise _Stopped()
             report("tables", done, total, {})
 
-        expert, tables, share = polished_tables(self.pair, self.scenario, lam, w, cc.table_episodes, cc.table_steps,
-                                                gen, progress=progress)
+        if cc.table_starts == "cold":
+            mask, tables, share = cold_repair_tables(self.pair, self.scenario, lam, w, cc.table_episodes,
+                                                     cc.table_steps, gen, cc.table_margin, progress=progress)
+        else:
+            mask, tables, share = own_targets(*polished_tables(self.pair, self.scenario, lam, w, cc.table_episodes,
+                                                               cc.table_steps, gen, progress=progress),
+                                              len(self.pair.experts))
         saved = copy.deepcopy(self.pair.table_head.state_dict())
         hold = self.teacher_settings() if self.teachers else None
-        losses = fit_tables(self.pair, lam, w, expert, tables, share, cc.table_fit_steps, gen, hold=hold)
+        losses = fit_tables(self.pair, lam, w, mask, tables, share, cc.table_fit_steps, gen, hold=hold)
         scores = self._kept_if_better("tables", first, lambda: self.pair.table_head.load_state_dict(saved), report,
                                       cc.table_settings)
-        return {"settings": cc.table_settings, "episodes": cc.table_episodes, "steps": cc.table_steps,
-                "fit_steps": cc.table_fit_steps, "seed": cc.table_seed, **scores, **losses}
+        return {"settings": cc.table_settings, "starts": cc.table_starts, "margin": cc.table_margin,
+                "targets": int(mask.sum()), "episodes": cc.table_episodes,
+                "steps": cc.table_steps, "fit_steps": cc.table_fit_steps, "seed": cc.table_seed, **scores, **losses}
 
     def on_candidate(self, stage: str, pair: ConditionedPair) -> None:
         """Called with a guarded finishing stage's name (``tables``, ``gate``) and the changed pair before

@@ -638,7 +638,7 @@ def test_the_table_refit_mends_offsets_the_table_head_gives_wrong():
     move (the stage's guard is checked by the run's stage test). Fails if the head is not fitted to the
     polished offsets (mutation: ``fit_tables`` with ``steps=0``) or the polish leaves the offsets
     as they were (mutation: ``polished_tables`` without the least-squares step)."""
-    from calm_viz.train_conditioned import fit_tables, polished_tables
+    from calm_viz.train_conditioned import fit_tables, own_targets, polished_tables
     _, cond = _shipped("pendulum-2mode")
     lam, w = 10.0, (0.6, 0.4)
     shipped = cond.at(lam, w)
@@ -648,8 +648,9 @@ def test_the_table_refit_mends_offsets_the_table_head_gives_wrong():
     gate, quad = copy.deepcopy(cond.gate.state_dict()), copy.deepcopy(cond.quad_head.state_dict())
     gen = make_generator(0)
     lams, ws = cond.box.sample(48, gen)
-    expert, tables, share = polished_tables(cond, cond.scenario, lams.double(), ws.double(), 32, 3, gen)
-    fit_tables(cond, lams.double(), ws.double(), expert, tables, share, 150, gen, batch=48)
+    targets = own_targets(*polished_tables(cond, cond.scenario, lams.double(), ws.double(), 32, 3, gen),
+                          len(cond.experts))
+    fit_tables(cond, lams.double(), ws.double(), *targets, 150, gen, batch=48)
     mended = cond.at(lam, w)
     assert mended.meta["expert"] == broken.meta["expert"] == shipped.meta["expert"]
     for got, before in ((cond.gate.state_dict(), gate), (cond.quad_head.state_dict(), quad)):
@@ -658,6 +659,42 @@ def test_the_table_refit_mends_offsets_the_table_head_gives_wrong():
     fresh = draw(s, 200, 500, 7)
     J = [measure(s, p.scheduler, p.estimator, draws=fresh)[0].summary(lam)["cost_mean"] for p in (shipped, broken, mended)]
     assert J[1] > 1.1 * J[0] and J[2] < 1.02 * J[0], J
+
+
+def test_the_cold_repair_targets_mend_offsets_that_no_least_squares_step_from_the_head_mends():
+    """The shipped pendulum-2mode pair with its table head's output moved by three error scales for every
+    expert: a least-squares step from those offsets is taken on rollouts whose estimate is far off (it
+    transmits at once, so few silent steps to fit on), and three of them leave it bad, while from the
+    expert's starting offset (the closed form's start) they land near the fixed point.
+    ``cold_repair_tables`` (three settings, three steps of 32 episodes) gives every refitted expert a
+    target there and none to the linear expert; at each setting the gate's expert bound with its target
+    is back near the shipped pair's plain binding, on fresh episodes. On the shipped head, whose offsets
+    are right there, few targets pass the margin, and with a margin of one none does. Fails if the
+    head's J is not what the cold polish is compared with (mutation: ``wins`` all True, or all False)
+    or only the gate's pick can get a target (mutation: the mask one-hot at the gate's pick)."""
+    from calm_viz.train_conditioned import cold_repair_tables
+    _, cond = _shipped("pendulum-2mode")
+    settings = [(10.0, (0.6, 0.4)), (40.0, (0.3, 0.7)), (150.0, (0.8, 0.2))]
+    refitted = [k for k in range(len(cond.experts)) if cond.refitted[k] > 0.5]
+    shipped = [cond.at(lam, w) for lam, w in settings]
+    lams = torch.tensor([lam for lam, _ in settings], dtype=torch.float64)
+    ws = torch.tensor([w for _, w in settings], dtype=torch.float64)
+    right, _, _ = cold_repair_tables(cond, cond.scenario, lams, ws, 32, 3, make_generator(0), 0.01)
+    none, _, _ = cold_repair_tables(cond, cond.scenario, lams, ws, 32, 1, make_generator(0), 1.0)
+    assert int(right.sum()) <= len(refitted) and not none.any(), right
+    with torch.no_grad():
+        cond.table_head.linears[-1].bias += 3.0 * cond.e_scale.repeat(len(cond.experts))
+    broken = [cond.at(lam, w) for lam, w in settings]
+    mask, tables, share = cold_repair_tables(cond, cond.scenario, lams, ws, 32, 3, make_generator(0), 0.01)
+    assert mask[:, refitted].all() and int(mask.sum()) == len(settings) * len(refitted)
+    assert torch.allclose(share[mask].sum(-1), torch.ones(int(mask.sum())))
+    for i, ((lam, w), a, b) in enumerate(zip(settings, shipped, broken)):
+        k = cond.experts.index(b.meta["expert"])
+        mended = cond.at(lam, w, expert=k, table=tables[i, k] + cond.mean_offset(ws[i:i + 1])[0])
+        s = a.scenario
+        fresh = draw(s, 200, 500, 7)
+        J = [measure(s, p.scheduler, p.estimator, draws=fresh)[0].summary(lam)["cost_mean"] for p in (a, b, mended)]
+        assert J[1] > 1.3 * J[0] and J[2] < 1.05 * J[0], (lam, b.meta["expert"], J)
 
 
 def test_a_table_refit_with_its_own_seed_draws_its_settings_whatever_the_run_drew_before(monkeypatch):

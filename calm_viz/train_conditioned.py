@@ -378,15 +378,15 @@ def cold_repair_tables(pair: ConditionedPair, scenario: Scenario, lam: torch.Ten
     """Targets only where the table head is clearly wrong: at each setting every refitted expert's
     offsets are polished from its starting offset at every age (*cold*: the closed form's start), at
     the heads' threshold with the networks on, ``steps`` least-squares steps on ``episodes`` episodes
-    a step (common to a setting's candidates); where their J in the last step is below ``1 - margin``
-    times the J of the head's own offsets (measured in the first step, on the same episodes), they are
-    that expert's target there; elsewhere the expert has none (the fit holds the head). Why: the steps
+    a step; where their J is below ``1 - margin`` times the J of the head's own offsets, both measured
+    afterwards on common episodes (``episodes`` more), they are that expert's target there; elsewhere
+    the expert has none (the fit holds the head). Why: the steps
     land in the basin of their start, and at some settings the head's offsets sit in a worse one than
     the closed form's (pendulum-3mode at lambda 121: polished from the head 1.061 x offset + threshold,
     from the cold start 1.006), while where the head is right its offsets, shaped by CALM's rollouts,
     beat the least-squares fixed point. ``chunk`` settings to a rollout. Returns (mask (B, S): which
     experts have a target, tables (B, S, AOI_CAP + 1, n) beyond ``G E_c[w]``, share (B, S, AOI_CAP + 1)
-    of the silent predictions at each age in the last step)."""
+    of the silent predictions at each age in the comparison)."""
     S, B = len(pair.experts), len(lam)
     ks = [k for k in range(S) if pair.refitted[k] > 0.5]
     K, E = len(ks), episodes
@@ -398,31 +398,30 @@ def cold_repair_tables(pair: ConditionedPair, scenario: Scenario, lam: torch.Ten
     tables, share = warm.clone(), torch.zeros(B, S, A)
     mask = torch.zeros(B, S, dtype=torch.bool)
     ep = lambda v: v.repeat_interleave(E, dim=0)  # noqa: E731
+
+    def rollout(b, sl, run, fit):
+        C = run.shape[1]
+        block_lam = lam[sl].repeat_interleave(C)
+        draws = draw_settings(scenario, weights[sl], E, EVAL_HORIZON, generator, repeat=C)
+        with torch.inference_mode():
+            batch = Batch(pair, ep(block_lam), ep(weights[sl].repeat_interleave(C, dim=0)),
+                          ep(torch.tensor(ks * (C // K)).repeat(b)), tables=ep(run.reshape(b * C, A, n)))
+            record = simulate(scenario, batch.scheduler, batch.estimator, draws)
+            costs = Costs.of(record, b * C)
+            out = refit(scenario.system, record, run.reshape(b * C, A, n).clone(), b * C, from_prior=True) if fit \
+                else silent_visits(record, b * C)
+        J = torch.as_tensor(costs.error + block_lam.numpy()[:, None] * costs.sent).mean(1).reshape(b, C // K, K)
+        return J, out.reshape(b, C // K, K, *out.shape[1:])
+
     for start in range(0, B, chunk):
         sl = slice(start, start + chunk)
         b = len(lam[sl])
-        head = warm[sl][:, ks]                                                                # (b, K, A, n)
-        tabs = cold[sl][:, ks, None, :].expand(b, K, A, n).reshape(b * K, A, n)
-        for step in range(steps):
-            C = 2 * K if step == 0 else K  # the first step also measures the head's own offsets
-            run = torch.cat((head, tabs.reshape(b, K, A, n)), 1) if step == 0 else tabs.reshape(b, K, A, n)
-            block_lam = lam[sl].repeat_interleave(C)
-            block_e = torch.tensor(ks * (C // K)).repeat(b)
-            draws = draw_settings(scenario, weights[sl], E, EVAL_HORIZON, generator, repeat=C)
-            with torch.inference_mode():
-                batch = Batch(pair, ep(block_lam), ep(weights[sl].repeat_interleave(C, dim=0)), ep(block_e),
-                              tables=ep(run.reshape(b * C, A, n)))
-                record = simulate(scenario, batch.scheduler, batch.estimator, draws)
-                costs = Costs.of(record, b * C)
-                fitted = refit(scenario.system, record, run.reshape(b * C, A, n).clone(), b * C, from_prior=True)
-            J = torch.as_tensor(costs.error + block_lam.numpy()[:, None] * costs.sent).mean(1).reshape(b, C // K, K)
-            visits = silent_visits(record, b * C).reshape(b, C // K, K, A)[:, -1]
-            del record
-            if step == 0:
-                J_head = J[:, 0]
-            J_cold = J[:, -1]
-            tabs = fitted.reshape(b, C // K, K, A, n)[:, -1]
-        wins = J_cold < (1.0 - margin) * J_head                                               # (b, K)
+        tabs = cold[sl][:, ks, None, :].expand(b, K, A, n)
+        for _ in range(steps):
+            tabs = rollout(b, sl, tabs, fit=True)[1][:, 0]
+        J, visits = rollout(b, sl, torch.cat((warm[sl][:, ks], tabs), 1), fit=False)  # common episodes
+        wins = J[:, 1] < (1.0 - margin) * J[:, 0]                                             # (b, K)
+        visits = visits[:, 1]
         rows = torch.arange(start, start + b)
         for j, k in enumerate(ks):
             m = wins[:, j]

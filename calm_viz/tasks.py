@@ -15,6 +15,7 @@ This module imports neither torch nor the extras at import time.
 from __future__ import annotations
 
 import concurrent.futures as cf
+import concurrent.futures.process  # noqa: F401  (cf.process: LockedWakeup subclasses its wakeup pipe)
 import errno
 import json
 import os
@@ -70,6 +71,28 @@ def _worker_init() -> None:
     threading.Thread(target=watch, name="calm-viz-parent-watch", daemon=True).start()
 
 
+class LockedWakeup(cf.process._ThreadWakeup):
+    """concurrent.futures' wakeup pipe of a process pool, its ``wakeup`` and ``close`` under one lock.
+
+    Before Python 3.12 the interpreter's exit (``concurrent.futures.process._python_exit``) writes to
+    every pool's wakeup pipe without a lock, while the pool's manager thread may be closing it: after
+    a Ctrl-C or SIGTERM that race printed an ignored ``OSError: Bad file descriptor`` traceback (twice
+    in CI, SIGTERM while a worker was starting, once after the manager thread was already joined).
+    Python 3.12 takes a lock in both (its own ``_lock``); this does the same on older versions."""
+
+    def __init__(self):
+        super().__init__()
+        self._calm_lock = threading.Lock()
+
+    def close(self):
+        with self._calm_lock:
+            super().close()
+
+    def wakeup(self):
+        with self._calm_lock:
+            super().wakeup()
+
+
 class LocalBackend:
     """A process pool (spawn context: a clean interpreter per worker, no inherited torch state)."""
 
@@ -82,7 +105,10 @@ class LocalBackend:
 
     def _new_pool(self):
         import multiprocessing as mp
+        import sys
 
+        if sys.version_info < (3, 12):  # the pool's __init__ looks the class up in its module
+            cf.process._ThreadWakeup = LockedWakeup
         return cf.ProcessPoolExecutor(max_workers=self.jobs, mp_context=mp.get_context("spawn"),
                                       initializer=_worker_init)
 

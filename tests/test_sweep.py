@@ -239,6 +239,44 @@ class GatedSweep:
             self.proc.wait()
 
 
+def test_a_local_pools_wakeup_pipe_is_not_closed_under_a_wakeup_in_flight():
+    """The race behind an ignored "OSError: Bad file descriptor" traceback after Ctrl-C: the interpreter's
+    exit writes to a process pool's wakeup pipe while the pool's manager thread closes it. With the
+    write held for 0.3 s, a close from another thread waits for it (no error in the writing thread) and
+    a wakeup after the close does nothing. The local backend's pools use it (on Python 3.11). Fails with
+    concurrent.futures' own class (mutation: ``_new_pool`` without the swap, or the lock taken in
+    ``wakeup`` only)."""
+    backend = tasks.LocalBackend(1)
+    try:
+        wake = backend.pool._executor_manager_thread_wakeup
+        if sys.version_info < (3, 12):
+            assert isinstance(wake, tasks.LockedWakeup)
+        send = wake._writer.send_bytes
+        entered = threading.Event()
+
+        def slow_send(data):
+            entered.set()
+            time.sleep(0.3)
+            send(data)
+        wake._writer.send_bytes = slow_send
+        errors = []
+
+        def writer():
+            try:
+                wake.wakeup()
+            except OSError as exc:
+                errors.append(exc)
+        t = threading.Thread(target=writer)
+        t.start()
+        assert entered.wait(5)
+        wake.close()
+        t.join(5)
+        assert not errors, errors
+        wake.wakeup()  # closed: nothing to write to, and no error
+    finally:
+        backend.pool.shutdown(wait=True)
+
+
 SIGNAL_LAMS = (1.0, 2.0, 3.0)
 """The gated sweep's runs, one worker: run 1, then 2, then 3."""
 

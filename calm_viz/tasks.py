@@ -74,11 +74,12 @@ def _worker_init() -> None:
 class LockedWakeup(cf.process._ThreadWakeup):
     """concurrent.futures' wakeup pipe of a process pool, its ``wakeup`` and ``close`` under one lock.
 
-    Before Python 3.12 the interpreter's exit (``concurrent.futures.process._python_exit``) writes to
+    In Python 3.11 the interpreter's exit (``concurrent.futures.process._python_exit``) writes to
     every pool's wakeup pipe without a lock, while the pool's manager thread may be closing it: after
     a Ctrl-C or SIGTERM that race printed an ignored ``OSError: Bad file descriptor`` traceback (twice
     in CI, SIGTERM while a worker was starting, once after the manager thread was already joined).
-    Python 3.12 takes a lock in both (its own ``_lock``); this does the same on older versions."""
+    Later versions take a lock of their own (``_lock``) in both; this one is separate and taken first
+    in both methods, so the two nest in one order and cannot deadlock each other."""
 
     def __init__(self):
         super().__init__()
@@ -105,10 +106,8 @@ class LocalBackend:
 
     def _new_pool(self):
         import multiprocessing as mp
-        import sys
 
-        if sys.version_info < (3, 12):  # the pool's __init__ looks the class up in its module
-            cf.process._ThreadWakeup = LockedWakeup
+        cf.process._ThreadWakeup = LockedWakeup  # the pool's __init__ looks the class up in its module
         return cf.ProcessPoolExecutor(max_workers=self.jobs, mp_context=mp.get_context("spawn"),
                                       initializer=_worker_init)
 

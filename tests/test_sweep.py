@@ -243,14 +243,13 @@ def test_a_local_pools_wakeup_pipe_is_not_closed_under_a_wakeup_in_flight():
     """The race behind an ignored "OSError: Bad file descriptor" traceback after Ctrl-C: the interpreter's
     exit writes to a process pool's wakeup pipe while the pool's manager thread closes it. With the
     write held for 0.3 s, a close from another thread waits for it (no error in the writing thread) and
-    a wakeup after the close does nothing. The local backend's pools use it (on Python 3.11). Fails with
-    concurrent.futures' own class (mutation: ``_new_pool`` without the swap, or the lock taken in
-    ``wakeup`` only)."""
+    a wakeup after the close does nothing. The local backend's pools use it. Fails with Python 3.11's
+    concurrent.futures class (mutation: ``_new_pool`` without the swap, or the lock taken in ``wakeup``
+    only)."""
     backend = tasks.LocalBackend(1)
     try:
         wake = backend.pool._executor_manager_thread_wakeup
-        if sys.version_info < (3, 12):
-            assert isinstance(wake, tasks.LockedWakeup)
+        assert isinstance(wake, tasks.LockedWakeup)
         send = wake._writer.send_bytes
         entered = threading.Event()
 

@@ -150,10 +150,9 @@ class LocalBackend:
                     p.terminate()
             for p in procs:
                 p.join(timeout=5)
-            # and the pool's manager thread, which closes its wakeup pipe as it ends: at interpreter exit
-            # concurrent.futures writes to that pipe, and a close racing that write printed an ignored
-            # "OSError: Bad file descriptor" traceback after a Ctrl-C (seen once in CI, SIGTERM while a
-            # worker was starting)
+            # and the pool's manager thread (bounded: the interpreter's exit joins it without a bound).
+            # Its close of the wakeup pipe racing the exit's write is what LockedWakeup serialises; this
+            # join alone made that race rarer, not impossible
             manager = getattr(self.pool, "_executor_manager_thread", None)
             if manager is not None:
                 manager.join(timeout=5)

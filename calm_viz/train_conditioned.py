@@ -392,7 +392,7 @@ def cold_repair_tables(pair: ConditionedPair, scenario: Scenario, lam: torch.Ten
     K, E = len(ks), episodes
     with torch.no_grad():
         ctx, _ = pair.context(lam, weights)
-        warm = pair.tables(ctx, weights).clone()                                              # (B, S, A, n)
+        warm = pair.tables(ctx, weights)                                                      # (B, S, A, n)
         cold = pair.start_offsets(weights) - pair.mean_offset(weights)[..., None, :]         # (B, S, n)
     A, n = warm.shape[2:]
     tables, share = warm.clone(), torch.zeros(B, S, A)
@@ -422,12 +422,9 @@ def cold_repair_tables(pair: ConditionedPair, scenario: Scenario, lam: torch.Ten
         J, visits = rollout(b, sl, torch.cat((warm[sl][:, ks], tabs), 1), fit=False)  # common episodes
         wins = J[:, 1] < (1.0 - margin) * J[:, 0]                                             # (b, K)
         visits = visits[:, 1]
-        rows = torch.arange(start, start + b)
-        for j, k in enumerate(ks):
-            m = wins[:, j]
-            mask[rows[m], k] = True
-            tables[rows[m], k] = tabs[m, j].float()
-            share[rows[m], k] = (visits[m, j] / visits[m, j].sum(-1, keepdim=True).clamp(min=1.0)).float()
+        mask[sl, ks] = wins
+        tables[sl, ks] = torch.where(wins[..., None, None], tabs.float(), warm[sl][:, ks])
+        share[sl, ks] = torch.where(wins[..., None], visits / visits.sum(-1, keepdim=True).clamp(min=1.0), 0.0).float()
         if progress is not None:
             progress(min(start + chunk, B), B)
     return mask, tables, share
@@ -457,8 +454,7 @@ def fit_tables(pair: ConditionedPair, lam: torch.Tensor, weights: torch.Tensor, 
     each step changed nothing on tracking's development settings, and held a head that was off
     everywhere half way to where it had been. The gate, the threshold head and the networks do not move."""
     S = len(pair.experts)
-    own = mask                                                                                 # (R, S)
-    age_w = (share[own].mean(0) if own.any() else share.new_full(share.shape[-1:], 1.0 / share.shape[-1])) + 1e-3
+    age_w = (share[mask].mean(0) if mask.any() else share.new_full(share.shape[-1:], 1.0 / share.shape[-1])) + 1e-3
     scale = pair.e_scale
     if hold is not None:  # every step's batch: R's rows idx, then every hold setting
         lam, weights = torch.cat((lam, hold[0].to(lam.dtype))), torch.cat((weights, hold[1].to(weights.dtype)))
@@ -474,7 +470,7 @@ def fit_tables(pair: ConditionedPair, lam: torch.Tensor, weights: torch.Tensor, 
         k = len(idx)
         rows = torch.cat((idx, rows_hold))
         tab, before = pair.tables(ctx_all[rows], weights[rows]), before_all[rows]               # (B, S, A, n)
-        mine = own[idx]
+        mine = mask[idx]
         sq = (((tab[:k][mine] - tables[idx][mine]) / scale) ** 2).mean(-1)                       # (targets, A)
         table_fit = ((share[idx][mine] + 1e-3) * sq).sum(-1).mean() if mine.any() else tab.sum() * 0.0
         held = torch.cat((~mine, torch.ones(len(rows) - k, S, dtype=torch.bool)))

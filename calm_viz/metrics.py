@@ -116,6 +116,13 @@ class Costs:
         """(K, N) J of every episode at price ``lam`` (a number in 0..LAM_MAX)."""
         return self.error + LAM.check("lam", lam) * self.sent
 
+    def block_means(self, lam) -> np.ndarray:
+        """(K,) mean J of each policy's episodes, at one price or at a price per policy: ``lam`` a number
+        or (K,) (the conditioned pair's rollouts, a block of episodes per setting). Internal: no range
+        check, so a batch of settings costs one array operation."""
+        lam = np.asarray(lam, dtype=np.float64)
+        return (self.error + (lam[:, None] if lam.ndim else lam) * self.sent).mean(1)
+
     def summary(self, lam: float, i: int = 0) -> dict:
         """The headline numbers of policy ``i`` at ``lam`` (floats, JSON-ready)."""
         i = self._index("i", i)

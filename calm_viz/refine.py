@@ -152,7 +152,7 @@ def _run(pair: ConditionedPair, scenario, lam: torch.Tensor, w: torch.Tensor, ca
                       per(torch.tensor([float(c.nets) for c in cands])))
         record = simulate(scenario, _Watched(batch.scheduler, stale), batch.estimator, draws)
         costs = Costs.of(record, C * P)
-    return record, torch.as_tensor(costs.error + float(lam) * costs.sent).mean(1).reshape(C, P)
+    return record, torch.as_tensor(costs.block_means(float(lam))).reshape(C, P)
 
 
 def _step(pair: ConditionedPair, scenario, lam: torch.Tensor, w: torch.Tensor, cands: list[_Candidate],

@@ -305,7 +305,7 @@ def plain_costs(pair: ConditionedPair, scenario: Scenario, lam: torch.Tensor, we
     with torch.inference_mode():
         batch = Batch(pair, ep(block_lam), ep(weights.repeat_interleave(S, dim=0)), ep(torch.arange(S).repeat(B)))
         costs = Costs.of(simulate(scenario, batch.scheduler, batch.estimator, draws), B * S)
-    J = torch.as_tensor(costs.error + block_lam.numpy()[:, None] * costs.sent).mean(1).reshape(B, S)
+    J = torch.as_tensor(costs.block_means(block_lam.numpy())).reshape(B, S)
     return torch.log(J).float()
 
 
@@ -410,7 +410,7 @@ def cold_repair_tables(pair: ConditionedPair, scenario: Scenario, lam: torch.Ten
             costs = Costs.of(record, b * C)
             out = refit(scenario.system, record, run.reshape(b * C, A, n).clone(), b * C, from_prior=True) if fit \
                 else silent_visits(record, b * C)
-        J = torch.as_tensor(costs.error + block_lam.numpy()[:, None] * costs.sent).mean(1).reshape(b, C // K, K)
+        J = torch.as_tensor(costs.block_means(block_lam.numpy())).reshape(b, C // K, K)
         return J, out.reshape(b, C // K, K, *out.shape[1:])
 
     for start in range(0, B, chunk):
@@ -523,7 +523,7 @@ def probe(pair: ConditionedPair, scenario: Scenario, lam: torch.Tensor, weights:
         batch = Batch(pair, ep(block_lam), ep(block_w), ep(block_expert), ep(block_shift))
         record = simulate(scenario, batch.scheduler, batch.estimator, draws)
         costs = Costs.of(record, B * per_setting)
-        J = torch.as_tensor(costs.error + block_lam.numpy()[:, None] * costs.sent).mean(1).reshape(B, S, P)
+        J = torch.as_tensor(costs.block_means(block_lam.numpy())).reshape(B, S, P)
         ctx, _ = pair.context(lam, weights)
         log_tau = pair.log_tau(ctx)[:, chosen]                                      # (B, S)
         full = batch.estimator.table.reshape(B * per_setting, E, AOI_CAP + 1, -1)[:, 0] \
@@ -647,7 +647,7 @@ class ConditionedTrainer:
             b = self.pair.batch(ep(self.val_lam), ep(self.val_w))
             rec = simulate(self.scenario, b.scheduler, b.estimator, self.val_draws)
             costs = Costs.of(rec, len(self.val_lam))
-        J = torch.as_tensor(costs.error + self.val_lam.numpy()[:, None] * costs.sent).mean(1)
+        J = torch.as_tensor(costs.block_means(self.val_lam.numpy()))
         if not torch.isfinite(J).all():
             raise TrainingDiverged("validation cost is NaN or inf")
         ratio = J / self.val_ref

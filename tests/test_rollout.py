@@ -109,6 +109,19 @@ def test_costs_price_lambda_and_pair_episodes(pend):
         costs.paired(45.0, threshold_front(pend, lin, taus=[5.0], episodes=30, seed=5))
 
 
+def test_block_means_price_each_policy_at_its_own_lambda(pend):
+    """The conditioned pair's rollouts price each block of episodes at its own setting's lambda: the
+    block means equal each policy's summary at its lambda, and one number prices every block alike."""
+    lin = LinearEstimator(pend.system, pend.noise)
+    costs = threshold_front(pend, lin, taus=[5.0, 40.0, 90.0], episodes=30, seed=4)
+    lams = np.array([3.0, 300.0, 45.0])
+    got = costs.block_means(lams)
+    assert got.shape == (3,)
+    for k, lam in enumerate(lams):
+        assert got[k] == pytest.approx(costs.summary(float(lam), k)["cost_mean"], rel=1e-12)
+    assert np.array_equal(costs.block_means(45.0), costs.costs(45.0).mean(1))
+
+
 def test_landscape_of_threshold_is_a_disc():
     L = landscape(ThresholdScheduler(4.0), extent=5.0, resolution=51)
     assert L["prob"].shape == (51, 51)

@@ -11,6 +11,12 @@ min(J(offset + threshold), J(dedicated)); the interval is that of the paired dif
     python benchmarks/conditioned.py --only pendulum-2mode --set eleventh --episodes 4000 --episode-seed 1
     python benchmarks/conditioned.py --refine              # also refined at each setting (a second line per system)
     python benchmarks/conditioned.py --refine --set third   # another held-out set (heldout.HELDOUT_SEEDS)
+    python benchmarks/conditioned.py --checkpoint runs/mine.safetensors --rows   # your own conditioned pair
+
+``--checkpoint`` checks a conditioned pair that is not shipped (one trained from a scenario file with
+``calm-viz train --conditioned``) at held-out settings of its own box, against offset + threshold
+fitted there (a pair of your own has no dedicated pairs beside it); its training time is the
+checkpoint's ``train_seconds``.
 """
 
 from __future__ import annotations
@@ -21,6 +27,7 @@ import time
 import torch
 
 from calm_viz import pretrained
+from calm_viz.checkpoint import load_conditioned
 from calm_viz.heldout import HELDOUT_SEED, HELDOUT_SEEDS, HELDOUT_SETTINGS, check, heldout_settings, summary
 
 
@@ -31,9 +38,28 @@ def settings_for(entry: dict, box, count: int, seed: int = HELDOUT_SEED, dedicat
     return out
 
 
+def pairs(args):
+    """(name, index entry or None, conditioned pair or None) for each pair to check: the checkpoints
+    given, else the shipped pairs of the presets named (all by default)."""
+    if args.checkpoint:
+        for path in args.checkpoint:
+            yield path, None, load_conditioned(path)
+        return
+    index = pretrained.load_index()
+    for preset in args.only or list(pretrained.CONDITIONED):
+        entry = next((e for e in index if e.get("name") == pretrained.conditioned_name(preset)), None)
+        yield preset, entry, None if entry is None else pretrained.load_conditioned_entry(entry)
+
+
+def train_seconds(entry, pair) -> str:
+    seconds = (entry or {}).get("train_seconds", getattr(pair, "meta", {}).get("train_seconds"))
+    return "" if seconds is None else f"{float(seconds):.0f}"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", nargs="+", metavar="PRESET", help="presets of the pairs to check")
+    ap.add_argument("--checkpoint", nargs="+", metavar="PATH", help="conditioned checkpoints to check instead of the shipped pairs")
     ap.add_argument("--episodes", type=int, default=1000)
     ap.add_argument("--episode-seed", type=int, default=0,
                     help="seed of the episodes at each setting (default 0; another one checks a result on others)")
@@ -54,22 +80,20 @@ def main() -> None:
           f"worst setting | train s | check s |")
     print("|---|---|---|---|---|---|---|---|---|")
     details = []
-    for preset in args.only or list(pretrained.CONDITIONED):
-        entry = next((e for e in pretrained.load_index() if e.get("name") == pretrained.conditioned_name(preset)), None)
-        if entry is None:
+    for preset, entry, pair in pairs(args):
+        if pair is None:
             print(f"| {preset} | no shipped conditioned pair | | | | | | | |")
             continue
-        pair = pretrained.load_conditioned_entry(entry)
         t0 = time.perf_counter()
-        rows = check(pair, settings_for(entry, pair.box, args.settings, args.settings_seed, not args.no_dedicated),
-                     episodes=args.episodes, seed=args.episode_seed, refine=args.refine)
+        held_out = settings_for(entry, pair.box, args.settings, args.settings_seed, entry is not None and not args.no_dedicated)
+        rows = check(pair, held_out, episodes=args.episodes, seed=args.episode_seed, refine=args.refine)
         sm = summary(rows)
         worst = max(rows, key=lambda r: r.ratio)
         held = sum(r.source == "held-out" for r in rows)
         print(f"| {preset} | {pair.box.describe()} | {held} + {len(rows) - held} | {sm['ratio_worst']:.4f} | "
               f"{sm['ratio_median']:.4f} | {sm['ratio_best']:.4f} | lambda {worst.lam:.3g}, w "
               f"({', '.join(f'{v:.2f}' for v in worst.weights)}): {worst.diff_mean:+.1f} ± {worst.diff_ci95:.1f} | "
-              f"{entry.get('train_seconds', float('nan')):.0f} | {time.perf_counter() - t0:.0f} |", flush=True)
+              f"{train_seconds(entry, pair)} | {time.perf_counter() - t0:.0f} |", flush=True)
         if args.refine:
             sr = summary(rows, refined=True)
             w2 = max(rows, key=lambda r: r.ratio_refined)

@@ -1162,6 +1162,7 @@ def test_the_landscape_title_reads_with_its_separators_when_its_lines_are_joined
     assert title.count("<br>") == 3  # the head, two modes a line, the note
 
 
+@pytest.mark.long  # about 13 s: two whole refinements; CI runs it after the default suite
 def test_a_conditioned_pair_is_refined_at_the_settings_once_their_full_stage_is_shown():
     """Before the full stage, the session refines the shipped conditioned pair at the settings
     (refined_at) and the full stage shows the refined pair where it beat the plain binding, labelled

@@ -336,6 +336,7 @@ def test_the_replay_holds_while_the_pointer_is_on_the_panels_and_plays_over_the_
         server.stop()
 
 
+@pytest.mark.long  # about 14 s; CI runs it after the default suite
 def test_interleaved_presses_leave_every_tab_equal_to_the_server(browser, pendulum):
     """Weight and lambda pressed 5 ms apart, 20 times: every tab ends showing the server's values."""
     a, b = Page(browser, pendulum), Page(browser, pendulum)
@@ -628,10 +629,9 @@ def _lambda_fuzz(browser, dash, corpus: list[str], capfd) -> None:
     tally.assert_clean("lambda box", at_least=len(corpus))
 
 
-LAMBDA_QUICK = ["45", "1e-3", "4.5E2", " 12.5 ", "-0", "500", "１２", "1e9", "501", "1e400", "inf", "-1", "nan", "",
-                "abc", "1e", "0x10", "٤٥٠٠", "<script>alert(1)</script>", "7" * 1001]
+LAMBDA_QUICK = ["45", "4.5E2", " 12.5 ", "１２", "501", "inf", "nan", "", "<script>alert(1)</script>", "7" * 1001]
 """A corpus of each kind (in the slider's range, beyond it, not a number, too long) for the default
-suite; the whole :data:`LAMBDA_CORPUS` runs under ``slow``."""
+suite; the whole :data:`LAMBDA_CORPUS` runs under ``long`` (CI), 1,000 strings under ``slow``."""
 
 
 def test_lambda_box_fuzz_corpus(browser, pendulum, capfd):
@@ -641,7 +641,7 @@ def test_lambda_box_fuzz_corpus(browser, pendulum, capfd):
     _lambda_fuzz(browser, pendulum, LAMBDA_QUICK, capfd)
 
 
-@pytest.mark.slow
+@pytest.mark.long  # about 80 s: 64 strings; CI runs it after the default suite
 def test_lambda_box_fuzz_whole_corpus(browser, pendulum, capfd):
     _lambda_fuzz(browser, pendulum, LAMBDA_CORPUS, capfd)
 
@@ -663,6 +663,7 @@ def _at_mode(traces: list[dict], land: dict, mode: int) -> float:
     return float(landscape_at(land, np.concatenate(pts)).mean())
 
 
+@pytest.mark.long  # about 12 s; CI runs it after the default suite
 def test_boeing_slice_follows_the_likely_mode_across_a_flip_on_fixed_axes(browser):
     """boeing747-2mode: the 4-D landscape is cut through the likely mode's mean visited error and says
     so; after Flip it cuts through the other mode, now the likely one (its errors sit on the silent side
@@ -729,6 +730,7 @@ def test_a_1d_scenario_draws_p_transmit_against_e_with_each_modes_errors(browser
         server.stop()
 
 
+@pytest.mark.long  # about 14 s: the printed command runs in a new process; CI runs it after the default suite
 def test_save_downloads_at_once_and_prints_a_command_that_runs_as_printed(browser, tmp_path):
     """Save run: the checkpoint arrives as a download (no link to click), and the message's command, run
     as printed from another folder, evaluates the run at its own settings; the HTML export downloads too."""

@@ -467,6 +467,7 @@ def test_refining_at_a_setting_fixes_a_threshold_the_networks_miss():
     assert J[1] < 0.995 * J[0], J
 
 
+@pytest.mark.long  # about 9 s: a whole refinement; CI runs it after the default suite
 def test_refining_reaches_the_closed_form_where_the_heads_start_in_the_wrong_basin():
     """pendulum-3mode at lambda 113, weights (0.555, 0.167, 0.277) (a held-out setting): the plain
     binding is 6% above offset + threshold fitted there. Refining reaches it: within 0.4% on 200 fresh
@@ -514,6 +515,7 @@ def test_refining_moves_only_the_threshold_where_the_networks_shaped_the_answer(
     assert J(tuned) < 1.006 * ref, (J(tuned), ref, tuned.meta["refined"])
 
 
+@pytest.mark.long  # about 11 s: a whole refinement on tracking; CI runs it after the default suite
 def test_refining_polishes_the_offsets_where_few_transmissions_leave_them_noisy():
     """tracking-4mode at lambda 624, weights (0.122, 0.160, 0.011, 0.706) (a setting of the first held-out
     set): few transmissions, so the search's 32 episodes per threshold leave the per-age offsets noisy,

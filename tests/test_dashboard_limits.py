@@ -60,6 +60,7 @@ def dash():
     server.stop()
 
 
+@pytest.mark.long  # about 20 s: two clients timed against each other; CI runs it after the default suite
 def test_one_client_cannot_delay_another_by_more_than_half_a_second(dash):
     """Issue 21: about 6,400 valid Frame updates a second delayed another tab's lambda change by 4 to
     26 s. Fails without the per-connection gate (mutant: ``ClientGate.offer`` delivering every

@@ -563,6 +563,7 @@ def _storm_round(dash, clients, rng, big) -> tuple[float, float]:
     return resident_mb() - rss0, cached_mb(dash) - cached0
 
 
+@pytest.mark.long  # about 30 s: five tabs and 200 changes; CI runs it after the default suite
 def test_five_tabs_two_hundred_changes_then_everything_works(dash):
     import random
     rng = random.Random(1)

@@ -146,6 +146,7 @@ def test_cut_last_line_is_ignored(tmp_path):
     assert [(r["name"], r["status"]) for r in got] == [("a", "finished"), ("b", "finished")]
 
 
+@pytest.mark.long  # about 16 s: Ray's cluster starts; CI runs it after the default suite
 def test_ray_backend_gives_the_same_runs(local_sweep, tmp_path):
     try:
         import ray

@@ -15,6 +15,7 @@ import json
 import os
 import queue
 import re
+import shutil
 import signal
 import subprocess
 import sys
@@ -43,11 +44,20 @@ def _run(cmd, cwd, timeout=300) -> str:
     return res.stdout
 
 
+BUILD_LEFTOVERS = ("*.egg-info", "build", "dist", "__pycache__", ".git", ".pytest_cache", ".hypothesis", "artifacts", "runs")
+"""What the copy of the checkout leaves out: what a build writes into the tree and what is not the source."""
+
+
 @pytest.fixture(scope="module")
 def wheel(tmp_path_factory) -> Path:
+    """The sdist built from a copy of this checkout (a build writes ``calm_viz.egg-info`` and a staging
+    folder into its tree: two workers building in the checkout at once deleted each other's files), and
+    the wheel from the sdist."""
+    src = tmp_path_factory.mktemp("src") / "calm_viz"
+    shutil.copytree(REPO, src, ignore=shutil.ignore_patterns(*BUILD_LEFTOVERS))
     out = tmp_path_factory.mktemp("dist")
     sdist = _run([sys.executable, "-c", f"from setuptools import build_meta; print(build_meta.build_sdist({str(out)!r}))"],
-                 cwd=REPO).strip().splitlines()[-1]
+                 cwd=src).strip().splitlines()[-1]
     _run([sys.executable, "-m", "pip", "wheel", "--no-build-isolation", "--no-deps", "--no-index", "-q", "-w", out,
           out / sdist], cwd=out)
     (found,) = out.glob("calm_viz-*.whl")

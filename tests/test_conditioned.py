@@ -192,11 +192,13 @@ def _plumbing_run(**kw):
 def test_a_conditioned_run_goes_through_every_stage_and_records_them(gate_rounds):
     """Every stage reports and records itself; the pair a run returns is the calibrated one, with the gate's
     fit after the calibration or without it (mutation: the best pair loaded again after the finishing
-    stages, which undid the calibration where no stage validated the calibrated pair)."""
+    stages, which undid the calibration where no stage validated the calibrated pair); it has cold twins
+    only where the gate fitted to them was kept (mutation: the twins kept whatever the gate's guard says)."""
     from dataclasses import replace
     s = load_scenario_file(SCALAR)
-    trainer = ConditionedTrainer(s, Box.full((2.0, 30.0), 2), replace(PLUMBING, gate_rounds=gate_rounds),
-                                 get_budget("tiny", **PLUMBING_CFG), seed=0)
+    trainer = ConditionedTrainer(s, Box.full((2.0, 30.0), 2),
+                                 replace(PLUMBING, gate_rounds=gate_rounds, twin_settings=2, twin_episodes=2, twin_steps=1,
+                                         twin_fit_steps=5), get_budget("tiny", **PLUMBING_CFG), seed=0)
     seen, tau = [], {}
 
     def callback(p):
@@ -225,6 +227,11 @@ def test_a_conditioned_run_goes_through_every_stage_and_records_them(gate_rounds
     assert seen.index("calibration") < seen.index("tables") < (seen.index("gate") if gate_rounds else len(seen))
     if not gate_rounds:  # the table refit validated the finished pair last
         assert meta["validation_score"] == (tables["score_after"] if tables["kept"] else tables["score_before"])
+    twins = meta["cold_twins"]  # after the table refit, kept with the gate fitted to them (none without that fit)
+    assert (twins["settings"], twins["episodes"], twins["steps"], twins["fit_steps"]) == (2, 2, 1, 5)
+    assert twins["kept"] == bool(gate_rounds and meta["gate_refit"]["kept"]) == bool(result.pair.twins)
+    assert twins["twins"] == ["mixture mean, cold", "mode 1 mean, cold", "mode 2 mean, cold"]
+    assert seen.index("tables") < seen.index("twins") < (seen.index("gate") if gate_rounds else len(seen))
     refit = meta["head_refit"]  # after CALM: one round of 2 settings, kept only if it validated better
     assert (refit["rounds"], refit["settings"], refit["episodes"]) == (1, 2, 2)
     assert refit["kept"] == (refit["score_after"] < refit["score_before"])

@@ -420,6 +420,9 @@ class Batch:
         self.pair, self.lam, self.weights = pair, lam.double(), weights.double()
         self.ctx, self.expert = pair.context(self.lam, self.weights, expert)
         self.tau_shift, self.tables, self.nets = tau_shift, tables, nets
+        # in inference mode (evaluation, refining, the finishing stages) the heads cannot move: each
+        # episode's threshold is computed once, not at every step (a third of a rollout's time)
+        self._quad = pair.quad(self.ctx, self.expert, tau_shift) if torch.is_inference_mode_enabled() else None
         self.scheduler = _BatchScheduler(self)
         self.estimator = _BatchEstimator(self)
 
@@ -428,7 +431,7 @@ class Batch:
         p = self.pair
         pick = (lambda v: v) if rows is None else (lambda v: None if v is None else v[rows])  # noqa: E731
         ctx = pick(self.ctx)
-        quad = p.quad(ctx, pick(self.expert), pick(self.tau_shift))
+        quad = p.quad(ctx, pick(self.expert), pick(self.tau_shift)) if self._quad is None else pick(self._quad)
         out = forward_linears(p.sched_net, torch.cat((e / p.e_scale, ctx), dim=-1)).squeeze(-1)
         if self.nets is not None:
             out = out * pick(self.nets)

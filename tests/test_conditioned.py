@@ -68,8 +68,10 @@ def test_simplex_lattice_respects_the_bounds():
                                           ("pendulum-2mode", "paper")])
 def test_a_bound_pair_is_exactly_the_batched_pair_at_its_setting(name, inputs):
     """Binding folds the setting into first-layer biases, the quad head and the age table: the ordinary
-    pair it returns decides and predicts as the batched conditioned networks do (mutation: fold the
-    context columns into the bias with the wrong sign: this fails)."""
+    pair it returns decides and predicts as the batched conditioned networks do, with gradients or in
+    inference mode, where the batch computes each episode's threshold once (mutations: fold the context
+    columns into the bias with the wrong sign, or cache the threshold of the first episode only: this
+    fails)."""
     s = get_scenario(name)
     box = Box.full((0.5, 50.0), s.noise.n_modes)
     pair = _perturbed(s, box, inputs)
@@ -84,6 +86,14 @@ def test_a_bound_pair_is_exactly_the_batched_pair_at_its_setting(name, inputs):
         assert torch.allclose(ref.prob, got.prob, atol=1e-5) and torch.equal(ref.delta, got.delta)
         assert torch.allclose(ref.xhat, got.xhat, atol=1e-4, rtol=1e-4)
         assert bound.meta["expert"] == pair.experts[int(batch.expert[0])]
+    draws = draw(s, 24, 60, seed=5)  # the three settings in one batch, 8 episodes each
+    with torch.no_grad():
+        slow = pair.batch(lam.repeat_interleave(8), w.repeat_interleave(8, dim=0))
+        ref = simulate(s, slow.scheduler, slow.estimator, draws)
+    with torch.inference_mode():  # where the batch computes each episode's threshold once
+        fast = pair.batch(lam.repeat_interleave(8), w.repeat_interleave(8, dim=0))
+        once = simulate(s, fast.scheduler, fast.estimator, draws)
+    assert torch.equal(once.prob, ref.prob) and torch.equal(once.xhat, ref.xhat)
 
 
 def test_the_linear_expert_is_exactly_threshold_plus_linear():

@@ -4,6 +4,9 @@
 
 (a) threshold scheduler + linear estimator; (b) 2x64 ReLU MLP scheduler and residual estimator.
 T = 500, N in {256, 1024, 4096}; the full record is kept. Prints the ratio (b)/(a) per N.
+(c) the shipped pendulum-3mode conditioned pair batched over N episodes (a setting per 8), with gradients
+off (``no_grad``: every step computes each episode's threshold from its setting) and in inference mode
+(the finishing stages, refining: each threshold computed once); prints the ratio inference / no_grad.
 """
 
 from __future__ import annotations
@@ -49,6 +52,24 @@ def main():
         a, b = rates.values()
         print(f"{n:>6} {'ratio b/a':<34} {b / a:>14.2f}")
     print(f"goal for (b) at N=1024: {GOAL_B_1024:,.0f} env-steps/s")
+    conditioned_rates()
+
+
+def conditioned_rates():
+    from calm_viz import pretrained
+    from calm_viz.rollout import make_generator
+    entry = pretrained.entry_named(pretrained.conditioned_name("pendulum-3mode"))
+    pair = pretrained.load_conditioned_entry(entry)
+    for n in (1024, 4096):
+        lam, w = pair.box.sample(n // 8, make_generator(0))
+        lam, w = lam.repeat_interleave(8), w.repeat_interleave(8, dim=0)
+        rates = {}
+        for mode, ctx in (("no_grad", torch.no_grad), ("inference", torch.inference_mode)):
+            with ctx():
+                batch = pair.batch(lam, w)
+                rates[mode] = steps_per_second(pair.scenario, batch.scheduler, batch.estimator, n)
+            print(f"{n:>6} {'c: conditioned, ' + mode:<34} {rates[mode]:>14,.0f}")
+        print(f"{n:>6} {'ratio inference/no_grad':<34} {rates['inference'] / rates['no_grad']:>14.2f}")
 
 
 if __name__ == "__main__":

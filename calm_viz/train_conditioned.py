@@ -967,7 +967,7 @@ class ConditionedTrainer:
         return {"settings": cc.twin_settings, "episodes": cc.twin_episodes, "steps": cc.twin_steps,
                 "fit_steps": cc.twin_fit_steps, "twins": [self.pair.choices[len(self.pair.experts) + j]
                                                           for j in range(len(self.pair.twins))],
-                "table_fit": losses["table_fit"]}
+                "table_fit": losses.get("table_fit")}
 
     def on_candidate(self, stage: str, pair: ConditionedPair) -> None:
         """Called with a guarded finishing stage's name (``tables``, ``gate``) and the changed pair before

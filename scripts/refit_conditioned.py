@@ -94,7 +94,7 @@ def refit_one(entry: dict, only: str | None = None, fields: dict | None = None, 
         parts.append(f"calibration step {calibration['step']:+.3f}")
     twins = records.get("cold_twins")
     if twins is not None:
-        parts.append(f"cold twins on {twins['settings']} settings (fit {twins['table_fit']:.4f}; "
+        parts.append(f"cold twins on {twins['settings']} settings (fit {twins['table_fit'] or 0:.4f}; "
                      f"{'kept' if twins['kept'] else 'not kept'})")
     for key, what in (("table_refit", "tables"), ("gate_refit", "gate")):
         r = records.get(key)

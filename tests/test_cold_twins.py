@@ -111,10 +111,10 @@ def test_cold_twins_mend_a_setting_where_the_table_head_sits_in_the_wrong_basin(
     The cold twins (48 settings polished from the experts' starting offsets, 3 steps of 32 episodes; the
     cold head fitted in 300 steps) and two rounds of the gate's fit to the plain bindings give a pair
     that picks a twin there, a setting neither stage saw, and is back near the shipped pair on fresh
-    episodes; the warm table head and the networks do not move. Fails if the cold head is not fitted
-    (mutation: ``twin_fit_steps`` ignored) or the twins are not polished (mutation: ``cold_tables``
-    without the least-squares step), or the gate is not fitted to the twins' plain bindings (mutation:
-    ``plain_costs`` over the experts only)."""
+    episodes; the warm table head and the networks do not move. Fails if the gate is not fitted to the
+    twins' plain bindings (mutation: ``plain_costs`` over the experts only). Here the mode means' starts
+    are near their fixed points, so the twins would mend it unpolished too: the polish and the cold
+    head's fit are checked by the next two tests."""
     cond = _shipped("pendulum-2mode")
     lam, w = 10.0, (0.6, 0.4)
     shipped = cond.at(lam, w)
@@ -164,3 +164,35 @@ def test_the_cold_polish_lowers_the_cost_of_the_closed_forms_start():
              for b in (cond.at(float(lam[i]), w[i].tolist(), expert=1, table=(start[i, 1] + mo).expand_as(tables[i, 0])),
                        cond.at(float(lam[i]), w[i].tolist(), expert=1, table=tables[i, 0] + mo))]
         assert J[1] < 0.9 * J[0], (float(lam[i]), J)
+
+
+def test_the_cold_head_learns_the_polished_offsets_of_the_stage(monkeypatch):
+    """After the twins' stage the cold head gives, at the stage's own settings, offsets far nearer the
+    polished ones it was fitted to than the experts' starting offsets are (share-weighted, scaled squared
+    error under 0.3 times the start's). Fails if the head is not fitted (mutation: ``twin_fit_steps``
+    ignored) or its targets are not polished (mutation: ``cold_tables`` without the least-squares step:
+    the targets are then the starts)."""
+    from calm_viz import train_conditioned
+    seen = {}
+    real = train_conditioned.cold_tables
+
+    def spy(pair, scenario, lam, w, *args, **kw):
+        seen.update(lam=lam, w=w, out=real(pair, scenario, lam, w, *args, **kw))
+        return seen["out"]
+    monkeypatch.setattr(train_conditioned, "cold_tables", spy)
+    cond = _shipped("pendulum-2mode")
+    cc = ConditionedConfig(val_settings=2, val_setting_episodes=8, twin_settings=32, twin_episodes=32, twin_steps=2,
+                           twin_fit_steps=600)
+    trainer = ConditionedTrainer(cond.scenario, cond.box, cc, get_budget("tiny", val_horizon=500), seed=0, init=cond)
+    record = trainer.add_twins(lambda *_: None)
+    assert record["settings"] == 32
+    pair, (ks, targets, share) = trainer.pair, seen["out"]
+    S, lam, w = len(pair.experts), seen["lam"], seen["w"]
+    with torch.no_grad():
+        ctx, _ = pair.context(lam, w)
+        got = pair.tables(ctx, w)[:, S:]                                                   # (B, K, A, n)
+        start = (pair.start_offsets(w) - pair.mean_offset(w)[..., None, :])[:, ks, None, :].expand_as(got)
+
+    def err(t):
+        return float(((((t - targets) / pair.e_scale) ** 2).mean(-1) * share).sum(-1).mean())
+    assert err(got) < 0.3 * err(start), (err(got), err(start))

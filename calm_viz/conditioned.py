@@ -189,7 +189,8 @@ class ConditionedPair(nn.Module):
 
     def __init__(self, scenario: Scenario, box: Box, experts: tuple[str, ...], hidden: int = 64, layers: int = 2,
                  head_hidden: int = 64, e_scale=None, x_scale=None, inputs: str = "auto",
-                 gate_hidden: int | None = None, gate_layers: int = 2, twins: tuple[int, ...] = ()):
+                 gate_hidden: int | None = None, gate_layers: int = 2, twins: tuple[int, ...] = (),
+                 twin_margin: float = 0.0):
         super().__init__()
         if box.modes != scenario.noise.n_modes:
             raise ValueError(f"box has {box.modes} modes, scenario {scenario.name!r} has {scenario.noise.n_modes}")
@@ -227,6 +228,8 @@ class ConditionedPair(nn.Module):
         self.register_buffer("refitted", torch.tensor([e != LINEAR_START for e in self.experts] + [True] * len(self.twins),
                                                       dtype=torch.float32), persistent=False)
         self.register_buffer("base", torch.tensor(list(range(S)) + list(self.twins), dtype=torch.long), persistent=False)
+        if self.twins:  # a twin is picked only where the gate rates it better than every expert by this (log J)
+            self.register_buffer("twin_margin", torch.tensor(float(twin_margin)), persistent=False)  # in the metadata
 
     # --------------------------------------------------------------------------- the setting's parts
     def context(self, lam, weights, expert: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
@@ -236,7 +239,10 @@ class ConditionedPair(nn.Module):
         phi = self.box.features(lam, weights)
         if expert is None:
             with torch.no_grad():
-                expert = forward_linears(self.gate, phi).argmin(-1)  # the lowest predicted cost
+                pred = forward_linears(self.gate, phi)
+                if self.twins:
+                    pred = pred + self.twin_margin * (self.base != torch.arange(len(self.choices)))
+                expert = pred.argmin(-1)  # the lowest predicted cost
         onehot = nn.functional.one_hot(self.base[expert], len(self.experts)).float()
         return torch.cat((phi, onehot), dim=-1), expert
 
@@ -293,7 +299,8 @@ class ConditionedPair(nn.Module):
         per expert; where the answer's offsets lie in another basin than the head's neighbouring outputs
         (the closed form's start), a least-squares polish from that start wins and the head cannot
         follow. The gate's new outputs are its expert's plus 1, so the twins are never picked until the
-        gate is fitted again."""
+        gate is fitted again; then only where the gate rates a twin better than every expert by
+        ``twin_margin`` (log J; 0 until set: ``ConditionedConfig.twin_margin``)."""
         twins = tuple(k for k in range(len(self.experts)) if self.experts[k] != LINEAR_START)
         out = self._resized(twins)
         with torch.no_grad():
@@ -315,9 +322,10 @@ class ConditionedPair(nn.Module):
         out = ConditionedPair(self.scenario, self.box, self.experts, self.hidden, self.layers, self.head_hidden,
                               self.e_scale, self.x_scale, self.inputs, self.gate_hidden, self.gate_layers, twins)
         last = f"gate.{len(self.gate) - 1}."  # the gate's last layer: resized by the caller
-        state = {k: v for k, v in self.state_dict().items() if not k.startswith(("cold_head.", last))}
+        own = ("cold_head.", "twin_margin", last)
+        state = {k: v for k, v in self.state_dict().items() if not k.startswith(own)}
         missing, unexpected = out.load_state_dict(state, strict=False)
-        assert not unexpected and all(k.startswith(("cold_head.", last)) for k in missing), (missing, unexpected)
+        assert not unexpected and all(k.startswith(own) for k in missing), (missing, unexpected)
         out.meta = dict(getattr(self, "meta", {}))
         out.train(self.training)
         return out
@@ -490,7 +498,7 @@ def save_conditioned(pair: ConditionedPair, path, *, overwrite: bool = True):
                         "estimator": {"hidden": pair.hidden, "layers": pair.layers, "inputs": pair.inputs},
                         "heads": {"hidden": pair.head_hidden, "gate_hidden": pair.gate_hidden,
                                   "gate_layers": pair.gate_layers}, "experts": list(pair.experts),
-                        **({"twins": list(pair.twins)} if pair.twins else {})},
+                        **({"twins": list(pair.twins), "twin_margin": float(pair.twin_margin)} if pair.twins else {})},
            "versions": versions(),
            **{k: v for k, v in getattr(pair, "meta", {}).items() if k not in RESERVED}}
     return write_checkpoint(tensors, doc, path, overwrite=overwrite)
@@ -508,6 +516,10 @@ def from_checkpoint(path, doc: dict, scenario: Scenario, tensors: dict) -> Condi
         if not (isinstance(twins, list) and all(isinstance(b, int) and not isinstance(b, bool) for b in twins)):
             raise ValueError("networks.twins must be a list of expert indices")
         gate["twins"] = tuple(twins)
+        margin = net.get("twin_margin", 0.0)
+        if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not 0.0 <= margin <= 1.0:
+            raise ValueError("networks.twin_margin must be a number in 0..1")
+        gate["twin_margin"] = float(margin)
 
         def build() -> ConditionedPair:
             return ConditionedPair(scenario, box, *sizes, inputs=net["estimator"]["inputs"], **gate)

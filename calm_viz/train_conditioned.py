@@ -950,6 +950,7 @@ class ConditionedTrainer:
         if cc.twin_settings <= 0:
             return None
         self.pair = self.pair.with_twins()
+        self.pair.twin_margin.fill_(cc.twin_margin)
         near = cc.twin_settings // 4
         lam, w = self.box.sample(cc.twin_settings - near, self.gen)
         face_lam, face_w = self.box.sample(near, self.gen, faces=True)
@@ -964,7 +965,7 @@ class ConditionedTrainer:
                                         progress=progress)
         mask, tables, share = cold_twin_targets(self.pair, ks, tables, share)
         losses = fit_tables(self.pair, lam, w, mask, tables, share, cc.twin_fit_steps, self.gen, head=self.pair.cold_head)
-        return {"settings": cc.twin_settings, "episodes": cc.twin_episodes, "steps": cc.twin_steps,
+        return {"settings": cc.twin_settings, "episodes": cc.twin_episodes, "steps": cc.twin_steps, "margin": cc.twin_margin,
                 "fit_steps": cc.twin_fit_steps, "twins": [self.pair.choices[len(self.pair.experts) + j]
                                                           for j in range(len(self.pair.twins))],
                 "table_fit": losses.get("table_fit")}

@@ -48,6 +48,12 @@ def test_twins_bind_as_before_until_the_gate_is_fitted_and_a_twin_binds_exactly_
             twins.without_twins().at(float(lam[i]), w[i].tolist())
         assert a.meta["expert"] == b.meta["expert"] == c.meta["expert"]
         assert torch.equal(a.estimator.age_offset, b.estimator.age_offset) and torch.equal(a.scheduler.quad, c.scheduler.quad)
+    with torch.no_grad():  # the gate made to rate one twin best by far everywhere: picked, unless the margin is more
+        twins.gate.linears[-1].bias[S + 1] -= 10.0
+    assert all(twins.at(float(a), b.tolist()).meta["expert"] == twins.choices[S + 1] for a, b in zip(lam, w))
+    twins.twin_margin.fill_(20.0)
+    assert [twins.at(float(a), b.tolist()).meta["expert"] for a, b in zip(lam, w)] == \
+        [pair.at(float(a), b.tolist()).meta["expert"] for a, b in zip(lam, w)]
     lam_i, w_i = lam[0], w[0]
     for k in range(S, len(twins.choices)):
         bound = twins.at(float(lam_i), w_i.tolist(), expert=k)
@@ -64,12 +70,14 @@ def test_twins_bind_as_before_until_the_gate_is_fitted_and_a_twin_binds_exactly_
 
 
 def test_a_pair_with_twins_round_trips_and_a_checkpoint_naming_bad_twins_is_refused(tmp_path):
-    """The twins are saved with the pair (``networks.twins``) and bound the same after loading; a record
-    naming the linear expert, or an expert that does not exist, as a twin is a CheckpointError."""
+    """The twins are saved with the pair (``networks.twins``, ``networks.twin_margin``) and bound the same
+    after loading; a record naming the linear expert, or an expert that does not exist, as a twin, or a
+    margin that is not a number in 0..1, is a CheckpointError."""
     _, twins = _perturbed_twins()
+    twins.twin_margin.fill_(0.25)
     path = save_conditioned(twins, tmp_path / "t.safetensors")
     loaded = load_conditioned(path)
-    assert loaded.choices == twins.choices
+    assert loaded.choices == twins.choices and float(loaded.twin_margin) == 0.25
     k = len(twins.choices) - 1
     a, b = twins.at(7.0, [0.5, 0.3, 0.2], expert=k), loaded.at(7.0, [0.5, 0.3, 0.2], expert=k)
     e, aoi = torch.randn(40, 2) * 3, torch.randint(0, 30, (40,))
@@ -81,10 +89,11 @@ def test_a_pair_with_twins_round_trips_and_a_checkpoint_naming_bad_twins_is_refu
     with safe_open(str(path), "pt") as f:
         doc, tensors = json.loads(f.metadata()["calm_viz"]), {n: f.get_tensor(n) for n in f.keys()}
     doc.pop("checksum")
-    for bad in ([0, 1, 2, 3], [1, 2, 3, 9], ["1"], 3):
-        doc["networks"]["twins"] = bad
-        write_checkpoint(tensors, doc, tmp_path / "bad.safetensors")  # signed again: only the record is bad
-        with pytest.raises(CheckpointError, match="invalid conditioned record.*twins"):
+    for field, bad in (("twins", [0, 1, 2, 3]), ("twins", [1, 2, 3, 9]), ("twins", ["1"]), ("twins", 3),
+                       ("twin_margin", -0.1), ("twin_margin", "0.1"), ("twin_margin", True)):
+        edited = {**doc, "networks": {**doc["networks"], field: bad}}
+        write_checkpoint(tensors, edited, tmp_path / "bad.safetensors")  # signed again: only the record is bad
+        with pytest.raises(CheckpointError, match="invalid conditioned record.*twin"):
             load_conditioned(tmp_path / "bad.safetensors")
 
 

@@ -16,6 +16,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import copy
 import math
 import threading
@@ -309,6 +310,15 @@ def plain_costs(pair: ConditionedPair, scenario: Scenario, lam: torch.Tensor, we
     return torch.log(J).float()
 
 
+@contextlib.contextmanager
+def seeded_from(generator: torch.Generator):
+    """Modules initialised inside draw from torch's global generator seeded from ``generator`` (and the
+    global state is restored after): a fresh head is the same for the same run seed."""
+    with torch.random.fork_rng(devices=[]):
+        torch.manual_seed(int(torch.randint(2 ** 31 - 1, (1,), generator=generator)))
+        yield
+
+
 def fit_gate(box: Box, lam: torch.Tensor, weights: torch.Tensor, log_J: torch.Tensor, hidden: int, layers: int,
              steps: int, generator: torch.Generator, batch: int = 256, lr: float = 3e-3) -> nn.Sequential:
     """A fresh gate (``hidden`` x ``layers``) fitted to each expert's log J (R, S) at R settings (the
@@ -316,7 +326,8 @@ def fit_gate(box: Box, lam: torch.Tensor, weights: torch.Tensor, log_J: torch.Te
     phi = box.features(lam, weights)
     rel_J = log_J - log_J.mean(1, keepdim=True)
     relevance = torch.exp(-(torch.exp(log_J - log_J.min(1, keepdim=True).values) - 1) / RELEVANCE)
-    gate = mlp(phi.shape[-1], log_J.shape[1], hidden, layers)
+    with seeded_from(generator):
+        gate = mlp(phi.shape[-1], log_J.shape[1], hidden, layers)
     opt = torch.optim.Adam(gate.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
     for _ in range(steps):
@@ -949,7 +960,8 @@ class ConditionedTrainer:
         cc = self.cconfig
         if cc.twin_settings <= 0:
             return None
-        self.pair = self.pair.with_twins()
+        with seeded_from(self.gen):  # the cold head's first layers: the run's seed, not the process's
+            self.pair = self.pair.with_twins()
         self.pair.twin_margin.fill_(cc.twin_margin)
         near = cc.twin_settings // 4
         lam, w = self.box.sample(cc.twin_settings - near, self.gen)

@@ -205,3 +205,18 @@ def test_the_cold_head_learns_the_polished_offsets_of_the_stage(monkeypatch):
     def err(t):
         return float(((((t - targets) / pair.e_scale) ** 2).mean(-1) * share).sum(-1).mean())
     assert err(got) < 0.3 * err(start), (err(got), err(start))
+
+
+def test_the_fresh_heads_of_the_finishing_stages_follow_the_run_seed_not_the_process():
+    """A fresh gate (the gate's fit) and the cold head's first layers are initialised from the run's
+    generator, so a refit of the same pair with the same seed gives the same pair whatever torch's global
+    generator holds (mutation: ``fit_gate`` without ``seeded_from``: this fails)."""
+    from calm_viz.train_conditioned import fit_gate
+    box = Box.full((1.0, 10.0), 2)
+    lam, w = box.sample(20, make_generator(0))
+    log_J = torch.randn(20, 4, generator=make_generator(1))
+    gates = []
+    for noise in (1, 2):
+        torch.manual_seed(noise)
+        gates.append(fit_gate(box, lam, w, log_J, 8, 1, 5, make_generator(3)))
+    assert all(torch.equal(a, b) for a, b in zip(gates[0].parameters(), gates[1].parameters()))

@@ -48,6 +48,9 @@ from .scenarios import Scenario
 
 BOX_LAM_MIN = 1e-3
 """The smallest lambda a box may start at (log lambda is an input)."""
+THRESHOLDS_ONCE = True
+"""In inference mode a :class:`Batch` computes each episode's threshold once, not at every step
+(``benchmarks/refine.py`` times both)."""
 AROUND = 10.0
 """A scenario's default box spans its lambda / AROUND .. its lambda x AROUND."""
 
@@ -189,8 +192,7 @@ class ConditionedPair(nn.Module):
 
     def __init__(self, scenario: Scenario, box: Box, experts: tuple[str, ...], hidden: int = 64, layers: int = 2,
                  head_hidden: int = 64, e_scale=None, x_scale=None, inputs: str = "auto",
-                 gate_hidden: int | None = None, gate_layers: int = 2, twins: tuple[int, ...] = (),
-                 twin_margin: float = 0.0):
+                 gate_hidden: int | None = None, gate_layers: int = 2):
         super().__init__()
         if box.modes != scenario.noise.n_modes:
             raise ValueError(f"box has {box.modes} modes, scenario {scenario.name!r} has {scenario.noise.n_modes}")
@@ -200,19 +202,11 @@ class ConditionedPair(nn.Module):
         self.gate_hidden, self.gate_layers = gate_hidden or head_hidden, gate_layers
         self.inputs = resolve_inputs(inputs, scenario.system)
         S = len(self.experts)
-        self.twins = tuple(int(b) for b in twins)
-        if any(not 0 <= b < S or self.experts[b] == LINEAR_START for b in self.twins) or len(set(self.twins)) < len(self.twins):
-            raise ValueError(f"twins must name distinct refitted experts (0..{S - 1}, not the linear one), got {self.twins}")
-        self.choices = self.experts + tuple(f"{self.experts[b]}, cold" for b in self.twins)
         self.n_phi = 1 + box.modes
         self.n_ctx = self.n_phi + S
-        self.gate = mlp(self.n_phi, len(self.choices), self.gate_hidden, gate_layers)
+        self.gate = mlp(self.n_phi, S, self.gate_hidden, gate_layers)
         self.quad_head = mlp(self.n_phi, 2 * S, head_hidden, 2)
         self.table_head = mlp(self.n_phi + AOI_ONEHOT + 1, S * n, head_hidden, 3)
-        if self.twins:  # the cold twins' tables: their own head, starting at the expert's starting offset
-            self.cold_head = mlp(self.n_phi + AOI_ONEHOT + 1, len(self.twins) * n, head_hidden, 3)
-            nn.init.zeros_(self.cold_head.linears[-1].weight)
-            nn.init.zeros_(self.cold_head.linears[-1].bias)
         self.sched_net = mlp(n + self.n_ctx, 1, hidden, layers)
         n_x = 0 if self.inputs == "age" else n
         self.est_net = mlp(n_x + AOI_ONEHOT + 1 + self.n_ctx, n, hidden, layers)
@@ -225,33 +219,25 @@ class ConditionedPair(nn.Module):
         self.register_buffer("aoi_basis", aoi_basis(), persistent=False)
         self.register_buffer("gain", scenario.system.noise_gain.double() @ scenario.noise.means.T.double(),
                              persistent=False)  # (n, M): G mu_m per mode
-        self.register_buffer("refitted", torch.tensor([e != LINEAR_START for e in self.experts] + [True] * len(self.twins),
-                                                      dtype=torch.float32), persistent=False)
-        self.register_buffer("base", torch.tensor(list(range(S)) + list(self.twins), dtype=torch.long), persistent=False)
-        if self.twins:  # a twin is picked only where the gate rates it better than every expert by this (log J)
-            self.register_buffer("twin_margin", torch.tensor(float(twin_margin)), persistent=False)  # in the metadata
+        self.register_buffer("refitted", torch.tensor([e != LINEAR_START for e in self.experts], dtype=torch.float32),
+                             persistent=False)
 
     # --------------------------------------------------------------------------- the setting's parts
     def context(self, lam, weights, expert: torch.Tensor | None = None) -> tuple[torch.Tensor, torch.Tensor]:
-        """(phi with the expert one-hot (..., n_ctx), choice index (...,)) for settings; the gate
-        picks the choice (an expert or a cold twin, :attr:`choices`) unless ``expert`` is given. A cold
-        twin's networks read its expert's one-hot."""
+        """(phi with the expert one-hot (..., n_ctx), expert index (...,)) for settings; the gate
+        picks the expert unless ``expert`` is given."""
         phi = self.box.features(lam, weights)
         if expert is None:
             with torch.no_grad():
-                pred = forward_linears(self.gate, phi)
-                if self.twins:
-                    pred = pred + self.twin_margin * (self.base != torch.arange(len(self.choices)))
-                expert = pred.argmin(-1)  # the lowest predicted cost
-        onehot = nn.functional.one_hot(self.base[expert], len(self.experts)).float()
+                expert = forward_linears(self.gate, phi).argmin(-1)  # the lowest predicted cost
+        onehot = nn.functional.one_hot(expert, len(self.experts)).float()
         return torch.cat((phi, onehot), dim=-1), expert
 
     def quad(self, ctx: torch.Tensor, expert: torch.Tensor, tau_shift: torch.Tensor | None = None) -> torch.Tensor:
-        """(..., 2): the scheduler's (a, b) for each setting's choice (a = SHARPNESS / tau; a cold twin
-        has its expert's threshold), with log tau moved by ``tau_shift`` where given."""
+        """(..., 2): the scheduler's (a, b) for each setting's expert (a = SHARPNESS / tau), with log tau
+        moved by ``tau_shift`` where given."""
         out = forward_linears(self.quad_head, ctx[..., :self.n_phi]).reshape(*ctx.shape[:-1], -1, 2)
-        base = self.base[expert]
-        out = out.gather(-2, base[..., None, None].expand(*base.shape, 1, 2)).squeeze(-2)
+        out = out.gather(-2, expert[..., None, None].expand(*expert.shape, 1, 2)).squeeze(-2)
         log_tau = out[..., 0] if tau_shift is None else out[..., 0] + tau_shift
         a = THRESHOLD_SHARPNESS * torch.exp(-log_tau)
         return torch.stack((a, out[..., 1] - THRESHOLD_SHARPNESS), dim=-1)
@@ -261,19 +247,16 @@ class ConditionedPair(nn.Module):
         return forward_linears(self.quad_head, ctx[..., :self.n_phi]).reshape(*ctx.shape[:-1], -1, 2)[..., 0]
 
     def tables(self, ctx: torch.Tensor, weights) -> torch.Tensor:
-        """(..., C, AOI_CAP + 1, n): every choice's per-age offset beyond the linear estimator's
+        """(..., S, AOI_CAP + 1, n): every expert's per-age offset beyond the linear estimator's
         ``G E_c[w]``: its start's offset (the mixture mean, or ``G mu_m`` for "mode m") minus
-        ``G E_c[w]``, plus its head's correction (the table head's for the experts, zero-mean at
-        initialisation; the cold head's for the cold twins, zero at initialisation)."""
+        ``G E_c[w]``, plus the table head's correction (zero-mean at initialisation)."""
         phi = ctx[..., :self.n_phi]
         lead = phi.shape[:-1]
         A = AOI_CAP + 1
         inp = torch.cat((phi[..., None, :].expand(*lead, A, self.n_phi), self.aoi_basis.expand(*lead, A, -1)), dim=-1)
-        heads = [self.table_head] + ([self.cold_head] if self.twins else [])
-        out = torch.cat([forward_linears(h, inp).reshape(*lead, A, -1, self.dim) for h in heads], dim=-2).movedim(-2, -3)
+        out = forward_linears(self.table_head, inp).reshape(*lead, A, len(self.experts), self.dim).movedim(-2, -3)
         out = out * self.refitted[:, None, None]  # the linear expert keeps G E_c[w]: threshold + linear
-        start = self.start_offsets(weights).index_select(-2, self.base)
-        return out + (start - self.mean_offset(weights)[..., None, :])[..., None, :]
+        return out + (self.start_offsets(weights) - self.mean_offset(weights)[..., None, :])[..., None, :]
 
     def start_offsets(self, weights) -> torch.Tensor:
         """(..., S, n): each expert's starting offset, as in :func:`calm_viz.baselines.start_offsets`."""
@@ -282,7 +265,7 @@ class ConditionedPair(nn.Module):
         return torch.cat((mean[..., None, :], mean[..., None, :], modes), dim=-2)
 
     def table(self, ctx: torch.Tensor, expert: torch.Tensor, weights) -> torch.Tensor:
-        """(..., AOI_CAP + 1, n): the chosen expert's (or cold twin's) table per setting."""
+        """(..., AOI_CAP + 1, n): the chosen expert's table per setting."""
         t = self.tables(ctx, weights)
         idx = expert[..., None, None, None].expand(*expert.shape, 1, *t.shape[-2:])
         return t.gather(-3, idx).squeeze(-3)
@@ -290,45 +273,6 @@ class ConditionedPair(nn.Module):
     def mean_offset(self, weights) -> torch.Tensor:
         """G E_c[w] per setting: (..., n)."""
         return (torch.as_tensor(weights, dtype=torch.float64) @ self.gain.T).float()
-
-    # ---------------------------------------------------------------------------------- cold twins
-    def with_twins(self) -> "ConditionedPair":
-        """This pair with a **cold twin** beside every refitted expert: the expert's threshold and
-        networks, with tables of their own (:attr:`cold_head`, at the expert's starting offset until
-        fitted: :func:`calm_viz.train_conditioned.cold_tables`). The table head is one smooth regression
-        per expert; where the answer's offsets lie in another basin than the head's neighbouring outputs
-        (the closed form's start), a least-squares polish from that start wins and the head cannot
-        follow. The gate's new outputs are its expert's plus 1, so the twins are never picked until the
-        gate is fitted again; then only where the gate rates a twin better than every expert by
-        ``twin_margin`` (log J; 0 until set: ``ConditionedConfig.twin_margin``)."""
-        twins = tuple(k for k in range(len(self.experts)) if self.experts[k] != LINEAR_START)
-        out = self._resized(twins)
-        with torch.no_grad():
-            last, new = self.gate.linears[-1], out.gate.linears[-1]
-            new.weight.copy_(last.weight[out.base])
-            new.bias.copy_(last.bias[out.base] + (out.base != torch.arange(len(out.choices))).float())
-        return out
-
-    def without_twins(self) -> "ConditionedPair":
-        """This pair without its cold twins (the gate's outputs for the experts kept as they are)."""
-        out = self._resized(())
-        with torch.no_grad():
-            S = len(self.experts)
-            out.gate.linears[-1].weight.copy_(self.gate.linears[-1].weight[:S])
-            out.gate.linears[-1].bias.copy_(self.gate.linears[-1].bias[:S])
-        return out
-
-    def _resized(self, twins: tuple[int, ...]) -> "ConditionedPair":
-        out = ConditionedPair(self.scenario, self.box, self.experts, self.hidden, self.layers, self.head_hidden,
-                              self.e_scale, self.x_scale, self.inputs, self.gate_hidden, self.gate_layers, twins)
-        last = f"gate.{len(self.gate) - 1}."  # the gate's last layer: resized by the caller
-        own = ("cold_head.", "twin_margin", last)
-        state = {k: v for k, v in self.state_dict().items() if not k.startswith(own)}
-        missing, unexpected = out.load_state_dict(state, strict=False)
-        assert not unexpected and all(k.startswith(own) for k in missing), (missing, unexpected)
-        out.meta = dict(getattr(self, "meta", {}))
-        out.train(self.training)
-        return out
 
     # ------------------------------------------------------------------------------------- binding
     def scenario_at(self, lam: float, weights) -> Scenario:
@@ -366,7 +310,7 @@ class ConditionedPair(nn.Module):
         est.eval()
         own = {k: v for k, v in getattr(self, "meta", {}).items() if k != "history"}
         meta = {**own, "source": own.get("source", "conditioned"), "kind": "conditioned", "box": self.box.to_dict(),
-                "setting": {"lam": scenario.lam, "weights": w.tolist()}, "expert": self.choices[int(expert)]}
+                "setting": {"lam": scenario.lam, "weights": w.tolist()}, "expert": self.experts[int(expert)]}
         return Pair(sched, est, scenario, meta)
 
     def at_scenario(self, scenario: Scenario, where: str = "conditioned pair") -> Pair:
@@ -430,7 +374,8 @@ class Batch:
         self.tau_shift, self.tables, self.nets = tau_shift, tables, nets
         # in inference mode (evaluation, refining, the finishing stages) the heads cannot move: each
         # episode's threshold is computed once, not at every step (a third of a rollout's time)
-        self._quad = pair.quad(self.ctx, self.expert, tau_shift) if torch.is_inference_mode_enabled() else None
+        once = THRESHOLDS_ONCE and torch.is_inference_mode_enabled()
+        self._quad = pair.quad(self.ctx, self.expert, tau_shift) if once else None
         self.scheduler = _BatchScheduler(self)
         self.estimator = _BatchEstimator(self)
 
@@ -497,8 +442,7 @@ def save_conditioned(pair: ConditionedPair, path, *, overwrite: bool = True):
            "networks": {"dim": pair.dim, "scheduler": {"hidden": pair.hidden, "layers": pair.layers},
                         "estimator": {"hidden": pair.hidden, "layers": pair.layers, "inputs": pair.inputs},
                         "heads": {"hidden": pair.head_hidden, "gate_hidden": pair.gate_hidden,
-                                  "gate_layers": pair.gate_layers}, "experts": list(pair.experts),
-                        **({"twins": list(pair.twins), "twin_margin": float(pair.twin_margin)} if pair.twins else {})},
+                                  "gate_layers": pair.gate_layers}, "experts": list(pair.experts)},
            "versions": versions(),
            **{k: v for k, v in getattr(pair, "meta", {}).items() if k not in RESERVED}}
     return write_checkpoint(tensors, doc, path, overwrite=overwrite)
@@ -512,14 +456,6 @@ def from_checkpoint(path, doc: dict, scenario: Scenario, tensors: dict) -> Condi
         heads = net["heads"]
         sizes = (tuple(net["experts"]), net["scheduler"]["hidden"], net["scheduler"]["layers"], heads["hidden"])
         gate = {"gate_hidden": heads.get("gate_hidden", heads["hidden"]), "gate_layers": heads.get("gate_layers", 2)}
-        twins = net.get("twins", [])  # absent before the cold twins
-        if not (isinstance(twins, list) and all(isinstance(b, int) and not isinstance(b, bool) for b in twins)):
-            raise ValueError("networks.twins must be a list of expert indices")
-        gate["twins"] = tuple(twins)
-        margin = net.get("twin_margin", 0.0)
-        if isinstance(margin, bool) or not isinstance(margin, (int, float)) or not 0.0 <= margin <= 1.0:
-            raise ValueError("networks.twin_margin must be a number in 0..1")
-        gate["twin_margin"] = float(margin)
 
         def build() -> ConditionedPair:
             return ConditionedPair(scenario, box, *sizes, inputs=net["estimator"]["inputs"], **gate)

@@ -295,16 +295,6 @@ class ConditionedConfig:
                                "offsets to become a target.")
     table_seed: int = knob(0, SEED, "0: the table refit draws its settings from the run's generator; otherwise from "
                                     "its own, seeded with this (a further refit of a finished pair, on fresh settings).")
-    twin_settings: int = knob(0, Bound(int, 0, 65_536),
-                              "Settings of the cold twins before the gate's fit (every refitted expert's offsets "
-                              "polished from its starting offset there, a head of their own fitted to them, "
-                              "kept with the gate fitted to them); 0: none.")
-    twin_episodes: int = knob(256, EPISODES, "Episodes per setting of each least-squares step of the cold twins.")
-    twin_steps: int = knob(3, Bound(int, 1, 64), "Least-squares steps at each setting of the cold twins.")
-    twin_fit_steps: int = knob(2000, ITERATIONS, "Gradient steps of the cold head's fit to the polished offsets.")
-    twin_margin: float = knob(0.0, Bound(float, 0.0, 1.0),
-                              "A cold twin is picked only where the gate rates it better than every expert by this "
-                              "(log J).")
     head_hidden: int = knob(64, HIDDEN, "Width of the quad and table heads.")
     gate_hidden: int = knob(128, HIDDEN, "Width of the gate (each expert's predicted log J at the setting).")
     gate_layers: int = knob(3, LAYERS, "Hidden layers of the gate.")

@@ -72,10 +72,10 @@ THIRTEENTH_HELDOUT_SEED = 20_261_228
 expert's cold and warm polished offsets (after the twelfth set's misses had been looked at) and before
 any of its settings was looked at."""
 FOURTEENTH_HELDOUT_SEED = 20_261_229
-"""Seed of a fourteenth held-out set, fixed before the cold twins of the shipped pendulum-3mode and tracking
-pairs were fitted (after the twelfth and thirteenth sets' misses had been looked at: there a polish from
-each expert's starting offset reached 1.01 where the plain binding did not) and before any of its settings
-was looked at."""
+"""Seed of a fourteenth held-out set, fixed before cold twins were tried on the shipped pendulum-3mode and
+tracking pairs (after the twelfth and thirteenth sets' misses had been looked at; not kept:
+docs/conditioned.md, "Cold twins") and before any of its settings was looked at. No shipped pair changed
+after it was fixed."""
 HELDOUT_SEEDS = {"first": HELDOUT_SEED, "second": SECOND_HELDOUT_SEED, "third": THIRD_HELDOUT_SEED,
                  "fourth": FOURTH_HELDOUT_SEED, "fifth": FIFTH_HELDOUT_SEED, "sixth": SIXTH_HELDOUT_SEED,
                  "seventh": SEVENTH_HELDOUT_SEED, "eighth": EIGHTH_HELDOUT_SEED,

@@ -67,18 +67,16 @@ TRACKING_LAMS = (5.0, 10.0, 15.0, 30.0, 40.0, 70.0, 150.0, 300.0)
 """lambda grid of the tracking mixture (15, 30, 40 and 70 are the paper's presets)."""
 CONDITIONED = {
     "pendulum-2mode": {"lam": (0.5, 450.0)},
-    "pendulum-3mode": {"lam": (0.5, 450.0), "overrides": {"anchor_steps": 8, "twin_settings": 600}},
+    "pendulum-3mode": {"lam": (0.5, 450.0), "overrides": {"anchor_steps": 8}},
     "vdp-2mode": {"lam": (0.05, 10.0), "weight_lo": (0.15, 0.25), "weight_hi": (0.75, 0.85)},
     "boeing747-2mode": {"lam": (0.5, 450.0)},
-    "tracking-4mode-lam15": {"lam": (1.0, 700.0), "overrides": {"anchor_steps": 5, "twin_settings": 400}},
+    "tracking-4mode-lam15": {"lam": (1.0, 700.0), "overrides": {"anchor_steps": 5}},
 }
 """The box of each shipped conditioned pair (one per preset system and mixture): lambda over the
 dashboard slider's useful part (0.1 to 10 x the preset's, 0.5 to 450 where the slider starts at 0),
 the weights over the whole simplex except where Van der Pol's state diverges whatever the scheduler
 (w1 < 0.15 or > 0.75: divergent episodes within 500 steps at w1 = 0.12 and 0.8); ``overrides`` of
-:class:`calm_viz.train_conditioned.ConditionedConfig` (coarser anchor lattices for more modes; cold twins,
-``twin_settings``, where the plain binding missed 1.01 x offset + threshold at held-out settings and a
-polish from the closed form's start reached it: docs/conditioned.md, "Cold twins"). The
+:class:`calm_viz.train_conditioned.ConditionedConfig` (coarser anchor lattices for more modes). The
 CALM stage runs CONDITIONED_TRAIN on the ``fast`` budget."""
 
 

@@ -111,7 +111,7 @@ def _candidates(pair: ConditionedPair, lam: torch.Tensor, w: torch.Tensor, probe
     """(the threshold candidate, the warm and cold ones), each with ``probes`` copies of its table."""
     with torch.no_grad():
         ctx, gate = pair.context(lam, w)
-        warm = pair.tables(ctx, w)[0]                                              # (C, A, n)
+        warm = pair.tables(ctx, w)[0]                                              # (S, A, n)
         cold = (pair.start_offsets(w) - pair.mean_offset(w)[..., None, :])[0]       # (S, n)
     copies = lambda t: t.expand(probes, *warm.shape[1:]).clone()  # noqa: E731
     out = [_Candidate(k, "warm", copies(warm[k])) for k in range(len(pair.experts))]
@@ -234,7 +234,7 @@ def refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = RE
         c = chosen[i - 1]
         best = pair.at(lam, w, name=name, expert=c.expert, tau_shift=at[i - 1],
                        table=c.tables[0] + pair.mean_offset(w_t)[0], nets=c.nets)
-    describe = [{"expert": pair.choices[c.expert], "start": c.start, "tau_shift": v, "nets": c.nets, "J_select": j}
+    describe = [{"expert": pair.experts[c.expert], "start": c.start, "tau_shift": v, "nets": c.nets, "J_select": j}
                 for c, v, j in zip(alive, at, J[1:])]
     best.meta["refined"] = {"kept": "plain" if i == 0 else "refined", "J_plain": J[0], "J_refined": min(J[1:]),
                             "candidates": describe, "episodes": episodes, "rounds": rounds,

@@ -296,10 +296,10 @@ def _gate_loss(pred: torch.Tensor, rel_J: torch.Tensor, relevance: torch.Tensor)
 
 def plain_costs(pair: ConditionedPair, scenario: Scenario, lam: torch.Tensor, weights: torch.Tensor, episodes: int,
                 generator: torch.Generator) -> torch.Tensor:
-    """(B, C) log J of each choice's plain binding (the pair bound at the setting with that expert or cold
-    twin: its heads' threshold and offsets, the networks on; what :meth:`ConditionedPair.at` gives where
-    the gate picks it) at B settings, on common episodes within a setting (500 steps)."""
-    B, S, E = len(lam), len(pair.choices), episodes
+    """(B, S) log J of each expert's plain binding (the pair bound at the setting with that expert: its
+    heads' threshold and offsets, the networks on; what :meth:`ConditionedPair.at` gives where the gate
+    picks it) at B settings, on common episodes within a setting (500 steps)."""
+    B, S, E = len(lam), len(pair.experts), episodes
     draws = draw_settings(scenario, weights, E, EVAL_HORIZON, generator, repeat=S)
     block_lam = lam.repeat_interleave(S)
     ep = lambda v: v.repeat_interleave(E, dim=0)  # noqa: E731
@@ -382,104 +382,69 @@ def polished_tables(pair: ConditionedPair, scenario: Scenario, lam: torch.Tensor
     return expert, tables, share
 
 
-def cold_tables(pair: ConditionedPair, scenario: Scenario, lam: torch.Tensor, weights: torch.Tensor,
-                episodes: int, steps: int, generator: torch.Generator, chunk: int = 4,
-                progress: Callable[[int, int], None] | None = None) -> tuple[list[int], torch.Tensor, torch.Tensor]:
-    """Every refitted expert's offsets polished from its starting offset at every age (*cold*: the
-    closed form's start) at each setting, at the heads' threshold with the networks on: ``steps``
-    least-squares steps (:func:`calm_viz.baselines.refit`) on ``episodes`` fresh episodes a step,
-    ``chunk`` settings to a rollout. The steps land in the basin of their start: at some settings that
-    is a better one than the table head's (pendulum-3mode at lambda 121: polished from the head 1.061 x
-    offset + threshold, from the cold start 1.006). Returns (the experts ks, tables (B, K, AOI_CAP + 1,
-    n) beyond ``G E_c[w]``, share (B, K, AOI_CAP + 1) of the silent predictions at each age in the last
-    step)."""
-    S, B = len(pair.experts), len(lam)
-    ks = [k for k in range(S) if pair.refitted[k] > 0.5]
-    K, E, A, n = len(ks), episodes, AOI_CAP + 1, pair.dim
-    with torch.no_grad():
-        cold = (pair.start_offsets(weights) - pair.mean_offset(weights)[..., None, :])[:, ks]   # (B, K, n)
-    tables, share = cold[:, :, None, :].expand(B, K, A, n).clone(), torch.zeros(B, K, A)
-    ep = lambda v: v.repeat_interleave(E, dim=0)  # noqa: E731
-    for start in range(0, B, chunk):
-        sl = slice(start, start + chunk)
-        b = len(lam[sl])
-        block_lam = lam[sl].repeat_interleave(K)
-        for _ in range(steps):
-            draws = draw_settings(scenario, weights[sl], E, EVAL_HORIZON, generator, repeat=K)
-            run = tables[sl].reshape(b * K, A, n)
-            with torch.inference_mode():
-                batch = Batch(pair, ep(block_lam), ep(weights[sl].repeat_interleave(K, dim=0)),
-                              ep(torch.tensor(ks).repeat(b)), tables=ep(run))
-                record = simulate(scenario, batch.scheduler, batch.estimator, draws)
-                tables[sl] = refit(scenario.system, record, run.clone(), b * K, from_prior=True).reshape(b, K, A, n).float()
-        visits = silent_visits(record, b * K).reshape(b, K, A)
-        share[sl] = (visits / visits.sum(-1, keepdim=True).clamp(min=1.0)).float()
-        del record
-        if progress is not None:
-            progress(min(start + chunk, B), B)
-    return ks, tables, share
-
-
 def cold_repair_tables(pair: ConditionedPair, scenario: Scenario, lam: torch.Tensor, weights: torch.Tensor,
                        episodes: int, steps: int, generator: torch.Generator, margin: float, chunk: int = 2,
                        progress: Callable[[int, int], None] | None = None,
                        ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """Targets only where the table head is clearly wrong: every refitted expert's :func:`cold_tables`;
-    where their J is below ``1 - margin`` times the J of the head's own offsets, both measured
+    """Targets only where the table head is clearly wrong: at each setting every refitted expert's
+    offsets are polished from its starting offset at every age (*cold*: the closed form's start), at
+    the heads' threshold with the networks on, ``steps`` least-squares steps on ``episodes`` episodes
+    a step; where their J is below ``1 - margin`` times the J of the head's own offsets, both measured
     afterwards on common episodes (``episodes`` more), they are that expert's target there; elsewhere
-    the expert has none (the fit holds the head). Why: where the head is right its offsets, shaped by
-    CALM's rollouts, beat the least-squares fixed point. Returns (mask (B, C): which choices have a
-    target, tables (B, C, AOI_CAP + 1, n) beyond ``G E_c[w]``, share (B, C, AOI_CAP + 1) of the silent
-    predictions at each age in the comparison)."""
-    C, B, E = len(pair.choices), len(lam), episodes
+    the expert has none (the fit holds the head). Why: the steps
+    land in the basin of their start, and at some settings the head's offsets sit in a worse one than
+    the closed form's (pendulum-3mode at lambda 121: polished from the head 1.061 x offset + threshold,
+    from the cold start 1.006), while where the head is right its offsets, shaped by CALM's rollouts,
+    beat the least-squares fixed point. ``chunk`` settings to a rollout. Returns (mask (B, S): which
+    experts have a target, tables (B, S, AOI_CAP + 1, n) beyond ``G E_c[w]``, share (B, S, AOI_CAP + 1)
+    of the silent predictions at each age in the comparison)."""
+    S, B = len(pair.experts), len(lam)
+    ks = [k for k in range(S) if pair.refitted[k] > 0.5]
+    K, E = len(ks), episodes
     with torch.no_grad():
         ctx, _ = pair.context(lam, weights)
-        warm = pair.tables(ctx, weights)                                                      # (B, C, A, n)
+        warm = pair.tables(ctx, weights)                                                      # (B, S, A, n)
+        cold = pair.start_offsets(weights) - pair.mean_offset(weights)[..., None, :]         # (B, S, n)
     A, n = warm.shape[2:]
-    tables, share = warm.clone(), torch.zeros(B, C, A)
-    mask = torch.zeros(B, C, dtype=torch.bool)
+    tables, share = warm.clone(), torch.zeros(B, S, A)
+    mask = torch.zeros(B, S, dtype=torch.bool)
     ep = lambda v: v.repeat_interleave(E, dim=0)  # noqa: E731
+
+    def rollout(b, sl, run, fit):
+        C = run.shape[1]
+        block_lam = lam[sl].repeat_interleave(C)
+        draws = draw_settings(scenario, weights[sl], E, EVAL_HORIZON, generator, repeat=C)
+        with torch.inference_mode():
+            batch = Batch(pair, ep(block_lam), ep(weights[sl].repeat_interleave(C, dim=0)),
+                          ep(torch.tensor(ks * (C // K)).repeat(b)), tables=ep(run.reshape(b * C, A, n)))
+            record = simulate(scenario, batch.scheduler, batch.estimator, draws)
+            costs = Costs.of(record, b * C)
+            out = refit(scenario.system, record, run.reshape(b * C, A, n).clone(), b * C, from_prior=True) if fit \
+                else silent_visits(record, b * C)
+        J = torch.as_tensor(costs.block_means(block_lam.numpy())).reshape(b, C // K, K)
+        return J, out.reshape(b, C // K, K, *out.shape[1:])
+
     for start in range(0, B, chunk):
         sl = slice(start, start + chunk)
         b = len(lam[sl])
-        ks, tabs, _ = cold_tables(pair, scenario, lam[sl], weights[sl], E, steps, generator, chunk=b)
-        K = len(ks)
-        run = torch.cat((warm[sl][:, ks], tabs), 1)                                       # common episodes
-        block_lam = lam[sl].repeat_interleave(2 * K)
-        draws = draw_settings(scenario, weights[sl], E, EVAL_HORIZON, generator, repeat=2 * K)
-        with torch.inference_mode():
-            batch = Batch(pair, ep(block_lam), ep(weights[sl].repeat_interleave(2 * K, dim=0)),
-                          ep(torch.tensor(ks * 2).repeat(b)), tables=ep(run.reshape(b * 2 * K, A, n)))
-            record = simulate(scenario, batch.scheduler, batch.estimator, draws)
-        J = torch.as_tensor(Costs.of(record, b * 2 * K).block_means(block_lam.numpy())).reshape(b, 2, K)
-        visits = silent_visits(record, b * 2 * K).reshape(b, 2, K, A)[:, 1]
+        tabs = cold[sl][:, ks, None, :].expand(b, K, A, n)
+        for _ in range(steps):
+            tabs = rollout(b, sl, tabs, fit=True)[1][:, 0]
+        J, visits = rollout(b, sl, torch.cat((warm[sl][:, ks], tabs), 1), fit=False)  # common episodes
         wins = J[:, 1] < (1.0 - margin) * J[:, 0]                                             # (b, K)
+        visits = visits[:, 1]
         mask[sl, ks] = wins
-        tables[sl, ks] = torch.where(wins[..., None, None], tabs, warm[sl][:, ks])
+        tables[sl, ks] = torch.where(wins[..., None, None], tabs.float(), warm[sl][:, ks])
         share[sl, ks] = torch.where(wins[..., None], visits / visits.sum(-1, keepdim=True).clamp(min=1.0), 0.0).float()
         if progress is not None:
             progress(min(start + chunk, B), B)
     return mask, tables, share
 
 
-def cold_twin_targets(pair: ConditionedPair, ks: list[int], tables: torch.Tensor, share: torch.Tensor
-                      ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """:func:`cold_tables`' answer as targets of the cold twins' columns (the choices after the experts):
-    mask (B, C), tables (B, C, A, n), share (B, C, A), for :func:`fit_tables` with the cold head."""
-    B, C, S = len(tables), len(pair.choices), len(pair.experts)
-    mask = torch.zeros(B, C, dtype=torch.bool)
-    out = tables.new_zeros(B, C, *tables.shape[2:])
-    weight = share.new_zeros(B, C, share.shape[-1])
-    for j, b in enumerate(pair.twins):
-        mask[:, S + j] = True
-        out[:, S + j], weight[:, S + j] = tables[:, ks.index(b)], share[:, ks.index(b)]
-    return mask, out, weight
-
-
 def own_targets(expert: torch.Tensor, tables: torch.Tensor, share: torch.Tensor, experts: int
                 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """:func:`polished_tables`' answer (one target per setting, the gate's choice) as
-    :func:`cold_repair_tables`' (mask (B, C), tables (B, C, A, n), share (B, C, A); ``experts``: C)."""
+    """:func:`polished_tables`' answer (one target per setting, the gate's expert) as
+    :func:`cold_repair_tables`' (mask (B, S), tables (B, S, A, n), share (B, S, A))."""
     mask = nn.functional.one_hot(expert, experts).bool()
     B = len(expert)
     return (mask, tables[:, None].expand(B, experts, *tables.shape[1:]),
@@ -488,8 +453,7 @@ def own_targets(expert: torch.Tensor, tables: torch.Tensor, share: torch.Tensor,
 
 def fit_tables(pair: ConditionedPair, lam: torch.Tensor, weights: torch.Tensor, mask: torch.Tensor,
                tables: torch.Tensor, share: torch.Tensor, steps: int, generator: torch.Generator, batch: int = 128,
-               lr: float = 1e-3, hold: tuple[torch.Tensor, torch.Tensor] | None = None,
-               head: nn.Module | None = None) -> dict:
+               lr: float = 1e-3, hold: tuple[torch.Tensor, torch.Tensor] | None = None) -> dict:
     """The table head fitted to polished offsets at R settings (:func:`cold_repair_tables`, or
     :func:`polished_tables` through :func:`own_targets`: ``mask`` (R, S) the experts with a target there,
     ``tables`` (R, S, AOI_CAP + 1, n) their offsets beyond ``G E_c[w]``, ``share`` (R, S, AOI_CAP + 1) the
@@ -499,27 +463,24 @@ def fit_tables(pair: ConditionedPair, lam: torch.Tensor, weights: torch.Tensor, 
     (the answers' mean share weights the ages of what is held). With settings drawn uniformly from the
     box, every expert has a target at every setting. Holding every expert at 256 more settings drawn
     each step changed nothing on tracking's development settings, and held a head that was off
-    everywhere half way to where it had been. The gate, the threshold head and the networks do not move.
-    ``head``: the head whose weights move (default the table head; the cold head for the cold twins,
-    whose outputs are the choices after the experts: :func:`cold_twin_targets`). Masks and tables are
-    over the pair's choices (C: the experts, then the cold twins)."""
-    S = len(pair.choices)
+    everywhere half way to where it had been. The gate, the threshold head and the networks do not move."""
+    S = len(pair.experts)
     age_w = (share[mask].mean(0) if mask.any() else share.new_full(share.shape[-1:], 1.0 / share.shape[-1])) + 1e-3
     scale = pair.e_scale
     if hold is not None:  # every step's batch: R's rows idx, then every hold setting
         lam, weights = torch.cat((lam, hold[0].to(lam.dtype))), torch.cat((weights, hold[1].to(weights.dtype)))
     R, rows_hold = len(mask), torch.arange(len(mask), len(lam))
-    ctx_all = torch.cat((pair.box.features(lam, weights), torch.zeros(len(lam), len(pair.experts))), dim=-1)
+    ctx_all = torch.cat((pair.box.features(lam, weights), torch.zeros(len(lam), S)), dim=-1)
     with torch.no_grad():
         before_all = pair.tables(ctx_all, weights)                                              # what it gave
-    opt = torch.optim.Adam((pair.table_head if head is None else head).parameters(), lr=lr)
+    opt = torch.optim.Adam(pair.table_head.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
     losses = {}
     for _ in range(steps):
         idx = torch.randint(R, (min(batch, R),), generator=generator)
         k = len(idx)
         rows = torch.cat((idx, rows_hold))
-        tab, before = pair.tables(ctx_all[rows], weights[rows]), before_all[rows]               # (B, C, A, n)
+        tab, before = pair.tables(ctx_all[rows], weights[rows]), before_all[rows]               # (B, S, A, n)
         mine = mask[idx]
         sq = (((tab[:k][mine] - tables[idx][mine]) / scale) ** 2).mean(-1)                       # (targets, A)
         table_fit = ((share[idx][mine] + 1e-3) * sq).sum(-1).mean() if mine.any() else tab.sum() * 0.0
@@ -652,7 +613,7 @@ class ConditionedTrainer:
             if init is not None:  # a warm start skips the closed-form stages
                 if init.box != box or init.scenario.system.dim != sys.dim or init.experts != self.pair.experts:
                     raise ValueError("init: a conditioned pair for another box, system or mixture")
-                self.pair = copy.deepcopy(init.without_twins() if init.twins else init)  # rebuilt by add_twins
+                self.pair = copy.deepcopy(init)
             self.value = ConditionedValue(self.pair, config.hidden, config.layers)
         self.warm = init is not None
         p = self.pair
@@ -939,7 +900,7 @@ class ConditionedTrainer:
         else:
             mask, tables, share = own_targets(*polished_tables(self.pair, self.scenario, lam, w, cc.table_episodes,
                                                                cc.table_steps, gen, progress=progress),
-                                              len(self.pair.choices))
+                                              len(self.pair.experts))
         saved = copy.deepcopy(self.pair.table_head.state_dict())
         hold = self.teacher_settings() if self.teachers else None
         losses = fit_tables(self.pair, lam, w, mask, tables, share, cc.table_fit_steps, gen, hold=hold)
@@ -948,39 +909,6 @@ class ConditionedTrainer:
         return {"settings": cc.table_settings, "starts": cc.table_starts, "margin": cc.table_margin,
                 "targets": int(mask.sum()), "episodes": cc.table_episodes,
                 "steps": cc.table_steps, "fit_steps": cc.table_fit_steps, "seed": cc.table_seed, **scores, **losses}
-
-    def add_twins(self, report, stop=None) -> dict | None:
-        """Cold twins beside the refitted experts (:meth:`ConditionedPair.with_twins`; None where
-        ``twin_settings`` is 0). At ``twin_settings`` settings drawn from the box (a quarter near the
-        simplex's faces), every refitted expert's offsets are polished from its starting offset
-        (:func:`cold_tables`: ``twin_steps`` steps of ``twin_episodes`` episodes at the heads' threshold,
-        the networks on) and the cold head is fitted to them (``twin_fit_steps`` steps). The experts'
-        heads and the networks do not move; the twins are picked only once the gate is fitted again
-        (:meth:`refit_gate`, which keeps them where it lowers the validation score)."""
-        cc = self.cconfig
-        if cc.twin_settings <= 0:
-            return None
-        with seeded_from(self.gen):  # the cold head's first layers: the run's seed, not the process's
-            self.pair = self.pair.with_twins()
-        self.pair.twin_margin.fill_(cc.twin_margin)
-        near = cc.twin_settings // 4
-        lam, w = self.box.sample(cc.twin_settings - near, self.gen)
-        face_lam, face_w = self.box.sample(near, self.gen, faces=True)
-        lam, w = torch.cat((lam, face_lam)).double(), torch.cat((w, face_w)).double()
-
-        def progress(done, total):
-            if stop is not None and stop.is_set():
-                raise _Stopped()
-            report("twins", done, total, {})
-
-        ks, tables, share = cold_tables(self.pair, self.scenario, lam, w, cc.twin_episodes, cc.twin_steps, self.gen,
-                                        progress=progress)
-        mask, tables, share = cold_twin_targets(self.pair, ks, tables, share)
-        losses = fit_tables(self.pair, lam, w, mask, tables, share, cc.twin_fit_steps, self.gen, head=self.pair.cold_head)
-        return {"settings": cc.twin_settings, "episodes": cc.twin_episodes, "steps": cc.twin_steps, "margin": cc.twin_margin,
-                "fit_steps": cc.twin_fit_steps, "twins": [self.pair.choices[len(self.pair.experts) + j]
-                                                          for j in range(len(self.pair.twins))],
-                "table_fit": losses.get("table_fit")}
 
     def on_candidate(self, stage: str, pair: ConditionedPair) -> None:
         """Called with a guarded finishing stage's name (``tables``, ``gate``) and the changed pair before
@@ -1034,11 +962,10 @@ class ConditionedTrainer:
     def finish(self, report, stop=None) -> tuple[str, str, dict]:
         """The stages after CALM's alternation, from the best pair so far: the head refit (kept where it
         lowers the validation score), then the threshold calibration (of a refit that ran to its end),
-        the table refit, the cold twins and the gate's fit to the plain bindings (each kept where it
-        lowers the validation score; the twins with the gate fitted to them). ``(status, message,
-        records)``: the records of the stages that ran, under their checkpoint keys (``head_refit``,
-        ``threshold_calibration``, ``table_refit``, ``cold_twins``, ``gate_refit``); ``self.pair`` is the
-        result."""
+        the table refit and the gate's fit to the plain bindings (each kept where it lowers the
+        validation score). ``(status, message, records)``: the records of the stages that ran, under
+        their checkpoint keys (``head_refit``, ``threshold_calibration``, ``table_refit``,
+        ``gate_refit``); ``self.pair`` is the result."""
         self._load_best()
         status, message, refit = self._guarded(lambda: self.refit_heads(report, stop))
         records = {"head_refit": refit}
@@ -1048,15 +975,7 @@ class ConditionedTrainer:
             records["threshold_calibration"] = self.calibrate(report)
             status, message, records["table_refit"] = self._guarded(lambda: self.refit_tables(report, stop))
         if status == "finished":
-            status, message, records["cold_twins"] = self._guarded(lambda: self.add_twins(report, stop))
-        if status == "finished":
             status, message, records["gate_refit"] = self._guarded(lambda: self.refit_gate(report, stop))
-        if self.pair.twins:  # the twins stay only with the gate fitted to them
-            kept = bool((records.get("gate_refit") or {}).get("kept"))
-            if records.get("cold_twins") is not None:
-                records["cold_twins"]["kept"] = kept
-            if not kept:
-                self.pair = self.pair.without_twins()
         self.pair.eval()
         return status, message, {k: v for k, v in records.items() if v is not None}
 

@@ -4,8 +4,6 @@
     python scripts/refit_conditioned.py pendulum-3mode-conditioned
     python scripts/refit_conditioned.py --gate-only              # only the gate's fit to the plain bindings
     python scripts/refit_conditioned.py --tables-only            # only the table refit (polished offsets)
-    python scripts/refit_conditioned.py --twins-only pendulum-3mode-conditioned
-                                                   # only the cold twins and the gate's fit to them
     python scripts/refit_conditioned.py --tables-only --set table_seed=2 tracking-4mode-conditioned
                                                    # a ConditionedConfig field set (here: a further table
                                                    # refit, on fresh settings)
@@ -21,8 +19,7 @@ recorded (checked); the head refit (``refit_rounds`` rounds, kept only where it 
 score); the threshold calibration; the table refit (``table_settings`` settings' offsets polished, the
 table head fitted to them, kept only where it lowers the validation score); the gate's fit to the
 plain bindings (``gate_rounds`` rounds, a fresh gate kept only where it lowers the validation score).
-``--gate-only`` and ``--tables-only`` run one of the last two alone (the other heads as shipped; no cold
-twins), ``--twins-only`` the cold twins (where the recipe has ``twin_settings``) and the gate's fit. Then its J at every dedicated pair's setting again (the index's
+``--gate-only`` and ``--tables-only`` run one of the last two alone (the other heads as shipped). Then its J at every dedicated pair's setting again (the index's
 ``metrics.at_dedicated``), saved in place with the records in the checkpoint (``head_refit``,
 ``threshold_calibration``, ``table_refit``, ``gate_refit``; a stage that did not run keeps its old record) and the index
 updated. A stage run again keeps its earlier records in its record's ``earlier`` list. Prints each pair's
@@ -36,9 +33,8 @@ import time
 from pathlib import Path
 
 
-ONLY = {"gate": {"refit_rounds": 0, "calibrate_episodes": 0, "table_settings": 0, "twin_settings": 0},
-        "tables": {"refit_rounds": 0, "calibrate_episodes": 0, "gate_rounds": 0, "twin_settings": 0},
-        "twins": {"refit_rounds": 0, "calibrate_episodes": 0, "table_settings": 0}}
+ONLY = {"gate": {"refit_rounds": 0, "calibrate_episodes": 0, "table_settings": 0},
+        "tables": {"refit_rounds": 0, "calibrate_episodes": 0, "gate_rounds": 0}}
 """The ConditionedConfig fields each stage-only flag sets: every other finishing stage off."""
 
 
@@ -71,8 +67,6 @@ def refit_one(entry: dict, only: str | None = None, fields: dict | None = None, 
     def report(phase, i, n, extra):
         if phase in ("refit", "gate", "tables") and "score" in extra:
             print(f"  {entry['name']}: {phase} {i}/{n}, validation score {extra['score']:.4f}", flush=True)
-        elif phase in ("twins", "gate") and (i == n or i % 40 == 0 if phase == "twins" else i % 10 == 0):
-            print(f"  {entry['name']}: {phase} {i}/{n}, {time.perf_counter() - t0:.0f} s", flush=True)
 
     status, message, records = trainer.finish(report)
     if status != "finished":
@@ -92,10 +86,6 @@ def refit_one(entry: dict, only: str | None = None, fields: dict | None = None, 
                      f"({'kept' if refit['kept'] else 'not kept'})")
     if calibration is not None:
         parts.append(f"calibration step {calibration['step']:+.3f}")
-    twins = records.get("cold_twins")
-    if twins is not None:
-        parts.append(f"cold twins on {twins['settings']} settings (fit {twins['table_fit'] or 0:.4f}; "
-                     f"{'kept' if twins['kept'] else 'not kept'})")
     for key, what in (("table_refit", "tables"), ("gate_refit", "gate")):
         r = records.get(key)
         if r is not None:
@@ -148,8 +138,6 @@ def build_parser():
                       help="only the gate's fit to the plain bindings")
     only.add_argument("--tables-only", dest="only", action="store_const", const="tables",
                       help="only the table refit (polished offsets)")
-    only.add_argument("--twins-only", dest="only", action="store_const", const="twins",
-                      help="only the cold twins and the gate's fit to them")
     ap.add_argument("--set", dest="fields", action="append", type=config_field, default=[], metavar="FIELD=VALUE",
                     help="a ConditionedConfig field, e.g. --set table_seed=2 (repeatable)")
     ap.add_argument("--save-candidates", type=Path, metavar="DIR",

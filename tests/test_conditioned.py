@@ -202,13 +202,11 @@ def _plumbing_run(**kw):
 def test_a_conditioned_run_goes_through_every_stage_and_records_them(gate_rounds):
     """Every stage reports and records itself; the pair a run returns is the calibrated one, with the gate's
     fit after the calibration or without it (mutation: the best pair loaded again after the finishing
-    stages, which undid the calibration where no stage validated the calibrated pair); it has cold twins
-    only where the gate fitted to them was kept (mutation: the twins kept whatever the gate's guard says)."""
+    stages, which undid the calibration where no stage validated the calibrated pair)."""
     from dataclasses import replace
     s = load_scenario_file(SCALAR)
-    trainer = ConditionedTrainer(s, Box.full((2.0, 30.0), 2),
-                                 replace(PLUMBING, gate_rounds=gate_rounds, twin_settings=2, twin_episodes=2, twin_steps=1,
-                                         twin_fit_steps=5), get_budget("tiny", **PLUMBING_CFG), seed=0)
+    trainer = ConditionedTrainer(s, Box.full((2.0, 30.0), 2), replace(PLUMBING, gate_rounds=gate_rounds),
+                                 get_budget("tiny", **PLUMBING_CFG), seed=0)
     seen, tau = [], {}
 
     def callback(p):
@@ -237,11 +235,6 @@ def test_a_conditioned_run_goes_through_every_stage_and_records_them(gate_rounds
     assert seen.index("calibration") < seen.index("tables") < (seen.index("gate") if gate_rounds else len(seen))
     if not gate_rounds:  # the table refit validated the finished pair last
         assert meta["validation_score"] == (tables["score_after"] if tables["kept"] else tables["score_before"])
-    twins = meta["cold_twins"]  # after the table refit, kept with the gate fitted to them (none without that fit)
-    assert (twins["settings"], twins["episodes"], twins["steps"], twins["fit_steps"]) == (2, 2, 1, 5)
-    assert twins["kept"] == bool(gate_rounds and meta["gate_refit"]["kept"]) == bool(result.pair.twins)
-    assert twins["twins"] == ["mixture mean, cold", "mode 1 mean, cold", "mode 2 mean, cold"]
-    assert seen.index("tables") < seen.index("twins") < (seen.index("gate") if gate_rounds else len(seen))
     refit = meta["head_refit"]  # after CALM: one round of 2 settings, kept only if it validated better
     assert (refit["rounds"], refit["settings"], refit["episodes"]) == (1, 2, 2)
     assert refit["kept"] == (refit["score_after"] < refit["score_before"])
@@ -714,6 +707,21 @@ def test_the_cold_repair_targets_mend_offsets_that_no_least_squares_step_from_th
         fresh = draw(s, 200, 500, 7)
         J = [measure(s, p.scheduler, p.estimator, draws=fresh)[0].summary(lam)["cost_mean"] for p in (a, b, mended)]
         assert J[1] > 1.3 * J[0] and J[2] < 1.05 * J[0], (lam, b.meta["expert"], J)
+
+
+def test_a_fresh_gate_follows_the_run_seed_not_the_process():
+    """The gate's fit initialises its fresh gate from the run's generator, so a refit of the same pair with
+    the same seed gives the same gate whatever torch's global generator holds (mutation: ``fit_gate``
+    without ``seeded_from``: this fails)."""
+    from calm_viz.train_conditioned import fit_gate
+    box = Box.full((1.0, 10.0), 2)
+    lam, w = box.sample(20, make_generator(0))
+    log_J = torch.randn(20, 4, generator=make_generator(1))
+    gates = []
+    for noise in (1, 2):
+        torch.manual_seed(noise)
+        gates.append(fit_gate(box, lam, w, log_J, 8, 1, 5, make_generator(3)))
+    assert all(torch.equal(a, b) for a, b in zip(gates[0].parameters(), gates[1].parameters()))
 
 
 def test_a_table_refit_with_its_own_seed_draws_its_settings_whatever_the_run_drew_before(monkeypatch):

@@ -27,7 +27,6 @@ def test_set_takes_conditioned_config_fields_by_their_kinds_and_names_a_bad_one(
                           (["--set"], "expected one argument"),
                           (["--set", "table_seed=two"], r"ConditionedConfig.table_seed must be an integer in 0\.\.\d+, got 'two'"),
                           (["--gate-only", "--tables-only"], "not allowed with argument --gate-only"),
-                          (["--twins-only", "--gate-only"], "not allowed with argument --twins-only"),
                           (["--save-candidates"], "--save-candidates: expected one argument")):
         with pytest.raises(SystemExit) as exit_:
             script.build_parser().parse_args(argv)
@@ -60,9 +59,9 @@ def test_a_stage_run_again_keeps_its_earlier_runs_on_record(script):
 
 def test_each_stage_only_flag_turns_every_other_finishing_stage_off(script):
     from calm_viz.config import ConditionedConfig
-    stages = {"refit_rounds", "calibrate_episodes", "table_settings", "gate_rounds", "twin_settings"}
-    kept = {"gate": {"gate_rounds"}, "tables": {"table_settings"}, "twins": {"twin_settings", "gate_rounds"}}
+    stages = {"refit_rounds", "calibrate_episodes", "table_settings", "gate_rounds"}
+    kept = {"gate": "gate_rounds", "tables": "table_settings"}
     for only, fields in script.ONLY.items():
-        cfg = ConditionedConfig(**{**fields, "twin_settings": 8} if only == "twins" else fields)
-        assert set(fields) == stages - kept[only] and all(getattr(cfg, f) == 0 for f in fields)
-        assert all(getattr(cfg, f) > 0 for f in kept[only])  # the twins' settings come from the recipe
+        cfg = ConditionedConfig(**fields)
+        assert set(fields) == stages - {kept[only]} and all(getattr(cfg, f) == 0 for f in fields)
+        assert getattr(cfg, kept[only]) > 0

@@ -6,7 +6,8 @@
 T = 500, N in {256, 1024, 4096}; the full record is kept. Prints the ratio (b)/(a) per N.
 (c) the shipped pendulum-3mode conditioned pair batched over N episodes (a setting per 8), with gradients
 off (``no_grad``: every step computes each episode's threshold from its setting) and in inference mode
-(the finishing stages, refining: each threshold computed once); prints the ratio inference / no_grad.
+(the finishing stages, refining: each threshold computed once); prints the ratio inference / no_grad, which
+also holds inference mode's own saving (``benchmarks/refine.py`` times the threshold alone).
 """
 
 from __future__ import annotations

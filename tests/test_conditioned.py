@@ -386,8 +386,8 @@ def test_reproduce_a_scenario_file_with_a_conditioned_pair(tmp_path, capsys):
 
 # ----------------------------------------------------------------------------------- the shipped pairs
 from calm_viz import pretrained  # noqa: E402
-from calm_viz.heldout import (FIFTH_HELDOUT_SEED, FOURTH_HELDOUT_SEED, HELDOUT_SEED, HELDOUT_SETTINGS,  # noqa: E402
-                             SIXTH_HELDOUT_SEED, check, heldout_settings, summary)
+from calm_viz.heldout import (FIFTH_HELDOUT_SEED, FOURTEENTH_HELDOUT_SEED, FOURTH_HELDOUT_SEED, HELDOUT_SEED,  # noqa: E402
+                             HELDOUT_SETTINGS, SIXTH_HELDOUT_SEED, check, heldout_settings, summary)
 
 
 def _shipped(preset: str):
@@ -434,7 +434,7 @@ def test_the_held_out_check_of_every_shipped_conditioned_pair(preset):
 
 def _refined_cases():
     for preset in pretrained.CONDITIONED:
-        for seed in (HELDOUT_SEED, FOURTH_HELDOUT_SEED, FIFTH_HELDOUT_SEED, SIXTH_HELDOUT_SEED):
+        for seed in (HELDOUT_SEED, FOURTH_HELDOUT_SEED, FIFTH_HELDOUT_SEED, SIXTH_HELDOUT_SEED, FOURTEENTH_HELDOUT_SEED):
             yield pytest.param(preset, seed)
 
 
@@ -444,9 +444,9 @@ def _refined_cases():
 def test_the_held_out_check_of_every_shipped_conditioned_pair_refined_at_each_setting(preset, seed):
     """Issue 16's bar for the pair as the dashboard shows it after the full stage: refined at each
     setting (:func:`calm_viz.refine.refined_at`). At 25 held-out settings (HELDOUT_SEED; and 25 more
-    drawn with FOURTH_HELDOUT_SEED, FIFTH_HELDOUT_SEED and SIXTH_HELDOUT_SEED, each fixed before any of
-    its settings was looked at, with the third and the fourth version of refining and with the
-    threshold calibration) and
+    drawn with FOURTH_HELDOUT_SEED, FIFTH_HELDOUT_SEED, SIXTH_HELDOUT_SEED and FOURTEENTH_HELDOUT_SEED,
+    each fixed before any of its settings was looked at, with the third and the fourth version of
+    refining, with the threshold calibration and before the cold twins were tried) and
     every dedicated pair's setting in the box: J at most 1.01 x min(offset + threshold fitted there,
     the dedicated pair), median ratio at most 1.003 (1000 episodes)."""
     entry, cond = _shipped(preset)

@@ -229,7 +229,7 @@ class Session:
                                                                           lambda: cond.at_scenario(scenario))
 
     def _refine(self, task: Task, scenario: Scenario) -> bool:
-        """Refine the conditioned pair shown at these settings (about 10 s; given up within a rollout
+        """Refine the conditioned pair shown at these settings (about 5 s; given up within a rollout
         step when a newer request comes: a slider being dragged never waits for it) and show it if
         refining beat the plain binding. True if the pair shown changed."""
         cur = self.current

@@ -30,7 +30,7 @@ def add(sub) -> None:
     p.add_argument("--json", action="store_true", help="print exactly one JSON object")
     p.add_argument("--refine", action="store_true",
                    help="a conditioned pair (the same pretrained:NAME or checkpoint:PATH as both specs) refined at "
-                        "the scenario's setting, as the dashboard shows it (calm_viz.refine; about 10 s)")
+                        "the scenario's setting, as the dashboard shows it (calm_viz.refine; about 5 s)")
     p.set_defaults(func=run_evaluate)
 
 

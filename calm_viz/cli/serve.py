@@ -31,7 +31,7 @@ def add(sub) -> None:
                    help="your own scenario (docs/scenario-files.md), listed next to the presets; repeatable")
     p.add_argument("--no-refine", dest="refine", action="store_false",
                    help="show a conditioned pair as bound at the settings only; by default it is refined at the "
-                        "settings you stop at before their full stage (about 10 s on 2 cores, given up when you "
+                        "settings you stop at before their full stage (about 5 s on 2 cores, given up when you "
                         "move on; docs/conditioned.md)")
     p.set_defaults(func=run)
 

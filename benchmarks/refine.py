@@ -36,7 +36,7 @@ def main() -> None:
     ap.add_argument("--settings", type=int, default=3)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    print(f"| system | setting | once per rollout s | every step s | ratio |")
+    print("| system | setting | once per rollout s | every step s | ratio |")
     print("|---|---|---|---|---|")
     for preset in args.only:
         pair = pretrained.load_conditioned_entry(pretrained.entry_named(pretrained.conditioned_name(preset)))

@@ -1166,7 +1166,8 @@ def test_the_landscape_title_reads_with_its_separators_when_its_lines_are_joined
 def test_a_conditioned_pair_is_refined_at_the_settings_once_their_full_stage_is_shown():
     """Before the full stage, the session refines the shipped conditioned pair at the settings
     (refined_at) and the full stage shows the refined pair where it beat the plain binding, labelled
-    "refined at these settings"; the quick stage showed the plain binding at once (lambda 0.517,
+    "refined at these settings", after a quick stage that draws the refined pair's own landscape and
+    episode; the first quick stage showed the plain binding at once (lambda 0.517,
     weights (0.707, 0.293): the plain binding of the pair with its threshold calibration shift taken off
     is 1.6% above offset + threshold there; the refined one
     is better on the same episodes). Coming back finds it refined at once. Opt-in (``calm-viz serve
@@ -1183,8 +1184,13 @@ def test_a_conditioned_pair_is_refined_at_the_settings_once_their_full_stage_is_
     session = Session(view, quick_episodes=16, full_episodes=64, full_delay=0.0, refine=True, pretrained=as_trained)
     here = Settings("pendulum-2mode", "pendulum", 0.517, (0.707, 0.293))
     run(session, Evaluate(here))
-    quick, full = view.evaluations[-2], view.evaluations[-1]
-    assert (quick.stage, quick.status.refined, full.stage, full.status.refined) == ("quick", False, "full", True)
+    quick, redrawn, full = view.evaluations[-3:]
+    assert [(e.stage, e.status.refined) for e in (quick, redrawn, full)] == [("quick", False), ("quick", True), ("full", True)]
+    # the landscape and the episode shown with the refined pair are its own, not the plain binding's
+    # (mutation: no quick stage after a refinement in Session._evaluate)
+    assert full.landscape is redrawn.landscape and full.episode is redrawn.episode
+    assert not np.array_equal(quick.landscape["prob"], full.landscape["prob"])
+    assert not np.array_equal(quick.episode["xhat"], full.episode["xhat"])
     assert "refined at these settings (box: lambda 0.5..450" in format_status(full.status)
     s = get_scenario("pendulum-2mode", lam=0.517, weights=[0.707, 0.293])
     J = [metrics.evaluate(s, p.scheduler, p.estimator, episodes=64, seed=0)["cost_mean"]

@@ -542,7 +542,10 @@ class Session:
         if allow_cancel and not task.settle(self.full_delay):
             return False
         if allow_cancel:
-            self._refine(task, scenario)  # a conditioned pair refined first: the full stage shows it
+            # a conditioned pair refined first; where that changed the pair, its landscape and episode are
+            # drawn again (the quick stage's were the plain binding's), then the full stage shows it
+            if self._refine(task, scenario) and self._stage(task, scenario, "quick", task.stale) is None:
+                return False
             if task.stale():
                 return False
         return self._stage(task, scenario, "full", task.stale if allow_cancel else (lambda: False)) is not None

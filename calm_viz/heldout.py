@@ -76,12 +76,16 @@ FOURTEENTH_HELDOUT_SEED = 20_261_229
 tracking pairs (after the twelfth and thirteenth sets' misses had been looked at; not kept:
 docs/conditioned.md, "Cold twins") and before any of its settings was looked at. No shipped pair changed
 after it was fixed."""
+FIFTEENTH_HELDOUT_SEED = 20_261_230
+"""Seed of a fifteenth held-out set, fixed once the quick refinement (:func:`calm_viz.refine.quick_refined_at`)
+had been designed on the fourteenth set's plain misses, and before any of its settings was looked at."""
 HELDOUT_SEEDS = {"first": HELDOUT_SEED, "second": SECOND_HELDOUT_SEED, "third": THIRD_HELDOUT_SEED,
                  "fourth": FOURTH_HELDOUT_SEED, "fifth": FIFTH_HELDOUT_SEED, "sixth": SIXTH_HELDOUT_SEED,
                  "seventh": SEVENTH_HELDOUT_SEED, "eighth": EIGHTH_HELDOUT_SEED,
                  "ninth": NINTH_HELDOUT_SEED, "tenth": TENTH_HELDOUT_SEED,
                  "eleventh": ELEVENTH_HELDOUT_SEED, "twelfth": TWELFTH_HELDOUT_SEED,
-                 "thirteenth": THIRTEENTH_HELDOUT_SEED, "fourteenth": FOURTEENTH_HELDOUT_SEED}
+                 "thirteenth": THIRTEENTH_HELDOUT_SEED, "fourteenth": FOURTEENTH_HELDOUT_SEED,
+                 "fifteenth": FIFTEENTH_HELDOUT_SEED}
 HELDOUT_SETTINGS = 25
 """Held-out settings drawn per system (besides the dedicated pairs' settings)."""
 
@@ -126,11 +130,15 @@ def heldout_settings(box, count: int = HELDOUT_SETTINGS, seed: int = HELDOUT_SEE
 
 
 def check(pair, settings: list[tuple[float, tuple[float, ...], str, object]], *, episodes: int = 1000,
-          seed: int = 0, refine: bool = False) -> list[Row]:
+          seed: int = 0, refine: bool | str = False) -> list[Row]:
     """``settings``: (lambda, weights, source, dedicated pair or None). One row each. ``refine``: also
-    the pair refined at each setting (:func:`calm_viz.refine.refined_at`, on its own
-    episodes), evaluated on the same episodes as the plain binding."""
-    from .refine import refined_at
+    the pair refined at each setting (True or ``full``: :func:`calm_viz.refine.refined_at`; ``quick``:
+    :func:`calm_viz.refine.quick_refined_at`; each on its own episodes), evaluated on the same episodes
+    as the plain binding."""
+    from .refine import quick_refined_at, refined_at
+    if refine not in (False, True, "full", "quick"):
+        raise ValueError(f"refine must be False, True, 'full' or 'quick', not {refine!r}")
+    tune = quick_refined_at if refine == "quick" else refined_at
     rows = []
     for lam, weights, source, dedicated in settings:
         bound = pair.at(lam, weights)
@@ -149,7 +157,7 @@ def check(pair, settings: list[tuple[float, tuple[float, ...], str, object]], *,
         diff = ours.paired(lam, best)
         J_refined = kept = None
         if refine:
-            tuned = refined_at(pair, lam, weights)
+            tuned = tune(pair, lam, weights)
             J_refined = measure(s, tuned.scheduler, tuned.estimator, draws=draws)[0].summary(lam)["cost_mean"]
             kept = tuned.meta["refined"]["kept"]
         rows.append(Row(lam, tuple(weights), source, bound.meta["expert"], ours.summary(lam)["cost_mean"],

@@ -80,6 +80,14 @@ SELECT_OFFSET = 1_000
 """The selection's seed is REFINE_SEED + SELECT_OFFSET (the probes use REFINE_SEED + round)."""
 POLISH_OFFSET = 2_000
 """The polish's seed is REFINE_SEED + POLISH_OFFSET + step."""
+QUICK_EPISODES = 64
+"""Episodes of :func:`quick_refined_at`'s one least-squares step per candidate, and of its selection."""
+QUICK_PROBE_EPISODES = 32
+"""Episodes per threshold probe of :func:`quick_refined_at`'s threshold candidate."""
+QUICK_PROBES = (-0.4, -0.2, 0.0, 0.2, 0.4)
+"""The threshold candidate's log-tau shifts in :func:`quick_refined_at`."""
+QUICK_SEED = 5_500_009
+""":func:`quick_refined_at`'s probes use QUICK_SEED, its step + 1, its selection + 2 (none an evaluation seed)."""
 CALIBRATE_EPISODES = 128
 """Episodes per threshold probe of :func:`threshold_shift` (the calibration's)."""
 CALIBRATE_SEED = 6_000_007
@@ -226,7 +234,15 @@ def refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = RE
                     seed + SELECT_OFFSET, stale)
     except _Stale:
         return None
-    J = J[:, 0].tolist()
+    return _kept(pair, plain, lam, w, w_t, chosen, at, J[:, 0].tolist(),
+                 {"mode": "full", "episodes": episodes, "rounds": rounds, "select_episodes": select_episodes,
+                  "polish_episodes": polish_episodes, "polish_rounds": polish_rounds, "seed": seed}, name)
+
+
+def _kept(pair: ConditionedPair, plain: Pair, lam: float, w: list, w_t: torch.Tensor, chosen: list[_Candidate],
+          at: list[float], J: list[float], record: dict, name: str | None) -> Pair:
+    """The selection's winner: ``J[0]`` is the plain binding's J, ``J[i]`` that of ``chosen[i - 1]`` at its
+    log-tau shift ``at[i - 1]``; the binding, with ``meta['refined']`` (``record`` and what was kept)."""
     i = min(range(len(J)), key=J.__getitem__)
     if i == 0:
         best = plain
@@ -235,15 +251,44 @@ def refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = RE
         best = pair.at(lam, w, name=name, expert=c.expert, tau_shift=at[i - 1],
                        table=c.tables[0] + pair.mean_offset(w_t)[0], nets=c.nets)
     describe = [{"expert": pair.experts[c.expert], "start": c.start, "tau_shift": v, "nets": c.nets, "J_select": j}
-                for c, v, j in zip(alive, at, J[1:])]
+                for c, v, j in zip(chosen, at, J[1:])]
     best.meta["refined"] = {"kept": "plain" if i == 0 else "refined", "J_plain": J[0], "J_refined": min(J[1:]),
-                            "candidates": describe, "episodes": episodes, "rounds": rounds,
-                            "select_episodes": select_episodes, "polish_episodes": polish_episodes,
-                            "polish_rounds": polish_rounds, "seed": seed}
+                            "candidates": describe, **record}
     if i > 0:
         best.meta["expert"] = describe[i - 1]["expert"]
         best.meta["refined"].update({k: describe[i - 1][k] for k in ("expert", "start", "tau_shift", "nets")})
     return best
+
+
+def quick_refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = QUICK_EPISODES,
+                     probe_episodes: int = QUICK_PROBE_EPISODES, seed: int = QUICK_SEED, name: str | None = None,
+                     stale: Callable[[], bool] | None = None) -> Pair | None:
+    """A tenth of :func:`refined_at`'s work, for an answer within a second: the threshold candidate at
+    QUICK_PROBES (``probe_episodes`` common episodes, the parabola's vertex); every expert warm and cold
+    with one least-squares step of its offsets at the heads' threshold (``episodes`` episodes); the best of
+    those and the plain binding on ``episodes`` other episodes. ``meta['refined']['mode']`` is ``quick``.
+    None as soon as ``stale()`` says so."""
+    stale = stale or (lambda: False)
+    w = [float(v) for v in weights]
+    plain = pair.at(lam, w, name=name)
+    s = plain.scenario
+    lam_t, w_t = torch.tensor([float(lam)], dtype=torch.float64), torch.tensor([w], dtype=torch.float64)
+    probes = torch.tensor(QUICK_PROBES, dtype=torch.float32)
+    moved, others = _candidates(pair, lam_t, w_t, 1)
+    moved.tables = moved.tables.expand(len(probes), *moved.tables.shape[1:])
+    try:
+        _probe(pair, s, lam_t, w_t, [moved], probes, probe_episodes, seed, stale)
+        shift = float(vertex(moved.J.double(), probes.double()))
+        _polish(pair, s, lam_t, w_t, others, torch.zeros(len(others), 1), episodes, 1, seed + 1, stale)
+        chosen = [_Candidate(moved.expert, "threshold", moved.tables[:1], fit_table=False)] + others
+        at = [shift] + [0.0] * len(others)
+        as_plain = _Candidate(moved.expert, "plain", moved.tables[:1], fit_table=False)
+        _, J = _run(pair, s, lam_t, w_t, [as_plain] + chosen, torch.tensor([[0.0]] + [[v] for v in at]), episodes,
+                    seed + 2, stale)
+    except _Stale:
+        return None
+    return _kept(pair, plain, lam, w, w_t, chosen, at, J[:, 0].tolist(),
+                 {"mode": "quick", "episodes": episodes, "probe_episodes": probe_episodes, "seed": seed}, name)
 
 
 # ------------------------------------------------------------------------------------ calibration

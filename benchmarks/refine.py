@@ -1,12 +1,12 @@
-"""Seconds to refine a shipped conditioned pair at one setting (``calm_viz.refine.refined_at``), with each
-episode's threshold computed once per rollout (the code as it is, in inference mode) and, as the baseline in
-the same run, recomputed at every step (as before: ``conditioned.THRESHOLDS_ONCE`` off).
+"""Seconds to refine a shipped conditioned pair at one setting: the quick refinement
+(``calm_viz.refine.quick_refined_at``) against the full one (``refined_at``) in the same run, and the full
+one with each episode's threshold recomputed at every step (as before ``conditioned.THRESHOLDS_ONCE``).
 
     python benchmarks/refine.py                 # pendulum-3mode and tracking, 3 held-out settings each
     python benchmarks/refine.py --only vdp-2mode --settings 2
 
-One torch thread. Prints each setting's seconds both ways and the ratio of the medians; the refined pairs
-are the same both ways (checked).
+One torch thread. Prints each setting's seconds three ways and the ratios of the medians (quick / full,
+full / full at every step); the full refinement's answer is the same both ways (checked).
 """
 
 from __future__ import annotations
@@ -20,13 +20,13 @@ import torch
 
 from calm_viz import conditioned, pretrained
 from calm_viz.heldout import heldout_settings
-from calm_viz.refine import refined_at
+from calm_viz.refine import quick_refined_at, refined_at
 
 
-def timed(pair, lam, w, per_step: bool):
+def timed(fn, pair, lam, w, per_step: bool = False):
     with mock.patch.object(conditioned, "THRESHOLDS_ONCE", not per_step):
         t0 = time.perf_counter()
-        out = refined_at(pair, lam, w)
+        out = fn(pair, lam, w)
         return time.perf_counter() - t0, out
 
 
@@ -36,20 +36,23 @@ def main() -> None:
     ap.add_argument("--settings", type=int, default=3)
     args = ap.parse_args()
     torch.set_num_threads(1)
-    print("| system | setting | once per rollout s | every step s | ratio |")
-    print("|---|---|---|---|---|")
+    print("| system | setting | quick s | full s | full, thresholds at every step s | quick / full |")
+    print("|---|---|---|---|---|---|")
     for preset in args.only:
         pair = pretrained.load_conditioned_entry(pretrained.entry_named(pretrained.conditioned_name(preset)))
-        fast, slow = [], []
+        quick, full, slow = [], [], []
         for lam, w in heldout_settings(pair.box, args.settings):
-            a, pa = timed(pair, lam, w, per_step=False)
-            b, pb = timed(pair, lam, w, per_step=True)
+            q, _ = timed(quick_refined_at, pair, lam, w)
+            a, pa = timed(refined_at, pair, lam, w)
+            b, pb = timed(refined_at, pair, lam, w, per_step=True)
             assert pa.meta["refined"]["candidates"] == pb.meta["refined"]["candidates"]  # the same answer
-            fast.append(a)
+            quick.append(q)
+            full.append(a)
             slow.append(b)
-            print(f"| {preset} | λ {lam:.3g}, w ({', '.join(f'{v:.2f}' for v in w)}) | {a:.2f} | {b:.2f} | {a / b:.2f} |", flush=True)
-        print(f"| {preset} | median | {statistics.median(fast):.2f} | {statistics.median(slow):.2f} | "
-              f"{statistics.median(fast) / statistics.median(slow):.2f} |")
+            print(f"| {preset} | λ {lam:.3g}, w ({', '.join(f'{v:.2f}' for v in w)}) | {q:.2f} | {a:.2f} | {b:.2f} | "
+                  f"{q / a:.2f} |", flush=True)
+        mq, mf, ms = (statistics.median(v) for v in (quick, full, slow))
+        print(f"| {preset} | median | {mq:.2f} | {mf:.2f} | {ms:.2f} (full / this: {mf / ms:.2f}) | {mq / mf:.2f} |")
 
 
 if __name__ == "__main__":

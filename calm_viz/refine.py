@@ -29,7 +29,7 @@ offset + threshold is fitted (:mod:`calm_viz.baselines`):
    (``SELECT_EPISODES``, in one rollout: the plain binding is the gate's expert with the heads'
    threshold and offsets); the best is kept, so refining never makes a setting worse on them.
 
-About 10 s on these 2 cores (rollouts of up to CHUNK candidates, and one for the selection;
+About 5 s on these 2 cores (rollouts of up to CHUNK candidates, and one for the selection;
 ``stale()`` is asked at every step of each, so a newer request stops it at once). Deterministic in its
 seed; the probe seeds are REFINE_SEED + round, the polish's REFINE_SEED + POLISH_OFFSET + step, the
 selection's REFINE_SEED + SELECT_OFFSET, none an evaluation seed
@@ -45,7 +45,7 @@ import torch
 
 from .baselines import refit
 from .conditioned import Batch, ConditionedPair, vertex
-from .metrics import EVAL_HORIZON, Costs
+from .metrics import EVAL_HORIZON, Costs, measure
 from .policies import Pair
 from .rollout import draw, simulate
 
@@ -79,6 +79,8 @@ REFINE_SEED = 5_000_011
 SELECT_OFFSET = 1_000
 """The selection's seed is REFINE_SEED + SELECT_OFFSET (the probes use REFINE_SEED + round)."""
 POLISH_OFFSET = 2_000
+COMPARE_OFFSET = 3_000
+""":func:`better_of`'s episodes are REFINE_SEED + COMPARE_OFFSET."""
 """The polish's seed is REFINE_SEED + POLISH_OFFSET + step."""
 QUICK_EPISODES = 64
 """Episodes of :func:`quick_refined_at`'s one least-squares step per candidate, and of its selection."""
@@ -289,6 +291,34 @@ def quick_refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: in
         return None
     return _kept(pair, plain, lam, w, w_t, chosen, at, J[:, 0].tolist(),
                  {"mode": "quick", "episodes": episodes, "probe_episodes": probe_episodes, "seed": seed}, name)
+
+
+def better_of(quick: Pair, full: Pair, lam: float, *, episodes: int = SELECT_EPISODES,
+              seed: int = REFINE_SEED + COMPARE_OFFSET) -> Pair:
+    """The better, on ``episodes`` common episodes, of a quick refinement's answer (:func:`quick_refined_at`)
+    and a full one's (:func:`refined_at`) at the same setting: the full refinement's selection does not
+    see the quick one's answer. The winner's ``meta['refined']`` has mode ``full`` and both J (``compared``)."""
+    s = quick.scenario
+    draws = draw(s, episodes, EVAL_HORIZON, seed)
+    J = [measure(s, p.scheduler, p.estimator, draws=draws)[0].summary(lam)["cost_mean"] for p in (quick, full)]
+    compared = {"J_quick": J[0], "J_full": J[1], "episodes": episodes, "seed": seed}
+    if J[0] < J[1]:
+        quick.meta["refined"] = {**quick.meta["refined"], "mode": "full", "full": full.meta["refined"], "compared": compared}
+        return quick
+    full.meta["refined"]["compared"] = compared
+    return full
+
+
+def settled_at(pair: ConditionedPair, lam: float, weights, *, name: str | None = None,
+               stale: Callable[[], bool] | None = None) -> Pair | None:
+    """What the dashboard ends on at a setting once it holds still: the quick refinement
+    (:func:`quick_refined_at`), then the full one (:func:`refined_at`), and where the quick one beat the
+    plain binding, the better of the two (:func:`better_of`). About 6 s; None once ``stale()`` says so."""
+    quick = quick_refined_at(pair, lam, weights, name=name, stale=stale)
+    full = None if quick is None else refined_at(pair, lam, weights, name=name, stale=stale)
+    if full is None:
+        return None
+    return better_of(quick, full, lam) if quick.meta["refined"]["kept"] == "refined" else full
 
 
 # ------------------------------------------------------------------------------------ calibration

@@ -1162,16 +1162,17 @@ def test_the_landscape_title_reads_with_its_separators_when_its_lines_are_joined
     assert title.count("<br>") == 3  # the head, two modes a line, the note
 
 
-@pytest.mark.long  # about 13 s: two whole refinements; CI runs it after the default suite
+@pytest.mark.long  # about 15 s: quick and full refinements; CI runs it after the default suite
 def test_a_conditioned_pair_is_refined_at_the_settings_once_their_full_stage_is_shown():
-    """Before the full stage, the session refines the shipped conditioned pair at the settings
-    (refined_at) and the full stage shows the refined pair where it beat the plain binding, labelled
-    "refined at these settings", after a quick stage that draws the refined pair's own landscape and
-    episode; the first quick stage showed the plain binding at once (lambda 0.517,
-    weights (0.707, 0.293): the plain binding of the pair with its threshold calibration shift taken off
-    is 1.6% above offset + threshold there; the refined one
-    is better on the same episodes). Coming back finds it refined at once. Opt-in (``calm-viz serve
-    --refine``). Fails without Session._refine (mutation: ``refine=False``)."""
+    """Once the settings hold still, the session quick-refines the shipped conditioned pair there
+    (quick_refined_at, under a second) and shows it before the full stage, then refines it fully
+    (refined_at) and shows both stages again where that changed the pair; each refined pair's landscape
+    and episode are its own (a quick stage again), labelled "refined at these settings"; the first
+    quick stage showed the plain binding at once (lambda 0.517, weights (0.707, 0.293): the plain
+    binding of the pair with its threshold calibration shift taken off is 1.6% above offset + threshold
+    there; the refined one is better on the same episodes). Coming back finds it refined at once.
+    Fails without Session._refine (mutation: ``refine=False``), or without the quick stage after a
+    refinement (mutation in Session._evaluate and Session._settle_in)."""
     from types import SimpleNamespace
 
     from conditions import calibration_shift_off
@@ -1184,13 +1185,16 @@ def test_a_conditioned_pair_is_refined_at_the_settings_once_their_full_stage_is_
     session = Session(view, quick_episodes=16, full_episodes=64, full_delay=0.0, refine=True, pretrained=as_trained)
     here = Settings("pendulum-2mode", "pendulum", 0.517, (0.707, 0.293))
     run(session, Evaluate(here))
-    quick, redrawn, full = view.evaluations[-3:]
-    assert [(e.stage, e.status.refined) for e in (quick, redrawn, full)] == [("quick", False), ("quick", True), ("full", True)]
-    # the landscape and the episode shown with the refined pair are its own, not the plain binding's
-    # (mutation: no quick stage after a refinement in Session._evaluate)
+    shown = [(e.stage, e.status.refined) for e in view.evaluations]
+    first_full = shown.index(("full", True))
+    # the plain binding at once, the quick refinement's own landscape before the first full stage
+    assert shown[0] == ("quick", False) and shown[first_full - 1] == ("quick", True), shown
+    quick, redrawn, full = view.evaluations[0], view.evaluations[-2], view.evaluations[-1]
+    assert (redrawn.stage, full.stage, full.status.refined) == ("quick", "full", True), shown
     assert full.landscape is redrawn.landscape and full.episode is redrawn.episode
     assert not np.array_equal(quick.landscape["prob"], full.landscape["prob"])
     assert not np.array_equal(quick.episode["xhat"], full.episode["xhat"])
+    assert session.current.pair.meta["refined"]["mode"] == "full"
     assert "refined at these settings (box: lambda 0.5..450" in format_status(full.status)
     s = get_scenario("pendulum-2mode", lam=0.517, weights=[0.707, 0.293])
     J = [metrics.evaluate(s, p.scheduler, p.estimator, episodes=64, seed=0)["cost_mean"]
@@ -1205,6 +1209,34 @@ def test_a_conditioned_pair_is_refined_at_the_settings_once_their_full_stage_is_
     # and nothing simulated: the refined pair's quick stage was prefetched once it replaced the plain one
     # (mutation: no current setting in Session._prefetch)
     assert view.evaluations[-2].stage == "quick" and session.evaluator.cache.misses == misses
+
+
+@pytest.mark.long  # about 12 s: a full refinement and the quick refinements of the next steps
+def test_the_next_slider_step_is_quick_refined_before_it_is_taken():
+    """Once the settings hold still, the session prepares the next slider steps (one lambda step either
+    side, one weight step either side): each is quick-refined there (quick_refined_at) and its quick
+    stage simulated. So the next arrow-key step paints a refined pair in its first quick stage, with
+    nothing refined or simulated for it then (pendulum-2mode at lambda 29.8, weights (0.536, 0.464):
+    the gate's expert there is 8.7% above offset + threshold, and one lambda step on). Fails if the
+    neighbours are not refined in Session._prefetch (mutation: no ``_refine`` there)."""
+    from calm_viz.refine import quick_refined_at
+    view = RecordingView()
+    session = Session(view, quick_episodes=16, full_episodes=64, full_delay=0.0, refine=True, prefetch_step=0.01)
+    here = Settings("pendulum-2mode", "pendulum", 29.8, (0.536, 0.464), lam_step=0.45)
+    run(session, Evaluate(here))
+    assert session.current.pair.meta["refined"]["mode"] == "full"
+    misses, calls = session.evaluator.cache.misses, []
+    import calm_viz.refine as refine_module
+    with pytest.MonkeyPatch.context() as mp:  # nothing is refined for the step itself before its quick stage
+        mp.setattr(refine_module, "quick_refined_at", lambda *a, **k: calls.append(a) or quick_refined_at(*a, **k))
+        mp.setattr(refine_module, "refined_at", lambda *a, **k: calls.append(a))
+        shown = len(view.evaluations)
+        worker = SimpleNamespace(has_pending=lambda: len(view.evaluations) > shown)  # stop after its quick stage
+        run(session, Evaluate(replace(here, lam=30.25)), worker)
+    step = view.evaluations[shown]
+    assert (step.stage, step.status.refined, step.scenario.lam) == ("quick", True, 30.25)
+    assert session.current.pair.meta["refined"]["mode"] == "quick" and not calls
+    assert session.evaluator.cache.misses == misses  # its rollouts were simulated beforehand
 
 
 def test_refining_gives_up_when_a_newer_request_comes():

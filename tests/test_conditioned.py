@@ -544,6 +544,86 @@ def test_refining_polishes_the_offsets_where_few_transmissions_leave_them_noisy(
     assert J(tuned) < J(offset_threshold(s)), tuned.meta["refined"]
 
 
+def test_the_quick_refinement_mends_a_gate_that_picks_the_wrong_expert():
+    """pendulum-2mode at lambda 29.8, weights (0.536, 0.464) (the fourteenth held-out set's worst plain
+    binding): the gate picks the mixture mean, 8.7% above offset + threshold fitted there (1000 episodes),
+    where mode 1's mean polished from its start is as good as it. The quick refinement (under a second:
+    every expert warm and cold, one least-squares step each) comes within 1% of offset + threshold on
+    200 fresh episodes, and is the same again in a second run. Fails with the gate's expert alone
+    (mutation: ``others`` cut to ``moved.expert``: 1.02-1.04) or without the cold candidates."""
+    from calm_viz.baselines import offset_threshold
+    from calm_viz.refine import quick_refined_at
+    _, cond = _shipped("pendulum-2mode")
+    lam, w = 29.805306162913666, (0.5362991286986181, 0.46370087130138193)
+    plain, tuned = cond.at(lam, w), quick_refined_at(cond, lam, w)
+    record = tuned.meta["refined"]
+    assert (record["mode"], record["kept"], plain.meta["expert"]) == ("quick", "refined", "mixture mean"), record
+    s = tuned.scenario
+    fresh = draw(s, 200, 500, 0)
+    J = lambda p: measure(s, p.scheduler, p.estimator, draws=fresh)[0].summary(lam)["cost_mean"]  # noqa: E731
+    ref = J(offset_threshold(s))
+    assert J(plain) > 1.05 * ref and J(tuned) < 1.01 * ref, (J(plain), J(tuned), ref, record)
+    again = quick_refined_at(cond, lam, w)
+    assert again.meta["refined"] == record and torch.equal(again.estimator.age_offset, tuned.estimator.age_offset)
+
+
+def test_the_quick_refinement_moves_the_threshold_where_only_the_threshold_is_off():
+    """boeing747-2mode at lambda 439, weights (0.843, 0.157) (the fourteenth held-out set): the plain
+    binding (the linear estimator) is 3.5% above offset + threshold, and every expert's offsets polished
+    there stay above it; the threshold moved by about -0.17 in log tau brings it to 0.999 (1000
+    episodes). The quick refinement's threshold candidate (five probes, the parabola's vertex) finds it:
+    within 1% on 200 fresh episodes. Fails without the shift (mutation: ``at = [0.0] + ...``)."""
+    from calm_viz.baselines import offset_threshold
+    from calm_viz.refine import quick_refined_at
+    _, cond = _shipped("boeing747-2mode")
+    lam, w = 439.00566517639623, (0.8431398948952274, 0.15686010510477252)
+    tuned = quick_refined_at(cond, lam, w)
+    record = tuned.meta["refined"]
+    assert record["start"] == "threshold" and -0.4 < record["tau_shift"] < 0.0, record
+    s = tuned.scenario
+    fresh = draw(s, 200, 500, 0)
+    J = lambda p: measure(s, p.scheduler, p.estimator, draws=fresh)[0].summary(lam)["cost_mean"]  # noqa: E731
+    ref = J(offset_threshold(s))
+    assert J(cond.at(lam, w)) > 1.02 * ref and J(tuned) < 1.01 * ref, (J(tuned), ref, record)
+
+
+def test_better_of_keeps_the_better_refinement_and_records_both():
+    """``better_of`` (a quick refinement's answer against a full one's, which the full refinement's
+    selection never saw) keeps the better on common episodes, whichever way round, and marks the
+    winner as fully refined (the dashboard then does not refine there again)."""
+    from calm_viz.refine import better_of
+    _, cond = _shipped("pendulum-2mode")
+    lam, w = 29.805306162913666, (0.5362991286986181, 0.46370087130138193)
+    good, bad = cond.at(lam, w, expert=cond.experts.index("mode 1 mean")), cond.at(lam, w)
+    for p, start in ((good, "warm"), (bad, "threshold")):
+        p.meta["refined"] = {"mode": "quick", "kept": "refined", "start": start}
+    bad.meta["refined"]["mode"] = "full"
+    won = better_of(good, bad, lam, episodes=32)
+    assert won is good and won.meta["refined"]["mode"] == "full" and won.meta["refined"]["start"] == "warm"
+    assert won.meta["refined"]["compared"]["J_quick"] < won.meta["refined"]["compared"]["J_full"]
+    bad.meta["refined"]["mode"], good.meta["refined"]["mode"] = "quick", "full"
+    assert better_of(bad, good, lam, episodes=32) is good
+
+
+def test_settled_at_keeps_the_quick_answer_where_the_full_refinement_kept_a_worse_one(monkeypatch):
+    """``settled_at`` (what the dashboard ends on) keeps the quick refinement's answer where the full one
+    is worse: here the full refinement is made to keep the plain binding (the gate's expert, 8.7% above
+    offset + threshold at pendulum-2mode lambda 29.8, weights (0.536, 0.464)), and the quick answer,
+    which the full refinement's selection never sees, is kept. Fails without ``better_of`` there."""
+    import calm_viz.refine as refine
+    _, cond = _shipped("pendulum-2mode")
+    lam, w = 29.805306162913666, (0.5362991286986181, 0.46370087130138193)
+
+    def plain_kept(pair, lam, weights, **kw):
+        out = pair.at(lam, weights, name=kw.get("name"))
+        out.meta["refined"] = {"mode": "full", "kept": "plain"}
+        return out
+    monkeypatch.setattr(refine, "refined_at", plain_kept)
+    won = refine.settled_at(cond, lam, w)
+    assert won.meta["refined"]["mode"] == "full" and won.meta["refined"]["kept"] == "refined", won.meta["refined"]
+    assert won.meta["refined"]["compared"]["J_quick"] < 0.97 * won.meta["refined"]["compared"]["J_full"]
+
+
 def test_calibrating_the_threshold_undoes_a_shift_of_the_whole_head():
     """The shipped pendulum-2mode pair with its threshold head moved up by 0.8 in log tau everywhere:
     calibrating at four of its validation settings finds that shift (the median of the settings' best

@@ -228,27 +228,36 @@ class Session:
         return refined if refined is not None else self._bound_pairs.get(scenario, (key,),
                                                                           lambda: cond.at_scenario(scenario))
 
-    def _refine(self, task: Task, scenario: Scenario) -> bool:
-        """Refine the conditioned pair shown at these settings (about 5 s; given up within a rollout
-        step when a newer request comes: a slider being dragged never waits for it) and show it if
-        refining beat the plain binding. True if the pair shown changed."""
+    def _refine(self, scenario: Scenario, mode: str, stale) -> bool:
+        """Refine the conditioned pair shown at these settings, ``quick`` (:func:`calm_viz.refine.quick_refined_at`,
+        under a second) or ``full`` (:func:`calm_viz.refine.refined_at`, about 5 s); each is given up
+        within a rollout step once ``stale()`` says so (a slider being dragged never waits for it). Kept
+        per setting (a full refinement replaces a quick one if it is better on common episodes:
+        :func:`calm_viz.refine.better_of`) and shown. True if the pair shown changed."""
         cur = self.current
-        if not self.refine or cur.box is None or cur.pair is None or "refined" in cur.pair.meta:
+        if not self.refine or cur.box is None or cur.pair is None:
+            return False
+        done = (cur.pair.meta.get("refined") or {}).get("mode", "full" if "refined" in cur.pair.meta else None)
+        if done in ("full", mode):
             return False
         covering = self._covering(scenario)
         if covering is None:
             return False
-        from ..refine import refined_at
+        from ..refine import better_of, quick_refined_at, refined_at
         key, cond, name, source = covering
         self.refining = True
         try:
-            pair = refined_at(cond, scenario.lam, scenario.noise.weights.tolist(), name=scenario.name, stale=task.stale)
+            tune = quick_refined_at if mode == "quick" else refined_at
+            pair = tune(cond, scenario.lam, scenario.noise.weights.tolist(), name=scenario.name, stale=stale)
+            if pair is not None and done == "quick" and cur.pair.meta["refined"]["kept"] == "refined" and not stale():
+                pair = better_of(cur.pair, pair, scenario.lam)
         finally:
             self.refining = False
-        if pair is None or task.stale():
+        if pair is None or stale():
             return False
         self._refined.put(scenario, (key,), pair)
-        if pair.meta["refined"]["kept"] != "refined":
+        plain = lambda p: (p.meta.get("refined") or {}).get("kept", "plain") != "refined"  # noqa: E731
+        if pair is cur.pair or (plain(pair) and plain(cur.pair)):  # the same answer as shown
             self.current = replace(cur, pair=pair)
             return False
         self.current = Current(pair, source, name, box=cur.box)
@@ -313,7 +322,7 @@ class Session:
         if done and self.current.nearest and task.request.settings.auto_train and not task.superseded():
             run_training(self, task, scenario, self.auto_budget, auto=True)
         if done:  # with the pair that is shown now (auto-train may have replaced it)
-            self._prefetch(scenario, task.stale)
+            self._settle_in(task, scenario)
 
     def load(self, task: Task, scenario: Scenario) -> None:
         """Load the pretrained pair matching the settings, replacing the current pair."""
@@ -322,7 +331,8 @@ class Session:
             self.view.show_message(f"no pretrained pair for {scenario.summary()}; press Train to train one", "warning")
         elif self._use_entry(entry):
             self.view.show_message(f"loaded pretrained pair {entry.get('name')!r}", "info")
-        self._evaluate(task, scenario)
+        if self._evaluate(task, scenario):
+            self._settle_in(task, scenario)
 
     def train(self, task: Task, scenario: Scenario) -> None:
         """Train on the settings, warm-started from the current pair if it is for this system; with the
@@ -345,7 +355,8 @@ class Session:
         else:
             self.current = Current(run.pair, SOURCE_TRAINED, f"run #{run.id}", not run.scenario.matches(scenario))
         self.view.show_message(f"selected {run.label}", "info")
-        self._evaluate(task, scenario)
+        if self._evaluate(task, scenario):
+            self._settle_in(task, scenario)
 
     def next_episode(self, task: Task) -> None:
         """Show the next seeded episode of the current evaluation batch."""
@@ -542,13 +553,20 @@ class Session:
         if allow_cancel and not task.settle(self.full_delay):
             return False
         if allow_cancel:
-            # a conditioned pair refined first; where that changed the pair, its landscape and episode are
-            # drawn again (the quick stage's were the plain binding's), then the full stage shows it
-            if self._refine(task, scenario) and self._stage(task, scenario, "quick", task.stale) is None:
+            # a conditioned pair quick-refined first; where that changed the pair, its landscape and episode
+            # are drawn again (the quick stage's were the plain binding's), then the full stage shows it
+            if self._refine(scenario, "quick", task.stale) and self._stage(task, scenario, "quick", task.stale) is None:
                 return False
             if task.stale():
                 return False
         return self._stage(task, scenario, "full", task.stale if allow_cancel else (lambda: False)) is not None
+
+    def _settle_in(self, task: Task, scenario: Scenario) -> None:
+        """Once both stages are shown: the next slider steps prepared (:meth:`_prefetch`), then the full
+        refinement here (:meth:`_refine`), both stages again where it changed the pair."""
+        self._prefetch(scenario, task.stale)
+        if self._refine(scenario, "full", task.stale) and self._stage(task, scenario, "quick", task.stale) is not None:
+            self._stage(task, scenario, "full", task.stale)
 
     def _prefetch(self, scenario: Scenario, stale) -> None:
         """Simulate (into the cache) the quick stage one weight-slider step either side of each weight
@@ -570,8 +588,10 @@ class Session:
         for other in near:
             if stale():
                 return
-            self._select_pair(other)  # the pair that step would show
+            self._select_pair(other)  # the pair that step would show, quick-refined there (kept per setting)
             try:
+                if other is not scenario:
+                    self._refine(other, "quick", stale)
                 if self.current.pair is not None:
                     run_stage(self.evaluator, self._stage_input(other, False), self.quick_episodes, full=False,
                               stale=stale)

@@ -30,7 +30,7 @@ def add(sub) -> None:
     p.add_argument("--json", action="store_true", help="print exactly one JSON object")
     p.add_argument("--refine", action="store_true",
                    help="a conditioned pair (the same pretrained:NAME or checkpoint:PATH as both specs) refined at "
-                        "the scenario's setting, as the dashboard shows it (calm_viz.refine; about 5 s)")
+                        "the scenario's setting, as the dashboard ends on it (calm_viz.refine.settled_at; about 6 s)")
     p.set_defaults(func=run_evaluate)
 
 
@@ -141,11 +141,11 @@ def run_evaluate(args) -> int:
 
 def refined_pair(scheduler: str, estimator: str, scenario):
     """The conditioned pair both specs name, refined at the scenario's setting
-    (:func:`calm_viz.refine.refined_at`); ValueError unless both are the same conditioned
+    as the dashboard ends on it (:func:`calm_viz.refine.settled_at`); ValueError unless both are the same conditioned
     ``pretrained:NAME`` or ``checkpoint:PATH`` and the setting is inside its box."""
     from ..checkpoint import load_conditioned
     from ..pretrained import entry_named, load_conditioned_entry
-    from ..refine import refined_at
+    from ..refine import settled_at
 
     kind, _, arg = scheduler.partition(":")
     if scheduler != estimator or kind not in ("pretrained", "checkpoint") or not arg:
@@ -159,7 +159,7 @@ def refined_pair(scheduler: str, estimator: str, scenario):
     else:
         cond = load_conditioned(arg)
     cond.at_scenario(scenario, where=scheduler)  # outside the box or other modes: refused, naming the box
-    return refined_at(cond, scenario.lam, scenario.noise.weights.tolist(), name=scenario.name)
+    return settled_at(cond, scenario.lam, scenario.noise.weights.tolist(), name=scenario.name)
 
 
 def scenario_of(args, scheduler: str, estimator: str):

@@ -12,6 +12,7 @@ min(J(offset + threshold), J(dedicated)); the interval is that of the paired dif
     python benchmarks/conditioned.py --refine              # also refined at each setting (a second line per system)
     python benchmarks/conditioned.py --refine --set third   # another held-out set (heldout.HELDOUT_SEEDS)
     python benchmarks/conditioned.py --refine quick         # refine.quick_refined_at instead (under a second)
+    python benchmarks/conditioned.py --refine dashboard     # refine.settled_at: what the dashboard ends on
     python benchmarks/conditioned.py --checkpoint runs/mine.safetensors --rows   # your own conditioned pair
 
 ``--checkpoint`` checks a conditioned pair that is not shipped (one trained from a scenario file with
@@ -71,9 +72,10 @@ def main() -> None:
     ap.add_argument("--no-dedicated", action="store_true", help="held-out settings only")
     ap.add_argument("--set", choices=list(HELDOUT_SEEDS), default=None,
                     help="a held-out set by name (heldout.HELDOUT_SEEDS; all but the first: --no-dedicated)")
-    ap.add_argument("--refine", nargs="?", const="full", choices=("full", "quick"), default=None,
+    ap.add_argument("--refine", nargs="?", const="full", choices=("full", "quick", "dashboard"), default=None,
                     help="also the pair refined at each setting, same episodes: refine.refined_at (full, the "
-                         "default) or refine.quick_refined_at (quick)")
+                         "default), refine.quick_refined_at (quick) or refine.settled_at (dashboard: the quick "
+                         "refinement, the full one and the better of the two, as the dashboard ends on it)")
     args = ap.parse_args()
     if args.set is not None:
         args.settings_seed, args.no_dedicated = HELDOUT_SEEDS[args.set], args.set != "first"
@@ -100,8 +102,9 @@ def main() -> None:
             sr = summary(rows, refined=True)
             w2 = max(rows, key=lambda r: r.ratio_refined)
             kept = sum(r.kept == "refined" for r in rows)
-            how = "refined" if args.refine == "full" else "quick-refined"
-            print(f"| {preset}, {how} at each setting ({kept}/{len(rows)} kept) | | | {sr['ratio_worst']:.4f} | "
+            how = {"full": "refined at each setting", "quick": "quick-refined at each setting",
+                   "dashboard": "as the dashboard ends at each setting (refine.settled_at)"}[args.refine]
+            print(f"| {preset}, {how} ({kept}/{len(rows)} kept) | | | {sr['ratio_worst']:.4f} | "
                   f"{sr['ratio_median']:.4f} | {sr['ratio_best']:.4f} | lambda {w2.lam:.3g}, w "
                   f"({', '.join(f'{v:.2f}' for v in w2.weights)}) | | |", flush=True)
         details.append((preset, rows))

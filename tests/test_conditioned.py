@@ -386,8 +386,9 @@ def test_reproduce_a_scenario_file_with_a_conditioned_pair(tmp_path, capsys):
 
 # ----------------------------------------------------------------------------------- the shipped pairs
 from calm_viz import pretrained  # noqa: E402
-from calm_viz.heldout import (FIFTH_HELDOUT_SEED, FOURTEENTH_HELDOUT_SEED, FOURTH_HELDOUT_SEED, HELDOUT_SEED,  # noqa: E402
-                             HELDOUT_SETTINGS, SIXTH_HELDOUT_SEED, check, heldout_settings, summary)
+from calm_viz.heldout import (FIFTEENTH_HELDOUT_SEED, FIFTH_HELDOUT_SEED, FOURTEENTH_HELDOUT_SEED,  # noqa: E402
+                             FOURTH_HELDOUT_SEED, HELDOUT_SEED, HELDOUT_SETTINGS, SIXTH_HELDOUT_SEED, check,
+                             heldout_settings, summary)
 
 
 def _shipped(preset: str):
@@ -455,6 +456,22 @@ def test_the_held_out_check_of_every_shipped_conditioned_pair_refined_at_each_se
         settings += [(ref.lam, tuple(ref.noise.weights.tolist()), e["name"], pretrained.load_entry(e))
                      for e, ref in pretrained.dedicated_in(cond.box, pretrained.entry_scenario(entry))]
     sm = summary(check(cond, settings, episodes=1000, refine=True), refined=True)
+    assert sm["ratio_worst"] <= 1.01 and sm["ratio_median"] <= 1.003, sm
+
+
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+@pytest.mark.parametrize("how", ["quick", "dashboard"])
+@pytest.mark.parametrize("preset", pretrained.CONDITIONED)
+def test_the_held_out_check_of_every_shipped_conditioned_pair_quick_refined_and_as_the_dashboard_ends(preset, how):
+    """Issue 16's bar for the quick refinement (:func:`calm_viz.refine.quick_refined_at`, the answer about
+    a second after you stop) and for what the dashboard ends on (:func:`calm_viz.refine.settled_at`), at
+    the 25 settings of FIFTEENTH_HELDOUT_SEED (fixed after the quick refinement was designed, before any
+    of its settings was looked at): J at most 1.01 x offset + threshold fitted there, median ratio at
+    most 1.003 (1000 episodes)."""
+    _, cond = _shipped(preset)
+    settings = [(lam, w, "held-out", None) for lam, w in heldout_settings(cond.box, HELDOUT_SETTINGS, FIFTEENTH_HELDOUT_SEED)]
+    sm = summary(check(cond, settings, episodes=1000, refine=how), refined=True)
     assert sm["ratio_worst"] <= 1.01 and sm["ratio_median"] <= 1.003, sm
 
 

@@ -443,7 +443,7 @@ def _refined_cases():
 @pytest.mark.timeout(1800)
 @pytest.mark.parametrize("preset, seed", list(_refined_cases()))
 def test_the_held_out_check_of_every_shipped_conditioned_pair_refined_at_each_setting(preset, seed):
-    """Issue 16's bar for the pair as the dashboard shows it after the full stage: refined at each
+    """Issue 16's bar for the pair refined fully at each
     setting (:func:`calm_viz.refine.refined_at`). At 25 held-out settings (HELDOUT_SEED; and 25 more
     drawn with FOURTH_HELDOUT_SEED, FIFTH_HELDOUT_SEED, SIXTH_HELDOUT_SEED and FOURTEENTH_HELDOUT_SEED,
     each fixed before any of its settings was looked at, with the third and the fourth version of

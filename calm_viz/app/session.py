@@ -108,8 +108,8 @@ class Session:
         self.sweep_dir = sweep_dir
         """A ``calm-viz sweep`` directory whose runs on the current mixture form an extra CALM front."""
         self.refine = refine
-        """Refine a conditioned pair at the settings before their full stage (:meth:`_refine`). Off for
-        a Session made in Python; the dashboard (``calm-viz serve``) turns it on unless ``--no-refine``."""
+        """Refine a conditioned pair at the settings you stop at (quick, then full) and at the next slider
+        steps (quick: :meth:`_refine`, :meth:`_settle_in`). Off for a Session made in Python; the dashboard (``calm-viz serve``) turns it on unless ``--no-refine``."""
         self.refining = False
         """A refinement (:meth:`_refine`) is running on the job thread (benchmarks/dashboard.py times
         inputs that arrive during one)."""

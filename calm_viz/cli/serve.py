@@ -31,8 +31,8 @@ def add(sub) -> None:
                    help="your own scenario (docs/scenario-files.md), listed next to the presets; repeatable")
     p.add_argument("--no-refine", dest="refine", action="store_false",
                    help="show a conditioned pair as bound at the settings only; by default it is refined at the "
-                        "settings you stop at before their full stage (about 5 s on 2 cores, given up when you "
-                        "move on; docs/conditioned.md)")
+                        "settings you stop at (quick, under a second; then fully, about 5 s on 2 cores) and at the "
+                        "next slider steps (quick), each given up when you move on; docs/conditioned.md")
     p.set_defaults(func=run)
 
 

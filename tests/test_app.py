@@ -1214,11 +1214,11 @@ def test_a_conditioned_pair_is_refined_at_the_settings_once_their_full_stage_is_
 @pytest.mark.long  # about 12 s: a full refinement and the quick refinements of the next steps
 def test_the_next_slider_step_is_quick_refined_before_it_is_taken():
     """Once the settings hold still, the session prepares the next slider steps (one lambda step either
-    side, one weight step either side): each is quick-refined there (quick_refined_at) and its quick
+    side, one weight step either side) and a Flip (the weights reversed): each is quick-refined there (quick_refined_at) and its quick
     stage simulated. So the next arrow-key step paints a refined pair in its first quick stage, with
     nothing refined or simulated for it then (pendulum-2mode at lambda 29.8, weights (0.536, 0.464):
     the gate's expert there is 8.7% above offset + threshold, and one lambda step on). Fails if the
-    neighbours are not refined in Session._prefetch (mutation: no ``_refine`` there)."""
+    neighbours are not refined in Session._prefetch (mutation: no ``_refine`` there, or no Flip)."""
     from calm_viz.refine import quick_refined_at
     view = RecordingView()
     session = Session(view, quick_episodes=16, full_episodes=64, full_delay=0.0, refine=True, prefetch_step=0.01)
@@ -1233,10 +1233,14 @@ def test_the_next_slider_step_is_quick_refined_before_it_is_taken():
         shown = len(view.evaluations)
         worker = SimpleNamespace(has_pending=lambda: len(view.evaluations) > shown)  # stop after its quick stage
         run(session, Evaluate(replace(here, lam=30.25)), worker)
-    step = view.evaluations[shown]
-    assert (step.stage, step.status.refined, step.scenario.lam) == ("quick", True, 30.25)
-    assert session.current.pair.meta["refined"]["mode"] == "quick" and not calls
-    assert session.evaluator.cache.misses == misses  # its rollouts were simulated beforehand
+        step = view.evaluations[shown]
+        assert (step.stage, step.status.refined, step.scenario.lam) == ("quick", True, 30.25)
+        assert session.current.pair.meta["refined"]["mode"] == "quick" and not calls
+        assert session.evaluator.cache.misses == misses  # its rollouts were simulated beforehand
+        shown = len(view.evaluations)  # and a Flip from the first settings (the weights reversed) likewise
+        run(session, Evaluate(replace(here, weights=(0.464, 0.536))), worker)
+        assert view.evaluations[shown].stage == "quick" and not calls
+        assert session.current.pair.meta["refined"]["mode"] == "quick" and session.evaluator.cache.misses == misses
 
 
 def test_refining_gives_up_when_a_newer_request_comes():

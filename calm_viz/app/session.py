@@ -569,26 +569,25 @@ class Session:
             self._stage(task, scenario, "full", task.stale)
 
     def _prefetch(self, scenario: Scenario, stale) -> None:
-        """Simulate (into the cache) the quick stage one weight-slider step either side of each weight
-        (:func:`~calm_viz.app.settings.weight_steps`) and, for a conditioned pair (a new pair at every
-        lambda), one lambda-slider step either side and the weights reversed (Flip), each quick-refined
-        there (:meth:`_refine`), so that the next arrow-key step of a slider or a Flip paints a refined
-        pair and only looks its rollouts up; first, for a conditioned pair, the quick stage of the pair shown here,
-        which refining may have replaced after its quick stage ran (a step away and back then found
-        nothing cached: 0.2-0.3 s on the server instead of 0.03-0.05 s). Nothing is prefetched for the
-        offset + threshold stand-in (a fit each)."""
+        """Prepare the next slider steps: for a conditioned pair (a new pair at every lambda), one
+        lambda-slider step either side and the weights reversed (Flip), then one weight-slider step
+        either side of each weight (:func:`~calm_viz.app.settings.weight_steps`), each quick-refined
+        there (:meth:`_refine`) and its quick stage simulated into the cache, so that the next arrow-key
+        step or Flip paints a refined pair and only looks its rollouts up. First, for a conditioned
+        pair, the quick stage of the pair shown here, which refining may have replaced after its quick
+        stage ran (a step away and back then found nothing cached: 0.2-0.3 s on the server instead of
+        0.03-0.05 s). Nothing is prefetched for the offset + threshold stand-in (a fit each)."""
         shown = self.current
         if shown.pair is None:
             return
         near = [scenario] if shown.box is not None else []
-        if self.prefetch_step > 0 and scenario.noise.n_modes >= 2:
-            near += [scenario.with_weights(w) for w in weight_steps(scenario.noise.weights.tolist(), self.prefetch_step)]
-        step = self.settings.lam_step
-        if shown.box is not None and step > 0:
+        step, weights = self.settings.lam_step, scenario.noise.weights.tolist()
+        if shown.box is not None and step > 0:  # lambda first: the most used slider
             near += [scenario.with_lam(lam) for lam in (scenario.lam + step, scenario.lam - step) if lam >= 0]
-        weights = scenario.noise.weights.tolist()
         if shown.box is not None and len(weights) >= 2 and weights[::-1] != weights:
             near.append(scenario.with_weights(weights[::-1]))  # Flip
+        if self.prefetch_step > 0 and len(weights) >= 2:
+            near += [scenario.with_weights(w) for w in weight_steps(weights, self.prefetch_step)]
         for other in near:
             if stale():
                 return

@@ -13,6 +13,7 @@ min(J(offset + threshold), J(dedicated)); the interval is that of the paired dif
     python benchmarks/conditioned.py --refine --set third   # another held-out set (heldout.HELDOUT_SEEDS)
     python benchmarks/conditioned.py --refine quick         # refine.quick_refined_at instead (under a second)
     python benchmarks/conditioned.py --refine dashboard     # refine.settled_at: what the dashboard ends on
+    python benchmarks/conditioned.py --vertices --refine    # the corners of the weights (one mode alone), 3 lambdas
     python benchmarks/conditioned.py --checkpoint runs/mine.safetensors --rows   # your own conditioned pair
 
 ``--checkpoint`` checks a conditioned pair that is not shipped (one trained from a scenario file with
@@ -30,11 +31,14 @@ import torch
 
 from calm_viz import pretrained
 from calm_viz.checkpoint import load_conditioned
-from calm_viz.heldout import HELDOUT_SEED, HELDOUT_SEEDS, HELDOUT_SETTINGS, check, heldout_settings, summary
+from calm_viz.heldout import (HELDOUT_SEED, HELDOUT_SEEDS, HELDOUT_SETTINGS, check, heldout_settings, summary,
+                              vertex_settings)
 
 
-def settings_for(entry: dict, box, count: int, seed: int = HELDOUT_SEED, dedicated: bool = True) -> list:
-    out = [(lam, w, "held-out", None) for lam, w in heldout_settings(box, count, seed)]
+def settings_for(entry: dict, box, count: int, seed: int = HELDOUT_SEED, dedicated: bool = True,
+                 vertices: bool = False) -> list:
+    drawn = vertex_settings(box) if vertices else heldout_settings(box, count, seed)
+    out = [(lam, w, "vertex" if vertices else "held-out", None) for lam, w in drawn]
     for ded, ref in pretrained.dedicated_in(box, pretrained.entry_scenario(entry)) if dedicated else ():
         out.append((ref.lam, tuple(ref.noise.weights.tolist()), ded["name"], pretrained.load_entry(ded)))
     return out
@@ -72,6 +76,9 @@ def main() -> None:
     ap.add_argument("--no-dedicated", action="store_true", help="held-out settings only")
     ap.add_argument("--set", choices=list(HELDOUT_SEEDS), default=None,
                     help="a held-out set by name (heldout.HELDOUT_SEEDS; all but the first: --no-dedicated)")
+    ap.add_argument("--vertices", action="store_true",
+                    help="the corners of the box's weights at 3 lambdas (heldout.vertex_settings) instead of drawn "
+                         "settings, without the dedicated pairs' settings")
     ap.add_argument("--refine", nargs="?", const="full", choices=("full", "quick", "dashboard"), default=None,
                     help="also the pair refined at each setting, same episodes: refine.refined_at (full, the "
                          "default), refine.quick_refined_at (quick) or refine.settled_at (dashboard: the quick "
@@ -89,11 +96,12 @@ def main() -> None:
             print(f"| {preset} | no shipped conditioned pair | | | | | | | |")
             continue
         t0 = time.perf_counter()
-        held_out = settings_for(entry, pair.box, args.settings, args.settings_seed, entry is not None and not args.no_dedicated)
+        held_out = settings_for(entry, pair.box, args.settings, args.settings_seed,
+                                entry is not None and not args.no_dedicated and not args.vertices, args.vertices)
         rows = check(pair, held_out, episodes=args.episodes, seed=args.episode_seed, refine=args.refine)
         sm = summary(rows)
         worst = max(rows, key=lambda r: r.ratio)
-        held = sum(r.source == "held-out" for r in rows)
+        held = sum(r.source in ("held-out", "vertex") for r in rows)
         print(f"| {preset} | {pair.box.describe()} | {held} + {len(rows) - held} | {sm['ratio_worst']:.4f} | "
               f"{sm['ratio_median']:.4f} | {sm['ratio_best']:.4f} | lambda {worst.lam:.3g}, w "
               f"({', '.join(f'{v:.2f}' for v in worst.weights)}): {worst.diff_mean:+.1f} ± {worst.diff_ci95:.1f} | "

@@ -129,6 +129,30 @@ def heldout_settings(box, count: int = HELDOUT_SETTINGS, seed: int = HELDOUT_SEE
     return [(float(a), tuple(float(v) for v in b)) for a, b in zip(lam, w)]
 
 
+VERTEX_LAMS = (0.25, 0.5, 0.9)
+"""Where on the box's log-lambda range :func:`vertex_settings` puts its lambdas."""
+
+
+def vertex_settings(box, lams: tuple[float, ...] = VERTEX_LAMS) -> list[tuple[float, tuple[float, ...]]]:
+    """The corners of the box's weights, at a few lambdas: for each mode, the weights that give it as
+    much as the bounds allow (one mode alone where the box holds the whole simplex), the rest shared
+    equally by the others; at lambda lo * (hi / lo) ** f for each f in ``lams``. Uniform draws (what
+    :func:`heldout_settings` gives) come near a corner seldom (with 4 modes, every other weight below
+    0.05 in about 0.1% of draws), but a slider pushed to its end lands on one."""
+    lo, hi = box.lam
+    out = []
+    for f in lams:
+        lam = float(lo * (hi / lo) ** f)
+        for k in range(box.modes):
+            others = [j for j in range(box.modes) if j != k]
+            wk = min(box.weight_hi[k], 1.0 - sum(box.weight_lo[j] for j in others))
+            rest = (1.0 - wk - sum(box.weight_lo[j] for j in others)) / max(len(others), 1)
+            w = [wk if j == k else box.weight_lo[j] + rest for j in range(box.modes)]
+            if box.contains(lam, w):
+                out.append((lam, tuple(w)))
+    return out
+
+
 def check(pair, settings: list[tuple[float, tuple[float, ...], str, object]], *, episodes: int = 1000,
           seed: int = 0, refine: bool | str = False) -> list[Row]:
     """``settings``: (lambda, weights, source, dedicated pair or None). One row each. ``refine``: also

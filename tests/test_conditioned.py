@@ -475,6 +475,20 @@ def test_the_held_out_check_of_every_shipped_conditioned_pair_quick_refined_and_
     assert sm["ratio_worst"] <= 1.01 and sm["ratio_median"] <= 1.003, sm
 
 
+def test_vertex_settings_are_the_corners_of_each_box_at_three_lambdas():
+    """heldout.vertex_settings: inside the box, one per mode and lambda, that mode's weight as large as the
+    bounds allow (1 where the box holds the whole simplex, vdp's 0.75 and 0.85 where it does not)."""
+    from calm_viz.heldout import VERTEX_LAMS, vertex_settings
+    for preset, top in (("pendulum-3mode", (1.0, 1.0, 1.0)), ("vdp-2mode", (0.75, 0.85))):
+        box = _shipped(preset)[1].box
+        out = vertex_settings(box)
+        assert len(out) == len(VERTEX_LAMS) * box.modes and all(box.contains(lam, w) for lam, w in out)
+        for i, (lam, w) in enumerate(out):
+            k = i % box.modes
+            assert w[k] == pytest.approx(top[k]) and sum(w) == pytest.approx(1.0), (preset, lam, w)
+        assert sorted({lam for lam, _ in out}) == pytest.approx([box.lam[0] * (box.lam[1] / box.lam[0]) ** f for f in VERTEX_LAMS])
+
+
 def test_refining_at_a_setting_fixes_a_threshold_the_networks_miss():
     """At a held-out setting where the shipped pendulum-2mode pair's threshold is off with its
     threshold calibration shift taken off (``calibration_shift_off``; lambda 0.517,

@@ -1219,6 +1219,7 @@ def test_the_next_slider_step_is_quick_refined_before_it_is_taken():
     nothing refined or simulated for it then (pendulum-2mode at lambda 29.8, weights (0.536, 0.464):
     the gate's expert there is 8.7% above offset + threshold, and one lambda step on). Fails if the
     neighbours are not refined in Session._prefetch (mutation: no ``_refine`` there, or no Flip)."""
+    from calm_viz.app.views import format_status
     from calm_viz.refine import quick_refined_at
     view = RecordingView()
     session = Session(view, quick_episodes=16, full_episodes=64, full_delay=0.0, refine=True, prefetch_step=0.01)
@@ -1235,6 +1236,7 @@ def test_the_next_slider_step_is_quick_refined_before_it_is_taken():
         run(session, Evaluate(replace(here, lam=30.25)), worker)
         step = view.evaluations[shown]
         assert (step.stage, step.status.refined, step.scenario.lam) == ("quick", True, 30.25)
+        assert "quick-refined at these settings (box: lambda 0.5..450" in format_status(step.status)
         assert session.current.pair.meta["refined"]["mode"] == "quick" and not calls
         assert session.evaluator.cache.misses == misses  # its rollouts were simulated beforehand
         shown = len(view.evaluations)  # and a Flip from the first settings (the weights reversed) likewise

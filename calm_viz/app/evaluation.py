@@ -57,7 +57,9 @@ class Status:
     box: str | None = None
     """A conditioned pair bound at these settings: its box (it was trained for every setting in it)."""
     refined: bool = False
-    """That pair refined at these settings (:func:`calm_viz.refine.refined_at`)."""
+    """That pair refined at these settings (:mod:`calm_viz.refine`)."""
+    quick: bool = False
+    """Refined by the quick refinement only so far (:func:`calm_viz.refine.quick_refined_at`)."""
     J: float | None = None
     J_ci95: float | None = None
     transmissions: float | None = None

@@ -448,12 +448,12 @@ class Session:
         numbers = {} if summary is None else dict(
             J=summary["cost_mean"], J_ci95=summary["cost_ci95"], transmissions=summary["transmissions_mean"],
             transmission_rate=summary["transmission_rate"], diverged=summary["diverged_episodes"])
+        refined = (pair.meta.get("refined") or {}) if pair is not None else {}
         return Status(cur.source, cur.name, state, scenario.summary(), scenario.lam,
                       trained_for_settings=pair is not None and pair.scenario.matches(scenario),
                       trained_for=pair.scenario.summary() if pair is not None else None,
                       nearest=cur.nearest, box=cur.box, episodes=episodes,
-                      refined=pair is not None and (pair.meta.get("refined") or {}).get("kept") == "refined",
-                      **numbers)
+                      refined=refined.get("kept") == "refined", quick=refined.get("mode") == "quick", **numbers)
 
     def _stage_input(self, scenario: Scenario, full: bool) -> StageInput:
         entries = self._entries()

@@ -82,7 +82,8 @@ def format_status(status: Status) -> str:
     elif status.box is not None:
         who = f"conditioned `{status.name}`" if status.source == SOURCE_CONDITIONED else \
             f"conditioned, trained now ({status.name})"
-        how = "refined at these settings" if status.refined else "bound at these settings"
+        how = ("bound at these settings" if not status.refined else
+               "quick-refined at these settings" if status.quick else "refined at these settings")
         lines.append(f"**pair**: {who}, {how} (box: {status.box})")
     else:
         who = f"pretrained `{status.name}`" if status.source == SOURCE_PRETRAINED else f"trained now ({status.name})"

@@ -1245,6 +1245,33 @@ def test_the_next_slider_step_is_quick_refined_before_it_is_taken():
         assert session.current.pair.meta["refined"]["mode"] == "quick" and session.evaluator.cache.misses == misses
 
 
+def test_a_quick_answer_kept_over_the_full_one_is_labelled_refined(monkeypatch):
+    """Where the full refinement is worse than the quick answer (here made to keep the plain binding, at
+    pendulum-2mode lambda 29.8, weights (0.536, 0.464), where the gate's expert is 8.7% above offset +
+    threshold), the session keeps the quick answer (refine.better_of), does not draw it again, and the
+    status line goes from "quick-refined" to "refined at these settings". Fails without the status
+    sent in Session._settle_in."""
+    import calm_viz.refine as refine_module
+    from calm_viz.app.views import format_status
+
+    def plain_kept(pair, lam, weights, **kw):
+        out = pair.at(lam, weights, name=kw.get("name"))
+        out.meta["refined"] = {"mode": "full", "kept": "plain"}
+        return out
+    monkeypatch.setattr(refine_module, "refined_at", plain_kept)
+    view = RecordingView()
+    session = Session(view, quick_episodes=16, full_episodes=32, full_delay=0.0, refine=True)
+    run(session, Evaluate(Settings("pendulum-2mode", "pendulum", 29.8, (0.536, 0.464))))
+    assert [(e.stage, e.status.refined, e.status.quick) for e in view.evaluations] == [
+        ("quick", False, False), ("quick", True, True), ("full", True, True)]
+    meta = session.current.pair.meta["refined"]
+    assert (meta["mode"], meta["kept"], meta["compared"]["J_quick"] < meta["compared"]["J_full"]) == ("full", "refined", True)
+    assert "quick-refined" in format_status(view.evaluations[-1].status)
+    last = view.statuses[-1]
+    assert (last.refined, last.quick) == (True, False) and "quick-refined" not in format_status(last)
+    assert "refined at these settings" in format_status(last) and last.J == view.evaluations[-1].status.J
+
+
 def test_refining_gives_up_when_a_newer_request_comes():
     from calm_viz.refine import refined_at
     from calm_viz import pretrained

@@ -109,7 +109,8 @@ class Session:
         """A ``calm-viz sweep`` directory whose runs on the current mixture form an extra CALM front."""
         self.refine = refine
         """Refine a conditioned pair at the settings you stop at (quick, then full) and at the next slider
-        steps (quick: :meth:`_refine`, :meth:`_settle_in`). Off for a Session made in Python; the dashboard (``calm-viz serve``) turns it on unless ``--no-refine``."""
+        steps (quick: :meth:`_refine`, :meth:`_settle_in`). Off for a Session made in Python; the
+        dashboard (``calm-viz serve``) turns it on unless ``--no-refine``."""
         self.refining = False
         """A refinement (:meth:`_refine`) is running on the job thread (benchmarks/dashboard.py times
         inputs that arrive during one)."""
@@ -229,8 +230,9 @@ class Session:
                                                                           lambda: cond.at_scenario(scenario))
 
     def _refine(self, scenario: Scenario, mode: str, stale) -> bool:
-        """Refine the conditioned pair shown at these settings, ``quick`` (:func:`calm_viz.refine.quick_refined_at`,
-        under a second) or ``full`` (:func:`calm_viz.refine.refined_at`, about 5 s); each is given up
+        """Refine the conditioned pair shown at these settings, ``quick``
+        (:func:`calm_viz.refine.quick_refined_at`, under a second) or ``full``
+        (:func:`calm_viz.refine.refined_at`, about 5 s); each is given up
         within a rollout step once ``stale()`` says so (a slider being dragged never waits for it). Kept
         per setting (a full refinement replaces a quick one if it is better on common episodes:
         :func:`calm_viz.refine.better_of`) and shown. True if the pair shown changed."""
@@ -565,8 +567,15 @@ class Session:
         """Once both stages are shown: the next slider steps prepared (:meth:`_prefetch`), then the full
         refinement here (:meth:`_refine`), both stages again where it changed the pair."""
         self._prefetch(scenario, task.stale)
-        if self._refine(scenario, "full", task.stale) and self._stage(task, scenario, "quick", task.stale) is not None:
-            self._stage(task, scenario, "full", task.stale)
+        if self._refine(scenario, "full", task.stale):
+            if self._stage(task, scenario, "quick", task.stale) is not None:
+                self._stage(task, scenario, "full", task.stale)
+        elif self.last_evaluation is not None and self.last_evaluation.status.quick and not task.stale() and \
+                (self.current.pair.meta.get("refined") or {}).get("mode") == "full":
+            # the quick answer was kept over the full one: the same pair, now labelled refined
+            status = replace(self.last_evaluation.status, quick=False)
+            self.last_evaluation = replace(self.last_evaluation, status=status)
+            self.view.show_status(self.last_evaluation.status)
 
     def _prefetch(self, scenario: Scenario, stale) -> None:
         """Prepare the next slider steps: for a conditioned pair (a new pair at every lambda), one

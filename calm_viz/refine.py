@@ -202,6 +202,14 @@ def _polish(pair: ConditionedPair, scenario, lam: torch.Tensor, w: torch.Tensor,
         _step(pair, scenario, lam, w, [chosen[i] for i in idx], at[idx], episodes, seed + r, stale)
 
 
+def _setting(pair: ConditionedPair, lam: float, weights, name: str | None):
+    """(weights as floats, the plain binding, its scenario, lambda (1,) and weights (1, M) as tensors)."""
+    w = [float(v) for v in weights]
+    plain = pair.at(lam, w, name=name)
+    lam_t, w_t = torch.tensor([float(lam)], dtype=torch.float64), torch.tensor([w], dtype=torch.float64)
+    return w, plain, plain.scenario, lam_t, w_t
+
+
 def refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = REFINE_EPISODES,
                rounds: int = REFINE_ROUNDS, keep: int = REFINE_KEEP, select_episodes: int = SELECT_EPISODES,
                polish_episodes: int = POLISH_EPISODES, polish_rounds: int = POLISH_ROUNDS,
@@ -213,10 +221,7 @@ def refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = RE
     ``plain``), the comparison J and the seeds. ``stale()`` is asked at every step of every rollout:
     None as soon as it says so (the dashboard's job thread stays responsive)."""
     stale = stale or (lambda: False)
-    w = [float(v) for v in weights]
-    plain = pair.at(lam, w, name=name)
-    s = plain.scenario
-    lam_t, w_t = torch.tensor([float(lam)], dtype=torch.float64), torch.tensor([w], dtype=torch.float64)
+    w, plain, s, lam_t, w_t = _setting(pair, lam, weights, name)
     shifts = torch.tensor(PROBES, dtype=torch.float32)
     moved, others = _candidates(pair, lam_t, w_t, len(shifts))
     as_plain = _Candidate(moved.expert, "plain", moved.tables[:1].clone(), fit_table=False)
@@ -271,10 +276,7 @@ def quick_refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: in
     those and the plain binding on ``episodes`` other episodes. ``meta['refined']['mode']`` is ``quick``.
     None as soon as ``stale()`` says so."""
     stale = stale or (lambda: False)
-    w = [float(v) for v in weights]
-    plain = pair.at(lam, w, name=name)
-    s = plain.scenario
-    lam_t, w_t = torch.tensor([float(lam)], dtype=torch.float64), torch.tensor([w], dtype=torch.float64)
+    w, plain, s, lam_t, w_t = _setting(pair, lam, weights, name)
     probes = torch.tensor(QUICK_PROBES, dtype=torch.float32)
     moved, others = _candidates(pair, lam_t, w_t, 1)
     moved.tables = moved.tables.expand(len(probes), *moved.tables.shape[1:])

@@ -85,6 +85,12 @@ class View(Protocol):
     def revert_settings(self, settings: Settings) -> None: ...
 
 
+def refinement(pair) -> dict:
+    """``pair.meta['refined']`` (:mod:`calm_viz.refine`: ``mode`` quick or full, ``kept`` refined or plain),
+    or {} for a pair never refined (or none)."""
+    return (pair.meta.get("refined") or {}) if pair is not None else {}
+
+
 class Session:
     """The dashboard's state and the tasks the job thread runs; see the module docstring.
 
@@ -239,7 +245,7 @@ class Session:
         cur = self.current
         if not self.refine or cur.box is None or cur.pair is None:
             return False
-        done = (cur.pair.meta.get("refined") or {}).get("mode", "full" if "refined" in cur.pair.meta else None)
+        done = refinement(cur.pair).get("mode")
         if done in ("full", mode):
             return False
         covering = self._covering(scenario)
@@ -251,14 +257,14 @@ class Session:
         try:
             tune = quick_refined_at if mode == "quick" else refined_at
             pair = tune(cond, scenario.lam, scenario.noise.weights.tolist(), name=scenario.name, stale=stale)
-            if pair is not None and done == "quick" and cur.pair.meta["refined"]["kept"] == "refined" and not stale():
+            if pair is not None and done == "quick" and refinement(cur.pair).get("kept") == "refined" and not stale():
                 pair = better_of(cur.pair, pair, scenario.lam)
         finally:
             self.refining = False
         if pair is None or stale():
             return False
         self._refined.put(scenario, (key,), pair)
-        plain = lambda p: (p.meta.get("refined") or {}).get("kept", "plain") != "refined"  # noqa: E731
+        plain = lambda p: refinement(p).get("kept") != "refined"  # noqa: E731
         if pair is cur.pair or (plain(pair) and plain(cur.pair)):  # the same answer as shown
             self.current = replace(cur, pair=pair)
             return False
@@ -450,7 +456,7 @@ class Session:
         numbers = {} if summary is None else dict(
             J=summary["cost_mean"], J_ci95=summary["cost_ci95"], transmissions=summary["transmissions_mean"],
             transmission_rate=summary["transmission_rate"], diverged=summary["diverged_episodes"])
-        refined = (pair.meta.get("refined") or {}) if pair is not None else {}
+        refined = refinement(pair)
         return Status(cur.source, cur.name, state, scenario.summary(), scenario.lam,
                       trained_for_settings=pair is not None and pair.scenario.matches(scenario),
                       trained_for=pair.scenario.summary() if pair is not None else None,
@@ -571,7 +577,7 @@ class Session:
             if self._stage(task, scenario, "quick", task.stale) is not None:
                 self._stage(task, scenario, "full", task.stale)
         elif self.last_evaluation is not None and self.last_evaluation.status.quick and not task.stale() and \
-                (self.current.pair.meta.get("refined") or {}).get("mode") == "full":
+                refinement(self.current.pair).get("mode") == "full":
             # the quick answer was kept over the full one: the same pair, now labelled refined
             status = replace(self.last_evaluation.status, quick=False)
             self.last_evaluation = replace(self.last_evaluation, status=status)

@@ -47,7 +47,7 @@ from .baselines import refit
 from .conditioned import Batch, ConditionedPair, vertex
 from .metrics import EVAL_HORIZON, Costs, measure
 from .policies import Pair
-from .rollout import draw, simulate
+from .rollout import Interrupted, Watched, draw, simulate
 
 REFINE_EPISODES = 32
 """Episodes per candidate and threshold probe."""
@@ -129,23 +129,6 @@ def _candidates(pair: ConditionedPair, lam: torch.Tensor, w: torch.Tensor, probe
     return _Candidate(int(gate), "threshold", copies(warm[int(gate)]), fit_table=False), out
 
 
-class _Stale(Exception):
-    """A newer request came (``stale()`` said so) during a rollout."""
-
-
-class _Watched:
-    """A scheduler that asks ``stale()`` at every step, so a rollout stops within a step of a newer
-    request (the dashboard's job thread does not finish a refinement nobody waits for)."""
-
-    def __init__(self, scheduler, stale: Callable[[], bool]):
-        self.scheduler, self.stale, self.dim = scheduler, stale, scheduler.dim
-
-    def transmit_prob(self, e, t=None, aoi=None):
-        if self.stale():
-            raise _Stale
-        return self.scheduler.transmit_prob(e, t, aoi)
-
-
 def _run(pair: ConditionedPair, scenario, lam: torch.Tensor, w: torch.Tensor, cands: list[_Candidate],
          shifts: torch.Tensor, episodes: int, seed: int, stale: Callable[[], bool]):
     """Candidate i at the log-tau shifts ``shifts[i]`` (C, P) from the threshold head's, each with its
@@ -160,7 +143,7 @@ def _run(pair: ConditionedPair, scenario, lam: torch.Tensor, w: torch.Tensor, ca
     with torch.inference_mode():
         batch = Batch(pair, lam.expand(N).clone(), w.expand(N, -1).clone(), expert, shift, tables,
                       per(torch.tensor([float(c.nets) for c in cands])))
-        record = simulate(scenario, _Watched(batch.scheduler, stale), batch.estimator, draws)
+        record = simulate(scenario, Watched(batch.scheduler, stale), batch.estimator, draws)
         costs = Costs.of(record, C * P)
     return record, torch.as_tensor(costs.block_means(float(lam))).reshape(C, P)
 
@@ -239,7 +222,7 @@ def refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = RE
         _polish(pair, s, lam_t, w_t, chosen, at_t, polish_episodes, polish_rounds, seed + POLISH_OFFSET, stale)
         _, J = _run(pair, s, lam_t, w_t, [as_plain] + chosen, torch.cat([torch.zeros(1, 1), at_t]), select_episodes,
                     seed + SELECT_OFFSET, stale)
-    except _Stale:
+    except Interrupted:
         return None
     return _kept(pair, plain, lam, w, w_t, chosen, at, J[:, 0].tolist(),
                  {"mode": "full", "episodes": episodes, "rounds": rounds, "select_episodes": select_episodes,
@@ -289,7 +272,7 @@ def quick_refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: in
         as_plain = _Candidate(moved.expert, "plain", moved.tables[:1], fit_table=False)
         _, J = _run(pair, s, lam_t, w_t, [as_plain] + chosen, torch.tensor([[0.0]] + [[v] for v in at]), episodes,
                     seed + 2, stale)
-    except _Stale:
+    except Interrupted:
         return None
     return _kept(pair, plain, lam, w, w_t, chosen, at, J[:, 0].tolist(),
                  {"mode": "quick", "episodes": episodes, "probe_episodes": probe_episodes, "seed": seed}, name)

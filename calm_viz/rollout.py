@@ -18,6 +18,7 @@ the Gymnasium environment steps with the same :func:`transmit` and :func:`advanc
 from __future__ import annotations
 
 import contextlib
+from collections.abc import Callable
 from dataclasses import dataclass, fields
 
 import torch
@@ -181,6 +182,24 @@ def _returned(value, shape, what: str) -> torch.Tensor:
         got = tuple(value.shape) if isinstance(value, torch.Tensor) else type(value).__name__
         raise ValueError(f"{what} returned {got}, expected a tensor of shape {tuple(shape)}")
     return value
+
+
+class Interrupted(Exception):
+    """``stopped()`` said so during a rollout (:class:`Watched`)."""
+
+
+class Watched:
+    """A scheduler that asks ``stopped()`` at every step and raises :class:`Interrupted` once it says so:
+    a rollout that nobody waits for any more (a newer request, a Stop) ends within a step."""
+
+    def __init__(self, scheduler, stopped: Callable[[], bool]):
+        self.scheduler, self.stopped = scheduler, stopped
+        self.dim = getattr(scheduler, "dim", None)
+
+    def transmit_prob(self, e, t=None, aoi=None):
+        if self.stopped():
+            raise Interrupted
+        return self.scheduler.transmit_prob(e, t, aoi)
 
 
 def simulate(scenario: Scenario, scheduler, estimator, draws: Draws, *, sample: bool = False,

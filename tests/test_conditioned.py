@@ -695,6 +695,7 @@ def test_refining_in_chunks_gives_the_numbers_of_one_rollout(monkeypatch):
         assert torch.equal(chunked.scheduler.quad, other.scheduler.quad)
 
 
+@pytest.mark.long  # about 9 s: a training stage of the shipped pair; CI runs it after the default suite
 def test_the_gate_fit_to_the_plain_bindings_moves_off_an_expert_whose_threshold_head_is_off():
     """The shipped pendulum-2mode pair with the threshold head of the expert its gate picks at lambda 10,
     w (0.6, 0.4) moved far too high everywhere (log tau + 3): its plain binding is much worse there,
@@ -726,6 +727,7 @@ def test_the_gate_fit_to_the_plain_bindings_moves_off_an_expert_whose_threshold_
     assert J[1] < 0.9 * J[0], J
 
 
+@pytest.mark.long  # about 7 s: a training stage of the shipped pair; CI runs it after the default suite
 def test_the_head_refit_puts_a_gate_that_picks_the_wrong_expert_right_again():
     """The shipped pendulum-2mode pair with its gate made to pick the linear estimator everywhere
     (threshold + linear: at lambda 10 its J is about twice an offset expert's): three rounds of the head

@@ -226,7 +226,17 @@ def test_dropdowns_take_only_their_options_and_do_not_jam(dash, client):
     settle(dash)
 
 
-def test_only_the_value_may_be_set(dash, client):
+@pytest.fixture
+def no_refining(dash):
+    """The module's dashboard without refining, for tests of what a control takes (a refinement and the
+    next steps' preparation after each accepted value would only make them wait: about 9 s here)."""
+    was, dash.session.refine = dash.session.refine, False
+    yield dash
+    dash.session.refine = was
+
+
+def test_only_the_value_may_be_set(no_refining, client):
+    dash = no_refining
     h = dash.gui_lambda
     callbacks = list(h._impl.update_cb)
     for updates in ({"update_cb": []}, {"value": 1.0, "disabled": True}, {"props": None}, {"visible": False},

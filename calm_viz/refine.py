@@ -47,7 +47,7 @@ from .baselines import refit
 from .conditioned import Batch, ConditionedPair, vertex
 from .metrics import EVAL_HORIZON, Costs, measure
 from .policies import Pair
-from .rollout import Interrupted, Watched, draw, simulate
+from .rollout import Interrupted, draw, interruptible, simulate
 
 REFINE_EPISODES = 32
 """Episodes per candidate and threshold probe."""
@@ -143,7 +143,8 @@ def _run(pair: ConditionedPair, scenario, lam: torch.Tensor, w: torch.Tensor, ca
     with torch.inference_mode():
         batch = Batch(pair, lam.expand(N).clone(), w.expand(N, -1).clone(), expert, shift, tables,
                       per(torch.tensor([float(c.nets) for c in cands])))
-        record = simulate(scenario, Watched(batch.scheduler, stale), batch.estimator, draws)
+        with interruptible(stale):
+            record = simulate(scenario, batch.scheduler, batch.estimator, draws)
         costs = Costs.of(record, C * P)
     return record, torch.as_tensor(costs.block_means(float(lam))).reshape(C, P)
 

@@ -18,6 +18,7 @@ the Gymnasium environment steps with the same :func:`transmit` and :func:`advanc
 from __future__ import annotations
 
 import contextlib
+import threading
 from collections.abc import Callable
 from dataclasses import dataclass, fields
 
@@ -185,21 +186,39 @@ def _returned(value, shape, what: str) -> torch.Tensor:
 
 
 class Interrupted(Exception):
-    """``stopped()`` said so during a rollout (:class:`Watched`)."""
+    """A ``stopped()`` of :func:`interruptible` said so."""
 
 
-class Watched:
-    """A scheduler that asks ``stopped()`` at every step and raises :class:`Interrupted` once it says so:
-    a rollout that nobody waits for any more (a newer request, a Stop) ends within a step."""
+class _Stops(threading.local):
+    stack: tuple = ()
+    """This thread's ``stopped()`` callables, outermost first."""
 
-    def __init__(self, scheduler, stopped: Callable[[], bool]):
-        self.scheduler, self.stopped = scheduler, stopped
-        self.dim = getattr(scheduler, "dim", None)
 
-    def transmit_prob(self, e, t=None, aoi=None):
-        if self.stopped():
+_STOPS = _Stops()
+
+
+@contextlib.contextmanager
+def interruptible(stopped: Callable[[], bool] | None):
+    """Within this block, on this thread, every rollout step (:func:`simulate`) and every
+    :func:`check_interrupt` asks ``stopped()`` and raises :class:`Interrupted` once it says yes: work
+    nobody waits for any more (a Stop, a newer request) ends within a step. ``None`` adds nothing;
+    blocks nest (any of their ``stopped()`` saying yes interrupts)."""
+    if stopped is None:
+        yield
+        return
+    outer = _STOPS.stack
+    _STOPS.stack = (*outer, stopped)
+    try:
+        yield
+    finally:
+        _STOPS.stack = outer
+
+
+def check_interrupt() -> None:
+    """:class:`Interrupted` if a ``stopped()`` of an enclosing :func:`interruptible` says yes."""
+    for stopped in _STOPS.stack:
+        if stopped():
             raise Interrupted
-        return self.scheduler.transmit_prob(e, t, aoi)
 
 
 def simulate(scenario: Scenario, scheduler, estimator, draws: Draws, *, sample: bool = False,
@@ -224,6 +243,7 @@ def simulate(scenario: Scenario, scheduler, estimator, draws: Draws, *, sample: 
         xhat = torch.zeros_like(x)
         aoi = torch.zeros(N, dtype=torch.long)  # t - t_last before the decision (t_last = 0 at start)
         for t in range(T):
+            check_interrupt()
             e = x - xhat
             with torch.no_grad():  # decisions are never differentiated (the estimator is trained alone)
                 p = _returned(scheduler.transmit_prob(e, t, aoi), (N,), "scheduler.transmit_prob")

@@ -28,7 +28,7 @@ from .checkpoint import Pair, new_pair
 from .config import SEED, VALIDATION_SEED, TrainConfig, check_type, get_budget  # noqa: F401 - get_budget re-exported
 from .metrics import discounted_cost, evaluate
 from .policies import AOI_ONEHOT, AlwaysScheduler, ZeroMeanEstimator, aoi_features, forward_linears, mlp
-from .rollout import Interrupted, Record, Watched, draw, make_generator, simulate
+from .rollout import Interrupted, Record, check_interrupt, draw, interruptible, make_generator, simulate
 from .scenarios import Scenario
 
 STOP_WITHIN_STEP = True
@@ -86,19 +86,18 @@ def clipped_surrogate(ratio: torch.Tensor, adv: torch.Tensor, clip: float) -> to
 
 
 def ppo_update(cfg: TrainConfig, gen: torch.Generator, batch: dict, logits: Callable, values: Callable,
-               params: list, opt: torch.optim.Optimizer, stopped: Callable[[], bool] | None = None) -> dict:
+               params: list, opt: torch.optim.Optimizer) -> dict:
     """``cfg.ppo_epochs`` passes of clipped-surrogate minibatch updates over one collected ``batch``
     (``d`` decisions, ``logp`` their old log-probabilities, ``adv``, ``ret``); ``logits(idx)`` and
-    ``values(idx)`` give the policy's logits and the critic's values at the samples ``idx``; ``stopped()``,
-    where given, is asked before each minibatch (:class:`~calm_viz.rollout.Interrupted` once it says so)."""
+    ``values(idx)`` give the policy's logits and the critic's values at the samples ``idx``. Each
+    minibatch is an interruption point (:func:`~calm_viz.rollout.interruptible`)."""
     M = batch["d"].shape[0]
     mb = M // cfg.minibatches
     kls, clips, ents, losses = [], [], [], []
     for _ in range(cfg.ppo_epochs):
         perm = torch.randperm(M, generator=gen)
         for k in range(cfg.minibatches):
-            if stopped is not None and stopped():
-                raise Interrupted
+            check_interrupt()
             idx = perm[k * mb:(k + 1) * mb]
             d, a = batch["d"][idx], batch["adv"][idx]
             a = (a - a.mean()) / (a.std() + 1e-8)  # per-minibatch advantage normalisation
@@ -165,19 +164,13 @@ class Trainer:
         self.steps = 0
         self.warm = init is not None
         self.x_seen = torch.zeros(sys.dim)
-        self.stopped: Callable[[], bool] | None = None
-        """Asked at every rollout step and PPO minibatch while :meth:`run` runs with a ``stop`` event
-        (:data:`STOP_WITHIN_STEP`)."""
-
-    def _watched(self, scheduler):
-        return scheduler if self.stopped is None else Watched(scheduler, self.stopped)
 
     # ------------------------------------------------------------------------------------- phases
     def collect(self) -> tuple[dict, Record]:
         """One rollout with sampled decisions: rewards, values and GAE advantages, flattened for PPO."""
         cfg, sched = self.config, self.pair.scheduler
         draws = draw(self.scenario, cfg.n_envs, cfg.horizon, generator=self.gen)
-        rec = simulate(self.scenario, self._watched(sched), self.pair.estimator, draws, sample=True)
+        rec = simulate(self.scenario, sched, self.pair.estimator, draws, sample=True)
         self.steps += cfg.n_envs * cfg.horizon
         self._seen(rec)
         aoi_b, aoi_last = _aoi_before(rec)
@@ -201,7 +194,7 @@ class Trainer:
         sched = self.pair.scheduler
         stats = ppo_update(self.config, self.gen, batch, lambda idx: sched.logits(batch["e"][idx]),
                            lambda idx: self.value(batch["e"][idx], batch["aoi"][idx]),
-                           list(sched.parameters()) + list(self.value.parameters()), self.opt_ppo, self.stopped)
+                           list(sched.parameters()) + list(self.value.parameters()), self.opt_ppo)
         if not (_finite(sched) and _finite(self.value)):
             raise TrainingDiverged("scheduler parameters became NaN or inf")
         return stats
@@ -217,8 +210,7 @@ class Trainer:
     def estimator_iteration(self) -> dict:
         cfg = self.config
         draws = draw(self.scenario, cfg.est_batch, cfg.horizon, generator=self.gen)
-        rec = simulate(self.scenario, self._watched(self.pair.scheduler), self.pair.estimator, draws,
-                       sample=cfg.est_sample, grad=True)
+        rec = simulate(self.scenario, self.pair.scheduler, self.pair.estimator, draws, sample=cfg.est_sample, grad=True)
         self.steps += cfg.est_batch * cfg.horizon
         self._seen(rec)
         loss = discounted_cost(rec, self.scenario.lam, cfg.est_discount).mean() / (cfg.horizon * self.r_scale)
@@ -275,7 +267,6 @@ class Trainer:
         t0 = time.perf_counter()
         status, message = "finished", ""
         diag = {"approx_kl": None, "clip_frac": None, "entropy": None, "explained_var": None}
-        self.stopped = stop.is_set if stop is not None and STOP_WITHIN_STEP else None
 
         def report(outer, phase, it, extra):
             elapsed = time.perf_counter() - t0
@@ -293,26 +284,27 @@ class Trainer:
         try:
             self.validate()
             report(0, "start", 0, {})
+            within = stop.is_set if stop is not None and STOP_WITHIN_STEP else None
             for outer, phase, iters in plan:
                 for it in range(1, iters + 1):
                     if stop is not None and stop.is_set():
                         raise _Stopped()
-                    if phase == "estimator":
-                        extra = self.estimator_iteration()
-                        diag = dict.fromkeys(diag)  # PPO diagnostics are measured in PPO phases only
-                    else:
-                        extra = self.ppo_iteration()
-                        diag = {k: extra[k] for k in diag}
+                    with interruptible(within):
+                        if phase == "estimator":
+                            extra = self.estimator_iteration()
+                            diag = dict.fromkeys(diag)  # PPO diagnostics are measured in PPO phases only
+                        else:
+                            extra = self.ppo_iteration()
+                            diag = {k: extra[k] for k in diag}
+                        if it == iters or it % self.config.val_every == 0:
+                            self.validate()
                     done += 1
-                    if it == iters or it % self.config.val_every == 0:
-                        self.validate()
                     report(outer, phase, it, extra)
         except (_Stopped, Interrupted):  # Interrupted: within an iteration, whose half-done update is dropped
             status, message = "stopped", f"stopped after {done} of {total} iterations; kept the best pair so far"
         except TrainingDiverged as exc:
             status = "failed"
             message = f"training stopped: {exc} (after {done} of {total} iterations); kept the last good pair"
-        self.stopped = None
         if self.best_state is not None:
             self.restore(self.best_state)
         self.pair.scheduler.eval()

@@ -35,7 +35,7 @@ from .metrics import EVAL_HORIZON, Costs, discounted_cost, measure
 from .policies import AOI_CAP, AOI_ONEHOT, AlwaysScheduler, OffsetEstimator, Pair, ThresholdScheduler, ZeroMeanEstimator, \
     aoi_features, forward_linears, mlp
 from .config import VALIDATION_SEED, ConditionedConfig, TrainConfig
-from .rollout import Draws, draw, make_generator, simulate
+from .rollout import Draws, Interrupted, check_interrupt, draw, interruptible, make_generator, simulate
 from .scenarios import Scenario
 from .train import TrainingDiverged, gae, ppo_update
 
@@ -258,6 +258,7 @@ def distill(pair: ConditionedPair, targets: Targets, steps: int = 1500, batch: i
     R, S = len(targets), len(pair.experts)
     losses = {}
     for step in range(steps):
+        check_interrupt()
         idx = torch.randint(R, (min(batch, R),), generator=gen)
         ctx = torch.cat((phi[idx], torch.zeros(len(idx), S)), dim=-1)
         pred = forward_linears(pair.gate, phi[idx])
@@ -331,6 +332,7 @@ def fit_gate(box: Box, lam: torch.Tensor, weights: torch.Tensor, log_J: torch.Te
     opt = torch.optim.Adam(gate.parameters(), lr=lr)
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
     for _ in range(steps):
+        check_interrupt()
         idx = torch.randint(len(lam), (min(batch, len(lam)),), generator=generator)
         loss = _gate_loss(forward_linears(gate, phi[idx]), rel_J[idx], relevance[idx])
         opt.zero_grad()
@@ -477,6 +479,7 @@ def fit_tables(pair: ConditionedPair, lam: torch.Tensor, weights: torch.Tensor, 
     sched = torch.optim.lr_scheduler.CosineAnnealingLR(opt, steps)
     losses = {}
     for _ in range(steps):
+        check_interrupt()
         idx = torch.randint(R, (min(batch, R),), generator=generator)
         k = len(idx)
         rows = torch.cat((idx, rows_hold))
@@ -997,7 +1000,7 @@ class ConditionedTrainer:
         """``(status, message, stage())``: a stop or a divergence ends the run and keeps the best pair."""
         try:
             return "finished", "", stage()
-        except _Stopped:
+        except (_Stopped, Interrupted):
             return "stopped", "stopped; kept the best pair so far", None
         except TrainingDiverged as exc:
             return "failed", f"training stopped: {exc}; kept the last good pair", None
@@ -1015,12 +1018,16 @@ class ConditionedTrainer:
             if callback is not None:
                 callback(prog)
 
-        status, message, _ = self._guarded(lambda: self._train(report, stop))
-        records: dict = {}
-        if status == "finished":  # the finishing stages leave their result in self.pair
-            status, message, records = self.finish(report, stop)
-        else:
-            self._load_best()
+        # once a validated pair exists, a stop ends the run within a rollout step or a gradient step
+        # (before, at the closed form's own checks: what it has made so far is not yet a pair)
+        kept = None if stop is None else (lambda: stop.is_set() and self.best_state is not None)
+        with interruptible(kept):
+            status, message, _ = self._guarded(lambda: self._train(report, stop))
+            records: dict = {}
+            if status == "finished":  # the finishing stages leave their result in self.pair
+                status, message, records = self.finish(report, stop)
+            else:
+                self._load_best()
         self.pair.eval()
         score, ratio = self.final_score(records)
         self.pair.meta = {"config": asdict(cfg), "conditioned_config": asdict(self.cconfig), "seed": self.seed,

@@ -466,6 +466,35 @@ def test_stop_during_a_conditioned_run_keeps_no_unusable_pair(monkeypatch):
         worker.close()
 
 
+def test_stop_ends_a_conditioned_run_within_a_step_wherever_it_is():
+    """Stop reaches into every rollout and gradient step of a conditioned run (the dashboard keeps no pair
+    from before its first validation, so it need not wait for one): a run busy in a stage with no check
+    of its own (here a loop of interruption points, as a distillation's steps are) ends at once, stopped,
+    with no pair kept. Fails without the dashboard's ``interruptible`` around the run (30 s, then an error)."""
+    from calm_viz.rollout import check_interrupt
+    entered = threading.Event()
+
+    def busy(scenario, box, *, seed, callback, stop):
+        entered.set()
+        deadline = time.monotonic() + 30
+        while time.monotonic() < deadline:
+            check_interrupt()
+            time.sleep(0.001)
+        raise AssertionError("the run was not interrupted")
+
+    view = RecordingView()
+    session = Session(view, pretrained=FakeIndex([]), conditioned_fn=busy, **FAST)
+    worker = Worker(session.handle, on_error=session.on_error)
+    try:
+        worker.post(Train(Settings.preset("pendulum-2mode", budget="conditioned")))
+        assert entered.wait(30)
+        assert worker.stop() and worker.wait_idle(60)
+        assert session.stop_latency_s < 0.5, session.stop_latency_s
+        assert view.progress[-1][0].state == "stopped" and session.runs.all() == [] and not view.texts("error")
+    finally:
+        worker.close()
+
+
 def test_session_rejects_bad_settings_and_keeps_the_last_good_ones(vdp_index):
     view = RecordingView()
     session = Session(view, pretrained=vdp_index, **FAST)

@@ -319,6 +319,27 @@ def test_train_conditioned_reads_the_box_from_the_scenario_file_and_checkpoint_s
     assert "outside the pair's box (lambda 2..30" in capsys.readouterr().err
 
 
+def test_a_stop_after_the_first_validation_ends_a_conditioned_run_within_a_step(monkeypatch):
+    """A stop that comes in a stage with no check of its own (the first refine round's probe, set as it
+    starts) ends the run in its first rollout step: no refine round is reported, and the pair is the
+    one validated after the distillation (status stopped, its score kept). Fails without
+    ``interruptible`` in ``ConditionedTrainer.run`` (the probe runs to its end and its round reports)."""
+    import threading
+
+    import calm_viz.train_conditioned as tc
+    stop, real = threading.Event(), tc.probe
+
+    def probe(*args, **kw):
+        stop.set()
+        return real(*args, **kw)
+
+    monkeypatch.setattr(tc, "probe", probe)
+    seen = []
+    res = _plumbing_run(callback=lambda p: seen.append(p["phase"]), stop=stop)
+    assert res.status == "stopped" and "distill" in seen and "refine" not in seen, seen
+    assert res.pair.meta["validation_score"] is not None
+
+
 def test_sigterm_during_train_conditioned_saves_the_pair_as_stopped(tmp_path, capsys, monkeypatch):
     """``train --conditioned`` stops on SIGTERM like ``train`` (:class:`calm_viz.signals.StopOnSignals`):
     the signal, sent from the first progress report, ends training at its next check; the pair is saved
@@ -350,6 +371,8 @@ def test_sigterm_during_train_conditioned_saves_the_pair_as_stopped(tmp_path, ca
     captured = capsys.readouterr()
     assert "calm-viz train: SIGTERM: stopping" in captured.err and "(status stopped)" in captured.out
     assert load_conditioned(out).meta["status"] == "stopped"
+    # the signal came before the first validation: the closed form ran to it, and its pair was kept
+    assert load_conditioned(out).meta["validation_score"] is not None
 
 
 @pytest.mark.parametrize("argv, message", [

@@ -89,7 +89,8 @@ def test_progress_reports_and_stop_within_an_iteration(pend):
 
 
 class StopAt(threading.Event):
-    """A stop that says yes from its ``at``-th question on, counting the questions and where they came from."""
+    """A stop that says yes from its ``at``-th question on, counting the questions and where they came
+    from (the function that asked, or the one that called ``check_interrupt``)."""
 
     def __init__(self, at: int):
         super().__init__()
@@ -97,16 +98,18 @@ class StopAt(threading.Event):
 
     def is_set(self):
         import traceback
-        self.asked.append(traceback.extract_stack()[-2].name)
+        stack = [f.name for f in traceback.extract_stack()[:-1]]
+        self.asked.append(stack[-2] if stack[-1] == "check_interrupt" else stack[-1])
         return len(self.asked) >= self.at
 
 
 def test_a_stop_ends_training_within_a_rollout_step_or_a_minibatch_and_drops_that_iteration(pend):
     cfg = get_budget("fast", pretrain_iters=1, outer_iters=1, ppo_iters=1, est_iters=1, **TINIER)
-    # asked once per iteration, at each of the rollout's 20 steps and before each of PPO's minibatches
-    # (pretrain is PPO): at 5 in the pretrain rollout, at 30 in its PPO update, at 80 in the estimator's
-    # rollout (after pretrain 1 + 20 + 16 and scheduler 1 + 20 + 16)
-    for at, where, done in ((5, "transmit_prob", 0), (30, "ppo_update", 0), (80, "transmit_prob", 2)):
+    # asked once per iteration, at each of the rollout's 20 steps, before each of PPO's 16 minibatches
+    # and at each of the validation's 80 steps (pretrain is PPO): at 5 in the pretrain rollout, at 30 in
+    # its PPO update, at 80 in its validation, at 240 in the estimator's rollout (after pretrain and the
+    # scheduler's iteration, 1 + 20 + 16 + 80 each, and the estimator's own 1)
+    for at, where, done in ((5, "simulate", 0), (30, "ppo_update", 0), (80, "simulate", 0), (240, "simulate", 2)):
         trainer = Trainer(pend, cfg, seed=3)
         start = trainer.snapshot()
         stop = StopAt(at)
@@ -117,15 +120,14 @@ def test_a_stop_ends_training_within_a_rollout_step_or_a_minibatch_and_drops_tha
             for (k, v), v0 in zip(res.pair.scheduler.state_dict().items(), start[0].values()):
                 assert torch.equal(v, v0), k
     # ppo_update asks before each minibatch: a yes before the first changes nothing
-    from calm_viz.rollout import Interrupted
+    from calm_viz.rollout import Interrupted, interruptible
     from calm_viz.train import ppo_update
     net = torch.nn.Linear(1, 1)
     before = [p.detach().clone() for p in net.parameters()]
     batch = {"d": torch.ones(8), "logp": torch.zeros(8), "adv": torch.ones(8), "ret": torch.zeros(8)}
-    with pytest.raises(Interrupted):
+    with pytest.raises(Interrupted), interruptible(lambda: True):
         ppo_update(cfg, torch.Generator().manual_seed(0), batch, lambda idx: net(torch.ones(len(idx), 1))[:, 0],
-                   lambda idx: torch.zeros(len(idx)), list(net.parameters()), torch.optim.SGD(net.parameters(), lr=1.0),
-                   stopped=lambda: True)
+                   lambda idx: torch.zeros(len(idx)), list(net.parameters()), torch.optim.SGD(net.parameters(), lr=1.0))
     assert all(torch.equal(a, b) for a, b in zip(before, net.parameters()))
 
 

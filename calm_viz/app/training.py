@@ -184,10 +184,13 @@ def run_conditioned_training(session: Session, task: Task, scenario: Scenario) -
     session.view.show_status(session.status(scenario, None, state="training"))
     session.view.show_message(f"training a conditioned pair on {scenario.system_name} for {box.describe()} "
                               "(closed form first, then CALM; a few minutes)", "info")
+    from ..rollout import Interrupted, interruptible
     train = session.conditioned_fn or _train_conditioned
-    try:
-        result = train(scenario, box, seed=seed, callback=_conditioned_callback(session, task.cancel), stop=task.cancel)
-    except _Cancelled:
+    try:  # a Stop ends it within a step anywhere (the dashboard keeps no pair from before its first validation)
+        with interruptible(task.cancel.is_set):
+            result = train(scenario, box, seed=seed, callback=_conditioned_callback(session, task.cancel),
+                           stop=task.cancel)
+    except (_Cancelled, Interrupted):
         result = None
     if task.cancelled_at is not None:
         session.stop_latency_s = time.perf_counter() - task.cancelled_at

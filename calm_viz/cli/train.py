@@ -1,7 +1,8 @@
 """``calm-viz train``: train a CALM pair on a scenario and save it, or rebuild every pretrained pair.
 
 The hyperparameter flags are generated from :class:`calm_viz.config.TrainConfig`'s fields, bounds and
-descriptions. Ctrl-C (or SIGTERM) ends training at the next iteration and saves the best pair so far.
+descriptions. Ctrl-C (or SIGTERM) ends training within a rollout step or a gradient step and saves the
+best pair so far (a conditioned run first finishes its closed form, which makes its first validated pair).
 """
 
 from __future__ import annotations
@@ -157,9 +158,9 @@ def _evaluate_trained(scenario, pair, episodes: int) -> dict:
 
 
 def _stop_on_signals() -> StopOnSignals:
-    """SIGINT (Ctrl-C) and SIGTERM end training at the next iteration, keeping its best pair (status
-    stopped); a second one aborts at once."""
-    return StopOnSignals("calm-viz train: {signal}: stopping after this iteration and saving the best pair so far "
+    """SIGINT (Ctrl-C) and SIGTERM end training within a step, keeping its best pair (status stopped); a
+    second one aborts at once."""
+    return StopOnSignals("calm-viz train: {signal}: stopping and saving the best pair so far "
                          "(again to abort without saving)")
 
 

@@ -33,7 +33,8 @@ from .scenarios import Scenario
 
 STOP_WITHIN_STEP = True
 """A run given a ``stop`` event ends within a rollout step or a PPO minibatch of it being set (the
-iteration under way is dropped); False: at the end of the iteration (``benchmarks/stop.py`` times both)."""
+iteration under way is dropped); False: at the end of the iteration. A conditioned run
+(:mod:`calm_viz.train_conditioned`, the dashboard's) follows it too (``benchmarks/stop.py`` times both)."""
 
 
 @dataclass

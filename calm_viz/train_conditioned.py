@@ -37,6 +37,7 @@ from .policies import AOI_CAP, AOI_ONEHOT, AlwaysScheduler, OffsetEstimator, Pai
 from .config import VALIDATION_SEED, ConditionedConfig, TrainConfig
 from .rollout import Draws, Interrupted, check_interrupt, draw, interruptible, make_generator, simulate
 from .scenarios import Scenario
+from . import train as plain
 from .train import TrainingDiverged, gae, ppo_update
 
 ANCHOR_TAUS = ConditionedConfig().anchor_taus
@@ -1020,7 +1021,8 @@ class ConditionedTrainer:
 
         # once a validated pair exists, a stop ends the run within a rollout step or a gradient step
         # (before, at the closed form's own checks: what it has made so far is not yet a pair)
-        kept = None if stop is None else (lambda: stop.is_set() and self.best_state is not None)
+        kept = None if stop is None or not plain.STOP_WITHIN_STEP else (
+            lambda: stop.is_set() and self.best_state is not None)
         with interruptible(kept):
             status, message, _ = self._guarded(lambda: self._train(report, stop))
             records: dict = {}

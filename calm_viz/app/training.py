@@ -184,10 +184,11 @@ def run_conditioned_training(session: Session, task: Task, scenario: Scenario) -
     session.view.show_status(session.status(scenario, None, state="training"))
     session.view.show_message(f"training a conditioned pair on {scenario.system_name} for {box.describe()} "
                               "(closed form first, then CALM; a few minutes)", "info")
+    from .. import train as plain
     from ..rollout import Interrupted, interruptible
     train = session.conditioned_fn or _train_conditioned
     try:  # a Stop ends it within a step anywhere (the dashboard keeps no pair from before its first validation)
-        with interruptible(task.cancel.is_set):
+        with interruptible(task.cancel.is_set if plain.STOP_WITHIN_STEP else None):
             result = train(scenario, box, seed=seed, callback=_conditioned_callback(session, task.cancel),
                            stop=task.cancel)
     except (_Cancelled, Interrupted):

@@ -14,6 +14,7 @@ min(J(offset + threshold), J(dedicated)); the interval is that of the paired dif
     python benchmarks/conditioned.py --refine quick         # refine.quick_refined_at instead (under a second)
     python benchmarks/conditioned.py --refine dashboard     # refine.settled_at: what the dashboard ends on
     python benchmarks/conditioned.py --vertices --refine    # the corners of the weights (one mode alone), 3 lambdas
+    python benchmarks/conditioned.py --vertices --vertex-lams 0.15 0.4 0.65 0.8 0.95 --refine quick   # other lambdas
     python benchmarks/conditioned.py --checkpoint runs/mine.safetensors --rows   # your own conditioned pair
 
 ``--checkpoint`` checks a conditioned pair that is not shipped (one trained from a scenario file with
@@ -31,13 +32,13 @@ import torch
 
 from calm_viz import pretrained
 from calm_viz.checkpoint import load_conditioned
-from calm_viz.heldout import (HELDOUT_SEED, HELDOUT_SEEDS, HELDOUT_SETTINGS, check, heldout_settings, summary,
-                              vertex_settings)
+from calm_viz.heldout import (HELDOUT_SEED, HELDOUT_SEEDS, HELDOUT_SETTINGS, HELDOUT_VERTEX_LAMS, VERTEX_LAMS, check,
+                              heldout_settings, summary, vertex_settings)
 
 
 def settings_for(entry: dict, box, count: int, seed: int = HELDOUT_SEED, dedicated: bool = True,
-                 vertices: bool = False) -> list:
-    drawn = vertex_settings(box) if vertices else heldout_settings(box, count, seed)
+                 vertices: bool = False, vertex_lams: tuple[float, ...] = VERTEX_LAMS) -> list:
+    drawn = vertex_settings(box, vertex_lams) if vertices else heldout_settings(box, count, seed)
     out = [(lam, w, "vertex" if vertices else "held-out", None) for lam, w in drawn]
     for ded, ref in pretrained.dedicated_in(box, pretrained.entry_scenario(entry)) if dedicated else ():
         out.append((ref.lam, tuple(ref.noise.weights.tolist()), ded["name"], pretrained.load_entry(ded)))
@@ -79,6 +80,10 @@ def main() -> None:
     ap.add_argument("--vertices", action="store_true",
                     help="the corners of the box's weights at 3 lambdas (heldout.vertex_settings) instead of drawn "
                          "settings, without the dedicated pairs' settings")
+    ap.add_argument("--vertex-lams", type=float, nargs="+", default=list(VERTEX_LAMS), metavar="F",
+                    help=f"with --vertices: where on the box's log-lambda range (0..1) the lambdas are (default "
+                         f"{' '.join(map(str, VERTEX_LAMS))}; the held-out ones: "
+                         f"{' '.join(map(str, HELDOUT_VERTEX_LAMS))})")
     ap.add_argument("--refine", nargs="?", const="full", choices=("full", "quick", "dashboard"), default=None,
                     help="also the pair refined at each setting, same episodes: refine.refined_at (full, the "
                          "default), refine.quick_refined_at (quick) or refine.settled_at (dashboard: the quick "
@@ -97,7 +102,8 @@ def main() -> None:
             continue
         t0 = time.perf_counter()
         held_out = settings_for(entry, pair.box, args.settings, args.settings_seed,
-                                entry is not None and not args.no_dedicated and not args.vertices, args.vertices)
+                                entry is not None and not args.no_dedicated and not args.vertices, args.vertices,
+                                tuple(args.vertex_lams))
         rows = check(pair, held_out, episodes=args.episodes, seed=args.episode_seed, refine=args.refine)
         sm = summary(rows)
         worst = max(rows, key=lambda r: r.ratio)

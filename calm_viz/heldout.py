@@ -79,13 +79,17 @@ after it was fixed."""
 FIFTEENTH_HELDOUT_SEED = 20_261_230
 """Seed of a fifteenth held-out set, fixed once the quick refinement (:func:`calm_viz.refine.quick_refined_at`)
 had been designed on the fourteenth set's plain misses, and before any of its settings was looked at."""
+SIXTEENTH_HELDOUT_SEED = 20_261_231
+"""Seed of a sixteenth held-out set, fixed once the quick refinement's probes of its winner's threshold
+(:data:`calm_viz.refine.QUICK_WINNER_PROBES`) had been designed on the quick misses at the corners of the
+weights (:data:`VERTEX_LAMS`), and before any of its settings was looked at."""
 HELDOUT_SEEDS = {"first": HELDOUT_SEED, "second": SECOND_HELDOUT_SEED, "third": THIRD_HELDOUT_SEED,
                  "fourth": FOURTH_HELDOUT_SEED, "fifth": FIFTH_HELDOUT_SEED, "sixth": SIXTH_HELDOUT_SEED,
                  "seventh": SEVENTH_HELDOUT_SEED, "eighth": EIGHTH_HELDOUT_SEED,
                  "ninth": NINTH_HELDOUT_SEED, "tenth": TENTH_HELDOUT_SEED,
                  "eleventh": ELEVENTH_HELDOUT_SEED, "twelfth": TWELFTH_HELDOUT_SEED,
                  "thirteenth": THIRTEENTH_HELDOUT_SEED, "fourteenth": FOURTEENTH_HELDOUT_SEED,
-                 "fifteenth": FIFTEENTH_HELDOUT_SEED}
+                 "fifteenth": FIFTEENTH_HELDOUT_SEED, "sixteenth": SIXTEENTH_HELDOUT_SEED}
 HELDOUT_SETTINGS = 25
 """Held-out settings drawn per system (besides the dedicated pairs' settings)."""
 
@@ -131,6 +135,9 @@ def heldout_settings(box, count: int = HELDOUT_SETTINGS, seed: int = HELDOUT_SEE
 
 VERTEX_LAMS = (0.25, 0.5, 0.9)
 """Where on the box's log-lambda range :func:`vertex_settings` puts its lambdas."""
+HELDOUT_VERTEX_LAMS = (0.15, 0.4, 0.65, 0.8, 0.95)
+"""Other lambdas for the corners, fixed with :data:`SIXTEENTH_HELDOUT_SEED` (the winner's threshold probes
+were designed on the corners at :data:`VERTEX_LAMS`)."""
 
 
 def vertex_settings(box, lams: tuple[float, ...] = VERTEX_LAMS) -> list[tuple[float, tuple[float, ...]]]:

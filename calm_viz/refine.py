@@ -38,6 +38,7 @@ selection's REFINE_SEED + SELECT_OFFSET, none an evaluation seed
 
 from __future__ import annotations
 
+import math
 from dataclasses import dataclass
 from typing import Callable
 
@@ -88,8 +89,12 @@ QUICK_PROBE_EPISODES = 32
 """Episodes per threshold probe of :func:`quick_refined_at`'s threshold candidate."""
 QUICK_PROBES = (-0.4, -0.2, 0.0, 0.2, 0.4)
 """The threshold candidate's log-tau shifts in :func:`quick_refined_at`."""
+QUICK_WINNER_PROBES = True
+"""The quick refinement probes its winning expert candidate's threshold too (False: as before;
+``benchmarks/refine.py`` times both)."""
 QUICK_SEED = 5_500_009
-""":func:`quick_refined_at`'s probes use QUICK_SEED, its step + 1, its selection + 2 (none an evaluation seed)."""
+""":func:`quick_refined_at`'s probes use QUICK_SEED, its step + 1, its selection + 2, its winner's probes + 3 (none an
+evaluation seed)."""
 CALIBRATE_EPISODES = 128
 """Episodes per threshold probe of :func:`threshold_shift` (the calibration's)."""
 CALIBRATE_SEED = 6_000_007
@@ -257,8 +262,11 @@ def quick_refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: in
     """A tenth of :func:`refined_at`'s work, for an answer within a second: the threshold candidate at
     QUICK_PROBES (``probe_episodes`` common episodes, the parabola's vertex); every expert warm and cold
     with one least-squares step of its offsets at the heads' threshold (``episodes`` episodes); the best of
-    those and the plain binding on ``episodes`` other episodes. ``meta['refined']['mode']`` is ``quick``.
-    None as soon as ``stale()`` says so."""
+    those and the plain binding on ``episodes`` other episodes. Where an expert candidate wins, its own
+    threshold is probed too (QUICK_PROBES, the vertex) and it is kept at the vertex if that is better on
+    the same selection episodes: where the heads are worst (a corner of the weights at a high lambda) the
+    winner is a cold start whose threshold is off by 0.2-0.6 in log tau. ``meta['refined']['mode']`` is
+    ``quick``. None as soon as ``stale()`` says so."""
     stale = stale or (lambda: False)
     w, plain, s, lam_t, w_t = _setting(pair, lam, weights, name)
     probes = torch.tensor(QUICK_PROBES, dtype=torch.float32)
@@ -273,10 +281,32 @@ def quick_refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: in
         as_plain = _Candidate(moved.expert, "plain", moved.tables[:1], fit_table=False)
         _, J = _run(pair, s, lam_t, w_t, [as_plain] + chosen, torch.tensor([[0.0]] + [[v] for v in at]), episodes,
                     seed + 2, stale)
+        J = J[:, 0].tolist()
+        won = min(range(len(J)), key=J.__getitem__)
+        if QUICK_WINNER_PROBES and won > 1:  # an expert candidate (0 is the plain binding, 1 the threshold candidate)
+            moved_at, J_moved, again = _winner_threshold(pair, s, lam_t, w_t, chosen[won - 1], probes, probe_episodes,
+                                                        episodes, seed, stale)
+            if moved_at != 0.0:
+                chosen, at, J = chosen + [again], at + [moved_at], J + [J_moved]
     except Interrupted:
         return None
-    return _kept(pair, plain, lam, w, w_t, chosen, at, J[:, 0].tolist(),
+    return _kept(pair, plain, lam, w, w_t, chosen, at, J,
                  {"mode": "quick", "episodes": episodes, "probe_episodes": probe_episodes, "seed": seed}, name)
+
+
+def _winner_threshold(pair: ConditionedPair, s, lam_t, w_t, c: _Candidate, probes: torch.Tensor, probe_episodes: int,
+                      episodes: int, seed: int, stale) -> tuple[float, float, _Candidate]:
+    """The quick selection's winner ``c`` at ``probes`` (its offsets fixed, ``probe_episodes`` episodes): (the
+    parabola's vertex, J there on the selection's episodes, the winner as a candidate to select there)."""
+    probe = _Candidate(c.expert, c.start, c.tables.expand(len(probes), *c.tables.shape[1:]), fit_table=False,
+                       nets=c.nets)
+    _probe(pair, s, lam_t, w_t, [probe], probes, probe_episodes, seed + 3, stale)
+    moved_at = float(vertex(probe.J.double(), probes.double()))
+    again = _Candidate(c.expert, c.start, c.tables, fit_table=False, nets=c.nets)
+    if moved_at == 0.0:
+        return 0.0, math.inf, again
+    _, J = _run(pair, s, lam_t, w_t, [again], torch.tensor([[moved_at]]), episodes, seed + 2, stale)
+    return moved_at, float(J[0, 0]), again
 
 
 def better_of(quick: Pair, full: Pair, lam: float, *, episodes: int = SELECT_EPISODES,

@@ -641,6 +641,33 @@ def test_the_quick_refinement_moves_the_threshold_where_only_the_threshold_is_of
     assert J(cond.at(lam, w)) > 1.02 * ref and J(tuned) < 1.01 * ref, (J(tuned), ref, record)
 
 
+def test_the_quick_refinement_moves_its_winners_threshold_at_a_corner_of_the_weights():
+    """pendulum-3mode at lambda 227.9 with mode 3 alone (a corner of the weights, where the heads are
+    worst): the quick selection's winner is the linear estimator, cold (threshold + linear, the right
+    offset with one mode), at the heads' threshold, 2.4% above offset + threshold (1000 episodes); its
+    threshold probed (QUICK_WINNER_PROBES) moves by about -0.29 in log tau, to 1.0002. On 200 fresh
+    episodes: within 0.5% of offset + threshold, and better than without the probes by more than 1%.
+    Fails without the probes (mutation: ``QUICK_WINNER_PROBES = False``) or without keeping the moved
+    threshold (mutation: ``_winner_threshold`` returning 0.0)."""
+    from unittest import mock
+
+    from calm_viz import refine
+    from calm_viz.baselines import offset_threshold
+    _, cond = _shipped("pendulum-3mode")
+    lam, w = 227.92305785045323, (0.0, 0.0, 1.0)
+    tuned = refine.quick_refined_at(cond, lam, w)
+    with mock.patch.object(refine, "QUICK_WINNER_PROBES", False):
+        before = refine.quick_refined_at(cond, lam, w)
+    record = tuned.meta["refined"]
+    assert record["start"] == "cold" and -0.4 < record["tau_shift"] < -0.1, record
+    assert before.meta["refined"]["tau_shift"] == 0.0
+    s = tuned.scenario
+    fresh = draw(s, 200, 500, 0)
+    J = lambda p: measure(s, p.scheduler, p.estimator, draws=fresh)[0].summary(lam)["cost_mean"]  # noqa: E731
+    ref = J(offset_threshold(s))
+    assert J(tuned) < 1.005 * ref and J(tuned) < 0.99 * J(before), (J(tuned), J(before), ref, record)
+
+
 def test_better_of_keeps_the_better_refinement_and_records_both():
     """``better_of`` (a quick refinement's answer against a full one's, which the full refinement's
     selection never saw) keeps the better on common episodes, whichever way round, and marks the

@@ -498,6 +498,23 @@ def test_the_held_out_check_of_every_shipped_conditioned_pair_quick_refined_and_
     assert sm["ratio_worst"] <= 1.01 and sm["ratio_median"] <= 1.003, sm
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+@pytest.mark.parametrize("where", ["sixteenth", "corners"])
+@pytest.mark.parametrize("preset", pretrained.CONDITIONED)
+def test_the_quick_refinement_meets_the_bar_on_the_sets_fixed_after_its_winner_probes(preset, where):
+    """Issue 16's bar for the quick refinement with its winner's threshold probes, at the 25 settings of
+    SIXTEENTH_HELDOUT_SEED or at the corners of the weights at HELDOUT_VERTEX_LAMS (both fixed after the
+    probes were designed on the corners at VERTEX_LAMS, before any of their settings was looked at):
+    J at most 1.01 x offset + threshold fitted there, median ratio at most 1.003 (1000 episodes)."""
+    from calm_viz.heldout import HELDOUT_VERTEX_LAMS, SIXTEENTH_HELDOUT_SEED, vertex_settings
+    _, cond = _shipped(preset)
+    drawn = (heldout_settings(cond.box, HELDOUT_SETTINGS, SIXTEENTH_HELDOUT_SEED) if where == "sixteenth"
+             else vertex_settings(cond.box, HELDOUT_VERTEX_LAMS))
+    sm = summary(check(cond, [(lam, w, where, None) for lam, w in drawn], episodes=1000, refine="quick"), refined=True)
+    assert sm["ratio_worst"] <= 1.01 and sm["ratio_median"] <= 1.003, sm
+
+
 def test_vertex_settings_are_the_corners_of_each_box_at_three_lambdas():
     """heldout.vertex_settings: inside the box, one per mode and lambda, that mode's weight as large as the
     bounds allow (1 where the box holds the whole simplex, vdp's 0.75 and 0.85 where it does not)."""

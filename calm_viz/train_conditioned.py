@@ -975,13 +975,30 @@ class ConditionedTrainer:
         records = {"head_refit": refit}
         self._load_best()
         self.pair.eval()
+        # a stop within one of the next stages (Interrupted, mid-change) leaves the pair as that stage found it
         if status == "finished":
-            records["threshold_calibration"] = self.calibrate(report)
-            status, message, records["table_refit"] = self._guarded(lambda: self.refit_tables(report, stop))
+            status, message, records["threshold_calibration"] = self._guarded(
+                lambda: self._restoring(lambda: self.calibrate(report)))
         if status == "finished":
-            status, message, records["gate_refit"] = self._guarded(lambda: self.refit_gate(report, stop))
+            status, message, records["table_refit"] = self._guarded(
+                lambda: self._restoring(lambda: self.refit_tables(report, stop)))
+        if status == "finished":
+            status, message, records["gate_refit"] = self._guarded(
+                lambda: self._restoring(lambda: self.refit_gate(report, stop)))
         self.pair.eval()
         return status, message, {k: v for k, v in records.items() if v is not None}
+
+    def _restoring(self, stage):
+        """``stage()``; where it is interrupted (:class:`~calm_viz.rollout.Interrupted`: a stop within a
+        step, perhaps halfway through a fit), the pair is put back as the stage found it, then re-raised."""
+        gate = (self.pair.gate, self.pair.gate_hidden, self.pair.gate_layers)  # the gate's fit replaces the module
+        saved = copy.deepcopy(self.pair.state_dict())
+        try:
+            return stage()
+        except Interrupted:
+            self.pair.gate, self.pair.gate_hidden, self.pair.gate_layers = gate
+            self.pair.load_state_dict(saved)
+            raise
 
     def final_score(self, records: dict) -> tuple[float | None, float | None]:
         """(validation score, mean ratio) of the finished pair: the last finishing stage that validated

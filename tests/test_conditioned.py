@@ -340,6 +340,65 @@ def test_a_stop_after_the_first_validation_ends_a_conditioned_run_within_a_step(
     assert res.pair.meta["validation_score"] is not None
 
 
+@pytest.mark.parametrize("stage", ["refit_tables", "refit_gate"])
+def test_a_stop_halfway_through_a_finishing_stage_leaves_the_pair_as_the_stage_found_it(monkeypatch, stage):
+    """A stop within a step can land halfway through a finishing stage: in the table fit, with its head
+    already moved (here by hand: this small run's fit has no gradient to follow), or with the gate's fit
+    installed but not yet validated. The run ends stopped and its pair is the one the stage started from
+    (every tensor, and the gate module itself). Fails without ``ConditionedTrainer._restoring`` (the
+    half-fitted table head, the unvalidated gate kept)."""
+    import copy
+    import threading
+
+    import calm_viz.train_conditioned as tc
+    stop, before = threading.Event(), {}
+    real_stage = getattr(ConditionedTrainer, stage)
+
+    def recorded(self, report, stop_=None):
+        before.update(state=copy.deepcopy(self.pair.state_dict()), gate=self.pair.gate)
+        return real_stage(self, report, stop_)
+
+    monkeypatch.setattr(ConditionedTrainer, stage, recorded)
+    if stage == "refit_tables":
+        real_check, real_fit, calls = tc.check_interrupt, tc.fit_tables, []
+
+        def check():  # the table fit's third step: two taken, the head moved
+            calls.append(1)
+            if len(calls) == 3:
+                with torch.no_grad():
+                    fitting[0].table_head.linears[-1].bias += 1.0
+                stop.set()
+            real_check()
+
+        fitting = []
+
+        def fit_tables(*args, **kw):
+            fitting.append(args[0])
+            monkeypatch.setattr(tc, "check_interrupt", check)
+            try:
+                return real_fit(*args, **kw)
+            finally:
+                monkeypatch.setattr(tc, "check_interrupt", real_check)
+
+        monkeypatch.setattr(tc, "fit_tables", fit_tables)
+    else:
+        real_fit = tc.fit_gate
+
+        def fit_gate(*args, **kw):  # the new gate is installed next, then validated: interrupted there
+            new = real_fit(*args, **kw)
+            stop.set()
+            return new
+
+        monkeypatch.setattr(tc, "fit_gate", fit_gate)
+    res = _plumbing_run(stop=stop)
+    assert res.status == "stopped" and before, res.status
+    assert res.pair.gate is before["gate"]
+    after = res.pair.state_dict()
+    assert after.keys() == before["state"].keys()
+    for k, v in before["state"].items():
+        assert torch.equal(after[k], v), k
+
+
 def test_sigterm_during_train_conditioned_saves_the_pair_as_stopped(tmp_path, capsys, monkeypatch):
     """``train --conditioned`` stops on SIGTERM like ``train`` (:class:`calm_viz.signals.StopOnSignals`):
     the signal, sent from the first progress report, ends training at its next check; the pair is saved

@@ -4,12 +4,15 @@ in the same run, and the next slider step's first paint (prepared while idle: ``
 
     python benchmarks/refined_paint.py                          # pendulum-3mode and tracking, 3 held-out settings each
     python benchmarks/refined_paint.py --only vdp-2mode --settings 2
+    python benchmarks/refined_paint.py --jump                   # the setting typed in (a Jump: no wait for more input)
 
 The session runs headless as ``calm-viz serve`` sets it up (refine on, full delay 0.4 s, weight steps 0.01,
 one torch thread), with a view that records when each stage is handed to it (the figures' transfer
 to a browser is not included: ``benchmarks/dashboard.py`` times that). Per setting: the first quick
 stage (the plain binding), the first refined paint (the quick refinement's, where it beat the plain
-binding), the full refinement's paint, and the ratio of the two refined paints' medians.
+binding), the full refinement's paint, and the ratio of the two refined paints' medians. By default the
+new setting arrives as a slider's does (an Evaluate: the refinement waits 0.4 s for more input);
+``--jump``, as a typed lambda, Flip or a new scenario's does (a Jump: it does not wait).
 """
 
 from __future__ import annotations
@@ -24,7 +27,7 @@ import torch
 from calm_viz import pretrained
 from calm_viz.app.session import Session
 from calm_viz.app.settings import Settings, lambda_range
-from calm_viz.app.worker import Evaluate, Task
+from calm_viz.app.worker import Evaluate, Jump, Task
 from calm_viz.heldout import heldout_settings
 
 
@@ -46,7 +49,9 @@ def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--only", nargs="+", default=["pendulum-3mode", "tracking-4mode-lam15"], metavar="PRESET")
     ap.add_argument("--settings", type=int, default=3)
+    ap.add_argument("--jump", action="store_true", help="the new setting as a typed value (a Jump), not a slider's")
     args = ap.parse_args()
+    arrive = Jump if args.jump else Evaluate
     torch.set_num_threads(1)
     idle = SimpleNamespace(has_pending=lambda: False)
     print("| system | setting | plain painted s | quick-refined painted s | fully refined painted s | next step painted s (refined) |")
@@ -63,7 +68,7 @@ def main() -> None:
             lam = round(lam / step) * step  # on the slider's grid, as the dashboard's steps are
             here = Settings(preset, None, lam, tuple(w), lam_step=step)
             view.t0, view.shown = time.perf_counter(), []
-            session.handle(Task(idle, Evaluate(here)))
+            session.handle(Task(idle, arrive(here)))
             plain = view.shown[0][0]
             q = next((t for t, stage, refined, mode in view.shown if refined and mode == "quick"), None)
             f = next((t for t, stage, refined, mode in view.shown if refined and mode == "full"), None)

@@ -18,7 +18,7 @@ from commands import run_printed
 from calm_viz import metrics, pretrained
 from calm_viz.app.session import Session
 from calm_viz.app.settings import THROUGH_LIKELY, Settings
-from calm_viz.app.worker import Episode, Evaluate, Landscape, Load, Select, Task, Train, Worker
+from calm_viz.app.worker import Episode, Evaluate, Jump, Landscape, Load, Select, Task, Train, Worker
 from calm_viz.checkpoint import load_pair, new_pair, save_pair
 from calm_viz.scenarios import get_scenario
 from conditions import wait_for
@@ -495,6 +495,29 @@ def test_stop_ends_a_conditioned_run_within_a_step_wherever_it_is():
         worker.close()
 
 
+def test_a_jump_is_evaluated_fully_without_waiting_for_more_input(vdp_index):
+    """A typed lambda, Flip or a new scenario (a Jump) lands on its settings at once: its full stage follows
+    the quick one without the wait a slider's Evaluate has (full_delay: no newer input for that long, here
+    60 s). Fails if a Jump waits like an Evaluate (mutation: ``task.settle(self.full_delay)`` for every
+    request)."""
+    view = RecordingView()
+    session = Session(view, pretrained=vdp_index, **{**FAST, "full_delay": 60.0})
+    worker = Worker(session.handle, on_error=session.on_error)
+    try:
+        worker.post(Evaluate(Settings.preset("vdp-2mode")))
+        deadline = time.monotonic() + 30
+        while not view.evaluations and time.monotonic() < deadline:
+            time.sleep(0.01)
+        time.sleep(0.5)
+        assert [e.stage for e in view.evaluations] == ["quick"]  # a slider's input: waiting for more
+        worker.post(Jump(Settings("vdp-2mode", "vdp", 2.0, (0.3, 0.7))))
+        assert worker.wait_idle(30)
+        assert [e.stage for e in view.evaluations] == ["quick", "quick", "full"]
+        assert view.evaluations[-1].scenario.lam == 2.0 and worker.handled[-1] == "evaluate"
+    finally:
+        worker.close()
+
+
 def test_session_rejects_bad_settings_and_keeps_the_last_good_ones(vdp_index):
     view = RecordingView()
     session = Session(view, pretrained=vdp_index, **FAST)
@@ -802,6 +825,21 @@ def test_dashboard_opens_on_the_pretrained_pair(dashboard):
     assert "lambda = 0.7," in d.plot_pareto.figure.layout.title.text
     assert d.gui_flip.visible and [h.visible for h in d.gui_weights] == [True, True, False, False]
     assert d.scene.system == "vdp" and d.scene.frames == 500
+
+
+def test_typed_lambda_flip_and_scenario_post_jumps_and_sliders_evaluates(dashboard, monkeypatch):
+    """Which request each control posts: a slider (which may still be moving) an Evaluate, which waits for
+    more input before its refinement and full stage; a typed lambda, Flip and the scenario dropdown a Jump,
+    which does not (test_a_jump_is_evaluated_fully_without_waiting_for_more_input)."""
+    d = dashboard
+    posted = []
+    monkeypatch.setattr(d.worker, "post", lambda request: posted.append(type(request)))
+    d.gui_lambda.value = 1.5
+    d.gui_weights[0].value = 0.6
+    d.gui_lambda_text.value = "2.5"
+    d._control(d._on_flip)
+    d.gui_scenario.value = "pendulum-2mode"
+    assert posted == [Evaluate, Evaluate, Jump, Jump, Jump], posted
 
 
 def test_dashboard_lambda_weights_and_flip(dashboard):

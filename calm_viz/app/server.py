@@ -44,7 +44,7 @@ from .settings import (LAMBDA_RANGE, SLICE_LIKELY, Settings, base_scenario, comp
 from .views import (VIEW_COST, VIEW_ERROR, format_progress, format_runs, format_status, landscape_figure, listed_runs,
                     pareto_figure, parse_lambda, parse_seed, save_command, trajectory_figure, training_baselines,
                     weights_label)
-from .worker import Episode, Evaluate, Landscape, Load, Request, Select, Train, Worker
+from .worker import Episode, Evaluate, Jump, Landscape, Load, Request, Select, Train, Worker
 
 BUDGETS = ("tiny", "fast", "paper", CONDITIONED_BUDGET)
 """The Train budgets: a dedicated pair (calm_viz.config.BUDGETS), or a conditioned pair for the box around
@@ -306,7 +306,7 @@ class Dashboard:
             self.gui_slice.value = SLICE_LIKELY
             self.gui_dim_x.visible = self.gui_dim_y.visible = self.gui_slice.visible = len(labels) > 2
         self._sync(apply)
-        return Evaluate
+        return Jump
 
     def _write_lambda(self, lam: float, text: bool = True) -> None:
         """Show ``lam`` (within the slider's range: the scenario's, which input never changes)."""
@@ -331,7 +331,7 @@ class Dashboard:
         if lam == self.gui_lambda.value:
             return None
         self._sync(lambda: self._write_lambda(lam, text=False))
-        return Evaluate
+        return Jump
 
     def _on_seed(self) -> type[Request] | None:
         """Apply a typed seed (kept as typed when invalid, with a message naming the seed kept)."""
@@ -376,7 +376,7 @@ class Dashboard:
             return None
         w = [float(h.value) for h in self.gui_weights[:n]]
         self._sync(lambda: self._write_weights(w[::-1]))
-        return Evaluate
+        return Jump
 
     def _on_use_run(self) -> type[Request] | None:
         value = str(self.gui_run.value)

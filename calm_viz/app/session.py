@@ -41,7 +41,7 @@ from ..caches import BoundedCache
 from ..scenarios import Scenario, ScenarioCache
 from .evaluation import (FULL_EPISODES, QUICK_EPISODES, QUICK_TAUS, Evaluation, Evaluator, Progress, StageInput,
                          Status, landscape, offset_threshold_hook, run_stage)
-from .worker import Episode, Evaluate, Landscape, Load, Request, Select, Task, Train
+from .worker import Episode, Evaluate, Jump, Landscape, Load, Request, Select, Task, Train
 from .runs import SOURCE_CONDITIONED, SOURCE_PRETRAINED, SOURCE_TRAINED, Current, RunLibrary
 from .settings import Settings, base_scenario, weight_steps
 from .training import CONDITIONED_BUDGET, run_conditioned_training, run_training
@@ -155,7 +155,7 @@ class Session:
         request = task.request
         if isinstance(request, Episode):
             return self.next_episode(task)
-        tasks = {Evaluate: self.evaluate, Load: self.load, Train: self.train, Select: self.select,
+        tasks = {Evaluate: self.evaluate, Jump: self.evaluate, Load: self.load, Train: self.train, Select: self.select,
                  Landscape: self.redraw_landscape}
         if type(request) not in tasks:
             raise ValueError(f"unknown request {request!r}")
@@ -558,7 +558,7 @@ class Session:
         were sent."""
         if self._stage(task, scenario, "quick", lambda: False) is None:
             return False
-        if allow_cancel and not task.settle(self.full_delay):
+        if allow_cancel and not task.settle(0.0 if isinstance(task.request, Jump) else self.full_delay):
             return False
         if allow_cancel:
             # a conditioned pair quick-refined first; where that changed the pair, its landscape and episode

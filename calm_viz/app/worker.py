@@ -54,6 +54,16 @@ class Evaluate(Request):
     """Show the pair for the settings and evaluate it (quick stage, then full stage)."""
 
 
+class Jump(Evaluate):
+    """An :class:`Evaluate` from an input that lands on its settings at once (a typed lambda, Flip, a new
+    scenario), not a slider that may still be moving: what follows the quick stage (a refinement, the full
+    stage) starts without waiting for more input."""
+
+    @property
+    def kind(self) -> str:
+        return "evaluate"
+
+
 class Load(Request):
     """Load the pretrained pair trained for the settings."""
 

@@ -764,8 +764,12 @@ def test_save_downloads_at_once_and_prints_a_command_that_runs_as_printed(browse
             with page.page.expect_download(timeout=30000) as download:
                 save.click()
             assert download.value.suggested_filename.endswith(".safetensors")
-        except Exception as exc:  # say what the dashboard answered instead
-            raise AssertionError(f"no download: {exc}; the dashboard said {list(dash.messages)[-5:]}") from exc
+        except Exception as exc:  # say what the dashboard answered instead, and what its guard refused
+            from calm_viz.app.guard import guard_for_port
+            guard = guard_for_port(dash.server.get_port())
+            refused = None if guard is None else (dict(guard.counts), list(guard.rejections)[-3:])
+            raise AssertionError(f"no download: {exc}; the dashboard said {list(dash.messages)[-5:]}; Save run "
+                                 f"disabled on the server: {dash.gui_save_run.disabled}; guard: {refused}") from exc
         wait_for(lambda: dash.last_save_command is not None, what="the save")
         command = dash.last_save_command
         page.wait_text(f"evaluate it with: {command}", timeout=30000)  # the message shows it as it runs

@@ -38,7 +38,6 @@ selection's REFINE_SEED + SELECT_OFFSET, none an evaluation seed
 
 from __future__ import annotations
 
-import math
 from dataclasses import dataclass
 from typing import Callable
 
@@ -284,9 +283,10 @@ def quick_refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: in
         J = J[:, 0].tolist()
         won = min(range(len(J)), key=J.__getitem__)
         if QUICK_WINNER_PROBES and won > 1:  # an expert candidate (0 is the plain binding, 1 the threshold candidate)
-            moved_at, J_moved, again = _winner_threshold(pair, s, lam_t, w_t, chosen[won - 1], probes, probe_episodes,
-                                                        episodes, seed, stale)
-            if moved_at != 0.0:
+            moved = _winner_threshold(pair, s, lam_t, w_t, chosen[won - 1], probes, probe_episodes, episodes, seed,
+                                      stale)
+            if moved is not None:
+                again, moved_at, J_moved = moved
                 chosen, at, J = chosen + [again], at + [moved_at], J + [J_moved]
     except Interrupted:
         return None
@@ -295,18 +295,19 @@ def quick_refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: in
 
 
 def _winner_threshold(pair: ConditionedPair, s, lam_t, w_t, c: _Candidate, probes: torch.Tensor, probe_episodes: int,
-                      episodes: int, seed: int, stale) -> tuple[float, float, _Candidate]:
+                      episodes: int, seed: int, stale) -> tuple[_Candidate, float, float] | None:
     """The quick selection's winner ``c`` at ``probes`` (its offsets fixed, ``probe_episodes`` episodes): (the
-    parabola's vertex, J there on the selection's episodes, the winner as a candidate to select there)."""
+    winner as a candidate to select at the parabola's vertex, the vertex, J there on the selection's
+    episodes), or None where the vertex is the winner's own threshold."""
     probe = _Candidate(c.expert, c.start, c.tables.expand(len(probes), *c.tables.shape[1:]), fit_table=False,
                        nets=c.nets)
     _probe(pair, s, lam_t, w_t, [probe], probes, probe_episodes, seed + 3, stale)
     moved_at = float(vertex(probe.J.double(), probes.double()))
-    again = _Candidate(c.expert, c.start, c.tables, fit_table=False, nets=c.nets)
     if moved_at == 0.0:
-        return 0.0, math.inf, again
+        return None
+    again = _Candidate(c.expert, c.start, c.tables, fit_table=False, nets=c.nets)
     _, J = _run(pair, s, lam_t, w_t, [again], torch.tensor([[moved_at]]), episodes, seed + 2, stale)
-    return moved_at, float(J[0, 0]), again
+    return again, moved_at, float(J[0, 0])
 
 
 def better_of(quick: Pair, full: Pair, lam: float, *, episodes: int = SELECT_EPISODES,

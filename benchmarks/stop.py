@@ -56,7 +56,6 @@ def one_stop(scenario, config, delay: float, within_step: bool) -> float:
 def one_conditioned_stop(scenario, delay: float, within_step: bool) -> float:
     """The dashboard's conditioned run, as ``run_conditioned_training`` starts it, stopped ``delay`` s in."""
     from calm_viz.app import training
-    from calm_viz.rollout import Interrupted, interruptible
 
     stop, out = threading.Event(), {}
 
@@ -66,12 +65,8 @@ def one_conditioned_stop(scenario, delay: float, within_step: bool) -> float:
 
     def work():
         with mock.patch.object(train_module, "STOP_WITHIN_STEP", within_step):
-            try:
-                with interruptible(stop.is_set if within_step else None):
-                    out["result"] = training._train_conditioned(scenario, training.conditioned_box(scenario), seed=0,
-                                                                callback=callback, stop=stop)
-            except (training._Cancelled, Interrupted):
-                out["result"] = None
+            out["result"] = training.stoppable(training._train_conditioned, scenario, training.conditioned_box(scenario),
+                                               seed=0, callback=callback, stop=stop)
         out["returned"] = time.perf_counter()
 
     thread = threading.Thread(target=work)

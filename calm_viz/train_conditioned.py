@@ -37,7 +37,7 @@ from .policies import AOI_CAP, AOI_ONEHOT, AlwaysScheduler, OffsetEstimator, Pai
 from .config import VALIDATION_SEED, ConditionedConfig, TrainConfig
 from .rollout import Draws, Interrupted, check_interrupt, draw, interruptible, make_generator, simulate
 from .scenarios import Scenario
-from . import train as plain
+from . import train as train_module
 from .train import TrainingDiverged, gae, ppo_update
 
 ANCHOR_TAUS = ConditionedConfig().anchor_taus
@@ -1038,7 +1038,7 @@ class ConditionedTrainer:
 
         # once a validated pair exists, a stop ends the run within a rollout step or a gradient step
         # (before, at the closed form's own checks: what it has made so far is not yet a pair)
-        kept = None if stop is None or not plain.STOP_WITHIN_STEP else (
+        kept = None if stop is None or not train_module.STOP_WITHIN_STEP else (
             lambda: stop.is_set() and self.best_state is not None)
         with interruptible(kept):
             status, message, _ = self._guarded(lambda: self._train(report, stop))

@@ -176,6 +176,19 @@ def _conditioned_callback(session: Session, stop):
     return callback
 
 
+def stoppable(train, scenario: Scenario, box, *, seed: int, callback, stop):
+    """``train(scenario, box, seed=, callback=, stop=)`` (a conditioned run) as the dashboard runs it: a
+    Stop ends it within a step anywhere (:func:`calm_viz.rollout.interruptible`; the dashboard keeps no
+    pair from before its first validation, so nothing is lost). None where it ended before returning."""
+    from .. import train as train_module
+    from ..rollout import Interrupted, interruptible
+    try:
+        with interruptible(stop.is_set if train_module.STOP_WITHIN_STEP else None):
+            return train(scenario, box, seed=seed, callback=callback, stop=stop)
+    except (_Cancelled, Interrupted):
+        return None
+
+
 def run_conditioned_training(session: Session, task: Task, scenario: Scenario) -> None:
     """Train a conditioned pair for :func:`conditioned_box` of ``scenario``; see the module docstring."""
     box = conditioned_box(scenario)
@@ -184,15 +197,8 @@ def run_conditioned_training(session: Session, task: Task, scenario: Scenario) -
     session.view.show_status(session.status(scenario, None, state="training"))
     session.view.show_message(f"training a conditioned pair on {scenario.system_name} for {box.describe()} "
                               "(closed form first, then CALM; a few minutes)", "info")
-    from .. import train as plain
-    from ..rollout import Interrupted, interruptible
-    train = session.conditioned_fn or _train_conditioned
-    try:  # a Stop ends it within a step anywhere (the dashboard keeps no pair from before its first validation)
-        with interruptible(task.cancel.is_set if plain.STOP_WITHIN_STEP else None):
-            result = train(scenario, box, seed=seed, callback=_conditioned_callback(session, task.cancel),
-                           stop=task.cancel)
-    except (_Cancelled, Interrupted):
-        result = None
+    result = stoppable(session.conditioned_fn or _train_conditioned, scenario, box, seed=seed,
+                       callback=_conditioned_callback(session, task.cancel), stop=task.cancel)
     if task.cancelled_at is not None:
         session.stop_latency_s = time.perf_counter() - task.cancelled_at
     last = session.history[-1] if session.history else {"done_iterations": 0, "total_iterations": 0}

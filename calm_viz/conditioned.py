@@ -126,56 +126,26 @@ class Box:
         faces instead: one mode's weight of each uniform draw (a random mode) shrunk by u^3 (u uniform),
         the draw normalised again (with 4 modes, some w_m < 0.01 in 12% of uniform draws and in 44% of
         these)."""
-        lam = self._lams(count, generator)
-
-        def propose(n):
-            e = -torch.log(torch.rand(n, self.modes, generator=generator, dtype=torch.float64))
-            if faces:
-                m = torch.randint(self.modes, (n,), generator=generator)
-                shrink = torch.rand(n, generator=generator, dtype=torch.float64) ** 3
-                e[torch.arange(n), m] *= shrink
-            return e / e.sum(1, keepdim=True)
-        return lam, self._weights(count, propose, "the simplex")
-
-    def sample_low(self, count: int, generator: torch.Generator) -> tuple[torch.Tensor, torch.Tensor]:
-        """``count`` settings on the lower faces of the box's weights: lambda log-uniform; k of the M modes
-        (k uniform in 1 .. M - 1, the modes at random) share what the lower bounds leave (Dirichlet(1)),
-        the others sit at their lower bounds; draws above an upper bound are rejected. So a third of
-        them (with 4 modes) are corners, one mode with all it may have, and the rest edges and faces.
-        Uniform draws and ``faces`` come near a corner seldom, but a slider pushed to its end lands on
-        one. With one mode, :meth:`sample`."""
-        if self.modes < 2:
-            return self.sample(count, generator)
-        lam = self._lams(count, generator)
-        wlo = torch.tensor(self.weight_lo, dtype=torch.float64)
-
-        def propose(n):
-            k = torch.randint(1, self.modes, (n, 1), generator=generator)
-            rank = torch.rand(n, self.modes, generator=generator).argsort(1).argsort(1)
-            e = -torch.log(torch.rand(n, self.modes, generator=generator, dtype=torch.float64)) * (rank < k)
-            return wlo + (1.0 - float(wlo.sum())) * e / e.sum(1, keepdim=True)
-        return lam, self._weights(count, propose, "the simplex's faces", tol=1e-12)
-
-    def _lams(self, count: int, generator: torch.Generator) -> torch.Tensor:
         lo, hi = math.log(self.lam[0]), math.log(self.lam[1])
-        return torch.exp(lo + (hi - lo) * torch.rand(count, generator=generator, dtype=torch.float64))
-
-    def _weights(self, count: int, propose, what: str, tol: float = 0.0) -> torch.Tensor:
-        """``count`` weights from ``propose(n)`` ((n, M) draws, n a few times ``count``), those outside the
-        bounds (by more than ``tol``) rejected."""
-        wlo = torch.tensor(self.weight_lo, dtype=torch.float64) - tol
-        whi = torch.tensor(self.weight_hi, dtype=torch.float64) + tol
+        lam = torch.exp(lo + (hi - lo) * torch.rand(count, generator=generator, dtype=torch.float64))
+        wlo = torch.tensor(self.weight_lo, dtype=torch.float64)
+        whi = torch.tensor(self.weight_hi, dtype=torch.float64)
         out, have = [], 0
         for _ in range(10_000):
-            w = propose(4 * count + 16)
+            e = -torch.log(torch.rand(4 * count + 16, self.modes, generator=generator, dtype=torch.float64))
+            if faces:
+                m = torch.randint(self.modes, (len(e),), generator=generator)
+                shrink = torch.rand(len(e), generator=generator, dtype=torch.float64) ** 3
+                e[torch.arange(len(e)), m] *= shrink
+            w = e / e.sum(1, keepdim=True)
             w = w[((w >= wlo) & (w <= whi)).all(1)]
             out.append(w)
             have += len(w)
             if have >= count:
                 break
         else:
-            raise ValueError(f"box: the weight bounds hold too small a part of {what} to sample")
-        return torch.cat(out)[:count]
+            raise ValueError("box: the weight bounds hold too small a part of the simplex to sample")
+        return lam, torch.cat(out)[:count]
 
     def centre(self) -> tuple[float, ...]:
         """A point inside the weight bounds: each weight the same share of the way from lo to hi."""

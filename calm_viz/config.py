@@ -295,9 +295,6 @@ class ConditionedConfig:
                                "offsets to become a target.")
     table_seed: int = knob(0, SEED, "0: the table refit draws its settings from the run's generator; otherwise from "
                                     "its own, seeded with this (a further refit of a finished pair, on fresh settings).")
-    low_share: float = knob(0.125, Bound(float, 0.0, 0.5),
-                            "Share of the table refit's and the gate's fit's settings on the lower faces of the box's "
-                            "weights (corners, edges: Box.sample_low), where uniform draws seldom come.")
     head_hidden: int = knob(64, HIDDEN, "Width of the quad and table heads.")
     gate_hidden: int = knob(128, HIDDEN, "Width of the gate (each expert's predicted log J at the setting).")
     gate_layers: int = knob(3, LAYERS, "Hidden layers of the gate.")

@@ -84,11 +84,10 @@ SIXTEENTH_HELDOUT_SEED = 20_261_231
 (:data:`calm_viz.refine.QUICK_WINNER_PROBES`) had been designed on the quick misses at the corners of the
 weights (:data:`VERTEX_LAMS`), and before any of its settings was looked at."""
 SEVENTEENTH_HELDOUT_SEED = 20_261_232
-"""Seed of a seventeenth held-out set, fixed before the shipped tracking and pendulum-3mode pairs' table
-heads and gates were fitted again with some of their settings on the lower faces of the weights
-(:meth:`calm_viz.conditioned.Box.sample_low`, ``ConditionedConfig.low_share``), and before any of its
-settings was looked at. That fit was chosen on the corners at :data:`HELDOUT_VERTEX_LAMS` (their plain
-misses)."""
+"""Seed of a seventeenth held-out set, fixed before the fast polish of the dashboard's first paint
+(:func:`calm_viz.refine.fast_polished_at`) was designed, on the fourteenth to sixteenth sets and the corners
+at :data:`HELDOUT_VERTEX_LAMS`, and before any of its settings was looked at. (Fixed first for table and
+gate refits with some settings on the lower faces of the weights, which were tried and not kept.)"""
 HELDOUT_SEEDS = {"first": HELDOUT_SEED, "second": SECOND_HELDOUT_SEED, "third": THIRD_HELDOUT_SEED,
                  "fourth": FOURTH_HELDOUT_SEED, "fifth": FIFTH_HELDOUT_SEED, "sixth": SIXTH_HELDOUT_SEED,
                  "seventh": SEVENTH_HELDOUT_SEED, "eighth": EIGHTH_HELDOUT_SEED,
@@ -146,8 +145,8 @@ HELDOUT_VERTEX_LAMS = (0.15, 0.4, 0.65, 0.8, 0.95)
 """Other lambdas for the corners, fixed with :data:`SIXTEENTH_HELDOUT_SEED` (the winner's threshold probes
 were designed on the corners at :data:`VERTEX_LAMS`)."""
 SEVENTEENTH_VERTEX_LAMS = (0.05, 0.3, 0.55, 0.72, 0.88)
-"""Lambdas for fresh corners, fixed with :data:`SEVENTEENTH_HELDOUT_SEED` (the lower faces' share of the
-table and gate refits was chosen on the corners at :data:`HELDOUT_VERTEX_LAMS`)."""
+"""Lambdas for fresh corners, fixed with :data:`SEVENTEENTH_HELDOUT_SEED` (the fast polish was designed on the
+corners at :data:`HELDOUT_VERTEX_LAMS`)."""
 
 
 def vertex_settings(box, lams: tuple[float, ...] = VERTEX_LAMS) -> list[tuple[float, tuple[float, ...]]]:

@@ -838,9 +838,8 @@ class ConditionedTrainer:
         setting uses the threshold head's: where that head is off for an expert, the gate rates the
         expert better than its binding is. Here the heads stay as they are and every round measures each
         expert's plain binding (:func:`plain_costs`, ``gate_episodes`` common episodes) at
-        ``gate_settings`` settings (a quarter near the simplex's faces, ``low_share`` of them on its lower
-        faces: :meth:`~calm_viz.conditioned.Box.sample_low`; the others half uniform on the box, half where
-        the gate is least sure) and every teacher's setting; one measurement per expert, not seven threshold probes, so many more
+        ``gate_settings`` settings (a quarter near the simplex's faces, the others half uniform on the
+        box, half where the gate is least sure) and every teacher's setting; one measurement per expert, not seven threshold probes, so many more
         settings than the refit's. After the last round a fresh gate is fitted to them all
         (:func:`fit_gate`, ``gate_steps`` steps) and kept only where it lowers the validation score."""
         cc = self.cconfig
@@ -852,11 +851,9 @@ class ConditionedTrainer:
             if stop is not None and stop.is_set():
                 raise _Stopped()
             near = cc.gate_settings // 4  # a quarter near the simplex's faces, where uniform draws are few
-            low = round(cc.gate_settings * cc.low_share)  # and some on them (corners, edges)
-            lam, w = self.refine_settings(max(cc.gate_settings - near - low, 1), teacher=False)
+            lam, w = self.refine_settings(cc.gate_settings - near, teacher=False)
             face_lam, face_w = self.box.sample(near, self.gen, faces=True)
-            low_lam, low_w = self.box.sample_low(low, self.gen)
-            lam, w = self.with_teachers(torch.cat((lam, face_lam, low_lam)), torch.cat((w, face_w, low_w)))
+            lam, w = self.with_teachers(torch.cat((lam, face_lam)), torch.cat((w, face_w)))
             lams.append(lam)
             ws.append(w)
             costs.append(plain_costs(self.pair, self.scenario, lam, w, cc.gate_episodes, self.gen))
@@ -882,8 +879,7 @@ class ConditionedTrainer:
         The table head is one regression over the box, fitted to targets of a few episodes each, so the
         offsets it gives at a setting are off by some tenths of a percent of J, more at a low or middle
         lambda; refining at one setting mends that with a few least-squares steps on many episodes.
-        Here those steps run at ``table_settings`` settings drawn from the box (``low_share`` of them on the
-        lower faces of its weights: :meth:`~calm_viz.conditioned.Box.sample_low`): each plain binding's
+        Here those steps run at ``table_settings`` settings drawn from the box: each plain binding's
         offsets at the heads' own threshold, ``table_steps`` steps on ``table_episodes`` episodes each
         (:func:`polished_tables`); the table head is then fitted to them (:func:`fit_tables`,
         ``table_fit_steps`` steps), held to its outputs elsewhere and at the teachers' settings, and kept
@@ -894,10 +890,8 @@ class ConditionedTrainer:
             return None
         first = self.validate()
         gen = self.gen if cc.table_seed == 0 else torch.Generator().manual_seed(cc.table_seed)
-        low = round(cc.table_settings * cc.low_share)  # some on the weights' lower faces (corners, edges)
-        lam, w = self.box.sample(cc.table_settings - low, gen)
-        low_lam, low_w = self.box.sample_low(low, gen)
-        lam, w = torch.cat((lam, low_lam)).double(), torch.cat((w, low_w)).double()
+        lam, w = self.box.sample(cc.table_settings, gen)
+        lam, w = lam.double(), w.double()
 
         def progress(done, total):
             if stop is not None and stop.is_set():

@@ -56,62 +56,6 @@ def test_box_samples_inside_its_bounds_and_refuses_bad_bounds():
     assert Box.from_dict(box.to_dict()) == box
 
 
-def test_the_lower_faces_of_the_weights_are_sampled_corners_included():
-    """``Box.sample_low``: every draw inside the box with some mode at its lower bound; with 4 modes a third
-    of them corners (one mode with all it may have), which uniform draws never give; with bounds, the
-    corners the bounds allow (mutation: every mode active, or k drawn from 1 .. M: this fails)."""
-    box = Box.full((0.5, 50.0), 4)
-    lam, w = box.sample_low(3000, make_generator(0))
-    assert ((lam >= 0.5) & (lam <= 50.0)).all() and torch.allclose(w.sum(1), torch.ones(3000, dtype=w.dtype))
-    assert (w.min(1).values == 0.0).all() and (w.max(1).values < 1.0).any()
-    corners = (w.max(1).values == 1.0).float().mean()
-    assert 0.28 < corners < 0.39, corners
-    active = (w > 0).sum(1)
-    assert set(active.tolist()) == {1, 2, 3}
-    _, flat = box.sample(3000, make_generator(0))
-    assert (flat.max(1).values > 0.99).sum() == 0
-    bounded = Box((0.05, 10.0), (0.15, 0.25), (0.75, 0.85))
-    _, two = bounded.sample_low(200, make_generator(1))
-    got = {tuple(round(v, 9) for v in r) for r in two.tolist()}
-    assert got == {(0.75, 0.25), (0.15, 0.85)}
-    three = Box((1.0, 10.0), (0.1, 0.0, 0.2), (0.6, 1.0, 0.5))
-    _, w3 = three.sample_low(500, make_generator(2))
-    assert all(three.contains(1.0, r) for r in w3.tolist())
-    at_lo = (w3 - torch.tensor(three.weight_lo, dtype=w3.dtype)).abs() < 1e-12
-    assert at_lo.any(1).all()
-    assert Box.full((1.0, 2.0), 1).sample_low(3, make_generator(0))[1].tolist() == [[1.0]] * 3
-
-
-def test_the_table_refit_and_the_gate_fit_put_their_low_share_on_the_lower_faces(monkeypatch):
-    """``low_share`` of the table refit's and the gate's fit's settings lie on the lower faces of the
-    weights (with two modes: the corners), none with ``low_share`` 0 (mutation: either stage drawing
-    them uniformly fails this)."""
-    from dataclasses import replace
-
-    import calm_viz.train_conditioned as tc
-    seen = {"tables": [], "gate": []}
-    polished, costs = tc.polished_tables, tc.plain_costs
-
-    def spy_tables(pair, scenario, lam, weights, *args, **kw):
-        seen["tables"].append(weights.clone())
-        return polished(pair, scenario, lam, weights, *args, **kw)
-
-    def spy_costs(pair, scenario, lam, weights, *args, **kw):
-        seen["gate"].append(weights.clone())
-        return costs(pair, scenario, lam, weights, *args, **kw)
-    monkeypatch.setattr(tc, "polished_tables", spy_tables)
-    monkeypatch.setattr(tc, "plain_costs", spy_costs)
-    s = load_scenario_file(SCALAR)
-    for share, expected in ((0.25, 4), (0.0, 0)):
-        config = replace(PLUMBING, low_share=share, table_settings=16, gate_settings=16, table_fit_steps=1)
-        trainer = ConditionedTrainer(s, Box.full((2.0, 30.0), 2), config, get_budget("tiny", **PLUMBING_CFG), seed=0)
-        trainer.refit_tables(lambda *a: None)
-        trainer.refit_gate(lambda *a: None)
-        for stage in ("tables", "gate"):
-            w = seen[stage][-1]
-            assert int((w.max(1).values == 1.0).sum()) == expected, (stage, share, w)
-
-
 def test_simplex_lattice_respects_the_bounds():
     pts = simplex_lattice(Box((1.0, 2.0), (0.2, 0.0), (0.7, 1.0)), 10)
     assert [round(p[0], 6) for p in pts] == [0.2, 0.3, 0.4, 0.5, 0.6, 0.7]

@@ -173,12 +173,14 @@ def check(pair, settings: list[tuple[float, tuple[float, ...], str, object]], *,
           seed: int = 0, refine: bool | str = False) -> list[Row]:
     """``settings``: (lambda, weights, source, dedicated pair or None). One row each. ``refine``: also
     the pair refined at each setting (True or ``full``: :func:`calm_viz.refine.refined_at`; ``quick``:
-    :func:`calm_viz.refine.quick_refined_at`; ``dashboard``: :func:`calm_viz.refine.settled_at`, what the
-    dashboard ends on; each on its own episodes), evaluated on the same episodes as the plain binding."""
-    from .refine import quick_refined_at, refined_at, settled_at
-    tunes = {True: refined_at, "full": refined_at, "quick": quick_refined_at, "dashboard": settled_at}
+    :func:`calm_viz.refine.quick_refined_at`; ``fast``: :func:`calm_viz.refine.fast_polished_at`, the dashboard's
+    first paint; ``dashboard``: :func:`calm_viz.refine.settled_at`, what the dashboard ends on; each on its own
+    episodes), evaluated on the same episodes as the plain binding."""
+    from .refine import fast_polished_at, quick_refined_at, refined_at, settled_at
+    tunes = {True: refined_at, "full": refined_at, "quick": quick_refined_at, "fast": fast_polished_at,
+             "dashboard": settled_at}
     if refine is not False and refine not in tunes:
-        raise ValueError(f"refine must be False, True, 'full', 'quick' or 'dashboard', not {refine!r}")
+        raise ValueError(f"refine must be False, True, 'full', 'quick', 'fast' or 'dashboard', not {refine!r}")
     tune = tunes.get(refine)
     rows = []
     for lam, weights, source, dedicated in settings:

@@ -91,8 +91,22 @@ QUICK_PROBES = (-0.4, -0.2, 0.0, 0.2, 0.4)
 QUICK_WINNER_PROBES = True
 """The quick refinement probes its winning expert candidate's threshold too (False: as before;
 ``benchmarks/refine.py`` times both)."""
+QUICK_FAST = True
+"""The quick refinement's candidates include :func:`fast_polished_at`'s offsets (False: not)."""
 QUICK_SEED = 5_500_009
 """:func:`quick_refined_at`'s probes use QUICK_SEED, its step + 1, its selection + 2, its winner's probes + 3 (none an
+evaluation seed)."""
+FAST_HORIZON = 100
+"""Steps of :func:`fast_polished_at`'s episodes (a fifth of the evaluation's: a rollout's time is mostly its
+steps, so many short episodes give a least-squares step as many silent samples at a fifth of the time)."""
+FAST_EPISODES = 320
+"""Episodes of each of :func:`fast_polished_at`'s least-squares steps."""
+FAST_STEPS = 2
+"""Least-squares steps of :func:`fast_polished_at`."""
+FAST_GUARD_EPISODES = 320
+"""Episodes on which :func:`fast_polished_at` compares its answer with the plain binding."""
+FAST_SEED = 5_800_019
+""":func:`fast_polished_at`'s steps use FAST_SEED + step, its comparison FAST_SEED + FAST_STEPS (none an
 evaluation seed)."""
 CALIBRATE_EPISODES = 128
 """Episodes per threshold probe of :func:`threshold_shift` (the calibration's)."""
@@ -106,7 +120,8 @@ class _Candidate:
     start: str
     """``warm`` (the table head's offsets, the networks on), ``cold`` (the expert's starting offset at
     every age, the networks off), ``threshold`` (the plain binding: the gate's expert with the head's
-    offsets, kept as they are) or ``plain`` (the plain binding itself, in the selection)."""
+    offsets, kept as they are), ``fast`` (the gate's expert with :func:`fast_polished_at`'s offsets) or
+    ``plain`` (the plain binding itself, in the selection)."""
     tables: torch.Tensor
     """(P, AOI_CAP + 1, n) offsets beyond ``G E_c[w]``, one table per threshold probe."""
     fit_table: bool = True
@@ -255,13 +270,72 @@ def _kept(pair: ConditionedPair, plain: Pair, lam: float, w: list, w_t: torch.Te
     return best
 
 
+def _fast_table(pair: ConditionedPair, plain: Pair, lam: float, w: list, *, episodes: int, horizon: int, steps: int,
+                seed: int) -> torch.Tensor | None:
+    """The plain binding's whole per-age offsets (AOI_CAP + 1, n) taken ``steps`` least-squares steps at the
+    setting (:func:`calm_viz.baselines.refit` on the predictions made, the networks on), each on ``episodes``
+    fresh episodes of ``horizon`` steps; None where the gate's expert keeps its offsets (the linear
+    estimator's). Interruptible (:func:`calm_viz.rollout.check_interrupt`) at every rollout step."""
+    expert = pair.experts.index(plain.meta["expert"])
+    if pair.refitted[expert] < 0.5:
+        return None
+    s = plain.scenario
+    lam_t, w_t = torch.tensor([float(lam)], dtype=torch.float64), torch.tensor([w], dtype=torch.float64)
+    with torch.no_grad():
+        ctx, _ = pair.context(lam_t, w_t)
+        table = pair.tables(ctx, w_t)[0][expert] + pair.mean_offset(w_t)[0]
+    bound = plain
+    for k in range(steps):
+        with torch.inference_mode():
+            record = simulate(s, bound.scheduler, bound.estimator, draw(s, episodes, horizon, seed + k))
+        table = refit(s.system, record, table[None], 1, from_prior=True)[0]
+        bound = pair.at(lam, w, name=s.name, expert=expert, table=table)
+    return table
+
+
+def fast_polished_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = FAST_EPISODES,
+                     horizon: int = FAST_HORIZON, steps: int = FAST_STEPS, guard_episodes: int = FAST_GUARD_EPISODES,
+                     seed: int = FAST_SEED, name: str | None = None,
+                     stale: Callable[[], bool] | None = None) -> Pair | None:
+    """The plain binding with its per-age offsets polished at the setting, in a tenth of a second, for the
+    dashboard's first paint: ``steps`` least-squares steps of the gate's expert's offsets (its threshold and
+    the networks as bound), each on ``episodes`` episodes of ``horizon`` steps, kept only where that beats
+    the plain binding on ``guard_episodes`` other such episodes (common to both). Why: the table head is one
+    regression over the box, and at a few percent of the settings its offsets are off the least-squares
+    fixed point by a percent of J; two steps bring them back, and where CALM's own offsets are better
+    (more often at a high lambda) the comparison keeps them. ``meta['refined']`` has mode ``fast``, what
+    was kept (``refined`` or ``plain``; ``plain`` at once where the gate's expert keeps its offsets, the
+    linear estimator's), both J and the seeds. None as soon as ``stale()`` says so."""
+    stale = stale or (lambda: False)
+    w, plain, s, _, _ = _setting(pair, lam, weights, name)
+    record = {"mode": "fast", "episodes": episodes, "horizon": horizon, "steps": steps,
+              "guard_episodes": guard_episodes, "seed": seed}
+    try:
+        with interruptible(stale):
+            table = _fast_table(pair, plain, lam, w, episodes=episodes, horizon=horizon, steps=steps, seed=seed)
+            if table is None:
+                plain.meta["refined"] = {**record, "kept": "plain", "J_plain": None, "J_refined": None}
+                return plain
+            polished = pair.at(lam, w, name=name, table=table)
+            d = draw(s, guard_episodes, horizon, seed + steps)
+            J = [measure(s, p.scheduler, p.estimator, draws=d)[0].summary(float(lam))["cost_mean"]
+                 for p in (plain, polished)]
+    except Interrupted:
+        return None
+    best = polished if J[1] < J[0] else plain
+    best.meta["refined"] = {**record, "kept": "refined" if best is polished else "plain", "J_plain": J[0],
+                            "J_refined": J[1]}
+    return best
+
+
 def quick_refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = QUICK_EPISODES,
                      probe_episodes: int = QUICK_PROBE_EPISODES, seed: int = QUICK_SEED, name: str | None = None,
                      stale: Callable[[], bool] | None = None) -> Pair | None:
     """A tenth of :func:`refined_at`'s work, for an answer within a second: the threshold candidate at
     QUICK_PROBES (``probe_episodes`` common episodes, the parabola's vertex); every expert warm and cold
-    with one least-squares step of its offsets at the heads' threshold (``episodes`` episodes); the best of
-    those and the plain binding on ``episodes`` other episodes. Where an expert candidate wins, its own
+    with one least-squares step of its offsets at the heads' threshold (``episodes`` episodes); the gate's
+    expert with :func:`fast_polished_at`'s offsets (QUICK_FAST, not guarded here); the best of those and
+    the plain binding on ``episodes`` other episodes. Where an expert candidate wins, its own
     threshold is probed too (QUICK_PROBES, the vertex) and it is kept at the vertex if that is better on
     the same selection episodes: where the heads are worst (a corner of the weights at a high lambda) the
     winner is a cold start whose threshold is off by 0.2-0.6 in log tau. ``meta['refined']['mode']`` is
@@ -276,13 +350,19 @@ def quick_refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: in
         shift = float(vertex(moved.J.double(), probes.double()))
         _polish(pair, s, lam_t, w_t, others, torch.zeros(len(others), 1), episodes, 1, seed + 1, stale)
         chosen = [_Candidate(moved.expert, "threshold", moved.tables[:1], fit_table=False)] + others
-        at = [shift] + [0.0] * len(others)
+        if QUICK_FAST:  # the dashboard's first paint's polish (fast_polished_at), so that this never does worse
+            with interruptible(stale):
+                fast = _fast_table(pair, plain, lam, w, episodes=FAST_EPISODES, horizon=FAST_HORIZON,
+                                   steps=FAST_STEPS, seed=FAST_SEED)
+            if fast is not None:
+                chosen.append(_Candidate(moved.expert, "fast", (fast - pair.mean_offset(w_t)[0])[None], fit_table=False))
+        at = [shift] + [0.0] * (len(chosen) - 1)
         as_plain = _Candidate(moved.expert, "plain", moved.tables[:1], fit_table=False)
         _, J = _run(pair, s, lam_t, w_t, [as_plain] + chosen, torch.tensor([[0.0]] + [[v] for v in at]), episodes,
                     seed + 2, stale)
         J = J[:, 0].tolist()
         won = min(range(len(J)), key=J.__getitem__)
-        if QUICK_WINNER_PROBES and won > 1:  # an expert candidate (0 is the plain binding, 1 the threshold candidate)
+        if QUICK_WINNER_PROBES and won > 1:  # an expert or fast candidate (0 is the plain binding, 1 the threshold candidate)
             moved = _winner_threshold(pair, s, lam_t, w_t, chosen[won - 1], probes, probe_episodes, episodes, seed,
                                       stale)
             if moved is not None:

@@ -744,6 +744,39 @@ def test_the_quick_refinement_moves_its_winners_threshold_at_a_corner_of_the_wei
     assert J(tuned) < 1.005 * ref and J(tuned) < 0.99 * J(before), (J(tuned), J(before), ref, record)
 
 
+def test_the_fast_polish_mends_the_table_heads_offsets_and_keeps_them_only_where_they_win():
+    """``fast_polished_at`` (the dashboard's first paint): at tracking lambda 4.27, weights (0.113, 0.057,
+    0.106, 0.723), where the plain binding is 2% above offset + threshold (1000 episodes), two
+    least-squares steps on short episodes mend it (more than 1% better on 300 fresh episodes), the same
+    for the same seed; at pendulum-3mode lambda 39.5, weights (0.736, 0.088, 0.177), where the steps
+    land 1.6% worse, the comparison keeps the plain binding; where the gate's expert keeps its offsets (the
+    linear estimator at a corner) it is the plain binding at once; None once ``stale()`` says so.
+    Fails without the steps (mutation: ``steps=0`` in its use of ``_fast_table``) or without the
+    comparison (mutation: always keep the polished offsets)."""
+    from calm_viz.refine import FAST_SEED, fast_polished_at
+    _, cond = _shipped("tracking-4mode")
+    lam, w = 4.27, (0.113, 0.057, 0.106, 0.723)
+    plain, fast = cond.at(lam, w), fast_polished_at(cond, lam, w)
+    s = plain.scenario
+    fresh = draw(s, 300, 500, 0)
+    J = lambda p: measure(s, p.scheduler, p.estimator, draws=fresh)[0].summary(lam)["cost_mean"]  # noqa: E731
+    record = fast.meta["refined"]
+    assert record["mode"] == "fast" and record["kept"] == "refined" and record["seed"] == FAST_SEED
+    assert record["J_refined"] < record["J_plain"] and J(fast) < 0.99 * J(plain), (J(fast), J(plain), record)
+    again = fast_polished_at(cond, lam, w)
+    table = lambda p: p.estimator.age_table()  # noqa: E731
+    assert torch.equal(table(again), table(fast)) and not torch.equal(table(fast), table(plain))
+    _, p3 = _shipped("pendulum-3mode")
+    lam, w = 39.49, (0.736, 0.088, 0.177)
+    kept = fast_polished_at(p3, lam, w)
+    assert kept.meta["refined"]["kept"] == "plain" and kept.meta["refined"]["J_refined"] > kept.meta["refined"]["J_plain"]
+    assert torch.equal(table(kept), table(p3.at(lam, w)))
+    corner = fast_polished_at(cond, 13.74, (1.0, 0.0, 0.0, 0.0))
+    assert corner.meta["expert"].startswith("linear") and corner.meta["refined"]["kept"] == "plain"
+    assert corner.meta["refined"]["J_plain"] is None
+    assert fast_polished_at(cond, 4.27, (0.113, 0.057, 0.106, 0.723), stale=lambda: True) is None
+
+
 def test_better_of_keeps_the_better_refinement_and_records_both():
     """``better_of`` (a quick refinement's answer against a full one's, which the full refinement's
     selection never saw) keeps the better on common episodes, whichever way round, and marks the

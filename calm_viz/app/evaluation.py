@@ -60,6 +60,8 @@ class Status:
     """That pair refined at these settings (:mod:`calm_viz.refine`)."""
     quick: bool = False
     """Refined by the quick refinement only so far (:func:`calm_viz.refine.quick_refined_at`)."""
+    fast: bool = False
+    """Bound with its offsets polished there only so far (:func:`calm_viz.refine.fast_polished_at`)."""
     J: float | None = None
     J_ci95: float | None = None
     transmissions: float | None = None

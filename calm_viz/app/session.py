@@ -91,6 +91,18 @@ def refinement(pair) -> dict:
     return (pair.meta.get("refined") or {}) if pair is not None else {}
 
 
+def same_answer(a, b) -> bool:
+    """Whether two bindings of a conditioned pair at one setting answer alike: the same pair, both the
+    plain binding, or a refinement that kept the fast polish's offsets (unmoved) and the fast polish
+    itself (:func:`calm_viz.refine.fast_polished_at`)."""
+    ra, rb = refinement(a), refinement(b)
+    if a is b or (ra.get("kept") != "refined" and rb.get("kept") != "refined"):
+        return True
+    kept_fast = lambda r, q: (r.get("start") == "fast" and r.get("tau_shift") == 0.0  # noqa: E731
+                              and q.get("mode") == "fast" and q.get("kept") == "refined")
+    return kept_fast(ra, rb) or kept_fast(rb, ra)
+
+
 class Session:
     """The dashboard's state and the tasks the job thread runs; see the module docstring.
 
@@ -233,7 +245,17 @@ class Session:
         refined there if that has been done (:meth:`_refine`)."""
         refined = self._refined.peek(scenario, (key,))
         return refined if refined is not None else self._bound_pairs.get(scenario, (key,),
-                                                                          lambda: cond.at_scenario(scenario))
+                                                                          lambda: self._binding(cond, scenario))
+
+    def _binding(self, cond, scenario: Scenario):
+        """The conditioned networks bound at the scenario's setting (ValueError outside the box); where
+        refining is on, with their offsets polished there first (:func:`calm_viz.refine.fast_polished_at`,
+        about 0.1 s), so that the first paint of a setting nobody prepared is already near the closed form."""
+        plain = cond.at_scenario(scenario)
+        if not self.refine:
+            return plain
+        from ..refine import fast_polished_at
+        return fast_polished_at(cond, scenario.lam, scenario.noise.weights.tolist(), name=scenario.name) or plain
 
     def _refine(self, scenario: Scenario, mode: str, stale) -> bool:
         """Refine the conditioned pair shown at these settings, ``quick``
@@ -264,8 +286,7 @@ class Session:
         if pair is None or stale():
             return False
         self._refined.put(scenario, (key,), pair)
-        plain = lambda p: refinement(p).get("kept") != "refined"  # noqa: E731
-        if pair is cur.pair or (plain(pair) and plain(cur.pair)):  # the same answer as shown
+        if same_answer(pair, cur.pair):
             self.current = replace(cur, pair=pair)
             return False
         self.current = Current(pair, source, name, box=cur.box)
@@ -461,7 +482,8 @@ class Session:
                       trained_for_settings=pair is not None and pair.scenario.matches(scenario),
                       trained_for=pair.scenario.summary() if pair is not None else None,
                       nearest=cur.nearest, box=cur.box, episodes=episodes,
-                      refined=refined.get("kept") == "refined", quick=refined.get("mode") == "quick", **numbers)
+                      refined=refined.get("kept") == "refined", quick=refined.get("mode") == "quick",
+                      fast=refined.get("mode") == "fast", **numbers)
 
     def _stage_input(self, scenario: Scenario, full: bool) -> StageInput:
         entries = self._entries()
@@ -576,10 +598,10 @@ class Session:
         if self._refine(scenario, "full", task.stale):
             if self._stage(task, scenario, "quick", task.stale) is not None:
                 self._stage(task, scenario, "full", task.stale)
-        elif self.last_evaluation is not None and self.last_evaluation.status.quick and not task.stale() and \
-                refinement(self.current.pair).get("mode") == "full":
-            # the quick answer was kept over the full one: the same pair, now labelled refined
-            status = replace(self.last_evaluation.status, quick=False)
+        elif self.last_evaluation is not None and (self.last_evaluation.status.quick or self.last_evaluation.status.fast) \
+                and not task.stale() and refinement(self.current.pair).get("mode") == "full":
+            # the quick (or fast) answer was kept over the full one: the same pair, now labelled refined
+            status = replace(self.last_evaluation.status, quick=False, fast=False)
             self.last_evaluation = replace(self.last_evaluation, status=status)
             self.view.show_status(self.last_evaluation.status)
 

@@ -83,6 +83,7 @@ def format_status(status: Status) -> str:
         who = f"conditioned `{status.name}`" if status.source == SOURCE_CONDITIONED else \
             f"conditioned, trained now ({status.name})"
         how = ("bound at these settings" if not status.refined else
+               "polished at these settings" if status.fast else
                "quick-refined at these settings" if status.quick else "refined at these settings")
         lines.append(f"**pair**: {who}, {how} (box: {status.box})")
     else:

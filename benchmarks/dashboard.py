@@ -30,6 +30,9 @@ Then, on the Pareto tab (the visible one), per control:
   RETURN_S before the key: a user coming back to the controls after watching (the pointer on the
   panels holds the replay: :mod:`calm_viz.app.pointer`);
 * ``lambda-typed``: a lambda on the pretrained grid typed into the ``lambda =`` box (20 <-> 70);
+* ``lambda-jump``: a lambda off that grid and not seen before typed in (30 + 1.7 x the step): the
+  conditioned pair, its first paint the fast polish (``refine.fast_polished_at``; with ``--no-refine``,
+  the plain binding), nothing of it prepared or cached;
 * ``weight``: one ArrowRight/ArrowLeft on the first weight slider (0.01);
 * ``weight-jump``: a weight 0.15 away typed into the first weight's number box;
 * ``flip``: the Flip weights button (pendulum-2mode (0.3, 0.7) <-> (0.7, 0.3));
@@ -63,7 +66,7 @@ SCENE_CENTRE_JS = """() => {
     const r = c.getBoundingClientRect();
     return [r.x + r.width / 2, r.y + r.height / 2];
 }"""
-CONTROLS = ("lambda", "lambda-refining", "lambda-replaying", "lambda-returning", "lambda-typed", "weight", "weight-jump", "flip", "scenario", "stop")
+CONTROLS = ("lambda", "lambda-refining", "lambda-replaying", "lambda-returning", "lambda-typed", "lambda-jump", "weight", "weight-jump", "flip", "scenario", "stop")
 PAINTED_JS = """async ([title, text]) => {
     const ok = () => Array.from(document.querySelectorAll('.js-plotly-plot .gtitle'))
         .some(e => e.textContent.includes(title)) && document.body.innerText.includes(text);
@@ -201,8 +204,8 @@ class Bench:
                 self.pointer_to((box["x"] + box["width"] / 2, box["y"] + box["height"] / 2))
                 time.sleep(RETURN_S)
             return self.step("lambda", i)
-        if control == "lambda-typed":
-            lam = 20.0 if d.gui_lambda.value != 20.0 else 70.0
+        if control in ("lambda-typed", "lambda-jump"):
+            lam = (20.0 if d.gui_lambda.value != 20.0 else 70.0) if control == "lambda-typed" else round(30.0 + 1.7 * i, 2)
             w = weights_text(d.settings().weights)
             box = self.text_box(d.gui_lambda_text)
             return self.timed(lambda: self.typed(box, f"{lam:g}"), lambda: (f"lambda = {lam:g}, weights {w}",

@@ -9,8 +9,9 @@ in the same run, and the next slider step's first paint (prepared while idle: ``
 The session runs headless as ``calm-viz serve`` sets it up (refine on, full delay 0.4 s, weight steps 0.01,
 one torch thread), with a view that records when each stage is handed to it (the figures' transfer
 to a browser is not included: ``benchmarks/dashboard.py`` times that). Per setting: the first quick
-stage (the plain binding), the first refined paint (the quick refinement's, where it beat the plain
-binding), the full refinement's paint, and the ratio of the two refined paints' medians. By default the
+stage (the plain binding), the fast polish's paint (``refine.fast_polished_at``, right after it, where it
+beat the plain binding), the quick refinement's paint (where it changed the pair), the full refinement's
+paint, and the ratio of the two last refined paints' medians. By default the
 new setting arrives as a slider's does (an Evaluate: the refinement waits 0.4 s for more input);
 ``--jump``, as a typed lambda, Flip or a new scenario's does (a Jump: it does not wait).
 """
@@ -54,8 +55,9 @@ def main() -> None:
     arrive = Jump if args.jump else Evaluate
     torch.set_num_threads(1)
     idle = SimpleNamespace(has_pending=lambda: False)
-    print("| system | setting | plain painted s | quick-refined painted s | fully refined painted s | next step painted s (refined) |")
-    print("|---|---|---|---|---|---|")
+    print("| system | setting | plain painted s | polished painted s | quick-refined painted s | fully refined painted s | "
+          "next step painted s (refined) |")
+    print("|---|---|---|---|---|---|---|")
     for preset in args.only:
         cond = pretrained.load_conditioned_entry(pretrained.entry_named(pretrained.conditioned_name(preset)))
         view = Clock()
@@ -63,27 +65,30 @@ def main() -> None:
         view.session = session
         base = pretrained.entry_scenario(pretrained.entry_named(pretrained.conditioned_name(preset)))
         step = lambda_range(base.lam)[1]
-        quick, full = [], []
+        quick, full, fast, first = [], [], [], []
         for lam, w in heldout_settings(cond.box, args.settings):
             lam = round(lam / step) * step  # on the slider's grid, as the dashboard's steps are
             here = Settings(preset, None, lam, tuple(w), lam_step=step)
             view.t0, view.shown = time.perf_counter(), []
             session.handle(Task(idle, arrive(here)))
             plain = view.shown[0][0]
+            fp = next((t for t, stage, refined, mode in view.shown if refined and mode == "fast"), None)
             q = next((t for t, stage, refined, mode in view.shown if refined and mode == "quick"), None)
             f = next((t for t, stage, refined, mode in view.shown if refined and mode == "full"), None)
             view.t0, view.shown = time.perf_counter(), []
             session.handle(Task(SimpleNamespace(has_pending=lambda: len(view.shown) > 0), Evaluate(
                 Settings(preset, None, lam + step, tuple(w), lam_step=step))))
             nxt = view.shown[0]
+            first.append(plain)
+            fast += [fp] if fp is not None else []
             quick += [q] if q is not None else []
             full += [f] if f is not None else []
             cell = lambda v: "- (plain kept)" if v is None else f"{v:.2f}"  # noqa: E731
-            print(f"| {preset} | λ {lam:.4g}, w ({', '.join(f'{v:.2f}' for v in w)}) | {plain:.2f} | {cell(q)} | "
-                  f"{cell(f)} | {nxt[0]:.2f} ({'refined' if nxt[2] else 'plain'}) |", flush=True)
-        if quick and full:
-            print(f"| {preset} | median | | {statistics.median(quick):.2f} | {statistics.median(full):.2f} | "
-                  f"quick / full: {statistics.median(quick) / statistics.median(full):.2f} |")
+            print(f"| {preset} | λ {lam:.4g}, w ({', '.join(f'{v:.2f}' for v in w)}) | {plain:.2f} | {cell(fp)} | "
+                  f"{cell(q)} | {cell(f)} | {nxt[0]:.2f} ({'refined' if nxt[2] else 'plain'}) |", flush=True)
+        med = lambda v: f"{statistics.median(v):.2f}" if v else "-"  # noqa: E731
+        print(f"| {preset} | median | {med(first)} | {med(fast)} | {med(quick)} | {med(full)} | "
+              + (f"quick / full: {statistics.median(quick) / statistics.median(full):.2f} |" if quick and full else "|"))
 
 
 if __name__ == "__main__":

@@ -88,6 +88,10 @@ SEVENTEENTH_HELDOUT_SEED = 20_261_232
 (:func:`calm_viz.refine.fast_polished_at`) was designed, on the fourteenth to sixteenth sets and the corners
 at :data:`HELDOUT_VERTEX_LAMS`, and before any of its settings was looked at. (Fixed first for table and
 gate refits with some settings on the lower faces of the weights, which were tried and not kept.)"""
+EIGHTEENTH_HELDOUT_SEED = 20_261_233
+"""Seed of an eighteenth held-out set, fixed once the fast polish's runner-up (:data:`calm_viz.refine.FAST_RUNNER_UP`)
+had been designed on the seventeenth set's one miss of the fast polish (boeing lambda 303, where the gate picks
+the linear estimator), and before any of its settings was looked at."""
 HELDOUT_SEEDS = {"first": HELDOUT_SEED, "second": SECOND_HELDOUT_SEED, "third": THIRD_HELDOUT_SEED,
                  "fourth": FOURTH_HELDOUT_SEED, "fifth": FIFTH_HELDOUT_SEED, "sixth": SIXTH_HELDOUT_SEED,
                  "seventh": SEVENTH_HELDOUT_SEED, "eighth": EIGHTH_HELDOUT_SEED,
@@ -95,7 +99,7 @@ HELDOUT_SEEDS = {"first": HELDOUT_SEED, "second": SECOND_HELDOUT_SEED, "third": 
                  "eleventh": ELEVENTH_HELDOUT_SEED, "twelfth": TWELFTH_HELDOUT_SEED,
                  "thirteenth": THIRTEENTH_HELDOUT_SEED, "fourteenth": FOURTEENTH_HELDOUT_SEED,
                  "fifteenth": FIFTEENTH_HELDOUT_SEED, "sixteenth": SIXTEENTH_HELDOUT_SEED,
-                 "seventeenth": SEVENTEENTH_HELDOUT_SEED}
+                 "seventeenth": SEVENTEENTH_HELDOUT_SEED, "eighteenth": EIGHTEENTH_HELDOUT_SEED}
 HELDOUT_SETTINGS = 25
 """Held-out settings drawn per system (besides the dedicated pairs' settings)."""
 

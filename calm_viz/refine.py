@@ -46,7 +46,7 @@ import torch
 from .baselines import refit
 from .conditioned import Batch, ConditionedPair, vertex
 from .metrics import EVAL_HORIZON, Costs, measure
-from .policies import Pair
+from .policies import Pair, forward_linears
 from .rollout import Interrupted, draw, interruptible, simulate
 
 REFINE_EPISODES = 32
@@ -91,6 +91,9 @@ QUICK_PROBES = (-0.4, -0.2, 0.0, 0.2, 0.4)
 QUICK_WINNER_PROBES = True
 """The quick refinement probes its winning expert candidate's threshold too (False: as before;
 ``benchmarks/refine.py`` times both)."""
+FAST_RUNNER_UP = True
+""":func:`fast_polished_at` also compares the gate's runner-up (bound plainly), and polishes it where the gate's
+expert keeps its offsets (the linear estimator's); False: the gate's expert alone."""
 QUICK_FAST = True
 """The quick refinement's candidates include :func:`fast_polished_at`'s offsets (False: not)."""
 QUICK_SEED = 5_500_009
@@ -103,8 +106,10 @@ FAST_EPISODES = 320
 """Episodes of each of :func:`fast_polished_at`'s least-squares steps."""
 FAST_STEPS = 2
 """Least-squares steps of :func:`fast_polished_at`."""
-FAST_GUARD_EPISODES = 320
-"""Episodes on which :func:`fast_polished_at` compares its answer with the plain binding."""
+FAST_GUARD_EPISODES = 64
+"""Episodes of 500 steps on which :func:`fast_polished_at` compares its candidates (in one rollout). Not short
+ones: at corners of the weights, 320 episodes of 100 steps preferred the runner-up or polished offsets
+where they were up to 1.5% worse over 500 steps (a long silence's end is what they get wrong)."""
 FAST_SEED = 5_800_019
 """:func:`fast_polished_at`'s steps use FAST_SEED + step, its comparison FAST_SEED + FAST_STEPS (none an
 evaluation seed)."""
@@ -120,8 +125,8 @@ class _Candidate:
     start: str
     """``warm`` (the table head's offsets, the networks on), ``cold`` (the expert's starting offset at
     every age, the networks off), ``threshold`` (the plain binding: the gate's expert with the head's
-    offsets, kept as they are), ``fast`` (the gate's expert with :func:`fast_polished_at`'s offsets) or
-    ``plain`` (the plain binding itself, in the selection)."""
+    offsets, kept as they are), ``fast`` (:func:`fast_polished_at`'s polished offsets), ``runner-up`` (the
+    gate's second choice, bound plainly) or ``plain`` (the plain binding itself, in the selection)."""
     tables: torch.Tensor
     """(P, AOI_CAP + 1, n) offsets beyond ``G E_c[w]``, one table per threshold probe."""
     fit_table: bool = True
@@ -270,21 +275,35 @@ def _kept(pair: ConditionedPair, plain: Pair, lam: float, w: list, w_t: torch.Te
     return best
 
 
-def _fast_table(pair: ConditionedPair, plain: Pair, lam: float, w: list, *, episodes: int, horizon: int, steps: int,
-                seed: int) -> torch.Tensor | None:
-    """The plain binding's whole per-age offsets (AOI_CAP + 1, n) taken ``steps`` least-squares steps at the
-    setting (:func:`calm_viz.baselines.refit` on the predictions made, the networks on), each on ``episodes``
-    fresh episodes of ``horizon`` steps; None where the gate's expert keeps its offsets (the linear
-    estimator's). Interruptible (:func:`calm_viz.rollout.check_interrupt`) at every rollout step."""
-    expert = pair.experts.index(plain.meta["expert"])
+def _gate_order(pair: ConditionedPair, lam: float, w: list) -> list[int]:
+    """The experts from the gate's lowest predicted cost at the setting to its highest."""
+    with torch.no_grad():
+        cost = forward_linears(pair.gate, pair.box.features(torch.tensor(float(lam)), torch.tensor(w)))
+    return cost.argsort().tolist()
+
+
+def _fast_experts(pair: ConditionedPair, lam: float, w: list) -> tuple[int, int | None]:
+    """(the gate's runner-up, the expert whose offsets the fast polish moves: the gate's, or where that one
+    keeps its offsets, the runner-up if refitted, else None)."""
+    first, second = _gate_order(pair, lam, w)[:2]
+    if pair.refitted[first] > 0.5:
+        return second, first
+    return second, second if FAST_RUNNER_UP and pair.refitted[second] > 0.5 else None
+
+
+def _fast_table(pair: ConditionedPair, s, lam: float, w: list, expert: int, *, episodes: int, horizon: int,
+                steps: int, seed: int) -> torch.Tensor | None:
+    """``expert``'s whole per-age offsets (AOI_CAP + 1, n) at the setting, taken ``steps`` least-squares steps
+    there (:func:`calm_viz.baselines.refit` on the predictions made, the networks on, the heads' threshold),
+    each on ``episodes`` fresh episodes of ``horizon`` steps; None where the expert keeps its offsets (the
+    linear estimator's). Interruptible (:func:`calm_viz.rollout.check_interrupt`) at every rollout step."""
     if pair.refitted[expert] < 0.5:
         return None
-    s = plain.scenario
     lam_t, w_t = torch.tensor([float(lam)], dtype=torch.float64), torch.tensor([w], dtype=torch.float64)
     with torch.no_grad():
         ctx, _ = pair.context(lam_t, w_t)
         table = pair.tables(ctx, w_t)[0][expert] + pair.mean_offset(w_t)[0]
-    bound = plain
+    bound = pair.at(lam, w, name=s.name, expert=expert)
     for k in range(steps):
         with torch.inference_mode():
             record = simulate(s, bound.scheduler, bound.estimator, draw(s, episodes, horizon, seed + k))
@@ -297,34 +316,48 @@ def fast_polished_at(pair: ConditionedPair, lam: float, weights, *, episodes: in
                      horizon: int = FAST_HORIZON, steps: int = FAST_STEPS, guard_episodes: int = FAST_GUARD_EPISODES,
                      seed: int = FAST_SEED, name: str | None = None,
                      stale: Callable[[], bool] | None = None) -> Pair | None:
-    """The plain binding with its per-age offsets polished at the setting, in a tenth of a second, for the
-    dashboard's first paint: ``steps`` least-squares steps of the gate's expert's offsets (its threshold and
-    the networks as bound), each on ``episodes`` episodes of ``horizon`` steps, kept only where that beats
-    the plain binding on ``guard_episodes`` other such episodes (common to both). Why: the table head is one
-    regression over the box, and at a few percent of the settings its offsets are off the least-squares
-    fixed point by a percent of J; two steps bring them back, and where CALM's own offsets are better
-    (more often at a high lambda) the comparison keeps them. ``meta['refined']`` has mode ``fast``, what
-    was kept (``refined`` or ``plain``; ``plain`` at once where the gate's expert keeps its offsets, the
-    linear estimator's), both J and the seeds. None as soon as ``stale()`` says so."""
+    """The plain binding with its per-age offsets polished at the setting, in about a tenth of a second, for
+    the dashboard's first paint: ``steps`` least-squares steps of the offsets of the gate's expert (where that
+    one keeps its offsets, the linear estimator's: of its runner-up, if refitted), its threshold and the
+    networks as bound, each on ``episodes`` episodes of ``horizon`` steps. That answer, the plain binding
+    and (FAST_RUNNER_UP) the gate's runner-up bound plainly are compared on ``guard_episodes`` other
+    episodes of 500 steps (common to all, in one rollout) and the best is kept. Why: the table head is one regression over the box, and
+    at a few percent of the settings its offsets are off the least-squares fixed point by a percent of J;
+    two steps bring them back, and where CALM's own offsets are better (more often at a high lambda) the
+    comparison keeps them; where the gate is wrong, its second choice is often right. ``meta['refined']``
+    has mode ``fast``, what was kept (``refined`` or ``plain``), the candidates' J and the seeds. None as
+    soon as ``stale()`` says so."""
     stale = stale or (lambda: False)
-    w, plain, s, _, _ = _setting(pair, lam, weights, name)
+    w, plain, s, lam_t, w_t = _setting(pair, lam, weights, name)
+    second, polish = _fast_experts(pair, lam, w)
     record = {"mode": "fast", "episodes": episodes, "horizon": horizon, "steps": steps,
               "guard_episodes": guard_episodes, "seed": seed}
+    first = pair.experts.index(plain.meta["expert"])
+    with torch.no_grad():
+        heads = pair.tables(pair.context(lam_t, w_t)[0], w_t)[0]                  # (S, A, n) beyond G E_c[w]
+    cands = [_Candidate(first, "plain", heads[first][None], fit_table=False)]
+    if FAST_RUNNER_UP:
+        cands.append(_Candidate(second, "runner-up", heads[second][None], fit_table=False))
     try:
-        with interruptible(stale):
-            table = _fast_table(pair, plain, lam, w, episodes=episodes, horizon=horizon, steps=steps, seed=seed)
-            if table is None:
-                plain.meta["refined"] = {**record, "kept": "plain", "J_plain": None, "J_refined": None}
-                return plain
-            polished = pair.at(lam, w, name=name, table=table)
-            d = draw(s, guard_episodes, horizon, seed + steps)
-            J = [measure(s, p.scheduler, p.estimator, draws=d)[0].summary(float(lam))["cost_mean"]
-                 for p in (plain, polished)]
+        if polish is not None:
+            with interruptible(stale):
+                table = _fast_table(pair, s, lam, w, polish, episodes=episodes, horizon=horizon, steps=steps,
+                                    seed=seed)
+            cands.append(_Candidate(polish, "fast", (table - pair.mean_offset(w_t)[0])[None], fit_table=False))
+        J = [None] if len(cands) == 1 else \
+            _run(pair, s, lam_t, w_t, cands, torch.zeros(len(cands), 1), guard_episodes, seed + steps, stale)[1][:, 0].tolist()
     except Interrupted:
         return None
-    best = polished if J[1] < J[0] else plain
-    best.meta["refined"] = {**record, "kept": "refined" if best is polished else "plain", "J_plain": J[0],
-                            "J_refined": J[1]}
+    i = 0 if len(cands) == 1 else min(range(len(cands)), key=J.__getitem__)
+    won = cands[i]
+    best = plain if i == 0 else pair.at(lam, w, name=name, expert=won.expert,
+                                        table=won.tables[0] + pair.mean_offset(w_t)[0])
+    best.meta["refined"] = {**record, "kept": "plain" if i == 0 else "refined", "J_plain": J[0],
+                            "J_refined": min(J[1:]) if len(J) > 1 else None,
+                            "candidates": [{"start": c.start, "expert": pair.experts[c.expert], "J_select": j}
+                                           for c, j in zip(cands, J)]}
+    if i > 0:
+        best.meta["refined"].update({"expert": best.meta["expert"], "start": won.start, "tau_shift": 0.0})
     return best
 
 
@@ -333,9 +366,9 @@ def quick_refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: in
                      stale: Callable[[], bool] | None = None) -> Pair | None:
     """A tenth of :func:`refined_at`'s work, for an answer within a second: the threshold candidate at
     QUICK_PROBES (``probe_episodes`` common episodes, the parabola's vertex); every expert warm and cold
-    with one least-squares step of its offsets at the heads' threshold (``episodes`` episodes); the gate's
-    expert with :func:`fast_polished_at`'s offsets (QUICK_FAST, not guarded here); the best of those and
-    the plain binding on ``episodes`` other episodes. Where an expert candidate wins, its own
+    with one least-squares step of its offsets at the heads' threshold (``episodes`` episodes);
+    :func:`fast_polished_at`'s candidates (QUICK_FAST: its polished offsets and the gate's runner-up); the
+    best of those and the plain binding on ``episodes`` other episodes. Where an expert candidate wins, its own
     threshold is probed too (QUICK_PROBES, the vertex) and it is kept at the vertex if that is better on
     the same selection episodes: where the heads are worst (a corner of the weights at a high lambda) the
     winner is a cold start whose threshold is off by 0.2-0.6 in log tau. ``meta['refined']['mode']`` is
@@ -348,14 +381,17 @@ def quick_refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: in
     try:
         _probe(pair, s, lam_t, w_t, [moved], probes, probe_episodes, seed, stale)
         shift = float(vertex(moved.J.double(), probes.double()))
+        second, polish = _fast_experts(pair, lam, w)
+        runner_up = _Candidate(second, "runner-up", others[second].tables.clone(), fit_table=False)  # warm: the head's
         _polish(pair, s, lam_t, w_t, others, torch.zeros(len(others), 1), episodes, 1, seed + 1, stale)
         chosen = [_Candidate(moved.expert, "threshold", moved.tables[:1], fit_table=False)] + others
-        if QUICK_FAST:  # the dashboard's first paint's polish (fast_polished_at), so that this never does worse
-            with interruptible(stale):
-                fast = _fast_table(pair, plain, lam, w, episodes=FAST_EPISODES, horizon=FAST_HORIZON,
-                                   steps=FAST_STEPS, seed=FAST_SEED)
-            if fast is not None:
-                chosen.append(_Candidate(moved.expert, "fast", (fast - pair.mean_offset(w_t)[0])[None], fit_table=False))
+        if QUICK_FAST:  # the dashboard's first paint's candidates (fast_polished_at), so that this never does worse
+            chosen += [runner_up] if FAST_RUNNER_UP else []
+            if polish is not None:
+                with interruptible(stale):
+                    fast = _fast_table(pair, s, lam, w, polish, episodes=FAST_EPISODES, horizon=FAST_HORIZON,
+                                       steps=FAST_STEPS, seed=FAST_SEED)
+                chosen.append(_Candidate(polish, "fast", (fast - pair.mean_offset(w_t)[0])[None], fit_table=False))
         at = [shift] + [0.0] * (len(chosen) - 1)
         as_plain = _Candidate(moved.expert, "plain", moved.tables[:1], fit_table=False)
         _, J = _run(pair, s, lam_t, w_t, [as_plain] + chosen, torch.tensor([[0.0]] + [[v] for v in at]), episodes,

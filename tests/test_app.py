@@ -1235,19 +1235,21 @@ def test_a_conditioned_pair_is_refined_at_the_settings_once_their_full_stage_is_
     (quick_refined_at, under a second) and shows it before the full stage, then refines it fully
     (refined_at) and shows both stages again where that changed the pair; each refined pair's landscape
     and episode are its own (a quick stage again), labelled "refined at these settings"; the first
-    quick stage showed the binding with its offsets polished there at once (fast_polished_at, labelled
-    "polished at these settings"; lambda 0.517, weights (0.707, 0.293): the plain binding of the pair
-    with its threshold calibration shift taken off is 1.6% above offset + threshold there; the refined
-    one is better than the plain one on the same episodes, and at least as good as the polished one).
-    Coming back finds it refined at once. Fails without Session._refine (mutation: ``refine=False``), or
-    without the quick stage after a refinement (mutation in Session._evaluate and Session._settle_in),
-    or with the plain binding first (mutation: Session._binding without the polish)."""
+    quick stage showed the plain binding at once, and the second the binding polished there right
+    after it, without waiting for more input (fast_polished_at, labelled "polished at these settings";
+    lambda 0.517, weights (0.707, 0.293): the plain binding of the pair with its threshold calibration
+    shift taken off is 1.6% above offset + threshold there; the refined one is better than the plain one
+    on the same episodes, and at least as good as the polished one). Coming back finds it refined at
+    once. Fails without Session._refine (mutation: ``refine=False``), without the quick stage after a
+    refinement (mutation in Session._evaluate and Session._settle_in), or without the polish after the
+    first quick stage (mutation in Session._evaluate)."""
     from types import SimpleNamespace
 
     from conditions import calibration_shift_off
 
     from calm_viz import pretrained
     from calm_viz.app.views import format_status
+    from calm_viz.refine import fast_polished_at
     view = RecordingView()
     as_trained = SimpleNamespace(load_index=pretrained.load_index, load_entry=pretrained.load_entry,
                                  load_conditioned_entry=lambda e: calibration_shift_off(pretrained.load_conditioned_entry(e)))
@@ -1256,9 +1258,9 @@ def test_a_conditioned_pair_is_refined_at_the_settings_once_their_full_stage_is_
     run(session, Evaluate(here))
     shown = [(e.stage, e.status.refined) for e in view.evaluations]
     first_full = shown.index(("full", True))
-    # the polished binding at once, the quick refinement's own landscape before the first full stage
-    assert shown[0] == ("quick", True) and view.evaluations[0].status.fast, shown
-    assert "polished at these settings" in format_status(view.evaluations[0].status)
+    # the plain binding at once, then polished; the quick refinement's own landscape before the first full stage
+    assert shown[:2] == [("quick", False), ("quick", True)] and view.evaluations[1].status.fast, shown
+    assert "polished at these settings" in format_status(view.evaluations[1].status)
     assert shown[first_full - 1] == ("quick", True) and not view.evaluations[first_full - 1].status.fast, shown
     quick, redrawn, full = view.evaluations[0], view.evaluations[-2], view.evaluations[-1]
     assert (redrawn.stage, full.stage, full.status.refined) == ("quick", "full", True), shown
@@ -1270,7 +1272,7 @@ def test_a_conditioned_pair_is_refined_at_the_settings_once_their_full_stage_is_
     s = get_scenario("pendulum-2mode", lam=0.517, weights=[0.707, 0.293])
     plain = calibration_shift_off(pretrained.load_conditioned_entry(pretrained.entry_named("pendulum-2mode-conditioned")))
     J = [metrics.evaluate(s, p.scheduler, p.estimator, episodes=64, seed=0)["cost_mean"]
-         for p in (plain.at_scenario(s), session._bound_pairs.peek(s, (session._covering(s)[0],)), session.current.pair)]
+         for p in (plain.at_scenario(s), fast_polished_at(plain, 0.517, (0.707, 0.293)), session.current.pair)]
     assert J[2] < 0.995 * J[0] and J[2] <= J[1], J
     pair = session.current.pair
     assert pair.meta["refined"]["kept"] == "refined" and pair.scenario.matches(get_scenario("pendulum-2mode", lam=0.517, weights=[0.707, 0.293]))
@@ -1335,7 +1337,8 @@ def test_a_quick_answer_kept_over_the_full_one_is_labelled_refined(monkeypatch):
     session = Session(view, quick_episodes=16, full_episodes=32, full_delay=0.0, refine=True)
     run(session, Evaluate(Settings("pendulum-2mode", "pendulum", 29.8, (0.536, 0.464))))
     assert [(e.stage, e.status.refined, e.status.quick, e.status.fast) for e in view.evaluations] == [
-        ("quick", True, False, True), ("quick", True, True, False), ("full", True, True, False)]  # polished first
+        ("quick", False, False, False), ("quick", True, False, True), ("quick", True, True, False),
+        ("full", True, True, False)]  # plain, polished, quick-refined, then the full stage
     meta = session.current.pair.meta["refined"]
     assert (meta["mode"], meta["kept"], meta["compared"]["J_quick"] < meta["compared"]["J_full"]) == ("full", "refined", True)
     assert "quick-refined" in format_status(view.evaluations[-1].status)

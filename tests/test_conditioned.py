@@ -750,9 +750,12 @@ def test_the_fast_polish_mends_the_table_heads_offsets_and_keeps_them_only_where
     least-squares steps on short episodes mend it (more than 1% better on 300 fresh episodes), the same
     for the same seed; at pendulum-3mode lambda 39.5, weights (0.736, 0.088, 0.177), where the steps
     land 1.6% worse, the comparison keeps the plain binding; where the gate's expert keeps its offsets (the
-    linear estimator at a corner) it is the plain binding at once; None once ``stale()`` says so.
-    Fails without the steps (mutation: ``steps=0`` in its use of ``_fast_table``) or without the
-    comparison (mutation: always keep the polished offsets)."""
+    linear estimator at a corner) and FAST_RUNNER_UP is off, it is the plain binding at once; None once
+    ``stale()`` says so. Fails without the steps (mutation: ``steps=0`` in its use of ``_fast_table``) or
+    without the comparison (mutation: always keep the polished offsets)."""
+    from unittest import mock
+
+    from calm_viz import refine
     from calm_viz.refine import FAST_SEED, fast_polished_at
     _, cond = _shipped("tracking-4mode")
     lam, w = 4.27, (0.113, 0.057, 0.106, 0.723)
@@ -771,10 +774,35 @@ def test_the_fast_polish_mends_the_table_heads_offsets_and_keeps_them_only_where
     kept = fast_polished_at(p3, lam, w)
     assert kept.meta["refined"]["kept"] == "plain" and kept.meta["refined"]["J_refined"] > kept.meta["refined"]["J_plain"]
     assert torch.equal(table(kept), table(p3.at(lam, w)))
-    corner = fast_polished_at(cond, 13.74, (1.0, 0.0, 0.0, 0.0))
+    with mock.patch.object(refine, "FAST_RUNNER_UP", False):
+        corner = fast_polished_at(cond, 13.74, (1.0, 0.0, 0.0, 0.0))
     assert corner.meta["expert"].startswith("linear") and corner.meta["refined"]["kept"] == "plain"
     assert corner.meta["refined"]["J_plain"] is None
     assert fast_polished_at(cond, 4.27, (0.113, 0.057, 0.106, 0.723), stale=lambda: True) is None
+
+
+def test_where_the_gate_is_wrong_the_fast_polish_takes_its_runner_up():
+    """boeing lambda 302.9, weights (0.651, 0.349) (the seventeenth held-out set's one miss of the fast
+    polish as first built: 1.0157 x offset + threshold, 1000 episodes): the gate picks the linear
+    estimator, whose offsets stay fixed, where its runner-up, the mixture mean, bound as it is, gives
+    0.983. FAST_RUNNER_UP compares the runner-up too and keeps it: more than 2% better than the plain
+    binding on 300 fresh episodes, and the quick refinement, which has the same candidates, no worse
+    on its own selection. Fails with ``FAST_RUNNER_UP = False`` (mutation checked)."""
+    from calm_viz.refine import fast_polished_at, quick_refined_at
+    _, cond = _shipped("boeing747-2mode")
+    lam, w = 302.89791419980975, (0.6514244867886887, 0.34857551321131136)
+    plain, fast = cond.at(lam, w), fast_polished_at(cond, lam, w)
+    record = fast.meta["refined"]
+    assert plain.meta["expert"].startswith("linear") and record["kept"] == "refined", record
+    assert (record["start"], fast.meta["expert"]) == ("runner-up", "mixture mean"), record
+    assert [c["start"] for c in record["candidates"]] == ["plain", "runner-up", "fast"]
+    s = plain.scenario
+    fresh = draw(s, 300, 500, 0)
+    J = lambda p: measure(s, p.scheduler, p.estimator, draws=fresh)[0].summary(lam)["cost_mean"]  # noqa: E731
+    assert J(fast) < 0.98 * J(plain), (J(fast), J(plain))
+    quick = quick_refined_at(cond, lam, w).meta["refined"]
+    runner = next(c for c in quick["candidates"] if c["start"] == "runner-up")
+    assert quick["J_refined"] <= runner["J_select"] and runner["expert"] == "mixture mean"
 
 
 def test_better_of_keeps_the_better_refinement_and_records_both():

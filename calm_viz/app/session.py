@@ -91,15 +91,21 @@ def refinement(pair) -> dict:
     return (pair.meta.get("refined") or {}) if pair is not None else {}
 
 
+REFINED_SO_FAR = {"fast": 1, "quick": 2, "full": 3}
+"""How far each refinement goes: one never runs where the pair shown was refined as far or further (the quick
+refinement's candidates include the fast polish's, and the full answer is the better of it and the quick one)."""
+
+
 def same_answer(a, b) -> bool:
     """Whether two bindings of a conditioned pair at one setting answer alike: the same pair, both the
-    plain binding, or a refinement that kept the fast polish's offsets (unmoved) and the fast polish
-    itself (:func:`calm_viz.refine.fast_polished_at`)."""
+    plain binding, or a refinement that kept the fast polish's answer (the same candidate, its threshold
+    unmoved) and the fast polish itself (:func:`calm_viz.refine.fast_polished_at`)."""
     ra, rb = refinement(a), refinement(b)
     if a is b or (ra.get("kept") != "refined" and rb.get("kept") != "refined"):
         return True
-    kept_fast = lambda r, q: (r.get("start") == "fast" and r.get("tau_shift") == 0.0  # noqa: E731
-                              and q.get("mode") == "fast" and q.get("kept") == "refined")
+    kept_fast = lambda r, q: (r.get("start") in ("fast", "runner-up") and r.get("tau_shift") == 0.0  # noqa: E731
+                              and q.get("mode") == "fast" and q.get("kept") == "refined"
+                              and (q.get("start"), q.get("expert")) == (r.get("start"), r.get("expert")))
     return kept_fast(ra, rb) or kept_fast(rb, ra)
 
 
@@ -245,22 +251,12 @@ class Session:
         refined there if that has been done (:meth:`_refine`)."""
         refined = self._refined.peek(scenario, (key,))
         return refined if refined is not None else self._bound_pairs.get(scenario, (key,),
-                                                                          lambda: self._binding(cond, scenario))
-
-    def _binding(self, cond, scenario: Scenario):
-        """The conditioned networks bound at the scenario's setting (ValueError outside the box); where
-        refining is on, with their offsets polished there first (:func:`calm_viz.refine.fast_polished_at`,
-        about 0.1 s), so that the first paint of a setting nobody prepared is already near the closed form."""
-        plain = cond.at_scenario(scenario)
-        if not self.refine:
-            return plain
-        from ..refine import fast_polished_at
-        return fast_polished_at(cond, scenario.lam, scenario.noise.weights.tolist(), name=scenario.name) or plain
+                                                                          lambda: cond.at_scenario(scenario))
 
     def _refine(self, scenario: Scenario, mode: str, stale) -> bool:
-        """Refine the conditioned pair shown at these settings, ``quick``
-        (:func:`calm_viz.refine.quick_refined_at`, under a second) or ``full``
-        (:func:`calm_viz.refine.refined_at`, about 5 s); each is given up
+        """Refine the conditioned pair shown at these settings, ``fast`` (:func:`calm_viz.refine.fast_polished_at`,
+        a tenth of a second), ``quick`` (:func:`calm_viz.refine.quick_refined_at`, under a second) or ``full``
+        (:func:`calm_viz.refine.refined_at`, about 5 s), unless it was refined so far already; each is given up
         within a rollout step once ``stale()`` says so (a slider being dragged never waits for it). Kept
         per setting (a full refinement replaces a quick one if it is better on common episodes:
         :func:`calm_viz.refine.better_of`) and shown. True if the pair shown changed."""
@@ -268,16 +264,16 @@ class Session:
         if not self.refine or cur.box is None or cur.pair is None:
             return False
         done = refinement(cur.pair).get("mode")
-        if done in ("full", mode):
+        if REFINED_SO_FAR.get(done, 0) >= REFINED_SO_FAR[mode]:
             return False
         covering = self._covering(scenario)
         if covering is None:
             return False
-        from ..refine import better_of, quick_refined_at, refined_at
+        from ..refine import better_of, fast_polished_at, quick_refined_at, refined_at
         key, cond, name, source = covering
         self.refining = True
         try:
-            tune = quick_refined_at if mode == "quick" else refined_at
+            tune = {"fast": fast_polished_at, "quick": quick_refined_at, "full": refined_at}[mode]
             pair = tune(cond, scenario.lam, scenario.noise.weights.tolist(), name=scenario.name, stale=stale)
             if pair is not None and done == "quick" and refinement(cur.pair).get("kept") == "refined" and not stale():
                 pair = better_of(cur.pair, pair, scenario.lam)
@@ -575,10 +571,15 @@ class Session:
         return ev
 
     def _evaluate(self, task: Task, scenario: Scenario, *, allow_cancel: bool = True) -> bool:
-        """Quick stage, sent at once; then, after ``full_delay`` without a newer request, the full
-        stage (of a conditioned pair refined at the settings first: :meth:`_refine`). True if both
-        were sent."""
+        """Quick stage, sent at once (of a conditioned pair polished there then, and sent again where that
+        changed it); then, after ``full_delay`` without a newer request, the full stage (of a conditioned pair
+        refined at the settings first: :meth:`_refine`). True if both were sent."""
         if self._stage(task, scenario, "quick", lambda: False) is None:
+            return False
+        # a conditioned pair shown plainly: polished at once (a tenth of a second, given up for a newer
+        # request); where that changed the pair, its landscape and episode are drawn again
+        if allow_cancel and self._refine(scenario, "fast", task.stale) and \
+                self._stage(task, scenario, "quick", task.stale) is None:
             return False
         if allow_cancel and not task.settle(0.0 if isinstance(task.request, Jump) else self.full_delay):
             return False

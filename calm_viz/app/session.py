@@ -574,14 +574,17 @@ class Session:
         """Quick stage, sent at once (of a conditioned pair polished there then, and sent again where that
         changed it); then, after ``full_delay`` without a newer request, the full stage (of a conditioned pair
         refined at the settings first: :meth:`_refine`). True if both were sent."""
+        t0 = time.monotonic()
         if self._stage(task, scenario, "quick", lambda: False) is None:
             return False
-        # a conditioned pair shown plainly: polished at once (a tenth of a second, given up for a newer
-        # request); where that changed the pair, its landscape and episode are drawn again
+        # a conditioned pair shown plainly: polished at once (0.15 s, given up for a newer request);
+        # where that changed the pair, its landscape and episode are drawn again
         if allow_cancel and self._refine(scenario, "fast", task.stale) and \
                 self._stage(task, scenario, "quick", task.stale) is None:
             return False
-        if allow_cancel and not task.settle(0.0 if isinstance(task.request, Jump) else self.full_delay):
+        # full_delay without a newer input, counted from the request's quick stage (not from the polish's end)
+        wait = 0.0 if isinstance(task.request, Jump) else max(self.full_delay - (time.monotonic() - t0), 0.0)
+        if allow_cancel and not task.settle(wait):
             return False
         if allow_cancel:
             # a conditioned pair quick-refined first; where that changed the pair, its landscape and episode

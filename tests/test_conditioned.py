@@ -574,6 +574,27 @@ def test_the_quick_refinement_meets_the_bar_on_the_sets_fixed_after_its_winner_p
     assert sm["ratio_worst"] <= 1.01 and sm["ratio_median"] <= 1.003, sm
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+@pytest.mark.parametrize("where", ["eighteenth", "corners"])
+@pytest.mark.parametrize("preset", pretrained.CONDITIONED)
+def test_the_fast_polish_never_does_much_worse_than_the_plain_binding_on_fresh_settings(preset, where):
+    """The fast polish (the dashboard's second paint) at the 25 settings of EIGHTEENTH_HELDOUT_SEED or at the
+    corners at SEVENTEENTH_VERTEX_LAMS (both fixed before any of their settings was looked at): at no
+    setting more than 0.75% worse than the plain binding (the measured worst: 0.58%, tracking lambda 319
+    with mode 1 alone), above 1.01 x offset + threshold at no more settings than the plain binding, and on
+    the drawn set its median at most 1.003 (1000 episodes; benchmarks/conditioned.py --refine fast)."""
+    from calm_viz.heldout import EIGHTEENTH_HELDOUT_SEED, SEVENTEENTH_VERTEX_LAMS, vertex_settings
+    _, cond = _shipped(preset)
+    drawn = (heldout_settings(cond.box, HELDOUT_SETTINGS, EIGHTEENTH_HELDOUT_SEED) if where == "eighteenth"
+             else vertex_settings(cond.box, SEVENTEENTH_VERTEX_LAMS))
+    rows = check(cond, [(lam, w, where, None) for lam, w in drawn], episodes=1000, refine="fast")
+    assert all(r.J_refined <= 1.0075 * r.J for r in rows), [(r.lam, r.weights, r.J, r.J_refined) for r in rows]
+    assert sum(r.ratio_refined > 1.01 for r in rows) <= sum(r.ratio > 1.01 for r in rows)
+    if where == "eighteenth":
+        assert summary(rows, refined=True)["ratio_median"] <= 1.003
+
+
 def test_vertex_settings_are_the_corners_of_each_box_at_three_lambdas():
     """heldout.vertex_settings: inside the box, one per mode and lambda, that mode's weight as large as the
     bounds allow (1 where the box holds the whole simplex, vdp's 0.75 and 0.85 where it does not)."""

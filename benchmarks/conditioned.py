@@ -12,7 +12,7 @@ min(J(offset + threshold), J(dedicated)); the interval is that of the paired dif
     python benchmarks/conditioned.py --refine              # also refined at each setting (a second line per system)
     python benchmarks/conditioned.py --refine --set third   # another held-out set (heldout.HELDOUT_SEEDS)
     python benchmarks/conditioned.py --refine quick         # refine.quick_refined_at instead (under a second)
-    python benchmarks/conditioned.py --refine fast          # refine.fast_polished_at: the dashboard's first paint
+    python benchmarks/conditioned.py --refine fast          # refine.fast_polished_at: the dashboard's second paint
     python benchmarks/conditioned.py --refine dashboard     # refine.settled_at: what the dashboard ends on
     python benchmarks/conditioned.py --vertices --refine    # the corners of the weights (one mode alone), 3 lambdas
     python benchmarks/conditioned.py --vertices --vertex-lams 0.15 0.4 0.65 0.8 0.95 --refine quick   # other lambdas
@@ -88,7 +88,7 @@ def main() -> None:
     ap.add_argument("--refine", nargs="?", const="full", choices=("full", "quick", "fast", "dashboard"), default=None,
                     help="also the pair refined at each setting, same episodes: refine.refined_at (full, the "
                          "default), refine.quick_refined_at (quick), refine.fast_polished_at (fast: the dashboard's "
-                         "first paint) or refine.settled_at (dashboard: the quick refinement, the full one and the "
+                         "second paint) or refine.settled_at (dashboard: the quick refinement, the full one and the "
                          "better of the two, as the dashboard ends on it)")
     args = ap.parse_args()
     if args.set is not None:
@@ -119,7 +119,7 @@ def main() -> None:
             w2 = max(rows, key=lambda r: r.ratio_refined)
             kept = sum(r.kept == "refined" for r in rows)
             how = {"full": "refined at each setting", "quick": "quick-refined at each setting",
-                   "fast": "polished at each setting (refine.fast_polished_at, the dashboard's first paint)",
+                   "fast": "polished at each setting (refine.fast_polished_at, the dashboard's second paint)",
                    "dashboard": "as the dashboard ends at each setting (refine.settled_at)"}[args.refine]
             print(f"| {preset}, {how} ({kept}/{len(rows)} kept) | | | {sr['ratio_worst']:.4f} | "
                   f"{sr['ratio_median']:.4f} | {sr['ratio_best']:.4f} | lambda {w2.lam:.3g}, w "

@@ -31,8 +31,8 @@ Then, on the Pareto tab (the visible one), per control:
   panels holds the replay: :mod:`calm_viz.app.pointer`);
 * ``lambda-typed``: a lambda on the pretrained grid typed into the ``lambda =`` box (20 <-> 70);
 * ``lambda-jump``: a lambda off that grid and not seen before typed in (30 + 1.7 x the step): the
-  conditioned pair, its first paint the fast polish (``refine.fast_polished_at``; with ``--no-refine``,
-  the plain binding), nothing of it prepared or cached;
+  conditioned pair, its first paint the plain binding (timed here; the fast polish,
+  ``refine.fast_polished_at``, is painted after it), nothing of it prepared or cached;
 * ``weight``: one ArrowRight/ArrowLeft on the first weight slider (0.01);
 * ``weight-jump``: a weight 0.15 away typed into the first weight's number box;
 * ``flip``: the Flip weights button (pendulum-2mode (0.3, 0.7) <-> (0.7, 0.3));

@@ -1,5 +1,5 @@
 """Seconds to refine a shipped conditioned pair at one setting: the plain binding (``ConditionedPair.at``),
-the fast polish (``calm_viz.refine.fast_polished_at``, the dashboard's first paint), the quick refinement
+the fast polish (``calm_viz.refine.fast_polished_at``, the dashboard's second paint), the quick refinement
 (``quick_refined_at``) and the full one (``refined_at``) in the same run; the quick one without the fast
 polish's candidate (``refine.QUICK_FAST`` off), and the full one with each episode's threshold recomputed
 at every step (as before ``conditioned.THRESHOLDS_ONCE``).

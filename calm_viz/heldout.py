@@ -84,7 +84,7 @@ SIXTEENTH_HELDOUT_SEED = 20_261_231
 (:data:`calm_viz.refine.QUICK_WINNER_PROBES`) had been designed on the quick misses at the corners of the
 weights (:data:`VERTEX_LAMS`), and before any of its settings was looked at."""
 SEVENTEENTH_HELDOUT_SEED = 20_261_232
-"""Seed of a seventeenth held-out set, fixed before the fast polish of the dashboard's first paint
+"""Seed of a seventeenth held-out set, fixed before the fast polish of the dashboard's second paint
 (:func:`calm_viz.refine.fast_polished_at`) was designed, on the fourteenth to sixteenth sets and the corners
 at :data:`HELDOUT_VERTEX_LAMS`, and before any of its settings was looked at. (Fixed first for table and
 gate refits with some settings on the lower faces of the weights, which were tried and not kept.)"""
@@ -178,7 +178,7 @@ def check(pair, settings: list[tuple[float, tuple[float, ...], str, object]], *,
     """``settings``: (lambda, weights, source, dedicated pair or None). One row each. ``refine``: also
     the pair refined at each setting (True or ``full``: :func:`calm_viz.refine.refined_at`; ``quick``:
     :func:`calm_viz.refine.quick_refined_at`; ``fast``: :func:`calm_viz.refine.fast_polished_at`, the dashboard's
-    first paint; ``dashboard``: :func:`calm_viz.refine.settled_at`, what the dashboard ends on; each on its own
+    second paint; ``dashboard``: :func:`calm_viz.refine.settled_at`, what the dashboard ends on; each on its own
     episodes), evaluated on the same episodes as the plain binding."""
     from .refine import fast_polished_at, quick_refined_at, refined_at, settled_at
     tunes = {True: refined_at, "full": refined_at, "quick": quick_refined_at, "fast": fast_polished_at,

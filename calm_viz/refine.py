@@ -291,33 +291,30 @@ def _fast_experts(pair: ConditionedPair, lam: float, w: list) -> tuple[int, int 
     return second, second if FAST_RUNNER_UP and pair.refitted[second] > 0.5 else None
 
 
-def _fast_table(pair: ConditionedPair, s, lam: float, w: list, expert: int, *, episodes: int, horizon: int,
-                steps: int, seed: int) -> torch.Tensor | None:
-    """``expert``'s whole per-age offsets (AOI_CAP + 1, n) at the setting, taken ``steps`` least-squares steps
-    there (:func:`calm_viz.baselines.refit` on the predictions made, the networks on, the heads' threshold),
-    each on ``episodes`` fresh episodes of ``horizon`` steps; None where the expert keeps its offsets (the
-    linear estimator's). Interruptible (:func:`calm_viz.rollout.check_interrupt`) at every rollout step."""
-    if pair.refitted[expert] < 0.5:
-        return None
-    lam_t, w_t = torch.tensor([float(lam)], dtype=torch.float64), torch.tensor([w], dtype=torch.float64)
-    with torch.no_grad():
-        ctx, _ = pair.context(lam_t, w_t)
-        table = pair.tables(ctx, w_t)[0][expert] + pair.mean_offset(w_t)[0]
+def _fast_table(pair: ConditionedPair, s, lam: float, w: list, w_t: torch.Tensor, expert: int, head: torch.Tensor,
+                *, episodes: int, horizon: int, steps: int, seed: int) -> torch.Tensor:
+    """``expert``'s (a refitted one: :func:`_fast_experts`) per-age offsets beyond ``G E_c[w]`` at the setting,
+    from the table head's ``head`` (AOI_CAP + 1, n), taken ``steps`` least-squares steps there
+    (:func:`calm_viz.baselines.refit` on the predictions made, the networks on, the heads' threshold), each
+    on ``episodes`` fresh episodes of ``horizon`` steps. Interruptible
+    (:func:`calm_viz.rollout.check_interrupt`) at every rollout step."""
+    mean = pair.mean_offset(w_t)[0]
+    table = head + mean
     bound = pair.at(lam, w, name=s.name, expert=expert)
     for k in range(steps):
         with torch.inference_mode():
             record = simulate(s, bound.scheduler, bound.estimator, draw(s, episodes, horizon, seed + k))
         table = refit(s.system, record, table[None], 1, from_prior=True)[0]
         bound = pair.at(lam, w, name=s.name, expert=expert, table=table)
-    return table
+    return table - mean
 
 
 def fast_polished_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = FAST_EPISODES,
                      horizon: int = FAST_HORIZON, steps: int = FAST_STEPS, guard_episodes: int = FAST_GUARD_EPISODES,
                      seed: int = FAST_SEED, name: str | None = None,
                      stale: Callable[[], bool] | None = None) -> Pair | None:
-    """The plain binding with its per-age offsets polished at the setting, in about a tenth of a second, for
-    the dashboard's first paint: ``steps`` least-squares steps of the offsets of the gate's expert (where that
+    """The plain binding with its per-age offsets polished at the setting, in about 0.15 s, for the
+    dashboard's second paint (right after the plain binding's): ``steps`` least-squares steps of the offsets of the gate's expert (where that
     one keeps its offsets, the linear estimator's: of its runner-up, if refitted), its threshold and the
     networks as bound, each on ``episodes`` episodes of ``horizon`` steps. That answer, the plain binding
     and (FAST_RUNNER_UP) the gate's runner-up bound plainly are compared on ``guard_episodes`` other
@@ -333,17 +330,16 @@ def fast_polished_at(pair: ConditionedPair, lam: float, weights, *, episodes: in
     record = {"mode": "fast", "episodes": episodes, "horizon": horizon, "steps": steps,
               "guard_episodes": guard_episodes, "seed": seed}
     first = pair.experts.index(plain.meta["expert"])
-    with torch.no_grad():
-        heads = pair.tables(pair.context(lam_t, w_t)[0], w_t)[0]                  # (S, A, n) beyond G E_c[w]
-    cands = [_Candidate(first, "plain", heads[first][None], fit_table=False)]
+    _, heads = _candidates(pair, lam_t, w_t, 1)  # warm: each expert with the table head's offsets
+    cands = [_Candidate(first, "plain", heads[first].tables, fit_table=False)]
     if FAST_RUNNER_UP:
-        cands.append(_Candidate(second, "runner-up", heads[second][None], fit_table=False))
+        cands.append(_Candidate(second, "runner-up", heads[second].tables, fit_table=False))
     try:
         if polish is not None:
             with interruptible(stale):
-                table = _fast_table(pair, s, lam, w, polish, episodes=episodes, horizon=horizon, steps=steps,
-                                    seed=seed)
-            cands.append(_Candidate(polish, "fast", (table - pair.mean_offset(w_t)[0])[None], fit_table=False))
+                table = _fast_table(pair, s, lam, w, w_t, polish, heads[polish].tables[0], episodes=episodes,
+                                    horizon=horizon, steps=steps, seed=seed)
+            cands.append(_Candidate(polish, "fast", table[None], fit_table=False))
         J = [None] if len(cands) == 1 else \
             _run(pair, s, lam_t, w_t, cands, torch.zeros(len(cands), 1), guard_episodes, seed + steps, stale)[1][:, 0].tolist()
     except Interrupted:
@@ -383,15 +379,16 @@ def quick_refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: in
         shift = float(vertex(moved.J.double(), probes.double()))
         second, polish = _fast_experts(pair, lam, w)
         runner_up = _Candidate(second, "runner-up", others[second].tables.clone(), fit_table=False)  # warm: the head's
+        head = None if polish is None else others[polish].tables[0].clone()  # before the step below moves it
         _polish(pair, s, lam_t, w_t, others, torch.zeros(len(others), 1), episodes, 1, seed + 1, stale)
         chosen = [_Candidate(moved.expert, "threshold", moved.tables[:1], fit_table=False)] + others
-        if QUICK_FAST:  # the dashboard's first paint's candidates (fast_polished_at), so that this never does worse
+        if QUICK_FAST:  # the dashboard's second paint's candidates (fast_polished_at), so that this never does worse
             chosen += [runner_up] if FAST_RUNNER_UP else []
             if polish is not None:
                 with interruptible(stale):
-                    fast = _fast_table(pair, s, lam, w, polish, episodes=FAST_EPISODES, horizon=FAST_HORIZON,
-                                       steps=FAST_STEPS, seed=FAST_SEED)
-                chosen.append(_Candidate(polish, "fast", (fast - pair.mean_offset(w_t)[0])[None], fit_table=False))
+                    fast = _fast_table(pair, s, lam, w, w_t, polish, head, episodes=FAST_EPISODES,
+                                       horizon=FAST_HORIZON, steps=FAST_STEPS, seed=FAST_SEED)
+                chosen.append(_Candidate(polish, "fast", fast[None], fit_table=False))
         at = [shift] + [0.0] * (len(chosen) - 1)
         as_plain = _Candidate(moved.expert, "plain", moved.tables[:1], fit_table=False)
         _, J = _run(pair, s, lam_t, w_t, [as_plain] + chosen, torch.tensor([[0.0]] + [[v] for v in at]), episodes,

@@ -557,6 +557,14 @@ def test_the_held_out_check_of_every_shipped_conditioned_pair_quick_refined_and_
     assert sm["ratio_worst"] <= 1.01 and sm["ratio_median"] <= 1.003, sm
 
 
+def _drawn_or_corners(cond, where: str, seed: int, lams) -> list:
+    """``heldout.check``'s settings: the 25 drawn from the pair's box with ``seed``, or (``where`` is
+    ``corners``) the corners of its weights at ``lams``; ``where`` is each setting's source."""
+    from calm_viz.heldout import vertex_settings
+    drawn = vertex_settings(cond.box, lams) if where == "corners" else heldout_settings(cond.box, HELDOUT_SETTINGS, seed)
+    return [(lam, w, where, None) for lam, w in drawn]
+
+
 @pytest.mark.slow
 @pytest.mark.timeout(1800)
 @pytest.mark.parametrize("where", ["sixteenth", "corners"])
@@ -566,11 +574,10 @@ def test_the_quick_refinement_meets_the_bar_on_the_sets_fixed_after_its_winner_p
     SIXTEENTH_HELDOUT_SEED or at the corners of the weights at HELDOUT_VERTEX_LAMS (both fixed after the
     probes were designed on the corners at VERTEX_LAMS, before any of their settings was looked at):
     J at most 1.01 x offset + threshold fitted there, median ratio at most 1.003 (1000 episodes)."""
-    from calm_viz.heldout import HELDOUT_VERTEX_LAMS, SIXTEENTH_HELDOUT_SEED, vertex_settings
+    from calm_viz.heldout import HELDOUT_VERTEX_LAMS, SIXTEENTH_HELDOUT_SEED
     _, cond = _shipped(preset)
-    drawn = (heldout_settings(cond.box, HELDOUT_SETTINGS, SIXTEENTH_HELDOUT_SEED) if where == "sixteenth"
-             else vertex_settings(cond.box, HELDOUT_VERTEX_LAMS))
-    sm = summary(check(cond, [(lam, w, where, None) for lam, w in drawn], episodes=1000, refine="quick"), refined=True)
+    settings = _drawn_or_corners(cond, where, SIXTEENTH_HELDOUT_SEED, HELDOUT_VERTEX_LAMS)
+    sm = summary(check(cond, settings, episodes=1000, refine="quick"), refined=True)
     assert sm["ratio_worst"] <= 1.01 and sm["ratio_median"] <= 1.003, sm
 
 
@@ -584,11 +591,10 @@ def test_the_fast_polish_never_does_much_worse_than_the_plain_binding_on_fresh_s
     setting more than 0.75% worse than the plain binding (the measured worst: 0.58%, tracking lambda 319
     with mode 1 alone), above 1.01 x offset + threshold at no more settings than the plain binding, and on
     the drawn set its median at most 1.003 (1000 episodes; benchmarks/conditioned.py --refine fast)."""
-    from calm_viz.heldout import EIGHTEENTH_HELDOUT_SEED, SEVENTEENTH_VERTEX_LAMS, vertex_settings
+    from calm_viz.heldout import EIGHTEENTH_HELDOUT_SEED, SEVENTEENTH_VERTEX_LAMS
     _, cond = _shipped(preset)
-    drawn = (heldout_settings(cond.box, HELDOUT_SETTINGS, EIGHTEENTH_HELDOUT_SEED) if where == "eighteenth"
-             else vertex_settings(cond.box, SEVENTEENTH_VERTEX_LAMS))
-    rows = check(cond, [(lam, w, where, None) for lam, w in drawn], episodes=1000, refine="fast")
+    rows = check(cond, _drawn_or_corners(cond, where, EIGHTEENTH_HELDOUT_SEED, SEVENTEENTH_VERTEX_LAMS), episodes=1000,
+                 refine="fast")
     assert all(r.J_refined <= 1.0075 * r.J for r in rows), [(r.lam, r.weights, r.J, r.J_refined) for r in rows]
     assert sum(r.ratio_refined > 1.01 for r in rows) <= sum(r.ratio > 1.01 for r in rows)
     if where == "eighteenth":
@@ -766,7 +772,7 @@ def test_the_quick_refinement_moves_its_winners_threshold_at_a_corner_of_the_wei
 
 
 def test_the_fast_polish_mends_the_table_heads_offsets_and_keeps_them_only_where_they_win():
-    """``fast_polished_at`` (the dashboard's first paint): at tracking lambda 4.27, weights (0.113, 0.057,
+    """``fast_polished_at`` (the dashboard's second paint): at tracking lambda 4.27, weights (0.113, 0.057,
     0.106, 0.723), where the plain binding is 2% above offset + threshold (1000 episodes), two
     least-squares steps on short episodes mend it (more than 1% better on 300 fresh episodes), the same
     for the same seed; at pendulum-3mode lambda 39.5, weights (0.736, 0.088, 0.177), where the steps

@@ -92,6 +92,11 @@ EIGHTEENTH_HELDOUT_SEED = 20_261_233
 """Seed of an eighteenth held-out set, fixed once the fast polish's runner-up (:data:`calm_viz.refine.FAST_RUNNER_UP`)
 had been designed on the seventeenth set's one miss of the fast polish (boeing lambda 303, where the gate picks
 the linear estimator), and before any of its settings was looked at."""
+NINETEENTH_HELDOUT_SEED = 20_261_234
+"""Seed of a nineteenth held-out set, fixed once the full refinement's polish path and cold restarts
+(:data:`calm_viz.refine.POLISH_PATH`, :data:`calm_viz.refine.POLISH_RESTARTS`) had been designed on the
+eighteenth set's one miss of the dashboard's end (pendulum-3mode lambda 188), and before any of its settings
+was looked at."""
 HELDOUT_SEEDS = {"first": HELDOUT_SEED, "second": SECOND_HELDOUT_SEED, "third": THIRD_HELDOUT_SEED,
                  "fourth": FOURTH_HELDOUT_SEED, "fifth": FIFTH_HELDOUT_SEED, "sixth": SIXTH_HELDOUT_SEED,
                  "seventh": SEVENTH_HELDOUT_SEED, "eighth": EIGHTH_HELDOUT_SEED,
@@ -99,7 +104,8 @@ HELDOUT_SEEDS = {"first": HELDOUT_SEED, "second": SECOND_HELDOUT_SEED, "third": 
                  "eleventh": ELEVENTH_HELDOUT_SEED, "twelfth": TWELFTH_HELDOUT_SEED,
                  "thirteenth": THIRTEENTH_HELDOUT_SEED, "fourteenth": FOURTEENTH_HELDOUT_SEED,
                  "fifteenth": FIFTEENTH_HELDOUT_SEED, "sixteenth": SIXTEENTH_HELDOUT_SEED,
-                 "seventeenth": SEVENTEENTH_HELDOUT_SEED, "eighteenth": EIGHTEENTH_HELDOUT_SEED}
+                 "seventeenth": SEVENTEENTH_HELDOUT_SEED, "eighteenth": EIGHTEENTH_HELDOUT_SEED,
+                 "nineteenth": NINETEENTH_HELDOUT_SEED}
 HELDOUT_SETTINGS = 25
 """Held-out settings drawn per system (besides the dedicated pairs' settings)."""
 

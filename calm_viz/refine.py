@@ -24,12 +24,16 @@ offset + threshold is fitted (:mod:`calm_viz.baselines`):
    best probes, since its offsets do not depend on the threshold).
 3. **Polish** (``POLISH_ROUNDS`` steps on ``POLISH_EPISODES`` episodes). Each answer's offsets take a
    few more least-squares steps at its own threshold on many more episodes: at a high lambda the
-   search's 32 episodes per threshold leave them noisy.
+   search's 32 episodes per threshold leave them noisy. Each cold answer is also polished from its
+   start again (``POLISH_RESTARTS``): the search's noisy steps can carry a cold table where the polish's
+   steps do not bring it back.
 4. **Selection.** The plain binding and the candidates' answers are compared on other episodes
    (``SELECT_EPISODES``, in one rollout: the plain binding is the gate's expert with the heads'
-   threshold and offsets); the best is kept, so refining never makes a setting worse on them.
+   threshold and offsets); the best is kept, so refining never makes a setting worse on them. Every
+   table the polish passes through is an answer (``POLISH_PATH``, early stopping): the least-squares
+   fixed point is not where J is least, and at a high lambda the steps drift away from that.
 
-About 5 s on these 2 cores (rollouts of up to CHUNK candidates, and one for the selection;
+About 7 s on these 2 cores (rollouts of up to CHUNK candidates, and one for the selection;
 ``stale()`` is asked at every step of each, so a newer request stops it at once). Deterministic in its
 seed; the probe seeds are REFINE_SEED + round, the polish's REFINE_SEED + POLISH_OFFSET + step, the
 selection's REFINE_SEED + SELECT_OFFSET, none an evaluation seed
@@ -73,15 +77,19 @@ POLISH_ROUNDS = 3
 at a high lambda (few transmissions, so few silent samples at the long ages) leave the offsets as noisy
 as offset + threshold's own 32-episode fit: at tracking lambda 624 that fit's J moved by 1% between fit
 seeds. A few steps on many episodes at one threshold per candidate cost about a tenth of a search round."""
+POLISH_PATH = True
+"""The selection sees every table the polish passes through (:func:`_polish_path`), not only its last (False)."""
+POLISH_RESTARTS = True
+"""The polish also runs each cold answer from its start again, at its threshold (False: not)."""
 SELECT_EPISODES = 128
 """Episodes on which the plain binding and the refined candidates are compared."""
 REFINE_SEED = 5_000_011
 SELECT_OFFSET = 1_000
 """The selection's seed is REFINE_SEED + SELECT_OFFSET (the probes use REFINE_SEED + round)."""
 POLISH_OFFSET = 2_000
+"""The polish's seed is REFINE_SEED + POLISH_OFFSET + step."""
 COMPARE_OFFSET = 3_000
 """:func:`better_of`'s episodes are REFINE_SEED + COMPARE_OFFSET."""
-"""The polish's seed is REFINE_SEED + POLISH_OFFSET + step."""
 QUICK_EPISODES = 64
 """Episodes of :func:`quick_refined_at`'s one least-squares step per candidate, and of its selection."""
 QUICK_PROBE_EPISODES = 32
@@ -135,6 +143,8 @@ class _Candidate:
     """The networks are on (a cold candidate has them off: the closed form's structure)."""
     J: torch.Tensor | None = None
     """(P,) each probe's J in the last round it ran."""
+    steps: int | None = None
+    """Least-squares steps of the polish its table has taken (:func:`_polish_path`; None outside it)."""
 
     def best(self) -> int:
         return int(self.J.argmin())
@@ -171,6 +181,15 @@ def _run(pair: ConditionedPair, scenario, lam: torch.Tensor, w: torch.Tensor, ca
             record = simulate(scenario, batch.scheduler, batch.estimator, draws)
         costs = Costs.of(record, C * P)
     return record, torch.as_tensor(costs.block_means(float(lam))).reshape(C, P)
+
+
+def _compare(pair: ConditionedPair, scenario, lam: torch.Tensor, w: torch.Tensor, cands: list[_Candidate],
+             shifts: torch.Tensor, episodes: int, seed: int, stale: Callable[[], bool]) -> torch.Tensor:
+    """:func:`_run`'s J (C, 1) of candidates at one log-tau shift each, 2 x CHUNK to a rollout (a selection
+    of the polish's whole path has some twenty candidates; each one's episodes are computed alike)."""
+    n = 2 * CHUNK
+    return torch.cat([_run(pair, scenario, lam, w, cands[i:i + n], shifts[i:i + n], episodes, seed, stale)[1]
+                      for i in range(0, len(cands), n)])
 
 
 def _step(pair: ConditionedPair, scenario, lam: torch.Tensor, w: torch.Tensor, cands: list[_Candidate],
@@ -210,6 +229,25 @@ def _polish(pair: ConditionedPair, scenario, lam: torch.Tensor, w: torch.Tensor,
         _step(pair, scenario, lam, w, [chosen[i] for i in idx], at[idx], episodes, seed + r, stale)
 
 
+def _polish_path(pair: ConditionedPair, scenario, lam: torch.Tensor, w: torch.Tensor, chosen: list[_Candidate],
+                 at: list[float], episodes: int, rounds: int, seed: int, stale: Callable[[], bool]
+                 ) -> tuple[list[_Candidate], list[float]]:
+    """:func:`_polish` of the chosen candidates, keeping every table it passes through (early stopping: the
+    least-squares fixed point is not where J is least, and the steps drift away from it). Returns (the
+    candidates for the selection, their log-tau shifts): each chosen one as it came (``steps`` 0) unless
+    it is a restart, then each fitted one after every step. A restart (``start`` ``cold restart``) is a cold
+    candidate's start again, so its path begins at the start and not at the search's noisy steps. (Each
+    step binds new tables, :func:`_step`, so a copy may share its tensor with the candidate.)"""
+    snap = lambda c, k: _Candidate(c.expert, c.start, c.tables, c.fit_table, nets=c.nets, steps=k)  # noqa: E731
+    out = [(snap(c, 0), a) for c, a in zip(chosen, at) if c.start != "cold restart"]
+    idx = [i for i, c in enumerate(chosen) if c.fit_table and pair.refitted[c.expert] > 0.5]
+    at_t = torch.tensor([[a] for a in at])
+    for r in range(rounds if idx else 0):
+        _step(pair, scenario, lam, w, [chosen[i] for i in idx], at_t[idx], episodes, seed + r, stale)
+        out += [(snap(chosen[i], r + 1), at[i]) for i in idx]
+    return [c for c, _ in out], [a for _, a in out]
+
+
 def _setting(pair: ConditionedPair, lam: float, weights, name: str | None):
     """(weights as floats, the plain binding, its scenario, lambda (1,) and weights (1, M) as tensors)."""
     w = [float(v) for v in weights]
@@ -233,6 +271,7 @@ def refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = RE
     shifts = torch.tensor(PROBES, dtype=torch.float32)
     moved, others = _candidates(pair, lam_t, w_t, len(shifts))
     as_plain = _Candidate(moved.expert, "plain", moved.tables[:1].clone(), fit_table=False)
+    starts = {c.expert: c.tables[:1].clone() for c in others if c.start == "cold"}
     alive = [moved] + others
     try:
         for r in range(rounds):
@@ -243,10 +282,18 @@ def refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = RE
         at = [float(vertex(c.J.double(), shifts.double())) if not c.fit_table else float(shifts[k])
               for c, k in zip(alive, picks)]
         chosen = [_Candidate(c.expert, c.start, c.tables[k][None], c.fit_table, nets=c.nets) for c, k in zip(alive, picks)]
-        at_t = torch.tensor([[v] for v in at])
-        _polish(pair, s, lam_t, w_t, chosen, at_t, polish_episodes, polish_rounds, seed + POLISH_OFFSET, stale)
-        _, J = _run(pair, s, lam_t, w_t, [as_plain] + chosen, torch.cat([torch.zeros(1, 1), at_t]), select_episodes,
-                    seed + SELECT_OFFSET, stale)
+        if POLISH_RESTARTS:  # each cold answer's start again, at its threshold
+            restarts = [(_Candidate(c.expert, "cold restart", starts[c.expert].clone(), nets=False), v)
+                        for c, v in zip(chosen, at) if c.start == "cold" and pair.refitted[c.expert] > 0.5]
+            chosen, at = chosen + [c for c, _ in restarts], at + [v for _, v in restarts]
+        if POLISH_PATH:
+            chosen, at = _polish_path(pair, s, lam_t, w_t, chosen, at, polish_episodes, polish_rounds,
+                                      seed + POLISH_OFFSET, stale)
+        else:
+            _polish(pair, s, lam_t, w_t, chosen, torch.tensor([[v] for v in at]), polish_episodes, polish_rounds,
+                    seed + POLISH_OFFSET, stale)
+        J = _compare(pair, s, lam_t, w_t, [as_plain] + chosen, torch.tensor([[0.0]] + [[v] for v in at]),
+                     select_episodes, seed + SELECT_OFFSET, stale)
     except Interrupted:
         return None
     return _kept(pair, plain, lam, w, w_t, chosen, at, J[:, 0].tolist(),
@@ -265,13 +312,14 @@ def _kept(pair: ConditionedPair, plain: Pair, lam: float, w: list, w_t: torch.Te
         c = chosen[i - 1]
         best = pair.at(lam, w, name=name, expert=c.expert, tau_shift=at[i - 1],
                        table=c.tables[0] + pair.mean_offset(w_t)[0], nets=c.nets)
-    describe = [{"expert": pair.experts[c.expert], "start": c.start, "tau_shift": v, "nets": c.nets, "J_select": j}
-                for c, v, j in zip(chosen, at, J[1:])]
+    describe = [{"expert": pair.experts[c.expert], "start": c.start, "tau_shift": v, "nets": c.nets, "J_select": j,
+                 **({} if c.steps is None else {"polish_steps": c.steps})} for c, v, j in zip(chosen, at, J[1:])]
     best.meta["refined"] = {"kept": "plain" if i == 0 else "refined", "J_plain": J[0], "J_refined": min(J[1:]),
                             "candidates": describe, **record}
     if i > 0:
         best.meta["expert"] = describe[i - 1]["expert"]
-        best.meta["refined"].update({k: describe[i - 1][k] for k in ("expert", "start", "tau_shift", "nets")})
+        best.meta["refined"].update({k: describe[i - 1][k] for k in ("expert", "start", "tau_shift", "nets", "polish_steps")
+                                     if k in describe[i - 1]})
     return best
 
 

@@ -557,6 +557,24 @@ def test_the_held_out_check_of_every_shipped_conditioned_pair_quick_refined_and_
     assert sm["ratio_worst"] <= 1.01 and sm["ratio_median"] <= 1.003, sm
 
 
+@pytest.mark.slow
+@pytest.mark.timeout(1800)
+@pytest.mark.parametrize("how", ["quick", "dashboard"])
+@pytest.mark.parametrize("preset", pretrained.CONDITIONED)
+def test_the_quick_refinement_and_the_dashboards_end_meet_the_bar_on_the_set_fixed_after_the_polish_path(preset, how):
+    """Issue 16's bar for the quick refinement and for what the dashboard ends on (:func:`calm_viz.refine.settled_at`,
+    with the full refinement's polish path and cold restarts), at the 25 settings of NINETEENTH_HELDOUT_SEED (fixed
+    once those were designed on the eighteenth set's one miss, before any of its settings was looked at): J at
+    most 1.01 x offset + threshold fitted there, median ratio at most 1.003 (1000 episodes; measured worst
+    1.0052 both ways, vdp lambda 4.46: ``benchmarks/conditioned.py --rows --set nineteenth --refine quick`` and
+    ``--refine dashboard``)."""
+    from calm_viz.heldout import NINETEENTH_HELDOUT_SEED
+    _, cond = _shipped(preset)
+    settings = [(lam, w, "held-out", None) for lam, w in heldout_settings(cond.box, HELDOUT_SETTINGS, NINETEENTH_HELDOUT_SEED)]
+    sm = summary(check(cond, settings, episodes=1000, refine=how), refined=True)
+    assert sm["ratio_worst"] <= 1.01 and sm["ratio_median"] <= 1.003, sm
+
+
 def _drawn_or_corners(cond, where: str, seed: int, lams) -> list:
     """``heldout.check``'s settings: the 25 drawn from the pair's box with ``seed``, or (``where`` is
     ``corners``) the corners of its weights at ``lams``; ``where`` is each setting's source."""
@@ -654,6 +672,7 @@ def test_refining_reaches_the_closed_form_where_the_heads_start_in_the_wrong_bas
     assert J(tuned) < 1.004 * ref, (J(tuned), ref, tuned.meta["refined"])
 
 
+@pytest.mark.long  # about 7 s: a whole refinement; CI runs it after the default suite
 def test_refining_moves_only_the_threshold_where_the_networks_shaped_the_answer():
     """pendulum-2mode at lambda 45, weights (0.9, 0.1), the setting of a shipped dedicated pair that
     CALM trained there and that was distilled into the conditioned pair, with the threshold head moved
@@ -699,6 +718,50 @@ def test_refining_polishes_the_offsets_where_few_transmissions_leave_them_noisy(
     fresh = draw(s, 200, 500, 0)
     J = lambda p: measure(s, p.scheduler, p.estimator, draws=fresh)[0].summary(lam)["cost_mean"]  # noqa: E731
     assert J(tuned) < J(offset_threshold(s)), tuned.meta["refined"]
+
+
+@pytest.mark.long  # about 12 s: a whole refinement and offset + threshold's fit; CI runs it after the default suite
+def test_refining_stops_the_offsets_early_and_restarts_a_cold_answer_where_the_fixed_point_drifts():
+    """pendulum-3mode at lambda 188, weights (0.732, 0.016, 0.252) (the eighteenth held-out set's one miss of
+    the dashboard's end): the least-squares steps drift away from where J is least. The search's 32-episode
+    steps took the cold mode-1 answer 2.3% above offset + threshold fitted there, and the polish's steps
+    from there never came back (1.8-2.9%); one step from the cold start on 512 episodes lands at 0.5%,
+    and further steps drift up again (0.6% after 4, 1.0% after 4 on other episodes). The polish runs each
+    cold answer from its start again (POLISH_RESTARTS) and the selection sees every table it passes through
+    (POLISH_PATH): within 1% of offset + threshold on 200 fresh episodes (1000 episodes: 1.0052), after one
+    step. Fails without the restarts (1.0165 on 1000 episodes; mutation: POLISH_RESTARTS = False) or
+    without the path (the restart's last step kept, 1.0066; mutation: POLISH_PATH = False)."""
+    from calm_viz import refine
+    _, cond = _shipped("pendulum-3mode")
+    lam, w = 188.19287127758756, (0.7318554683117229, 0.015759018972715286, 0.2523855127155619)
+    tuned = refine.refined_at(cond, lam, w)
+    r = tuned.meta["refined"]
+    assert (r["kept"], r["start"], r.get("polish_steps")) == ("refined", "cold restart", 1), r
+    s = tuned.scenario
+    fresh = draw(s, 200, 500, 0)
+    J = lambda p: measure(s, p.scheduler, p.estimator, draws=fresh)[0].summary(lam)["cost_mean"]  # noqa: E731
+    assert J(tuned) < 1.01 * J(offset_threshold(s)), r
+
+
+def test_the_polish_path_offers_every_table_the_steps_pass_through():
+    """refine._polish_path on two cold candidates of pendulum-2mode (lambda 20, weights (0.6, 0.4)), one a
+    restart: the selection gets the first as it came and both after each of 2 steps (5 candidates), each a
+    copy with its own step count and threshold, later steps' tables moved from earlier ones; a candidate
+    that keeps its offsets (the threshold one) is offered once. Fails if the path keeps only the last
+    step or offers a restart's start."""
+    from calm_viz import refine
+    _, cond = _shipped("pendulum-2mode")
+    w, _, s, lam_t, w_t = refine._setting(cond, 20.0, (0.6, 0.4), None)
+    moved, others = refine._candidates(cond, lam_t, w_t, 1)
+    cold = next(c for c in others if c.start == "cold" and cond.refitted[c.expert] > 0.5)
+    again = refine._Candidate(cold.expert, "cold restart", cold.tables.clone(), nets=False)
+    out, at = refine._polish_path(cond, s, lam_t, w_t, [moved, cold, again], [0.1, -0.2, -0.2], 16, 2, 7, lambda: False)
+    assert [(c.start, c.steps) for c in out] == [("threshold", 0), ("cold", 0), ("cold", 1), ("cold restart", 1),
+                                                 ("cold", 2), ("cold restart", 2)]
+    assert at == [0.1, -0.2, -0.2, -0.2, -0.2, -0.2]
+    assert not torch.equal(out[1].tables, out[2].tables) and not torch.equal(out[2].tables, out[4].tables)
+    assert torch.equal(out[4].tables, cold.tables)  # the last copy is where the candidate itself ended
+    assert torch.equal(out[2].tables, out[3].tables)  # the same start and episodes: the same step
 
 
 def test_the_quick_refinement_mends_a_gate_that_picks_the_wrong_expert():

@@ -629,9 +629,9 @@ def _lambda_fuzz(browser, dash, corpus: list[str], capfd) -> None:
     tally.assert_clean("lambda box", at_least=len(corpus))
 
 
-LAMBDA_QUICK = ["45", "4.5E2", " 12.5 ", "１２", "501", "inf", "nan", "", "<script>alert(1)</script>", "7" * 1001]
-"""A corpus of each kind (in the slider's range, beyond it, not a number, too long) for the default
-suite; the whole :data:`LAMBDA_CORPUS` runs under ``long`` (CI), 1,000 strings under ``slow``."""
+LAMBDA_QUICK = ["4.5E2", "１２", "501", "<script>alert(1)</script>", "7" * 1001]
+"""One string of each kind (in the slider's range, written oddly; beyond it; not a number; too long) for the
+default suite; the whole :data:`LAMBDA_CORPUS` runs under ``long`` (CI), 1,000 strings under ``slow``."""
 
 
 def test_lambda_box_fuzz_corpus(browser, pendulum, capfd):

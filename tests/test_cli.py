@@ -197,6 +197,7 @@ def test_a_checkpoint_alone_is_evaluated_at_its_own_setting_and_a_differing_scen
     assert "the checkpoint's own, pendulum-2mode (pendulum, lambda 33, weights (0.37, 0.63))" in out
 
 
+@pytest.mark.long  # about 9 s: a quick and a full refinement; CI runs it after the default suite
 def test_evaluate_refine_runs_the_conditioned_pair_as_the_dashboard_shows_it(capsys):
     """``evaluate --refine`` with a conditioned pair: the pair refined at the scenario's setting
     (calm_viz.refine), recorded in the output; at pendulum-3mode lambda 113, weights (0.555, 0.167,

@@ -256,7 +256,7 @@ class Session:
     def _refine(self, scenario: Scenario, mode: str, stale) -> bool:
         """Refine the conditioned pair shown at these settings, ``fast`` (:func:`calm_viz.refine.fast_polished_at`,
         a tenth of a second), ``quick`` (:func:`calm_viz.refine.quick_refined_at`, under a second) or ``full``
-        (:func:`calm_viz.refine.refined_at`, about 5 s), unless it was refined so far already; each is given up
+        (:func:`calm_viz.refine.refined_at`, about 6 s), unless it was refined so far already; each is given up
         within a rollout step once ``stale()`` says so (a slider being dragged never waits for it). Kept
         per setting (a full refinement replaces a quick one if it is better on common episodes:
         :func:`calm_viz.refine.better_of`) and shown. True if the pair shown changed."""

@@ -40,7 +40,7 @@ CONDITIONED_CONFIG = dict(refine_rounds=20, val_settings=8, head_hidden=32, refi
 """The closed-form stages of a dashboard conditioned run (:class:`~calm_viz.train_conditioned.ConditionedConfig`
 fields; ``anchor_steps`` follows the number of modes: :data:`CONDITIONED_ANCHOR_STEPS`). Its gate's fit sees
 about 300 settings, too few for the shipped pairs' 128 x 3 gate: 64 x 2, 2000 steps. No table refit: its
-1200 settings' polish takes longer than the whole run (refining at the setting, about 5 s, does that
+1200 settings' polish takes longer than the whole run (refining at the setting, about 6 s, does that
 work where the user looks)."""
 CONDITIONED_ANCHOR_STEPS = {1: 1, 2: 6, 3: 4, 4: 3}
 """Simplex lattice steps per number of modes (7, 15, 20 anchors); 2 beyond four modes."""

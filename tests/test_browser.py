@@ -695,6 +695,7 @@ def test_boeing_slice_follows_the_likely_mode_across_a_flip_on_fixed_axes(browse
         server.stop()
 
 
+@pytest.mark.long  # about 9 s: a dashboard of its own; CI runs it after the default suite
 def test_a_1d_scenario_draws_p_transmit_against_e_with_each_modes_errors(browser):
     """examples/cases/scalar-bimodal.toml (no pair: offset + threshold stands in): the landscape is
     P(transmit) against e, no second axis, with each mode's errors below it; the unlikely mode's errors
@@ -785,6 +786,7 @@ def test_save_downloads_at_once_and_prints_a_command_that_runs_as_printed(browse
         server.stop()
 
 
+@pytest.mark.long  # about 9 s: a message's timer run out; CI runs it after the default suite
 def test_an_old_message_fades_in_place_and_the_runs_buttons_below_it_stay_put(browser, pendulum, monkeypatch):
     """A message line that emptied itself 10 s after a message moved the Runs folder's buttons 75 px up,
     under a pointer about to click (a Save click in CI landed on nothing). It fades instead."""

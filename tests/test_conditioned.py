@@ -1063,6 +1063,7 @@ def test_the_table_refit_mends_offsets_the_table_head_gives_wrong():
     assert J[1] > 1.1 * J[0] and J[2] < 1.02 * J[0], J
 
 
+@pytest.mark.long  # about 5 s: rollouts of a table repair; CI runs it after the default suite
 def test_the_cold_repair_targets_mend_offsets_that_no_least_squares_step_from_the_head_mends():
     """The shipped pendulum-2mode pair with its table head's output moved by three error scales for every
     expert: a least-squares step from those offsets is taken on rollouts whose estimate is far off (it

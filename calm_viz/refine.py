@@ -33,7 +33,7 @@ offset + threshold is fitted (:mod:`calm_viz.baselines`):
    table the polish passes through is an answer (``POLISH_PATH``, early stopping): the least-squares
    fixed point is not where J is least, and at a high lambda the steps drift away from that.
 
-About 7 s on these 2 cores (rollouts of up to CHUNK candidates, and one for the selection;
+About 6 s on these 2 cores (rollouts of up to CHUNK candidates, and of up to 2 x CHUNK for the selection;
 ``stale()`` is asked at every step of each, so a newer request stops it at once). Deterministic in its
 seed; the probe seeds are REFINE_SEED + round, the polish's REFINE_SEED + POLISH_OFFSET + step, the
 selection's REFINE_SEED + SELECT_OFFSET, none an evaluation seed
@@ -150,6 +150,11 @@ class _Candidate:
         return int(self.J.argmin())
 
 
+def _fitted(pair: ConditionedPair, c: _Candidate) -> bool:
+    """``c``'s offsets take the least-squares steps (it fits its table, and its expert's offsets are refitted)."""
+    return c.fit_table and pair.refitted[c.expert] > 0.5
+
+
 def _candidates(pair: ConditionedPair, lam: torch.Tensor, w: torch.Tensor, probes: int
                 ) -> tuple[_Candidate, list[_Candidate]]:
     """(the threshold candidate, the warm and cold ones), each with ``probes`` copies of its table."""
@@ -205,7 +210,7 @@ def _step(pair: ConditionedPair, scenario, lam: torch.Tensor, w: torch.Tensor, c
         fitted = refit(scenario.system, record, torch.cat([c.tables for c in part]), len(part) * P, from_prior=True)
         del record  # before the next chunk's rollout: one chunk's record at a time
         for i, c in enumerate(part):
-            if c.fit_table and pair.refitted[c.expert] > 0.5:
+            if _fitted(pair, c):
                 c.tables = fitted[i * P:(i + 1) * P]
         out.append(J)
     return torch.cat(out)
@@ -224,7 +229,7 @@ def _polish(pair: ConditionedPair, scenario, lam: torch.Tensor, w: torch.Tensor,
             at: torch.Tensor, episodes: int, rounds: int, seed: int, stale: Callable[[], bool]) -> None:
     """``rounds`` least-squares steps (:func:`_step`) of each chosen candidate's one table (those whose
     offsets are fitted) at its own threshold ``at`` (C, 1), on ``episodes`` common episodes a step."""
-    idx = [i for i, c in enumerate(chosen) if c.fit_table and pair.refitted[c.expert] > 0.5]
+    idx = [i for i, c in enumerate(chosen) if _fitted(pair, c)]
     for r in range(rounds if idx else 0):
         _step(pair, scenario, lam, w, [chosen[i] for i in idx], at[idx], episodes, seed + r, stale)
 
@@ -240,11 +245,10 @@ def _polish_path(pair: ConditionedPair, scenario, lam: torch.Tensor, w: torch.Te
     step binds new tables, :func:`_step`, so a copy may share its tensor with the candidate.)"""
     snap = lambda c, k: _Candidate(c.expert, c.start, c.tables, c.fit_table, nets=c.nets, steps=k)  # noqa: E731
     out = [(snap(c, 0), a) for c, a in zip(chosen, at) if c.start != "cold restart"]
-    idx = [i for i, c in enumerate(chosen) if c.fit_table and pair.refitted[c.expert] > 0.5]
     at_t = torch.tensor([[a] for a in at])
-    for r in range(rounds if idx else 0):
-        _step(pair, scenario, lam, w, [chosen[i] for i in idx], at_t[idx], episodes, seed + r, stale)
-        out += [(snap(chosen[i], r + 1), at[i]) for i in idx]
+    for r in range(rounds):  # one step of _polish at a time (it steps only the fitted candidates)
+        _polish(pair, scenario, lam, w, chosen, at_t, episodes, 1, seed + r, stale)
+        out += [(snap(c, r + 1), a) for c, a in zip(chosen, at) if _fitted(pair, c)]
     return [c for c, _ in out], [a for _, a in out]
 
 
@@ -284,7 +288,7 @@ def refined_at(pair: ConditionedPair, lam: float, weights, *, episodes: int = RE
         chosen = [_Candidate(c.expert, c.start, c.tables[k][None], c.fit_table, nets=c.nets) for c, k in zip(alive, picks)]
         if POLISH_RESTARTS:  # each cold answer's start again, at its threshold
             restarts = [(_Candidate(c.expert, "cold restart", starts[c.expert].clone(), nets=False), v)
-                        for c, v in zip(chosen, at) if c.start == "cold" and pair.refitted[c.expert] > 0.5]
+                        for c, v in zip(chosen, at) if c.start == "cold" and _fitted(pair, c)]
             chosen, at = chosen + [c for c, _ in restarts], at + [v for _, v in restarts]
         if POLISH_PATH:
             chosen, at = _polish_path(pair, s, lam_t, w_t, chosen, at, polish_episodes, polish_rounds,
